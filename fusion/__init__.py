@@ -1,0 +1,1 @@
+"""lumenpose estimation: snapshot solvers, measurement models, filters, smoothers (no zenoh)."""

@@ -1,0 +1,16 @@
+"""Exceptions of the estimation layer (all subclasses of ``sensors.errors.LumenposeError``)."""
+
+from __future__ import annotations
+
+from sensors.errors import InputError, LumenposeError
+
+
+class DegenerateGeometryError(LumenposeError, ValueError):
+    """Too few points, collinear/coincident anchors or an otherwise unobservable pose."""
+
+
+class NotConvergedError(LumenposeError, RuntimeError):
+    """An iterative solver did not converge; the message says how far it got."""
+
+
+__all__ = ["DegenerateGeometryError", "InputError", "LumenposeError", "NotConvergedError"]
