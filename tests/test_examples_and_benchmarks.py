@@ -1,0 +1,52 @@
+"""The examples and benchmarks run, small, in the test suite (STYLE: no check CI never runs)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from sensors.paper_tables import PSD_TABLE5_MM
+
+
+def test_reproduce_ccd_paper_matches_tables(script, tmp_path, capsys):
+    mod = script("examples/reproduce_ccd_paper.py")
+    out = tmp_path / "ccd.json"
+    assert mod.main(["--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["table5"]["all_match"] is True
+    assert max(r["max_abs_diff_mm"] for r in doc["table3"]) < 0.011
+    assert doc["figure4"]["closest_mm"] == pytest.approx(300.0, abs=0.2)
+    paper, ours = doc["tables7_8"]["paper"], doc["tables7_8"]["ours_printed_grid"]
+    for k in paper:
+        assert ours[k][0] <= paper[k][0]  # max error as small as the paper's or smaller
+    assert "Table 6" in capsys.readouterr().out
+
+
+def test_reproduce_psd_paper_runs_and_pnp_error_is_the_papers_order(script, tmp_path):
+    mod = script("examples/reproduce_psd_paper.py")
+    out = tmp_path / "psd.json"
+    assert mod.main(["--trials", "4", "--json", str(out)]) == 0
+    rows = {r["key"]: r for r in json.loads(out.read_text())["rows"]}
+    assert json.loads(out.read_text())["precision_10ms_mm"] == pytest.approx(5.9, abs=0.05)
+    # 10 ms noise alone explains the 4-emitter figure (paper mean 48.7 mm)
+    assert 0.5 * PSD_TABLE5_MM[0] < rows["pnp4"]["A_10ms"][0] < 2.0 * PSD_TABLE5_MM[0]
+    # one emitter with known rotation and height: noise-only error ~ sqrt(pi/2) * 2.4 mm
+    assert 2.0 < rows["one_2"]["A_10ms"][0] < 4.5
+    # known height beats computed height (Table 3's pattern)
+    assert rows["two_24_known"]["A_10ms"][0] < rows["two_24_calc"]["A_10ms"][0]
+
+
+def test_snapshot_benchmark_small_run_ml_is_efficient_and_rodrigues_is_not(script):
+    mod = script("benchmarks/snapshot_accuracy.py")
+    rng = np.random.default_rng(7)
+    from sensors.layouts import ccd_paper_anchors
+    from sensors.lccd import LinearCcdSensor
+    from sensors.paper_tables import ccd_pose_set
+
+    res = mod.ccd_point(
+        LinearCcdSensor.paper(), False, *ccd_pose_set(6), ccd_paper_anchors(), 1e-6, 60, rng
+    )
+    assert 0.75 < res["ml"]["pos_ratio"] < 1.25
+    assert res["rodrigues"]["pos_ratio"] > 1.5 * res["ml"]["pos_ratio"]
+    psd = mod.psd_block(3, rng)
+    assert psd["positions"] > 5 and 0.6 < psd["pos_ratio"] < 1.4
