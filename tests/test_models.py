@@ -1,0 +1,91 @@
+import gtsam
+import numpy as np
+import pytest
+
+from fusion.models import ccd_reading, psd_impact
+from fusion.models.chain import point_in_sensor
+from fusion.numerical import numerical_jacobian, numerical_pose_jacobian
+from sensors.frames import so3_exp
+from sensors.lccd import LinearCcdSensor
+from sensors.psd import PsdCamera
+
+CCD = LinearCcdSensor.paper()
+CAM = PsdCamera(cx_m=1e-4, cy_m=-5e-5)
+RNG = np.random.default_rng(11)
+R = so3_exp([0.1, -0.15, 0.8])
+T = np.array([2.4, 2.6, 1.0])
+R_BS = so3_exp([0.02, -0.01, 0.3])
+T_BS = np.array([0.03, -0.02, 0.05])
+X = np.array([2.9, 2.2, 3.0])
+
+
+def test_chain_jacobians_match_numerical():
+    c = point_in_sensor(R, T, R_BS, T_BS, X)
+    Jn = numerical_pose_jacobian(lambda Ri, ti: point_in_sensor(Ri, ti, R_BS, T_BS, X).p_s, R, T)
+    assert np.allclose(c.J_pose, Jn, atol=1e-8)
+    Jn = numerical_pose_jacobian(lambda Ri, ti: point_in_sensor(R, T, Ri, ti, X).p_s, R_BS, T_BS)
+    assert np.allclose(c.J_extrinsic, Jn, atol=1e-8)
+    Jn = numerical_jacobian(lambda x: point_in_sensor(R, T, R_BS, T_BS, x).p_s, X)
+    assert np.allclose(c.J_anchor, Jn, atol=1e-8)
+
+
+@pytest.mark.parametrize("u", range(4))
+def test_ccd_reading_jacobians_match_numerical(u):
+    unit = CCD.units[u]
+    pr = ccd_reading.predict(unit, R, T, R_BS, T_BS, X)
+    f = lambda Ri, ti: np.array([ccd_reading.predict(unit, Ri, ti, R_BS, T_BS, X).z_m])  # noqa
+    assert np.allclose(pr.H_pose, numerical_pose_jacobian(f, R, T)[0], rtol=1e-6, atol=1e-10)
+    g = lambda Ri, ti: np.array([ccd_reading.predict(unit, R, T, Ri, ti, X).z_m])  # noqa
+    assert np.allclose(pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS)[0], rtol=1e-6,
+                       atol=1e-10)
+    h = lambda x: np.array([ccd_reading.predict(unit, R, T, R_BS, T_BS, x).z_m])  # noqa
+    assert np.allclose(pr.H_anchor, numerical_jacobian(h, X)[0], rtol=1e-6, atol=1e-10)
+
+
+def test_psd_impact_jacobians_match_numerical():
+    pr = psd_impact.predict(CAM, R, T, R_BS, T_BS, X)
+    f = lambda Ri, ti: psd_impact.predict(CAM, Ri, ti, R_BS, T_BS, X).z_m  # noqa
+    assert np.allclose(pr.H_pose, numerical_pose_jacobian(f, R, T), rtol=1e-6, atol=1e-11)
+    g = lambda Ri, ti: psd_impact.predict(CAM, R, T, Ri, ti, X).z_m  # noqa
+    assert np.allclose(pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS), rtol=1e-6,
+                       atol=1e-11)
+    h = lambda x: psd_impact.predict(CAM, R, T, R_BS, T_BS, x).z_m  # noqa
+    assert np.allclose(pr.H_anchor, numerical_jacobian(h, X), rtol=1e-6, atol=1e-11)
+
+
+def _values():
+    v = gtsam.Values()
+    v.insert(0, gtsam.Pose3(gtsam.Rot3(R), T))
+    v.insert(1, X)
+    return v
+
+
+@pytest.mark.parametrize("u", range(4))
+def test_builtin_ccd_factor_is_exactly_the_reading_model(u):
+    unit = CCD.units[u]
+    pr = ccd_reading.predict(unit, R, T, R_BS, T_BS, X)
+    z = pr.z_m + 3e-6
+    bPs = gtsam.Pose3(gtsam.Rot3(R_BS), T_BS)
+    fb = ccd_reading.builtin_factor(unit, z, 1e-6, 0, 1, bPs)
+    fc = ccd_reading.custom_factor(unit, z, 1e-6, 0, 1, R_BS, T_BS)
+    v = _values()
+    # same whitened error 0.5 * (3 um / 1 um)^2 = 4.5
+    assert fb.error(v) == pytest.approx(4.5, rel=1e-6)
+    assert fc.error(v) == pytest.approx(4.5, rel=1e-6)
+    # same linearisation: the built-in's first row equals the custom factor's row
+    Ab, _ = fb.linearize(v).jacobian()
+    Ac, _ = fc.linearize(v).jacobian()
+    assert np.allclose(Ab[0], Ac[0], rtol=1e-7, atol=1e-3)
+    assert np.allclose(Ab[1], 0.0)  # second image coordinate carries no weight
+
+
+def test_builtin_psd_factor_is_exactly_the_impact_model():
+    cam = PsdCamera(cx_m=1e-4, cy_m=-5e-5)
+    pr = psd_impact.predict(cam, R, T, R_BS, T_BS, X)
+    bPs = gtsam.Pose3(gtsam.Rot3(R_BS), T_BS)
+    cov = np.diag([4e-12, 9e-12])
+    f = psd_impact.builtin_factor(cam, pr.z_m + np.array([2e-6, -3e-6]), cov, 0, 1, bPs)
+    assert f.error(_values()) == pytest.approx(0.5 * (1.0 + 1.0), rel=1e-6)
+    A, _ = f.linearize(_values()).jacobian()
+    Lw = np.linalg.cholesky(np.linalg.inv(cov)).T  # whitening
+    assert np.allclose(np.abs(A[:, :6]), np.abs(Lw @ pr.H_pose), rtol=1e-6)
