@@ -235,9 +235,10 @@ def ccd_ml_pose(
         raise InputError("readings_m has infinite values (use NaN for a missing reading)")
     if init is None:
         pts, idx = [], []
+        sig_rows = np.broadcast_to(np.asarray(sigma_m, dtype=float), U.shape)
         for k in range(len(X)):
             if np.isfinite(U[k]).sum() >= 3:
-                pts.append(sensor.triangulate(U[k], sigma_m).point_m)
+                pts.append(sensor.triangulate(U[k], sig_rows[k]).point_m)
                 idx.append(k)
         if len(idx) < 3:
             raise DegenerateGeometryError(f"need >= 3 anchors read by >= 3 units, got {len(idx)}")

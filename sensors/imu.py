@@ -45,8 +45,9 @@ class ImuSpec:
         0.014 deg/s/sqrt(Hz), accel noise 175 ug/sqrt(Hz) (+-3 g). The datasheet gives no
         bias random walk; we use OpenVINS' defaults for this class (2e-5 rad/s^2/sqrt(Hz),
         3e-3 m/s^3/sqrt(Hz)) and turn-on biases of 0.5 deg/s and 20 mg (after calibration)."""
-        return cls(0.014 * _DEG, 175e-6 * _G0, 2e-5, 3e-3, 0.5 * _DEG, 0.02 * _G0,
-                   name="BMI088-class")
+        return cls(
+            0.014 * _DEG, 175e-6 * _G0, 2e-5, 3e-3, 0.5 * _DEG, 0.02 * _G0, name="BMI088-class"
+        )
 
     @classmethod
     def adis16470(cls) -> ImuSpec:
@@ -55,8 +56,15 @@ class ImuSpec:
         (= 0.037/60 m/s^2/sqrt(Hz)); in-run bias stability 8 deg/h and 13 ug, turned into
         random walks over a 100 s correlation time; turn-on biases 0.1 deg/s and 2 mg."""
         tau = 100.0
-        return cls((0.34 / 60.0) * _DEG, 0.037 / 60.0, (8.0 / 3600.0) * _DEG / np.sqrt(tau),
-                   13e-6 * _G0 / np.sqrt(tau), 0.1 * _DEG, 2e-3 * _G0, name="ADIS16470-class")
+        return cls(
+            (0.34 / 60.0) * _DEG,
+            0.037 / 60.0,
+            (8.0 / 3600.0) * _DEG / np.sqrt(tau),
+            13e-6 * _G0 / np.sqrt(tau),
+            0.1 * _DEG,
+            2e-3 * _G0,
+            name="ADIS16470-class",
+        )
 
     @classmethod
     def ideal(cls) -> ImuSpec:
@@ -71,8 +79,14 @@ class ImuSeries:
     accel_bias: np.ndarray
 
 
-def synthesize_imu(trajectory: Trajectory, spec: ImuSpec, rate_hz: float, duration_s: float,
-                   rng: np.random.Generator, t0_s: float = 0.0) -> ImuSeries:
+def synthesize_imu(
+    trajectory: Trajectory,
+    spec: ImuSpec,
+    rate_hz: float,
+    duration_s: float,
+    rng: np.random.Generator,
+    t0_s: float = 0.0,
+) -> ImuSeries:
     """IMU samples at ``rate_hz`` from ``t0_s``, as an integrating IMU reports them.
 
     Each sample is the exact coning/sculling-compensated increment over the interval it

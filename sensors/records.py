@@ -88,8 +88,10 @@ class PsdObservation:
         m = np.asarray(self.impacts_m, dtype=float).reshape(-1, 2)
         c = np.asarray(self.covariances_m2, dtype=float)
         if c.shape != (len(ids), 2, 2) or m.shape != (len(ids), 2):
-            raise InputError(f"PSD observation needs ids (K,), impacts (K, 2), covariances "
-                             f"(K, 2, 2); got {ids.shape}, {m.shape}, {c.shape}")
+            raise InputError(
+                f"PSD observation needs ids (K,), impacts (K, 2), covariances "
+                f"(K, 2, 2); got {ids.shape}, {m.shape}, {c.shape}"
+            )
         if not (np.all(np.isfinite(m)) and np.all(np.isfinite(c))):
             raise InputError(f"PSD observation at t={self.t_s} has non-finite values")
         if len(ids) and np.any(np.linalg.eigvalsh(0.5 * (c + c.transpose(0, 2, 1))) <= 0):

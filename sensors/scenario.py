@@ -89,8 +89,9 @@ def sensor_pose(config: ScenarioConfig, t_s: float) -> tuple[np.ndarray, np.ndar
     return R @ config.body_R_sensor, p + R @ config.body_t_sensor_m
 
 
-def ccd_detections(config: ScenarioConfig, sensor: LinearCcdSensor, layout: Layout,
-                   rng: np.random.Generator) -> list[CcdDetection]:
+def ccd_detections(
+    config: ScenarioConfig, sensor: LinearCcdSensor, layout: Layout, rng: np.random.Generator
+) -> list[CcdDetection]:
     sch = config.ccd
     order = list(layout.ids) if sch.order is None else list(sch.order)
     out = []
@@ -105,14 +106,16 @@ def ccd_detections(config: ScenarioConfig, sensor: LinearCcdSensor, layout: Layo
         if not valid.any():
             continue
         noisy = r + rng.normal(0.0, sch.sigma_m, r.shape)
-        noisy = np.array([u.quantise(np.array([x]))[0] for u, x in zip(sensor.units, noisy,
-                                                                         strict=True)])
+        noisy = np.array(
+            [u.quantise(np.array([x]))[0] for u, x in zip(sensor.units, noisy, strict=True)]
+        )
         out.append(CcdDetection(t, aid, np.where(valid, noisy, np.nan), sch.sigma_m))
     return out
 
 
-def psd_observations(config: ScenarioConfig, camera: PsdCamera, layout: Layout,
-                     rng: np.random.Generator) -> list[PsdObservation]:
+def psd_observations(
+    config: ScenarioConfig, camera: PsdCamera, layout: Layout, rng: np.random.Generator
+) -> list[PsdObservation]:
     sch = config.psd
     if sch.mode not in ("fdma", "sequential"):
         raise ValueError(f"PSD schedule mode must be 'fdma' or 'sequential', got {sch.mode!r}")
@@ -129,8 +132,9 @@ def psd_observations(config: ScenarioConfig, camera: PsdCamera, layout: Layout,
         if not seen.any():
             continue
         d = np.linalg.norm(pts[seen], axis=1)
-        sigma = (sch.sigma_10ms_m * np.sqrt(0.01 / sch.window_s)
-                 * (d / PSD_REFERENCE_DISTANCE_M) ** 2)
+        sigma = (
+            sch.sigma_10ms_m * np.sqrt(0.01 / sch.window_s) * (d / PSD_REFERENCE_DISTANCE_M) ** 2
+        )
         m = camera.project(pts[seen]) + sigma[:, None] * rng.normal(size=(len(d), 2))
         cov = (sigma**2)[:, None, None] * np.eye(2)[None]
         out.append(PsdObservation(t, layout.ids[seen], m, cov))
@@ -140,8 +144,7 @@ def psd_observations(config: ScenarioConfig, camera: PsdCamera, layout: Layout,
 def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
     """Run the simulator: IMU + optical records, merged and sorted by time."""
     rng = np.random.default_rng(seed)
-    imu = synthesize_imu(config.trajectory, config.imu, config.imu_rate_hz, config.duration_s,
-                         rng)
+    imu = synthesize_imu(config.trajectory, config.imu, config.imu_rate_hz, config.duration_s, rng)
     if config.sensor == "ccd":
         layout = config.layout or ccd_paper_layout()
         sensor, camera = LinearCcdSensor.paper(), None

@@ -44,9 +44,13 @@ def euler_zyx_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
 def euler_rates_to_body(rpy, rpy_dot) -> np.ndarray:
     r, p, _ = rpy
     rd, pd, yd = rpy_dot
-    return np.array([rd - yd * np.sin(p),
-                     pd * np.cos(r) + yd * np.cos(p) * np.sin(r),
-                     -pd * np.sin(r) + yd * np.cos(p) * np.cos(r)])
+    return np.array(
+        [
+            rd - yd * np.sin(p),
+            pd * np.cos(r) + yd * np.cos(p) * np.sin(r),
+            -pd * np.sin(r) + yd * np.cos(p) * np.cos(r),
+        ]
+    )
 
 
 class Trajectory:
@@ -59,9 +63,14 @@ class Trajectory:
 
     def state(self, t_s: float) -> TrajectoryState:
         p, v, a, rpy, rpyd = self._eval(float(t_s))
-        return TrajectoryState(float(t_s), euler_zyx_to_matrix(*rpy), np.asarray(p, float),
-                               np.asarray(v, float), np.asarray(a, float),
-                               euler_rates_to_body(rpy, rpyd))
+        return TrajectoryState(
+            float(t_s),
+            euler_zyx_to_matrix(*rpy),
+            np.asarray(p, float),
+            np.asarray(v, float),
+            np.asarray(a, float),
+            euler_rates_to_body(rpy, rpyd),
+        )
 
     def pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         s = self.state(t_s)
@@ -142,37 +151,69 @@ class SplineTrajectory(Trajectory):
 
 
 # -- presets ---------------------------------------------------------------------------------
-def hover(center_m, duration_s: float = 60.0, jitter_m: float = 0.02,
-          jitter_rad: float = np.deg2rad(1.0), yaw_rad: float = 0.0) -> AnalyticTrajectory:
+def hover(
+    center_m,
+    duration_s: float = 60.0,
+    jitter_m: float = 0.02,
+    jitter_rad: float = np.deg2rad(1.0),
+    yaw_rad: float = 0.0,
+) -> AnalyticTrajectory:
     """Hover with small incommensurate jitter in position and attitude."""
     c = np.asarray(center_m, dtype=float)
-    terms = {k: [Sinusoid(jitter_m, w, ph), Sinusoid(0.5 * jitter_m, 2.3 * w, 1.1 * ph)]
-             for k, (w, ph) in enumerate([(0.9, 0.3), (1.3, 1.7), (0.7, 2.9)])}
+    terms = {
+        k: [Sinusoid(jitter_m, w, ph), Sinusoid(0.5 * jitter_m, 2.3 * w, 1.1 * ph)]
+        for k, (w, ph) in enumerate([(0.9, 0.3), (1.3, 1.7), (0.7, 2.9)])
+    }
     for k, (w, ph) in zip((3, 4, 5), [(1.1, 0.5), (1.7, 2.2), (0.4, 1.0)], strict=True):
         terms[k] = [Sinusoid(jitter_rad, w, ph)]
     return AnalyticTrajectory((*c, 0.0, 0.0, yaw_rad), terms, duration_s=duration_s)
 
 
-def figure_eight(center_m, speed_m_s: float, size_m=(1.0, 0.6), duration_s: float = 60.0,
-                 yaw_amplitude_rad: float = 0.5, yaw_omega_rad_s: float | None = None,
-                 tilt_rad: float = np.deg2rad(3.0), dz_m: float = 0.05,
-                 ramp_s: float = 1.0) -> AnalyticTrajectory:
+def figure_eight(
+    center_m,
+    speed_m_s: float,
+    size_m=(1.0, 0.6),
+    duration_s: float = 60.0,
+    yaw_amplitude_rad: float = 0.5,
+    yaw_omega_rad_s: float | None = None,
+    tilt_rad: float = np.deg2rad(3.0),
+    dz_m: float = 0.05,
+    ramp_s: float = 3.0,
+) -> AnalyticTrajectory:
     """Figure-eight ``x = A sin(w t)``, ``y = B sin(2 w t)``; ``w`` set for ``speed_m_s`` RMS."""
     A, B = size_m
     w = speed_m_s / np.sqrt(0.5 * (A**2 + 4 * B**2))  # RMS speed of the curve
     wy = yaw_omega_rad_s if yaw_omega_rad_s is not None else w
     c = np.asarray(center_m, dtype=float)
-    terms = {0: [Sinusoid(A, w)], 1: [Sinusoid(B, 2 * w)], 2: [Sinusoid(dz_m, 3 * w, 0.4)],
-             3: [Sinusoid(tilt_rad, 2 * w, 1.0)], 4: [Sinusoid(tilt_rad, w, 0.3)],
-             5: [Sinusoid(yaw_amplitude_rad, wy, 0.0)]}
+    terms = {
+        0: [Sinusoid(A, w)],
+        1: [Sinusoid(B, 2 * w)],
+        2: [Sinusoid(dz_m, 3 * w, 0.4)],
+        3: [Sinusoid(tilt_rad, 2 * w, 1.0)],
+        4: [Sinusoid(tilt_rad, w, 0.3)],
+        5: [Sinusoid(yaw_amplitude_rad, wy, 0.0)],
+    }
     return AnalyticTrajectory((*c, 0.0, 0.0, 0.0), terms, duration_s=duration_s, ramp_s=ramp_s)
 
 
-def aggressive_flight(center_m, size_m=(1.5, 1.0), duration_s: float = 60.0,
-                      speed_m_s: float = 2.0, yaw_rate_deg_s: float = 200.0,
-                      tilt_deg: float = 15.0) -> AnalyticTrajectory:
+def aggressive_flight(
+    center_m,
+    size_m=(1.5, 1.0),
+    duration_s: float = 60.0,
+    speed_m_s: float = 2.0,
+    yaw_rate_deg_s: float = 200.0,
+    tilt_deg: float = 15.0,
+) -> AnalyticTrajectory:
     """Drone figure-eight at ~``speed_m_s`` with yaw swings peaking at ``yaw_rate_deg_s``."""
     wy = 3.5
-    return figure_eight(center_m, speed_m_s, size_m, duration_s,
-                        yaw_amplitude_rad=np.deg2rad(yaw_rate_deg_s) / wy, yaw_omega_rad_s=wy,
-                        tilt_rad=np.deg2rad(tilt_deg), dz_m=0.2, ramp_s=1.0)
+    return figure_eight(
+        center_m,
+        speed_m_s,
+        size_m,
+        duration_s,
+        yaw_amplitude_rad=np.deg2rad(yaw_rate_deg_s) / wy,
+        yaw_omega_rad_s=wy,
+        tilt_rad=np.deg2rad(tilt_deg),
+        dz_m=0.2,
+        ramp_s=3.0,
+    )

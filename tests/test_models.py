@@ -36,8 +36,9 @@ def test_ccd_reading_jacobians_match_numerical(u):
     f = lambda Ri, ti: np.array([ccd_reading.predict(unit, Ri, ti, R_BS, T_BS, X).z_m])  # noqa
     assert np.allclose(pr.H_pose, numerical_pose_jacobian(f, R, T)[0], rtol=1e-6, atol=1e-10)
     g = lambda Ri, ti: np.array([ccd_reading.predict(unit, R, T, Ri, ti, X).z_m])  # noqa
-    assert np.allclose(pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS)[0], rtol=1e-6,
-                       atol=1e-10)
+    assert np.allclose(
+        pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS)[0], rtol=1e-6, atol=1e-10
+    )
     h = lambda x: np.array([ccd_reading.predict(unit, R, T, R_BS, T_BS, x).z_m])  # noqa
     assert np.allclose(pr.H_anchor, numerical_jacobian(h, X)[0], rtol=1e-6, atol=1e-10)
 
@@ -47,8 +48,9 @@ def test_psd_impact_jacobians_match_numerical():
     f = lambda Ri, ti: psd_impact.predict(CAM, Ri, ti, R_BS, T_BS, X).z_m  # noqa
     assert np.allclose(pr.H_pose, numerical_pose_jacobian(f, R, T), rtol=1e-6, atol=1e-11)
     g = lambda Ri, ti: psd_impact.predict(CAM, R, T, Ri, ti, X).z_m  # noqa
-    assert np.allclose(pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS), rtol=1e-6,
-                       atol=1e-11)
+    assert np.allclose(
+        pr.H_extrinsic, numerical_pose_jacobian(g, R_BS, T_BS), rtol=1e-6, atol=1e-11
+    )
     h = lambda x: psd_impact.predict(CAM, R, T, R_BS, T_BS, x).z_m  # noqa
     assert np.allclose(pr.H_anchor, numerical_jacobian(h, X), rtol=1e-6, atol=1e-11)
 

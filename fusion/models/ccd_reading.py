@@ -38,8 +38,9 @@ def predict(unit: Odiu, R, t, R_bs, t_bs, X) -> ReadingPrediction:
     p = c.p_s[None]
     z = float(unit.reading_raw(p)[0])
     dh = unit.reading_jacobian(p)[0]
-    return ReadingPrediction(z, dh @ c.J_pose, dh @ c.J_extrinsic, dh @ c.J_anchor,
-                             bool(unit.in_front(p)[0]), c.p_s)
+    return ReadingPrediction(
+        z, dh @ c.J_pose, dh @ c.J_extrinsic, dh @ c.J_anchor, bool(unit.in_front(p)[0]), c.p_s
+    )
 
 
 def unit_camera(unit: Odiu):
@@ -60,22 +61,42 @@ def unit_camera(unit: Odiu):
     return gtsam.Pose3(gtsam.Rot3(R_sc), unit.lens_a), K
 
 
-def builtin_factor(unit: Odiu, z_m: float, sigma_m: float, pose_key: int, anchor_key: int,
-                   body_P_sensor, robust_k: float | None = None):
+def builtin_factor(
+    unit: Odiu,
+    z_m: float,
+    sigma_m: float,
+    pose_key: int,
+    anchor_key: int,
+    body_P_sensor,
+    robust_k: float | None = None,
+):
     """Exact built-in CCD-reading factor: a projection factor whose second image
     coordinate carries no weight (precision 0)."""
     import gtsam
 
     s_P_c, K = unit_camera(unit)
     base = gtsam.noiseModel.Diagonal.Precisions(np.array([1.0 / sigma_m**2, 0.0]))
-    noise = base if robust_k is None else gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base)
+    noise = (
+        base
+        if robust_k is None
+        else gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
+        )
+    )
     return gtsam.GenericProjectionFactorCal3_S2(
-        gtsam.Point2(z_m, 0.0), noise, pose_key, anchor_key, K, body_P_sensor.compose(s_P_c))
+        gtsam.Point2(z_m, 0.0), noise, pose_key, anchor_key, K, body_P_sensor.compose(s_P_c)
+    )
 
 
-def custom_factor(unit: Odiu, z_m: float, sigma_m: float, pose_key: int, anchor_key: int,
-                  R_bs: np.ndarray, t_bs: np.ndarray):
+def custom_factor(
+    unit: Odiu,
+    z_m: float,
+    sigma_m: float,
+    pose_key: int,
+    anchor_key: int,
+    R_bs: np.ndarray,
+    t_bs: np.ndarray,
+):
     """The same factor as a Python ``gtsam.CustomFactor`` (slower; for comparison)."""
     import gtsam
 
@@ -91,4 +112,3 @@ def custom_factor(unit: Odiu, z_m: float, sigma_m: float, pose_key: int, anchor_
         return np.array([pr.z_m - z_m])
 
     return gtsam.CustomFactor(noise, [pose_key, anchor_key], error)
-

@@ -25,8 +25,9 @@ class PointInSensor:
     J_anchor: np.ndarray  # (3, 3) w.r.t. the anchor's world position
 
 
-def point_in_sensor(R: np.ndarray, t: np.ndarray, R_bs: np.ndarray, t_bs: np.ndarray,
-                    X: np.ndarray) -> PointInSensor:
+def point_in_sensor(
+    R: np.ndarray, t: np.ndarray, R_bs: np.ndarray, t_bs: np.ndarray, X: np.ndarray
+) -> PointInSensor:
     p_b = R.T @ (X - t)
     p_s = R_bs.T @ (p_b - t_bs)
     J_b = np.hstack([skew(p_b), -np.eye(3)])

@@ -34,18 +34,29 @@ def predict(camera: PsdCamera, R, t, R_bs, t_bs, X) -> ImpactPrediction:
     p = c.p_s if front else np.array([c.p_s[0], c.p_s[1], 1e-9])
     z = camera.project(p[None])[0]
     dpi = camera.jacobian(p[None])[0]
-    return ImpactPrediction(z, dpi @ c.J_pose, dpi @ c.J_extrinsic, dpi @ c.J_anchor, front,
-                            c.p_s)
+    return ImpactPrediction(z, dpi @ c.J_pose, dpi @ c.J_extrinsic, dpi @ c.J_anchor, front, c.p_s)
 
 
-def builtin_factor(camera: PsdCamera, z_m: np.ndarray, cov_m2: np.ndarray, pose_key: int,
-                   anchor_key: int, body_P_sensor, robust_k: float | None = None):
+def builtin_factor(
+    camera: PsdCamera,
+    z_m: np.ndarray,
+    cov_m2: np.ndarray,
+    pose_key: int,
+    anchor_key: int,
+    body_P_sensor,
+    robust_k: float | None = None,
+):
     import gtsam
 
-    K = gtsam.Cal3_S2(camera.focal_length_m, camera.focal_length_m, 0.0, camera.cx_m,
-                      camera.cy_m)
+    K = gtsam.Cal3_S2(camera.focal_length_m, camera.focal_length_m, 0.0, camera.cx_m, camera.cy_m)
     base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_m2, dtype=float))
-    noise = base if robust_k is None else gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base)
-    return gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(*z_m), noise, pose_key,
-                                                anchor_key, K, body_P_sensor)
+    noise = (
+        base
+        if robust_k is None
+        else gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
+        )
+    )
+    return gtsam.GenericProjectionFactorCal3_S2(
+        gtsam.Point2(*z_m), noise, pose_key, anchor_key, K, body_P_sensor
+    )

@@ -1,0 +1,62 @@
+"""One configuration for every estimator: anchor map, optical sensor, IMU spec, tuning.
+
+Defaults live here and nowhere else; ``FusionConfig.describe()`` prints them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from sensors.imu import ImuSpec
+from sensors.layouts import Layout
+from sensors.lccd import LinearCcdSensor
+from sensors.psd import PsdCamera
+
+
+@dataclass
+class FusionConfig:
+    layout: Layout
+    imu: ImuSpec
+    ccd_sensor: LinearCcdSensor | None = None
+    psd_camera: PsdCamera | None = None
+    body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
+    body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
+    gate_probability: float = 0.999  # chi-square innovation gate
+    history_s: float = 0.5  # late records within this horizon are fused at their own time
+    imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
+    gap_accel_sigma_m_s2: float = 5.0  # random-acceleration noise assumed across a gap
+    gap_gyro_sigma_rad_s: float = 1.0
+    init_window_s: float = 0.2  # detections collected for the snapshot start-up
+    init_velocity_sigma_m_s: float = 0.3
+    init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
+    init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
+    reset_after_rejects: int = 40  # consecutive gate rejects that trigger a re-start
+    lag_s: float = 1.0  # fixed-lag smoother window
+    robust_k: float | None = 3.0  # Huber threshold (whitened) in the graphs; None: Gaussian
+    keyframe_s: float = 0.0  # graphs: 0 = a state per optical record; > 0 = keyframes
+    integration_sigma: float = 1e-5  # GTSAM preintegration integration noise
+
+    @classmethod
+    def from_scenario(cls, scenario, **overrides) -> FusionConfig:
+        """The configuration matching a simulated :class:`sensors.scenario.Scenario`."""
+        c = scenario.config
+        return cls(
+            layout=scenario.layout,
+            imu=c.imu,
+            ccd_sensor=scenario.ccd_sensor,
+            psd_camera=scenario.psd_camera,
+            body_R_sensor=c.body_R_sensor,
+            body_t_sensor_m=c.body_t_sensor_m,
+            **overrides,
+        )
+
+    def describe(self) -> str:
+        skip = {"layout", "ccd_sensor", "psd_camera"}
+        lines = [
+            f"{f.name} = {getattr(self, f.name)!r}" for f in fields(self) if f.name not in skip
+        ]
+        lines.append(f"layout: {len(self.layout)} anchors")
+        return "\n".join(lines)

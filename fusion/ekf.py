@@ -1,0 +1,468 @@
+"""Error-state EKF: IMU preintegration between optical epochs, one update per reading.
+
+State: ``gtsam.NavState`` (pose, world velocity) + ``gtsam.imuBias.ConstantBias``; error
+state (15) in GTSAM's tangent order ``[omega, p, v, b_acc, b_gyro]`` - ``Pose3`` local
+coordinates (body-frame increments), world-frame velocity (the ``CombinedImuFactor``'s
+velocity variable), bias in ``ConstantBias`` order. (DESIGN.md says "NavState tangent":
+the order is NavState's; the velocity increment is world-frame here so that the EKF and
+the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marginals.)
+
+Propagation. IMU samples go into a ``PreintegratedCombinedMeasurements`` (C++, ~2 us each).
+At an optical epoch the nominal state is ``pim.predict`` and the covariance follows from the
+``CombinedImuFactor`` linearised there: with whitened ``A_i dx_i + A_j dx_j = n``,
+
+    Phi = -A_j^-1 A_i,     Q = A_j^-1 A_j^-T,     P <- Phi P Phi^T + Q
+
+so the filter and the smoothers use the same IMU model to the last term; filterpy's
+``ExtendedKalmanFilter.predict`` does ``P = F P F^T + Q``.
+
+Update. Every CCD reading is one scalar update (a dead unit is simply absent), every PSD
+impact point a 2-row update, with filterpy's Joseph-form ``ExtendedKalmanFilter.update``.
+Each innovation passes a chi-square gate first (NIS > chi2(dof, ``gate_probability``): rejected
+and counted per sensor and anchor). The error state is injected into the nominal state
+(``Pose3.retract``) and reset.
+
+Late and out-of-order records. Processed records and a checkpoint per epoch are kept for
+``history_s``; a record older than the newest one rolls the filter back to the last
+checkpoint before it and re-fuses everything after it in time order. Older than the
+horizon: :class:`LateRecordError` (counted).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from gtsam.symbol_shorthand import B, V, X
+from scipy.stats import chi2
+
+from sensors.errors import InputError, LumenposeError
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+
+from .config import FusionConfig
+from .imu import preintegration_params
+from .models import ccd_reading, psd_impact
+from .results import EstimatedTrajectory
+from .startup import InitialState, SnapshotInitializer
+
+
+class LateRecordError(LumenposeError, ValueError):
+    """A record older than the estimator's history horizon."""
+
+
+class UnknownAnchorError(LumenposeError, KeyError):
+    """A record names an anchor/emitter id that is not in the layout."""
+
+
+@dataclass
+class AnchorStatus:
+    """Innovation statistics of one (sensor, anchor) pair."""
+
+    accepted: int = 0
+    rejected: int = 0
+    last_innovation: float = float("nan")  # m (CCD) or norm in m (PSD)
+    last_test_ratio: float = float("nan")  # NIS / gate threshold (> 1: rejected)
+    last_fusion_t_s: float = float("nan")
+
+
+@dataclass
+class EkfCounters:
+    imu: int = 0
+    ccd: int = 0
+    psd: int = 0
+    readings_fused: int = 0
+    gate_rejects: int = 0
+    behind_sensor: int = 0
+    late_refused: int = 0
+    replays: int = 0
+    unknown_anchor: int = 0
+    imu_gaps: int = 0
+    duplicates: int = 0
+    resets: int = 0  # divergence detected (consecutive gate rejects): re-started
+
+
+@dataclass
+class _Checkpoint:
+    t_s: float
+    nav: gtsam.NavState
+    bias: gtsam.imuBias.ConstantBias
+    P: np.ndarray
+    t_imu: float
+    last_imu: tuple[np.ndarray, np.ndarray]
+    n_epochs: int
+
+
+@dataclass(order=True)
+class _Buffered:
+    t_s: float
+    kind: int  # IMU before optical at equal times
+    seq: int
+    record: object = field(compare=False)
+
+
+def _kind(record) -> int:
+    return 0 if isinstance(record, ImuSample) else 1
+
+
+class EkfEstimator:
+    """Real-time estimator. ``process(record)`` in any order; ``trajectory()`` at epochs."""
+
+    def __init__(
+        self,
+        config: FusionConfig,
+        initial: InitialState | None = None,
+        record_imu_rate: bool = False,
+    ):
+        self.config = config
+        self.params = preintegration_params(config.imu, config.integration_sigma)
+        self.kf = ExtendedKalmanFilter(dim_x=15, dim_z=1)
+        self.counters = EkfCounters()
+        self.status: dict[tuple[str, int], AnchorStatus] = {}
+        self.traj = EstimatedTrajectory()
+        self.imu_rate: list[tuple[float, gtsam.NavState]] | None = [] if record_imu_rate else None
+        self._gate = {
+            1: chi2.ppf(config.gate_probability, 1),
+            2: chi2.ppf(config.gate_probability, 2),
+        }
+        self._R_bs = np.asarray(config.body_R_sensor, float)
+        self._t_bs = np.asarray(config.body_t_sensor_m, float)
+        self._buffer: deque[_Buffered] = deque()
+        self._checkpoints: deque[_Checkpoint] = deque()
+        self._seq = 0
+        self._replaying = False
+        self._init = SnapshotInitializer(config)
+        self._pending_imu: list[ImuSample] = []
+        self.initialized = False
+        self._t_last = -np.inf
+        if initial is not None:
+            self._start(initial)
+
+    # -- public --------------------------------------------------------------------------
+    def process(self, record) -> None:
+        """Fuse one record. Raises ``InputError``, ``UnknownAnchorError`` or
+        ``LateRecordError`` for records it cannot use (after counting them)."""
+        if not isinstance(record, ImuSample | CcdDetection | PsdObservation):
+            raise InputError(f"unsupported record type {type(record).__name__}")
+        self._validate(record)
+        if not self.initialized:
+            self._bootstrap(record)
+            return
+        if record.t_s < self._t_last:
+            self._late(record)
+            return
+        self._apply(record)
+        self._remember(record)
+
+    def run(self, records) -> EstimatedTrajectory:
+        for r in records:
+            self.process(r)
+        return self.trajectory()
+
+    def trajectory(self) -> EstimatedTrajectory:
+        return self.traj
+
+    @property
+    def nav(self) -> gtsam.NavState:
+        return self._nav
+
+    @property
+    def bias(self) -> gtsam.imuBias.ConstantBias:
+        return self._bias
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P
+
+    def predict_now(self) -> gtsam.NavState:
+        """The state at the newest IMU time (epoch state + preintegrated IMU)."""
+        return self._pim.predict(self._nav, self._bias)
+
+    # -- start-up ------------------------------------------------------------------------
+    def _bootstrap(self, record) -> None:
+        if isinstance(record, ImuSample):
+            self._pending_imu = [record]  # only the newest IMU sample matters for the ZOH
+            return
+        init = self._init.add(record)
+        if init is not None:
+            self._start(init)
+            if self._pending_imu:
+                s = self._pending_imu[-1]
+                self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
+
+    def _start(self, init: InitialState) -> None:
+        self._nav, self._bias = init.nav, init.bias
+        self.kf.P = np.array(init.P, dtype=float)
+        self.kf.x = np.zeros((15, 1))
+        self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self._bias)
+        self._t_epoch = self._t_imu = self._t_last = init.t_s
+        self._last_imu = (np.zeros(3), np.zeros(3))
+        self._gap_s = 0.0
+        self._consecutive_rejects = 0
+        self._diverged = False
+        self.initialized = True
+        self._record_epoch()
+        self._checkpoint()
+
+    # -- validation ----------------------------------------------------------------------
+    def _validate(self, record) -> None:
+        lay = self.config.layout
+        if isinstance(record, CcdDetection):
+            if self.config.ccd_sensor is None:
+                raise InputError("CCD detection but no ccd_sensor configured")
+            if record.readings_m.shape != (self.config.ccd_sensor.n_units,):
+                raise InputError(
+                    f"CCD detection has {record.readings_m.size} readings, the "
+                    f"sensor has {self.config.ccd_sensor.n_units} units"
+                )
+            ids = [record.anchor_id]
+        elif isinstance(record, PsdObservation):
+            if self.config.psd_camera is None:
+                raise InputError("PSD observation but no psd_camera configured")
+            ids = record.emitter_ids.tolist()
+        else:
+            return
+        for i in ids:
+            if not np.any(lay.ids == i):
+                self.counters.unknown_anchor += 1
+                raise UnknownAnchorError(f"anchor id {i} is not in the layout")
+
+    # -- record handling -----------------------------------------------------------------
+    def _apply(self, record) -> None:
+        if isinstance(record, ImuSample):
+            self._integrate_imu(record)
+            return
+        self._propagate_to(record.t_s)
+        if isinstance(record, CcdDetection):
+            self.counters.ccd += not self._replaying
+            self._update_ccd(record)
+        else:
+            self.counters.psd += not self._replaying
+            self._update_psd(record)
+        self._t_last = max(self._t_last, record.t_s)
+        if self._diverged and not self._replaying:
+            self._restart()
+            return
+        self._record_epoch()
+        self._checkpoint()
+
+    def _restart(self) -> None:
+        """Every reading rejected for a while: the state is lost. Start again from a snapshot."""
+        self.counters.resets += 1
+        self.initialized = False
+        self._init = SnapshotInitializer(self.config)
+        self._checkpoints.clear()
+        self._buffer.clear()
+
+    def _integrate_imu(self, s: ImuSample) -> None:
+        dt = s.t_s - self._t_imu
+        self.counters.imu += not self._replaying
+        if dt <= 0:
+            self.counters.duplicates += not self._replaying
+            return
+        if dt > self.config.imu_gap_s:
+            self.counters.imu_gaps += not self._replaying
+            self._gap_s += dt
+        self._pim.integrateMeasurement(s.accel_m_s2, s.gyro_rad_s, dt)
+        self._t_imu = s.t_s
+        self._t_last = max(self._t_last, s.t_s)
+        self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
+        if self.imu_rate is not None and not self._replaying:
+            self.imu_rate.append((s.t_s, self._pim.predict(self._nav, self._bias)))
+
+    def _propagate_to(self, t_s: float) -> None:
+        dt = t_s - self._t_imu
+        if dt > 0:  # zero-order hold of the newest IMU sample up to the epoch
+            if dt > self.config.imu_gap_s:
+                self.counters.imu_gaps += 1
+                self._gap_s += dt
+            self._pim.integrateMeasurement(self._last_imu[0], self._last_imu[1], dt)
+            self._t_imu = t_s
+        if self._pim.deltaTij() <= 0:
+            return
+        nav_j = self._pim.predict(self._nav, self._bias)
+        f = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), self._pim)
+        vals = gtsam.Values()
+        vals.insert(X(0), self._nav.pose())
+        vals.insert(V(0), self._nav.velocity())
+        vals.insert(X(1), nav_j.pose())
+        vals.insert(V(1), nav_j.velocity())
+        vals.insert(B(0), self._bias)
+        vals.insert(B(1), self._bias)
+        A, _ = f.linearize(vals).jacobian()  # columns X0 V0 X1 V1 B0 B1 (6 3 6 3 6 6)
+        Ai = np.hstack([A[:, 0:9], A[:, 18:24]])
+        Aj = np.hstack([A[:, 9:18], A[:, 24:30]])
+        Aj_inv = np.linalg.inv(Aj)
+        self.kf.F = -Aj_inv @ Ai
+        self.kf.Q = Aj_inv @ Aj_inv.T
+        if self._gap_s > 0:
+            self.kf.Q = self.kf.Q + self._gap_noise(self._gap_s)
+            self._gap_s = 0.0
+        self.kf.x = np.zeros((15, 1))
+        self.kf.predict()  # filterpy: P = F P F^T + Q
+        self._nav = nav_j
+        self._t_epoch = t_s
+        self._pim.resetIntegrationAndSetBias(self._bias)
+
+    def _gap_noise(self, g: float) -> np.ndarray:
+        c = self.config
+        Q = np.zeros((15, 15))
+        Q[0:3, 0:3] = c.gap_gyro_sigma_rad_s**2 * g * np.eye(3)
+        Q[3:6, 3:6] = c.gap_accel_sigma_m_s2**2 * g**3 / 3.0 * np.eye(3)
+        Q[6:9, 6:9] = c.gap_accel_sigma_m_s2**2 * g * np.eye(3)
+        return Q
+
+    # -- updates -------------------------------------------------------------------------
+    def _pose_rt(self) -> tuple[np.ndarray, np.ndarray]:
+        pose = self._nav.pose()
+        return pose.rotation().matrix(), pose.translation()
+
+    def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray:
+        s = self.config.anchor_sigma_m
+        H = np.atleast_2d(H_anchor)
+        return (s * s) * (H @ H.T)
+
+    def _update_ccd(self, det: CcdDetection) -> None:
+        sensor = self.config.ccd_sensor
+        Xa = self.config.layout.position(det.anchor_id)
+        for u in np.flatnonzero(det.valid):
+            R, t = self._pose_rt()
+            pr = ccd_reading.predict(sensor.units[u], R, t, self._R_bs, self._t_bs, Xa)
+            key = ("ccd", det.anchor_id)
+            if not (pr.in_front and np.isfinite(pr.z_m)):
+                self.counters.behind_sensor += 1
+                self._status(key, False, np.nan, np.inf, det.t_s)
+                continue
+            H = np.zeros((1, 15))
+            H[0, :6] = pr.H_pose
+            Rm = np.array([[det.sigma_m**2]]) + self._anchor_cov(pr.H_anchor)
+            self._fuse(np.array([[det.readings_m[u]]]), np.array([[pr.z_m]]), H, Rm, key, det.t_s)
+
+    def _update_psd(self, obs: PsdObservation) -> None:
+        cam = self.config.psd_camera
+        for eid, m, cov in zip(obs.emitter_ids, obs.impacts_m, obs.covariances_m2, strict=True):
+            R, t = self._pose_rt()
+            Xa = self.config.layout.position(int(eid))
+            pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, Xa)
+            key = ("psd", int(eid))
+            if not pr.in_front:
+                self.counters.behind_sensor += 1
+                self._status(key, False, np.nan, np.inf, obs.t_s)
+                continue
+            H = np.zeros((2, 15))
+            H[:, :6] = pr.H_pose
+            Rm = cov + self._anchor_cov(pr.H_anchor)
+            self._fuse(m.reshape(2, 1), pr.z_m.reshape(2, 1), H, Rm, key, obs.t_s)
+
+    def _fuse(self, z, h, H, Rm, key, t_s) -> bool:
+        y = z - h
+        S = H @ self.kf.P @ H.T + Rm
+        nis = float((y.T @ np.linalg.solve(S, y))[0, 0])
+        ratio = nis / self._gate[len(y)]
+        if ratio > 1.0:
+            self.counters.gate_rejects += 1
+            self._consecutive_rejects += 1
+            self._status(key, False, float(np.linalg.norm(y)), ratio, t_s)
+            if self._consecutive_rejects >= self.config.reset_after_rejects:
+                self._diverged = True
+            return False
+        self._consecutive_rejects = 0
+        self.kf.x = np.zeros((15, 1))
+        self.kf.update(z, lambda _x: H, lambda _x: h, R=Rm)  # Joseph form
+        self._inject(self.kf.x.ravel())
+        self.counters.readings_fused += 1
+        self._status(key, True, float(np.linalg.norm(y)), ratio, t_s)
+        return True
+
+    def _inject(self, dx: np.ndarray) -> None:
+        pose = self._nav.pose().retract(dx[0:6])
+        vel = self._nav.velocity() + dx[6:9]
+        self._nav = gtsam.NavState(pose, vel)
+        b = self._bias.vector() + dx[9:15]
+        self._bias = gtsam.imuBias.ConstantBias(b[0:3], b[3:6])
+        self._pim.resetIntegrationAndSetBias(self._bias)
+        self.kf.x = np.zeros((15, 1))
+
+    def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
+        st = self.status.setdefault(key, AnchorStatus())
+        if not self._replaying:
+            if ok:
+                st.accepted += 1
+            else:
+                st.rejected += 1
+        st.last_innovation, st.last_test_ratio = innov, ratio
+        if ok:
+            st.last_fusion_t_s = t_s
+
+    # -- history -------------------------------------------------------------------------
+    def _record_epoch(self) -> None:
+        pose = self._nav.pose()
+        self.traj.append(
+            self._t_epoch,
+            pose.rotation().matrix(),
+            pose.translation(),
+            self._nav.velocity(),
+            self._bias.vector(),
+            self.kf.P.copy(),
+        )
+
+    def _checkpoint(self) -> None:
+        self._checkpoints.append(
+            _Checkpoint(
+                self._t_epoch,
+                self._nav,
+                self._bias,
+                self.kf.P.copy(),
+                self._t_imu,
+                self._last_imu,
+                len(self.traj),
+            )
+        )
+        horizon = self._t_last - self.config.history_s
+        while len(self._checkpoints) > 1 and self._checkpoints[1].t_s < horizon:
+            self._checkpoints.popleft()
+
+    def _remember(self, record) -> None:
+        self._seq += 1
+        self._buffer.append(_Buffered(record.t_s, _kind(record), self._seq, record))
+        horizon = self._t_last - self.config.history_s - 0.1
+        while self._buffer and self._buffer[0].t_s < horizon:
+            self._buffer.popleft()
+
+    def _late(self, record) -> None:
+        cps = self._checkpoints
+        if not cps or record.t_s < cps[0].t_s:
+            self.counters.late_refused += 1
+            raise LateRecordError(
+                f"record at t={record.t_s:.6f} s is older than the history "
+                f"horizon (oldest checkpoint {cps[0].t_s if cps else None})"
+            )
+        k = bisect.bisect_right([c.t_s for c in cps], record.t_s) - 1
+        cp = cps[k]
+        while len(cps) > k + 1:
+            cps.pop()
+        self._nav, self._bias, self.kf.P = cp.nav, cp.bias, cp.P.copy()
+        self._t_epoch, self._t_imu, self._last_imu = cp.t_s, cp.t_imu, cp.last_imu
+        self._pim.resetIntegrationAndSetBias(self._bias)
+        self.traj.truncate_after(cp.t_s)
+        self._seq += 1
+        if isinstance(record, CcdDetection):
+            self.counters.ccd += 1
+        elif isinstance(record, PsdObservation):
+            self.counters.psd += 1
+        else:
+            self.counters.imu += 1
+        insort = _Buffered(record.t_s, _kind(record), self._seq, record)
+        items = sorted([b for b in self._buffer if b.t_s > cp.t_s] + [insort])
+        self._buffer = deque([b for b in self._buffer if b.t_s <= cp.t_s] + items)
+        self._t_last = cp.t_s
+        self._replaying = True
+        self.counters.replays += 1
+        try:
+            for b in items:
+                self._apply(b.record)
+        finally:
+            self._replaying = False
