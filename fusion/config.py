@@ -24,6 +24,7 @@ class FusionConfig:
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
+    anchor_sigma_floor_m: float = 1e-6  # graphs: prior sigma of a perfectly known anchor
     gate_probability: float = 0.999  # chi-square innovation gate
     history_s: float = 0.5  # late records within this horizon are fused at their own time
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
@@ -34,9 +35,15 @@ class FusionConfig:
     init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
     init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
     reset_after_rejects: int = 40  # consecutive gate rejects that trigger a re-start
-    lag_s: float = 1.0  # fixed-lag smoother window
+    lag_s: float = 1.0
+    isam2_factorization: str = "QR"  # CHOLESKY met "indeterminate system" on 1 um readings
+    isam2_relinearize_skip: int = 10
+    isam2_relinearize_threshold: float = 0.1
+    isam2_wildfire_threshold: float = (
+        1e-9  # GTSAM's 1e-3 (1 mm!) freezes sub-mm updates  # fixed-lag smoother window
+    )
     robust_k: float | None = 3.0  # Huber threshold (whitened) in the graphs; None: Gaussian
-    keyframe_s: float = 0.0  # graphs: 0 = a state per optical record; > 0 = keyframes
+    reorder_s: float = 0.05  # fixed-lag: records wait this long to be put in time order
     integration_sigma: float = 1e-5  # GTSAM preintegration integration noise
 
     @classmethod

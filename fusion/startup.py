@@ -4,8 +4,9 @@ Optical records are collected for ``init_window_s`` after the first one; the pap
 snapshot solvers then give the sensor pose as if the agent had stood still (CCD: one-stage
 ML over every reading of the window; PSD: PnP on each emitter's mean impact point). The
 body pose follows from ``body_T_sensor``. The covariance is the snapshot's, inflated by
-``init_motion_sigma_m`` / ``init_motion_sigma_rad`` for motion during the window; velocity starts at zero with
-``init_velocity_sigma_m_s``, the biases at zero with the IMU's turn-on sigmas.
+``init_motion_sigma_m`` and ``init_motion_sigma_rad`` for motion during the window;
+velocity starts at zero with ``init_velocity_sigma_m_s``, the biases at zero with the IMU's
+turn-on sigmas. The start-up assumes the agent nearly at rest during the window.
 """
 
 from __future__ import annotations

@@ -21,6 +21,11 @@ from sensors.lccd import Odiu
 
 from .chain import point_in_sensor
 
+#: sigma of the built-in factor's second image coordinate, which the 1-D pinhole does not
+#: measure. A zero precision is exact but makes ISAM2's Cholesky report an indeterminate
+#: system; 1 km leaves a weight ~1e-18 of the reading's.
+UNWEIGHTED_SIGMA_M = 1e3
+
 
 @dataclass(frozen=True)
 class ReadingPrediction:
@@ -71,11 +76,11 @@ def builtin_factor(
     robust_k: float | None = None,
 ):
     """Exact built-in CCD-reading factor: a projection factor whose second image
-    coordinate carries no weight (precision 0)."""
+    coordinate carries no weight (sigma ``UNWEIGHTED_SIGMA_M``)."""
     import gtsam
 
     s_P_c, K = unit_camera(unit)
-    base = gtsam.noiseModel.Diagonal.Precisions(np.array([1.0 / sigma_m**2, 0.0]))
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_m, UNWEIGHTED_SIGMA_M]))
     noise = (
         base
         if robust_k is None

@@ -1,0 +1,468 @@
+"""GTSAM factor graphs: an online fixed-lag smoother and an offline batch smoother.
+
+State placement: **a state per optical record** (CCD detection or PSD window), joined by
+``CombinedImuFactor`` (IMU preintegration, bias random walk). Every record is then fused at
+its own time exactly, with no interpolation model; the records come at 40-200 Hz, which
+keeps a 1 s window at 40-200 states (measured in ``benchmarks/fusion_speed.py``).
+
+Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are 15-30x slower):
+each CCD reading is a ``GenericProjectionFactorCal3_S2`` of its 1-D pinhole with the second
+image coordinate unweighted, each PSD impact point the same factor with the PSD's
+intrinsics (``fusion.models``; exactness is tested). Anchors are ``Point3`` variables pinned
+by tight ``PriorFactorPoint3`` (sigma ``max(anchor_sigma_m, 1e-7)``); in the fixed-lag
+smoother an anchor key is re-stamped whenever observed and replaced by a fresh key (a new
+"generation") after half a lag unseen, so no factor ever lands on a marginalised key.
+Optical factors carry a Huber kernel (``robust_k``) against outliers.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+
+from .config import FusionConfig
+from .ekf import EkfEstimator, LateRecordError
+from .imu import preintegration_params
+from .models import ccd_reading, psd_impact
+from .results import EstimatedTrajectory
+from .startup import InitialState
+
+
+class _Factors:
+    """Builds the factors of one configuration (shared by both smoothers)."""
+
+    def __init__(self, config: FusionConfig):
+        self.config = config
+        self.params = preintegration_params(config.imu, config.integration_sigma)
+        self.bPs = gtsam.Pose3(
+            gtsam.Rot3(np.asarray(config.body_R_sensor, float)),
+            np.asarray(config.body_t_sensor_m, float),
+        )
+        s = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
+        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, s)
+
+    def priors(self, init: InitialState, k: int = 0) -> list:
+        P = init.P
+        return [
+            gtsam.PriorFactorPose3(
+                X(k), init.nav.pose(), gtsam.noiseModel.Gaussian.Covariance(P[0:6, 0:6])
+            ),
+            gtsam.PriorFactorVector(
+                V(k), init.nav.velocity(), gtsam.noiseModel.Gaussian.Covariance(P[6:9, 6:9])
+            ),
+            gtsam.PriorFactorConstantBias(
+                B(k), init.bias, gtsam.noiseModel.Gaussian.Covariance(P[9:15, 9:15])
+            ),
+        ]
+
+    def imu(self, k: int, pim) -> gtsam.CombinedImuFactor:
+        return gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
+
+    def optical(self, record, pose_key: int, anchor_key) -> list:
+        """Factors of one optical record; ``anchor_key(anchor_id) -> key``."""
+        c = self.config
+        out = []
+        if isinstance(record, CcdDetection):
+            lk = anchor_key(record.anchor_id)
+            for u in np.flatnonzero(record.valid):
+                out.append(
+                    ccd_reading.builtin_factor(
+                        c.ccd_sensor.units[u],
+                        float(record.readings_m[u]),
+                        record.sigma_m,
+                        pose_key,
+                        lk,
+                        self.bPs,
+                        c.robust_k,
+                    )
+                )
+        elif isinstance(record, PsdObservation):
+            for eid, m, cov in zip(
+                record.emitter_ids, record.impacts_m, record.covariances_m2, strict=True
+            ):
+                out.append(
+                    psd_impact.builtin_factor(
+                        c.psd_camera, m, cov, pose_key, anchor_key(int(eid)), self.bPs, c.robust_k
+                    )
+                )
+        return out
+
+    def anchor_prior(self, key: int, anchor_id: int):
+        return gtsam.PriorFactorPoint3(
+            key, self.config.layout.position(anchor_id), self.anchor_noise
+        )
+
+
+def _ids(record) -> list[int]:
+    if isinstance(record, CcdDetection):
+        return [record.anchor_id]
+    return [int(i) for i in record.emitter_ids]
+
+
+def _append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:
+    pose = values.atPose3(X(k))
+    traj.append(
+        t,
+        pose.rotation().matrix(),
+        pose.translation(),
+        values.atVector(V(k)),
+        values.atConstantBias(B(k)).vector(),
+        cov,
+    )
+
+
+class BatchEstimator:
+    """Offline Levenberg-Marquardt over a whole record list, initialised by the EKF."""
+
+    def __init__(
+        self,
+        config: FusionConfig,
+        initial: InitialState | None = None,
+        max_iterations: int = 20,
+        covariances: bool = True,
+    ):
+        self.config = config
+        self.initial = initial
+        self.max_iterations = max_iterations
+        self.covariances = covariances
+        self.records: list = []
+        self.result: gtsam.Values | None = None
+        self.graph: gtsam.NonlinearFactorGraph | None = None
+        self.iterations = 0
+        self.error_initial = self.error_final = float("nan")
+
+    def process(self, record) -> None:
+        self.records.append(record)
+
+    def run(self, records=None) -> EstimatedTrajectory:
+        if records is not None:
+            self.records.extend(records)
+        recs = sorted(self.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
+        ekf = EkfEstimator(self.config, self.initial)
+        for r in recs:
+            ekf.process(r)
+        init_traj = ekf.trajectory()
+        graph, values, times = self.build(recs, ekf)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.max_iterations)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        self.error_initial = graph.error(values)
+        self.result = opt.optimize()
+        self.iterations = opt.iterations()
+        self.error_final = graph.error(self.result)
+        self.graph = graph
+        traj = EstimatedTrajectory()
+        marg = gtsam.Marginals(graph, self.result) if self.covariances else None
+        for k, t in enumerate(times):
+            cov = np.full((15, 15), np.nan)
+            if marg is not None:
+                cov = np.zeros((15, 15))
+                cov[0:6, 0:6] = marg.marginalCovariance(X(k))
+                cov[6:9, 6:9] = marg.marginalCovariance(V(k))
+                cov[9:15, 9:15] = marg.marginalCovariance(B(k))
+            _append_state(traj, t, self.result, k, cov)
+        self._ekf_initial = init_traj
+        return traj
+
+    def build(self, recs, ekf: EkfEstimator):
+        """Graph and initial values: a state per EKF epoch (one per optical record fused)."""
+        F = _Factors(self.config)
+        tr = ekf.trajectory()
+        times = list(tr.t_s)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        init = InitialState(
+            times[0],
+            gtsam.NavState(gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p_m[0]), tr.v_m_s[0]),
+            gtsam.imuBias.ConstantBias(tr.bias[0][:3], tr.bias[0][3:]),
+            tr.cov[0],
+        )
+        for f in F.priors(init):
+            graph.add(f)
+        for k in range(len(times)):
+            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
+            values.insert(V(k), tr.v_m_s[k])
+            values.insert(B(k), gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:]))
+        anchors: set[int] = set()
+
+        def key(aid: int) -> int:
+            if aid not in anchors:
+                anchors.add(aid)
+                values.insert(L(aid), self.config.layout.position(aid))
+                graph.add(F.anchor_prior(L(aid), aid))
+            return L(aid)
+
+        pim = gtsam.PreintegratedCombinedMeasurements(F.params, init.bias)
+        k, t_imu, last = 0, times[0], None
+        for r in recs:
+            if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
+                if isinstance(r, ImuSample):
+                    last = r
+                continue
+            if isinstance(r, ImuSample):
+                if r.t_s > t_imu:
+                    pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - t_imu)
+                    t_imu = r.t_s
+                last = r
+                continue
+            if k + 1 >= len(times) or abs(r.t_s - times[k + 1]) > 1e-12:
+                continue  # an optical record the EKF did not make an epoch of
+            if r.t_s > t_imu and last is not None:
+                pim.integrateMeasurement(last.accel_m_s2, last.gyro_rad_s, r.t_s - t_imu)
+                t_imu = r.t_s
+            k += 1
+            graph.add(F.imu(k, pim))
+            pim = gtsam.PreintegratedCombinedMeasurements(
+                F.params, gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
+            )
+            for f in F.optical(r, X(k), key):
+                graph.add(f)
+        return graph, values, times[: k + 1]
+
+
+class FixedLagEstimator:
+    """Online ``IncrementalFixedLagSmoother`` over the last ``lag_s`` seconds.
+
+    An EKF runs alongside on the same records: it supplies the start-up, the initial guess
+    of each new state, and the state to restart from if the smoother fails (an
+    "Indeterminant linear system" poisons it; counted in ``resets``). Records wait
+    ``reorder_s`` in a heap so that slightly out-of-order ones are inserted in time order;
+    older ones raise :class:`~fusion.ekf.LateRecordError`.
+
+    ``trajectory()`` gives each state's estimate as it leaves the window (smoothed over the
+    full lag; states still in the window at their newest estimate); ``online`` has the
+    estimate of each state when it was added.
+    """
+
+    def __init__(
+        self,
+        config: FusionConfig,
+        initial: InitialState | None = None,
+        covariance_every: int = 50,
+        record_online: bool = False,
+        harvest_every_s: float = 0.1,
+        harvest_margin_s: float = 0.2,
+    ):
+        self.config = config
+        self.F = _Factors(config)
+        self.covariance_every = covariance_every  # pose marginal of every N-th state; 0: none
+        self.record_online = record_online
+        self.harvest_every_s = harvest_every_s
+        self.harvest_margin_s = harvest_margin_s
+        self._last_harvest_t = -np.inf
+        self._first_unharvested = 0
+        self.ekf = EkfEstimator(config, initial)
+        self.online = EstimatedTrajectory()
+        self._smoothed: dict[int, tuple] = {}
+        self._heap: list = []
+        self._counter = itertools.count()
+        self._t_applied = -np.inf
+        self.resets = 0
+        self.late_refused = 0
+        self._k = -1
+        self._times: dict[int, float] = {}
+        self._smoother = None
+
+    # -- public --------------------------------------------------------------------------
+    def process(self, record) -> None:
+        if record.t_s < self._t_applied:
+            self.late_refused += 1
+            raise LateRecordError(
+                f"record at t={record.t_s:.6f} s arrived after the smoother "
+                f"passed t={self._t_applied:.6f} s"
+            )
+        heapq.heappush(
+            self._heap,
+            (record.t_s, 0 if isinstance(record, ImuSample) else 1, next(self._counter), record),
+        )
+        newest = max(record.t_s, self._heap[0][0])
+        while self._heap and self._heap[0][0] <= newest - self.config.reorder_s:
+            self._apply(heapq.heappop(self._heap)[3])
+
+    def flush(self) -> None:
+        while self._heap:
+            self._apply(heapq.heappop(self._heap)[3])
+
+    def run(self, records) -> EstimatedTrajectory:
+        for r in records:
+            self.process(r)
+        self.flush()
+        return self.trajectory()
+
+    def trajectory(self) -> EstimatedTrajectory:
+        self._keep_window()
+        traj = EstimatedTrajectory()
+        for k in sorted(k for k, s in self._smoothed.items() if s is not None):
+            t, (R, p, v, b, cov) = self._smoothed[k]
+            traj.append(t, R, p, v, b, cov)
+        return traj
+
+    # -- internals -----------------------------------------------------------------------
+    def _apply(self, r) -> None:
+        self._t_applied = r.t_s
+        n_before = len(self.ekf.trajectory())
+        self.ekf.process(r)
+        if isinstance(r, ImuSample):
+            if self._smoother is not None and r.t_s > self._t_imu:
+                self._pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - self._t_imu)
+                self._t_imu = r.t_s
+            self._last = r
+            return
+        if not self.ekf.initialized:
+            return
+        if self._smoother is None or self.ekf.counters.resets > self._ekf_resets:
+            self._reset_from_ekf()
+            return
+        if len(self.ekf.trajectory()) == n_before:
+            return  # the EKF made no epoch of it (e.g. replayed or refused)
+        self._add_state(r)
+
+    def _keep_window(self) -> None:
+        """Store the newest estimate of every state still in the window."""
+        if self._smoother is None:
+            return
+        try:
+            est = self._smoother.calculateEstimate()
+        except RuntimeError:
+            return
+        for k in range(self._first_unharvested, self._k + 1):
+            if k not in self._smoothed and est.exists(X(k)):
+                self._smoothed[k] = (self._times[k], self._snapshot(est, k))
+        self._first_unharvested = self._k + 1
+
+    def _reset_from_ekf(self) -> None:
+        self._keep_window()
+        self._ekf_resets = self.ekf.counters.resets
+        lag = self.config.lag_s
+        isam = gtsam.ISAM2Params()
+        isam.setFactorization(self.config.isam2_factorization)
+        isam.relinearizeSkip = self.config.isam2_relinearize_skip
+        isam.setRelinearizeThreshold(self.config.isam2_relinearize_threshold)
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(self.config.isam2_wildfire_threshold)
+        isam.setOptimizationParams(gn)
+        self._smoother = gtsam.IncrementalFixedLagSmoother(lag, isam)
+        tr = self.ekf.trajectory()
+        self._k += 1
+        k, t = self._k, tr.t_s[-1]
+        self._times[k] = t
+        init = InitialState(t, self.ekf.nav, self.ekf.bias, self.ekf.P.copy())
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for f in self.F.priors(init, k):
+            graph.add(f)
+        values.insert(X(k), init.nav.pose())
+        values.insert(V(k), init.nav.velocity())
+        values.insert(B(k), init.bias)
+        stamps = {X(k): t, V(k): t, B(k): t}
+        self._anchor_keys: dict[int, tuple[int, float]] = {}
+        self._generation = getattr(self, "_generation", 0) + 1
+        self._smoother.update(graph, values, stamps)
+        self._pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, init.bias)
+        self._t_imu = t
+        self._record_online(k, t)
+
+    def _anchor_key(self, aid: int, t: float, graph, values, stamps) -> int:
+        if self.config.anchor_sigma_m > 0:  # surveyed anchors: one shared key per anchor
+            key, seen = self._anchor_keys.get(aid, (None, -np.inf))
+            new = key is None or t - seen > 0.5 * self.config.lag_s
+            if new:
+                self._generation += 1
+                key = L(self._generation * 1000 + aid)
+        else:  # known anchors: a leaf key per observation keeps the graph a chain
+            self._generation += 1
+            key, new = L(self._generation * 1000 + aid), True
+        if new:
+            values.insert(key, self.config.layout.position(aid))
+            graph.add(self.F.anchor_prior(key, aid))
+        self._anchor_keys[aid] = (key, t)
+        stamps[key] = t
+        return key
+
+    def _add_state(self, r) -> None:
+        if r.t_s > self._t_imu:
+            self._pim.integrateMeasurement(
+                self._last.accel_m_s2, self._last.gyro_rad_s, r.t_s - self._t_imu
+            )
+            self._t_imu = r.t_s
+        self._k += 1
+        k, t = self._k, r.t_s
+        self._times[k] = t
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        graph.add(self.F.imu(k, self._pim))
+        nav = self.ekf.nav
+        values.insert(X(k), nav.pose())
+        values.insert(V(k), nav.velocity())
+        values.insert(B(k), self.ekf.bias)
+        stamps.update({X(k): t, V(k): t, B(k): t})
+        for f in self.F.optical(r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps)):
+            graph.add(f)
+        self._harvest(t)
+        try:
+            self._smoother.update(graph, values, stamps)
+        except RuntimeError as exc:
+            self.resets += 1
+            self.last_error = str(exc)
+            self._reset_from_ekf()
+            return
+        self._pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, self.ekf.bias)
+        self._record_online(k, t)
+
+    def _harvest(self, t: float) -> None:
+        """Every ``harvest_every_s``, keep the estimates of the states that will leave the
+        window before the next harvest (so each is smoothed over >= lag - margin)."""
+        if t - self._last_harvest_t < self.harvest_every_s:
+            return
+        self._last_harvest_t = t
+        edge = t - self.config.lag_s + self.harvest_margin_s
+        due = [
+            j
+            for j in range(self._first_unharvested, self._k)
+            if j not in self._smoothed and self._times[j] < edge
+        ]
+        if not due:
+            return
+        try:
+            est = self._smoother.calculateEstimate()
+        except RuntimeError:
+            return
+        for j in due:
+            if est.exists(X(j)):
+                self._smoothed[j] = (self._times[j], self._snapshot(est, j))
+        self._first_unharvested = due[-1] + 1
+
+    def _snapshot(self, est: gtsam.Values, k: int):
+        """``(R, p, v, bias, cov)`` of state ``k``; cov: pose block of every N-th state."""
+        cov = np.full((15, 15), np.nan)
+        n = self.covariance_every
+        if n and k % n == 0:
+            try:
+                cov[0:6, 0:6] = self._smoother.marginalCovariance(X(k))
+            except RuntimeError:
+                pass
+        pose = est.atPose3(X(k))
+        return (
+            pose.rotation().matrix(),
+            pose.translation(),
+            est.atVector(V(k)),
+            est.atConstantBias(B(k)).vector(),
+            cov,
+        )
+
+    def _record_online(self, k: int, t: float) -> None:
+        if not self.record_online:
+            return
+        pose = self._smoother.calculateEstimatePose3(X(k))
+        self.online.append(
+            t,
+            pose.rotation().matrix(),
+            pose.translation(),
+            np.full(3, np.nan),
+            np.full(6, np.nan),
+            np.full((15, 15), np.nan),
+        )
