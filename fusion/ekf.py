@@ -94,6 +94,8 @@ class _Checkpoint:
     t_imu: float
     last_imu: tuple[np.ndarray, np.ndarray]
     n_epochs: int
+    t_imu_real: float
+    in_gap: bool
 
 
 @dataclass(order=True)
@@ -121,6 +123,7 @@ class EkfEstimator:
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self.kf = ExtendedKalmanFilter(dim_x=15, dim_z=1)
         self.counters = EkfCounters()
+        self.refused: list[tuple[object, Exception]] = []
         self.status: dict[tuple[str, int], AnchorStatus] = {}
         self.traj = EstimatedTrajectory()
         self.imu_rate: list[tuple[float, gtsam.NavState]] | None = [] if record_imu_rate else None
@@ -157,9 +160,16 @@ class EkfEstimator:
         self._apply(record)
         self._remember(record)
 
-    def run(self, records) -> EstimatedTrajectory:
+    def run(self, records, strict: bool = False) -> EstimatedTrajectory:
+        """Process a sequence. ``strict=False``: a refused record is counted in
+        ``self.refused`` (with its error) and the run goes on, as a node would."""
         for r in records:
-            self.process(r)
+            try:
+                self.process(r)
+            except LumenposeError as exc:
+                if strict:
+                    raise
+                self.refused.append((r, exc))
         return self.trajectory()
 
     def trajectory(self) -> EstimatedTrajectory:
@@ -201,6 +211,8 @@ class EkfEstimator:
         self._t_epoch = self._t_imu = self._t_last = init.t_s
         self._last_imu = (np.zeros(3), np.zeros(3))
         self._gap_s = 0.0
+        self._t_imu_real = init.t_s
+        self._in_gap = False
         self._consecutive_rejects = 0
         self._diverged = False
         self.initialized = True
@@ -263,10 +275,10 @@ class EkfEstimator:
         if dt <= 0:
             self.counters.duplicates += not self._replaying
             return
-        if dt > self.config.imu_gap_s:
-            self.counters.imu_gaps += not self._replaying
-            self._gap_s += dt
+        self._note_gap(self._t_imu, s.t_s)
         self._pim.integrateMeasurement(s.accel_m_s2, s.gyro_rad_s, dt)
+        self._t_imu_real = s.t_s
+        self._in_gap = False
         self._t_imu = s.t_s
         self._t_last = max(self._t_last, s.t_s)
         self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
@@ -276,9 +288,7 @@ class EkfEstimator:
     def _propagate_to(self, t_s: float) -> None:
         dt = t_s - self._t_imu
         if dt > 0:  # zero-order hold of the newest IMU sample up to the epoch
-            if dt > self.config.imu_gap_s:
-                self.counters.imu_gaps += 1
-                self._gap_s += dt
+            self._note_gap(self._t_imu, t_s)
             self._pim.integrateMeasurement(self._last_imu[0], self._last_imu[1], dt)
             self._t_imu = t_s
         if self._pim.deltaTij() <= 0:
@@ -306,6 +316,16 @@ class EkfEstimator:
         self._nav = nav_j
         self._t_epoch = t_s
         self._pim.resetIntegrationAndSetBias(self._bias)
+
+    def _note_gap(self, t0: float, t1: float) -> None:
+        """Accumulate the part of [t0, t1] lying more than ``imu_gap_s`` after the last
+        real IMU sample: integrated by zero-order hold, it gets extra process noise."""
+        start = max(t0, self._t_imu_real + self.config.imu_gap_s)
+        if t1 > start:
+            if not self._in_gap:
+                self._in_gap = True
+                self.counters.imu_gaps += not self._replaying
+            self._gap_s += t1 - start
 
     def _gap_noise(self, g: float) -> np.ndarray:
         c = self.config
@@ -419,6 +439,8 @@ class EkfEstimator:
                 self._t_imu,
                 self._last_imu,
                 len(self.traj),
+                self._t_imu_real,
+                self._in_gap,
             )
         )
         horizon = self._t_last - self.config.history_s
@@ -446,6 +468,7 @@ class EkfEstimator:
             cps.pop()
         self._nav, self._bias, self.kf.P = cp.nav, cp.bias, cp.P.copy()
         self._t_epoch, self._t_imu, self._last_imu = cp.t_s, cp.t_imu, cp.last_imu
+        self._t_imu_real, self._in_gap, self._gap_s = cp.t_imu_real, cp.in_gap, 0.0
         self._pim.resetIntegrationAndSetBias(self._bias)
         self.traj.truncate_after(cp.t_s)
         self._seq += 1

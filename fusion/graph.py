@@ -148,7 +148,7 @@ class BatchEstimator:
         for r in recs:
             ekf.process(r)
         init_traj = ekf.trajectory()
-        graph, values, times = self.build(recs, ekf)
+        graph, values, times = build_batch_graph(self.config, recs, init_traj)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.max_iterations)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
@@ -170,60 +170,63 @@ class BatchEstimator:
         self._ekf_initial = init_traj
         return traj
 
-    def build(self, recs, ekf: EkfEstimator):
-        """Graph and initial values: a state per EKF epoch (one per optical record fused)."""
-        F = _Factors(self.config)
-        tr = ekf.trajectory()
-        times = list(tr.t_s)
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        init = InitialState(
-            times[0],
-            gtsam.NavState(gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p_m[0]), tr.v_m_s[0]),
-            gtsam.imuBias.ConstantBias(tr.bias[0][:3], tr.bias[0][3:]),
-            tr.cov[0],
-        )
-        for f in F.priors(init):
-            graph.add(f)
-        for k in range(len(times)):
-            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
-            values.insert(V(k), tr.v_m_s[k])
-            values.insert(B(k), gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:]))
-        anchors: set[int] = set()
 
-        def key(aid: int) -> int:
-            if aid not in anchors:
-                anchors.add(aid)
-                values.insert(L(aid), self.config.layout.position(aid))
-                graph.add(F.anchor_prior(L(aid), aid))
-            return L(aid)
+def build_batch_graph(config: FusionConfig, recs, tr: EstimatedTrajectory):
+    """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
 
-        pim = gtsam.PreintegratedCombinedMeasurements(F.params, init.bias)
-        k, t_imu, last = 0, times[0], None
-        for r in recs:
-            if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
-                if isinstance(r, ImuSample):
-                    last = r
-                continue
+    ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
+    """
+    F = _Factors(config)
+    times = list(tr.t_s)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    init = InitialState(
+        times[0],
+        gtsam.NavState(gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p_m[0]), tr.v_m_s[0]),
+        gtsam.imuBias.ConstantBias(tr.bias[0][:3], tr.bias[0][3:]),
+        tr.cov[0],
+    )
+    for f in F.priors(init):
+        graph.add(f)
+    for k in range(len(times)):
+        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
+        values.insert(V(k), tr.v_m_s[k])
+        values.insert(B(k), gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:]))
+    anchors: set[int] = set()
+
+    def key(aid: int) -> int:
+        if aid not in anchors:
+            anchors.add(aid)
+            values.insert(L(aid), config.layout.position(aid))
+            graph.add(F.anchor_prior(L(aid), aid))
+        return L(aid)
+
+    pim = gtsam.PreintegratedCombinedMeasurements(F.params, init.bias)
+    k, t_imu, last = 0, times[0], None
+    for r in recs:
+        if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
             if isinstance(r, ImuSample):
-                if r.t_s > t_imu:
-                    pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - t_imu)
-                    t_imu = r.t_s
                 last = r
-                continue
-            if k + 1 >= len(times) or abs(r.t_s - times[k + 1]) > 1e-12:
-                continue  # an optical record the EKF did not make an epoch of
-            if r.t_s > t_imu and last is not None:
-                pim.integrateMeasurement(last.accel_m_s2, last.gyro_rad_s, r.t_s - t_imu)
+            continue
+        if isinstance(r, ImuSample):
+            if r.t_s > t_imu:
+                pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - t_imu)
                 t_imu = r.t_s
-            k += 1
-            graph.add(F.imu(k, pim))
-            pim = gtsam.PreintegratedCombinedMeasurements(
-                F.params, gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
-            )
-            for f in F.optical(r, X(k), key):
-                graph.add(f)
-        return graph, values, times[: k + 1]
+            last = r
+            continue
+        if k + 1 >= len(times) or abs(r.t_s - times[k + 1]) > 1e-12:
+            continue  # an optical record the EKF did not make an epoch of
+        if r.t_s > t_imu and last is not None:
+            pim.integrateMeasurement(last.accel_m_s2, last.gyro_rad_s, r.t_s - t_imu)
+            t_imu = r.t_s
+        k += 1
+        graph.add(F.imu(k, pim))
+        pim = gtsam.PreintegratedCombinedMeasurements(
+            F.params, gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
+        )
+        for f in F.optical(r, X(k), key):
+            graph.add(f)
+    return graph, values, times[: k + 1]
 
 
 class FixedLagEstimator:

@@ -71,14 +71,15 @@ def test_builtin_ccd_factor_is_exactly_the_reading_model(u):
     fb = ccd_reading.builtin_factor(unit, z, 1e-6, 0, 1, bPs)
     fc = ccd_reading.custom_factor(unit, z, 1e-6, 0, 1, R_BS, T_BS)
     v = _values()
-    # same whitened error 0.5 * (3 um / 1 um)^2 = 4.5
+    # same whitened error 0.5 * (3 um / 1 um)^2 = 4.5 (+ the unweighted coordinate's ~1e-8)
     assert fb.error(v) == pytest.approx(4.5, rel=1e-6)
     assert fc.error(v) == pytest.approx(4.5, rel=1e-6)
     # same linearisation: the built-in's first row equals the custom factor's row
     Ab, _ = fb.linearize(v).jacobian()
     Ac, _ = fc.linearize(v).jacobian()
     assert np.allclose(Ab[0], Ac[0], rtol=1e-7, atol=1e-3)
-    assert np.allclose(Ab[1], 0.0)  # second image coordinate carries no weight
+    # the second image coordinate carries (almost) no weight: ~1e-9 of the reading's
+    assert np.abs(Ab[1]).max() < 1e-8 * np.abs(Ab[0]).max()
 
 
 def test_builtin_psd_factor_is_exactly_the_impact_model():

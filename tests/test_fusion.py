@@ -1,0 +1,213 @@
+"""EKF, fixed-lag and batch estimators on simulated trajectories with ground truth."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fusion.baselines import dead_reckoning, sequential_snapshot
+from fusion.config import FusionConfig
+from fusion.ekf import EkfEstimator, LateRecordError, UnknownAnchorError
+from fusion.evaluation import ate, bound_rms, cramer_rao, nees_band, rpe
+from fusion.graph import BatchEstimator, FixedLagEstimator
+from fusion.results import read_tum
+from fusion.startup import InitialState
+from sensors import faults
+from sensors.errors import InputError
+from sensors.records import CcdDetection, ImuSample
+from sensors.scenario import PsdSchedule, preset, simulate
+
+
+@pytest.fixture(scope="module")
+def hover_ccd():
+    sc = simulate(preset("hover", "ccd", 4.0), seed=5)
+    cfg = FusionConfig.from_scenario(sc)
+    return sc, cfg, EkfEstimator(cfg).run(sc.records)
+
+
+@pytest.fixture(scope="module")
+def flight_ccd():
+    sc = simulate(preset("flight", "ccd", 6.0), seed=6)
+    cfg = FusionConfig.from_scenario(sc)
+    return sc, cfg, EkfEstimator(cfg).run(sc.records)
+
+
+def test_ekf_starts_from_a_snapshot_and_tracks_a_hover_to_sub_mm(hover_ccd):
+    sc, _, tr = hover_ccd
+    assert tr.t_s[0] < 0.3  # started within the 0.2 s snapshot window
+    acc = ate(tr, sc.truth_at, t_min_s=1.0)
+    assert acc.pos_rmse_m < 0.3e-3 and np.rad2deg(acc.att_rmse_rad) < 0.01
+    assert 3.0 < acc.nees_mean < 10.0  # 6 dof
+
+
+def test_ekf_is_consistent_over_monte_carlo_runs():
+    n, nees = 4, []
+    for seed in range(n):
+        sc = simulate(preset("walk", "psd", 3.0), seed=100 + seed)
+        tr = EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records)
+        nees.append(ate(tr, sc.truth_at, 1.0).nees_mean)
+    lo, hi = nees_band(n)
+    # time-averaged NEES of each run near 6; the average over runs inside a wide band
+    assert 0.6 * lo < np.mean(nees) < 1.4 * hi
+
+
+def test_one_emitter_at_a_time_still_gives_full_6dof_on_a_fast_flight():
+    cfg = preset("flight", "psd", 6.0, psd=PsdSchedule(mode="sequential"))
+    sc = simulate(cfg, seed=7)
+    config = FusionConfig.from_scenario(sc)
+    init = _truth_init(sc, 0.5)
+    tr = EkfEstimator(config, init).run([r for r in sc.records if r.t_s >= 0.5])
+    acc = ate(tr, sc.truth_at, 2.0)
+    assert acc.pos_mean_m < 5e-3  # paper's 4-emitter PnP: 48.7 mm with all four in view
+    assert np.rad2deg(acc.att_rmse_rad) < 0.2
+
+
+def _truth_init(sc, t0, sig=(1e-3, 1e-3, 1e-3, 5e-3, 5e-3, 5e-3, 0.05, 0.05, 0.05)):
+    from fusion.imu import bias_prior_sigmas
+    from fusion.startup import initial_state_from_truth
+
+    R, p, v, *_ = sc.truth_at(t0)
+    return initial_state_from_truth(t0, R, p, v, [*sig, *bias_prior_sigmas(sc.config.imu)])
+
+
+def test_out_of_order_records_give_the_same_trajectory_as_in_order(flight_ccd):
+    sc, cfg, tr = flight_ccd
+    shuffled = faults.delay(sc.records, 0.2, 0.03, np.random.default_rng(1), after_s=0.5)
+    assert shuffled != sc.records
+    ekf = EkfEstimator(cfg)
+    tr2 = ekf.run(shuffled)
+    assert ekf.counters.replays > 10 and ekf.counters.late_refused == 0
+    assert len(tr2) == len(tr)
+    assert np.abs(tr2.positions - tr.positions).max() < 1e-9
+
+
+def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):
+    sc, cfg, _ = flight_ccd
+    ekf = EkfEstimator(cfg)
+    recs = [r for r in sc.records if r.t_s < 2.0]
+    ekf.run(recs)
+    old = next(r for r in recs if isinstance(r, CcdDetection) and r.t_s > 1.0)
+    with pytest.raises(LateRecordError, match="older than the history horizon"):
+        ekf.process(old)
+    assert ekf.counters.late_refused == 1
+    ekf.run([r for r in sc.records if 2.0 <= r.t_s < 2.5])  # and it keeps going
+    assert ekf.trajectory().t_s[-1] > 2.4
+
+
+def test_unknown_anchor_and_bad_shapes_raise_precise_errors_and_are_counted(hover_ccd):
+    sc, cfg, _ = hover_ccd
+    ekf = EkfEstimator(cfg)
+    ekf.run([r for r in sc.records if r.t_s < 1.0])
+    with pytest.raises(UnknownAnchorError, match="anchor id 99"):
+        ekf.process(CcdDetection(1.0, 99, [0.07, np.nan, np.nan, np.nan]))
+    with pytest.raises(InputError, match="3 readings, the sensor has 4"):
+        ekf.process(CcdDetection(1.0, 1, [0.07, 0.07, 0.07]))
+    with pytest.raises(InputError, match="unsupported record"):
+        ekf.process("not a record")
+    assert ekf.counters.unknown_anchor == 1
+    ekf.run([r for r in sc.records if 1.0 <= r.t_s < 2.0])
+    assert ate(ekf.trajectory(), sc.truth_at, 1.0).pos_rmse_m < 0.5e-3
+
+
+def test_dead_unit_and_dropped_detections_cost_little(flight_ccd):
+    sc, cfg, tr = flight_ccd
+    ref = ate(tr, sc.truth_at, 3.0).pos_rmse_m
+    dead = EkfEstimator(cfg).run(faults.kill_unit(sc.records, 2))
+    dropped = EkfEstimator(cfg).run(faults.drop_optical(sc.records, 0.3, np.random.default_rng(2)))
+    assert ate(dead, sc.truth_at, 3.0).pos_rmse_m < 2.0 * ref
+    assert ate(dropped, sc.truth_at, 3.0).pos_rmse_m < 2.0 * ref
+
+
+def test_outliers_are_rejected_by_the_gate(flight_ccd):
+    sc, cfg, tr = flight_ccd
+    recs, bad = faults.outliers(sc.records, 0.05, np.random.default_rng(3), sc.layout.ids)
+    ekf = EkfEstimator(cfg)
+    out = ekf.run(recs)
+    n_bad_readings = sum(int(recs[i].valid.sum()) for i in bad)
+    assert ekf.counters.gate_rejects >= 0.7 * n_bad_readings
+    assert ekf.counters.resets == 0
+    ref = ate(tr, sc.truth_at, 3.0).pos_rmse_m
+    assert ate(out, sc.truth_at, 3.0).pos_rmse_m < 2.0 * ref
+
+
+def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
+    # walking pace: the zero-order hold across the gap plus gap noise keeps the filter;
+    # (a 200 deg/s flight does not survive a 0.5 s gap: see the accuracy benchmark)
+    sc = simulate(preset("walk", "ccd", 6.0), seed=8)
+    cfg = FusionConfig.from_scenario(sc)
+    ekf = EkfEstimator(cfg)
+    tr = ekf.run(faults.imu_gap(sc.records, 4.0, 0.5))
+    assert ekf.counters.imu_gaps == 1 and ekf.counters.resets == 0
+    during = ate(tr, sc.truth_at, 4.0)
+    assert during.pos_max_m < 0.05 and during.nees_mean < 15  # consistent while blind
+    assert ate(tr, sc.truth_at, 5.0).pos_rmse_m < 0.5e-3
+
+
+def test_batch_is_better_than_the_ekf_and_near_the_cramer_rao_bound(hover_ccd):
+    sc, cfg, tr = hover_ccd
+    b = BatchEstimator(cfg)
+    tb = b.run(sc.records)
+    assert b.error_final < b.error_initial
+    crb = cramer_rao(cfg, sc.records, tr.t_s, sc.truth_at, tr.cov[0])
+    bp, _ = bound_rms(crb, 1.0)
+    eb, ee = ate(tb, sc.truth_at, 1.0), ate(tr, sc.truth_at, 1.0)
+    assert eb.pos_rmse_m < ee.pos_rmse_m
+    assert 0.6 < eb.pos_rmse_m / bp < 1.5  # one 4 s run; the benchmark has the MC figure
+    assert 3.0 < eb.nees_mean < 10.0
+
+
+def test_fixed_lag_smoother_beats_the_ekf_and_covers_every_state(hover_ccd):
+    sc, cfg, tr = hover_ccd
+    fl = FixedLagEstimator(cfg)
+    tl = fl.run(sc.records)
+    assert len(tl) == len(tr) and fl.resets == 0
+    assert ate(tl, sc.truth_at, 1.0).pos_rmse_m < ate(tr, sc.truth_at, 1.0).pos_rmse_m
+
+
+def test_fixed_lag_refuses_records_behind_its_reorder_window(hover_ccd):
+    sc, cfg, _ = hover_ccd
+    fl = FixedLagEstimator(cfg)
+    recs = [r for r in sc.records if r.t_s < 1.0]
+    for r in recs:
+        fl.process(r)
+    with pytest.raises(LateRecordError):
+        fl.process(next(r for r in recs if isinstance(r, CcdDetection) and r.t_s > 0.5))
+    assert fl.late_refused == 1
+
+
+def test_baselines_snapshot_is_far_worse_than_fusion_when_moving(flight_ccd):
+    sc, cfg, tr = flight_ccd
+    snap = sequential_snapshot(cfg, sc.records)
+    assert len(snap) > 100
+    assert ate(snap, sc.truth_at, 3.0).pos_rmse_m > 10 * ate(tr, sc.truth_at, 3.0).pos_rmse_m
+    init = _truth_init(sc, 3.0)
+    dr = dead_reckoning(cfg, [r for r in sc.records if r.t_s >= 3.0], init)
+    assert ate(dr, sc.truth_at).pos_max_m > 0.01  # drifts
+
+
+def test_evaluation_of_the_truth_is_zero_and_tum_round_trips(tmp_path, hover_ccd):
+    sc, _, tr = hover_ccd
+    from fusion.evaluation import truth_trajectory
+
+    tt = truth_trajectory(tr.t_s, sc.truth_at, np.eye(15))
+    assert ate(tt, sc.truth_at).pos_rmse_m == 0.0
+    assert rpe(tt, sc.truth_at, 0.5) == (0.0, 0.0)
+    assert rpe(tr, sc.truth_at, 0.5)[0] > 0
+    path = tmp_path / "t.tum"
+    tr.to_tum(path)
+    t, p, R = read_tum(path)
+    assert np.allclose(t, tr.times) and np.allclose(p, tr.positions, atol=1e-9)
+    assert np.allclose(R, np.asarray(tr.R), atol=1e-8)
+    lo, hi = nees_band(10)
+    assert lo < 6 < hi
+
+
+def test_initial_state_can_be_given_explicitly(hover_ccd):
+    sc, cfg, _ = hover_ccd
+    init = _truth_init(sc, 0.5)
+    assert isinstance(init, InitialState)
+    tr = EkfEstimator(cfg, init).run([r for r in sc.records if r.t_s >= 0.5])
+    assert tr.t_s[0] == 0.5
+    assert ate(tr, sc.truth_at, 1.0).pos_rmse_m < 0.3e-3
+    assert isinstance(sc.records[0], ImuSample | CcdDetection)
+    _ = replace
