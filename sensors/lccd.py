@@ -13,7 +13,9 @@ along y, f = 50 mm) for a point p in the sensor frame::
 which is the first image coordinate of a 1-D pinhole centred on the lens axis, image
 inverted. Units 2-4 alike on +y, -x, -y. In general, with lens-axis point ``a`` and
 direction ``d``, CCD line through ``c`` along the unit ``e``, the plane normal is
-``n = d x (p - a)`` and the reading is ``s = c.e + n.(a - c) / (n.e)``.
+``n = d x (p - a)`` and the reading is ``s = c.e + n.(a - c) / (n.e)``; with the optical
+axis ``o = e x d`` this equals the 1-D pinhole ``s = a.e - f ((p - a).e) / ((p - a).o)``,
+which is what the code evaluates.
 
 **Reading convention.** A reading is the signed coordinate of the image line's crossing
 along the sensor axis the CCD lies on (x for units 1 and 3, y for 2 and 4), in metres:
@@ -96,20 +98,26 @@ class Odiu:
         set_(self, "focal_length_m", f)
         s0, s1 = float(self.ccd_in @ e), float(self.ccd_out @ e)
         set_(self, "range_m", (min(s0, s1), max(s0, s1)))
+        set_(self, "_a_e", float(self.lens_a @ e))
+        if abs(self.ccd_in @ o - self.ccd_out @ o) > 1e-9 or abs(seg @ d) > 1e-9:
+            raise GeometryError("Odiu CCD must lie along its reading axis, across the lens axis")
         if self.pixel_pitch_m is not None and not self.pixel_pitch_m > 0:
             raise GeometryError("Odiu.pixel_pitch_m must be positive")
 
     # -- forward model -------------------------------------------------------------------
-    def _normal(self, p: np.ndarray) -> np.ndarray:
-        return np.cross(self.lens_dir, p - self.lens_a)  # n = d x (p - a)
-
+    # With e (reading axis), d (lens direction) and o (optical axis) orthonormal, write
+    # p - a = alpha e + beta d + gamma o. The plane through the lens line and p has normal
+    # n = d x (p - a) = gamma e - alpha o, and meets the CCD line where
+    #     s = a.e - f alpha / gamma                     (the 1-D pinhole, image inverted)
+    # exactly the plane-crossing formula s = c.e + n.(a - c)/(n.e) (derived in the docs).
     def reading_raw(self, p: np.ndarray) -> np.ndarray:
-        """Reading (m) for points ``p`` (N, 3), with no range check (NaN only if n.e = 0)."""
-        n = self._normal(p)
-        ne = n @ self.axis
+        """Reading (m) for points ``p`` (N, 3), with no range check (NaN where gamma = 0)."""
+        q = p - self.lens_a
+        alpha = q @ self.axis
+        gamma = q @ self.optical_axis
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = self.ccd_in @ self.axis + (n @ (self.lens_a - self.ccd_in)) / ne
-        return np.where(np.abs(ne) > 1e-300, s, np.nan)
+            s = self.lens_a @ self.axis - self.focal_length_m * alpha / gamma
+        return np.where(np.abs(gamma) > 1e-300, s, np.nan)
 
     def in_front(self, p: np.ndarray) -> np.ndarray:
         """True where the point is beyond the lens (on the far side from the CCD)."""
@@ -128,17 +136,24 @@ class Odiu:
         return lo + (np.floor((s - lo) / q) + 0.5) * q
 
     def reading_jacobian(self, p: np.ndarray) -> np.ndarray:
-        """d reading / d p (N, 3) for points in the sensor frame.
+        """d reading / d p (N, 3): ``-f (e gamma - o alpha) / gamma^2``."""
+        q = p - self.lens_a
+        alpha = q @ self.axis
+        gamma = q @ self.optical_axis
+        return (-self.focal_length_m / gamma**2)[:, None] * (
+            np.outer(gamma, self.axis) - np.outer(alpha, self.optical_axis))
 
-        ``s = c.e + (n.g)/(n.e)`` with ``g = a - c``, ``n = [d]x (p - a)``:
-        ``ds/dn = (g (n.e) - e (n.g)) / (n.e)^2`` and ``dn/dp = [d]x``.
-        """
-        n = self._normal(p)
-        g = self.lens_a - self.ccd_in
-        ne = n @ self.axis
-        ng = n @ g
-        ds_dn = (np.outer(ne, g) - np.outer(ng, self.axis)) / (ne**2)[:, None]
-        return np.cross(ds_dn, self.lens_dir)  # row-wise v^T [d]x = (v x d)^T
+    def reading_and_jacobian_1(self, p: np.ndarray) -> tuple[float, np.ndarray, bool]:
+        """Fast path for one point (3,): ``(reading, d reading / d p (3,), in_front)``."""
+        q = p - self.lens_a
+        alpha = float(q @ self.axis)
+        gamma = float(q @ self.optical_axis)
+        if abs(gamma) < 1e-300:
+            return float("nan"), np.zeros(3), False
+        f = self.focal_length_m
+        s = self._a_e - f * alpha / gamma
+        J = (-f / (gamma * gamma)) * (gamma * self.axis - alpha * self.optical_axis)
+        return s, J, gamma > 1e-9
 
     def plane(self, s: float) -> tuple[np.ndarray, float]:
         """The plane ``n.x = offset`` (unit ``n``) that contains every point with reading ``s``."""

@@ -152,3 +152,17 @@ def test_quantised_sensor_rounds_to_pixel_centres():
     r_q = q.project(p)[0][0]
     assert np.abs(r_q - r_exact).max() <= 0.5e-5 + 1e-12
     assert not np.allclose(r_q, r_exact, atol=1e-8)
+
+
+def test_pinhole_form_equals_the_plane_crossing_definition():
+    # every point with reading s lies in the plane spanned by the lens axis and the CCD point
+    rng = np.random.default_rng(9)
+    pts = np.column_stack([rng.uniform(-1, 1, 50), rng.uniform(-1, 1, 50), rng.uniform(0.5, 3, 50)])
+    for u in SENSOR.units:
+        s = u.reading_raw(pts)
+        for p, si in zip(pts, s, strict=True):
+            n, off = u.plane(si)
+            assert abs(n @ p - off) < 1e-12
+            r1, J1, front = u.reading_and_jacobian_1(p)
+            assert r1 == pytest.approx(si, abs=1e-15) and front
+            assert np.allclose(J1, u.reading_jacobian(p[None])[0], atol=1e-15)

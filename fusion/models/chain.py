@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sensors.frames import skew
 
 
 @dataclass(frozen=True)
@@ -25,12 +24,22 @@ class PointInSensor:
     J_anchor: np.ndarray  # (3, 3) w.r.t. the anchor's world position
 
 
+def _skew_minus_eye(p: np.ndarray) -> np.ndarray:
+    """``[ [p]x , -I ]`` (3, 6)."""
+    x, y, z = p
+    return np.array(
+        [
+            [0.0, -z, y, -1.0, 0.0, 0.0],
+            [z, 0.0, -x, 0.0, -1.0, 0.0],
+            [-y, x, 0.0, 0.0, 0.0, -1.0],
+        ]
+    )
+
+
 def point_in_sensor(
     R: np.ndarray, t: np.ndarray, R_bs: np.ndarray, t_bs: np.ndarray, X: np.ndarray
 ) -> PointInSensor:
     p_b = R.T @ (X - t)
     p_s = R_bs.T @ (p_b - t_bs)
-    J_b = np.hstack([skew(p_b), -np.eye(3)])
-    J_pose = R_bs.T @ J_b
-    J_ext = np.hstack([skew(p_s), -np.eye(3)])
-    return PointInSensor(p_s, J_pose, J_ext, R_bs.T @ R.T)
+    J_pose = R_bs.T @ _skew_minus_eye(p_b)
+    return PointInSensor(p_s, J_pose, _skew_minus_eye(p_s), R_bs.T @ R.T)
