@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from sensors.frames import transform_to
 from sensors.records import CcdDetection, PsdObservation
 
 from .config import FusionConfig
@@ -41,6 +42,8 @@ def initial_state_from_truth(t_s, R, p, v, P_diag_sigmas, bias=None) -> InitialS
 
 class SnapshotInitializer:
     """Feed optical records; ``ready`` once a snapshot over the window succeeds."""
+
+    OUTLIER_SIGMA = 8.0
 
     def __init__(self, config: FusionConfig):
         self.config = config
@@ -69,7 +72,7 @@ class SnapshotInitializer:
             X = np.array([cfg.layout.position(r.anchor_id) for r in ccd])
             U = np.array([r.readings_m for r in ccd])
             sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
-            sol = ccd_ml_pose(cfg.ccd_sensor, X, U, sig)
+            sol = self._robust_ccd(X, U, sig)
         elif psd and cfg.psd_camera is not None:
             acc: dict[int, list] = {}
             for r in psd:
@@ -82,6 +85,29 @@ class SnapshotInitializer:
             sol = pnp(E, M, cfg.psd_camera, sigma_m=sigma, full=True)
         else:
             raise DegenerateGeometryError("no optical records for the configured sensor")
+        return self._to_body(sol, t_s)
+
+    def _robust_ccd(self, X, U, sig, max_rounds: int = 5):
+        """ML snapshot with outlier rejection: a detection whose worst whitened reading
+        residual exceeds ``OUTLIER_SIGMA`` times the residuals' robust scale (MAD, at least
+        1: motion in the window inflates every residual) is dropped and the pose solved
+        again."""
+        sensor = self.config.ccd_sensor
+        keep = np.ones(len(X), dtype=bool)
+        for _ in range(max_rounds):
+            sol = ccd_ml_pose(sensor, X[keep], U[keep], sig[keep])
+            p = transform_to(sol.R, sol.t, X)
+            r = np.abs(U - sensor.project_raw(p)) / sig
+            worst = np.nanmax(np.where(np.isfinite(U), r, 0.0), axis=1)
+            scale = max(1.0, 1.4826 * float(np.median(r[keep][np.isfinite(r[keep])])))
+            bad = keep & (worst > self.OUTLIER_SIGMA * scale)
+            if not bad.any():
+                return sol
+            keep &= ~bad
+        raise DegenerateGeometryError("start-up snapshot: too many outliers")
+
+    def _to_body(self, sol, t_s: float) -> InitialState:
+        cfg = self.config
         # body pose: world_T_body = world_T_sensor * sensor_T_body
         R_bs, t_bs = cfg.body_R_sensor, cfg.body_t_sensor_m
         R_b = sol.R @ R_bs.T

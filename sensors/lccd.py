@@ -141,7 +141,8 @@ class Odiu:
         alpha = q @ self.axis
         gamma = q @ self.optical_axis
         return (-self.focal_length_m / gamma**2)[:, None] * (
-            np.outer(gamma, self.axis) - np.outer(alpha, self.optical_axis))
+            np.outer(gamma, self.axis) - np.outer(alpha, self.optical_axis)
+        )
 
     def reading_and_jacobian_1(self, p: np.ndarray) -> tuple[float, np.ndarray, bool]:
         """Fast path for one point (3,): ``(reading, d reading / d p (3,), in_front)``."""

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-
 @dataclass(frozen=True)
 class PointInSensor:
     p_s: np.ndarray  # (3,) point in the sensor frame
