@@ -254,6 +254,7 @@ class EkfEstimator:
         else:
             self.counters.psd += not self._replaying
             self._update_psd(record)
+        self._pim.resetIntegrationAndSetBias(self._bias)  # empty PIM, bias after the updates
         self._t_last = max(self._t_last, record.t_s)
         if self._diverged and not self._replaying:
             self._restart()
@@ -340,26 +341,37 @@ class EkfEstimator:
         pose = self._nav.pose()
         return pose.rotation().matrix(), pose.translation()
 
-    def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray:
+    def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray | float:
         s = self.config.anchor_sigma_m
+        if s == 0.0:
+            return 0.0
         H = np.atleast_2d(H_anchor)
         return (s * s) * (H @ H.T)
 
     def _update_ccd(self, det: CcdDetection) -> None:
         sensor = self.config.ccd_sensor
         Xa = self.config.layout.position(det.anchor_id)
+        key = ("ccd", det.anchor_id)
+        surveyed = self.config.anchor_sigma_m > 0
         for u in np.flatnonzero(det.valid):
             R, t = self._pose_rt()
-            pr = ccd_reading.predict(sensor.units[u], R, t, self._R_bs, self._t_bs, Xa)
-            key = ("ccd", det.anchor_id)
-            if not (pr.in_front and np.isfinite(pr.z_m)):
+            unit = sensor.units[u]
+            if surveyed:
+                pr = ccd_reading.predict(unit, R, t, self._R_bs, self._t_bs, Xa)
+                z_hat, H_pose, front = pr.z_m, pr.H_pose, pr.in_front
+                Rm = np.array([[det.sigma_m**2]]) + self._anchor_cov(pr.H_anchor)
+            else:
+                z_hat, H_pose, front = ccd_reading.predict_pose(
+                    unit, R, t, self._R_bs, self._t_bs, Xa
+                )
+                Rm = np.array([[det.sigma_m**2]])
+            if not (front and np.isfinite(z_hat)):
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, det.t_s)
                 continue
             H = np.zeros((1, 15))
-            H[0, :6] = pr.H_pose
-            Rm = np.array([[det.sigma_m**2]]) + self._anchor_cov(pr.H_anchor)
-            self._fuse(np.array([[det.readings_m[u]]]), np.array([[pr.z_m]]), H, Rm, key, det.t_s)
+            H[0, :6] = H_pose
+            self._fuse(np.array([[det.readings_m[u]]]), np.array([[z_hat]]), H, Rm, key, det.t_s)
 
     def _update_psd(self, obs: PsdObservation) -> None:
         cam = self.config.psd_camera
@@ -380,7 +392,10 @@ class EkfEstimator:
     def _fuse(self, z, h, H, Rm, key, t_s) -> bool:
         y = z - h
         S = H @ self.kf.P @ H.T + Rm
-        nis = float((y.T @ np.linalg.solve(S, y))[0, 0])
+        if len(y) == 1:
+            nis = float(y[0, 0] ** 2 / S[0, 0])
+        else:
+            nis = float((y.T @ np.linalg.solve(S, y))[0, 0])
         ratio = nis / self._gate[len(y)]
         if ratio > 1.0:
             self.counters.gate_rejects += 1
@@ -403,8 +418,7 @@ class EkfEstimator:
         self._nav = gtsam.NavState(pose, vel)
         b = self._bias.vector() + dx[9:15]
         self._bias = gtsam.imuBias.ConstantBias(b[0:3], b[3:6])
-        self._pim.resetIntegrationAndSetBias(self._bias)
-        self.kf.x = np.zeros((15, 1))
+        self.kf.x = np.zeros((15, 1))  # the PIM takes the new bias once the epoch is done
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.setdefault(key, AnchorStatus())

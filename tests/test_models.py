@@ -41,6 +41,9 @@ def test_ccd_reading_jacobians_match_numerical(u):
     )
     h = lambda x: np.array([ccd_reading.predict(unit, R, T, R_BS, T_BS, x).z_m])  # noqa
     assert np.allclose(pr.H_anchor, numerical_jacobian(h, X)[0], rtol=1e-6, atol=1e-10)
+    z, H, front = ccd_reading.predict_pose(unit, R, T, R_BS, T_BS, X)  # the filter's path
+    assert z == pr.z_m and front == pr.in_front
+    assert np.allclose(H, pr.H_pose, rtol=1e-12, atol=1e-15)
 
 
 def test_psd_impact_jacobians_match_numerical():

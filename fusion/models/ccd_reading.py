@@ -48,6 +48,23 @@ def predict(unit: Odiu, R, t, R_bs, t_bs, X) -> ReadingPrediction:
     )
 
 
+def predict_pose(unit: Odiu, R, t, R_bs, t_bs, X) -> tuple[float, np.ndarray, bool]:
+    """Fast path for the filter: ``(z, H_pose (6,), in_front)`` only.
+
+    With ``g = R_bs dh/dp_s`` (row vector ``dh R_bs^T``), ``H_pose = [g x p_b, -g]`` because
+    ``g^T [p_b]x = (g x p_b)^T`` - the same Jacobian as :func:`predict` (tested)."""
+    p_b = R.T @ (X - t)
+    p_s = R_bs.T @ (p_b - t_bs)
+    z, dh, front = unit.reading_and_jacobian_1(p_s)
+    g = R_bs @ dh
+    H = np.empty(6)
+    H[0] = g[1] * p_b[2] - g[2] * p_b[1]
+    H[1] = g[2] * p_b[0] - g[0] * p_b[2]
+    H[2] = g[0] * p_b[1] - g[1] * p_b[0]
+    H[3:] = -g
+    return z, H, front
+
+
 def unit_camera(unit: Odiu):
     """``(sensor_P_camera (gtsam.Pose3), gtsam.Cal3_S2)`` of the 1-D pinhole equivalent.
 

@@ -1,0 +1,306 @@
+"""Fusion speed: per-operation costs, real-time factors, and how the smoothers scale.
+
+    python benchmarks/fusion_speed.py [--duration 60] [--quick]
+
+Measured in one run, so compare ratios (the machine is shared):
+- EKF IMU propagations/s, CCD scalar updates/s and PSD updates/s, epoch propagation cost,
+  beside filterpy's plain ``ExtendedKalmanFilter.update`` (dim_x = 15, dim_z = 1);
+- real-time factor on a ``--duration`` flight (1 kHz IMU + detections): EKF, fixed-lag, batch;
+- batch wall time against log length, fixed-lag against the lag;
+- the CCD-reading factor: built-in ``GenericProjectionFactorCal3_S2`` against the Python
+  ``CustomFactor`` on the same model, inside the same LM batch (same result, time ratio).
+Results: benchmarks/results/fusion_speed.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gtsam
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+try:
+    from benchmarks._common import fmt_table, write_results
+except ModuleNotFoundError:  # run as a script
+    from _common import fmt_table, write_results
+
+from fusion.config import FusionConfig
+from fusion.ekf import EkfEstimator
+from fusion.evaluation import ate
+from fusion.graph import BatchEstimator, FixedLagEstimator, build_batch_graph
+from fusion.models import ccd_reading
+from sensors.records import CcdDetection, ImuSample
+from sensors.scenario import preset, simulate
+
+
+def _clock(fn, *args, **kw):
+    t0 = time.perf_counter()
+    out = fn(*args, **kw)
+    return out, time.perf_counter() - t0
+
+
+def ekf_operations(sc, n_imu: int = 20000) -> dict:
+    cfg = FusionConfig.from_scenario(sc)
+    ekf = EkfEstimator(cfg)
+    recs = sc.records
+    k = 0
+    while not ekf.initialized:
+        ekf.process(recs[k])
+        k += 1
+    imu = [r for r in recs[k:] if isinstance(r, ImuSample)][:n_imu]
+    optical = [r for r in recs[k:] if not isinstance(r, ImuSample)]
+    # IMU propagation alone (preintegration into the epoch's PIM)
+    t0 = time.perf_counter()
+    for r in imu:
+        ekf._integrate_imu(r)
+    imu_rate = len(imu) / (time.perf_counter() - t0)
+    # epoch propagation (factor linearisation + P = F P F^T + Q) and updates, separately
+    ekf2 = EkfEstimator(cfg)
+    for r in recs[:k]:
+        ekf2.process(r)
+    t_prop = t_upd = 0.0
+    n_upd = n_ep = 0
+    i = k
+    for r in optical[:2000]:
+        while i < len(recs) and recs[i].t_s < r.t_s:
+            if isinstance(recs[i], ImuSample):
+                ekf2._integrate_imu(recs[i])
+            i += 1
+        t0 = time.perf_counter()
+        ekf2._propagate_to(r.t_s)
+        t1 = time.perf_counter()
+        before = ekf2.counters.readings_fused + ekf2.counters.gate_rejects
+        if isinstance(r, CcdDetection):
+            ekf2._update_ccd(r)
+        else:
+            ekf2._update_psd(r)
+        t2 = time.perf_counter()
+        t_prop += t1 - t0
+        t_upd += t2 - t1
+        n_ep += 1
+        n_upd += ekf2.counters.readings_fused + ekf2.counters.gate_rejects - before
+    return {
+        "imu_per_s": imu_rate,
+        "epoch_propagations_per_s": n_ep / t_prop,
+        "updates_per_s": n_upd / t_upd,
+        "update_us": 1e6 * t_upd / n_upd,
+        "epoch_us": 1e6 * t_prop / n_ep,
+    }
+
+
+def filterpy_plain_update(n: int = 20000) -> float:
+    kf = ExtendedKalmanFilter(dim_x=15, dim_z=1)
+    kf.P = np.eye(15) * 1e-4
+    H = np.random.default_rng(0).normal(size=(1, 15))
+    z, h, R = np.array([[1e-6]]), np.zeros((1, 1)), np.array([[1e-12]])
+    t0 = time.perf_counter()
+    for _ in range(n):
+        kf.x = np.zeros((15, 1))
+        kf.update(z, lambda _x: H, lambda _x: h, R=R)
+    return n / (time.perf_counter() - t0)
+
+
+def realtime(sc, duration: float) -> dict:
+    cfg = FusionConfig.from_scenario(sc)
+    out = {}
+    for name, cls in (
+        ("ekf", EkfEstimator),
+        ("fixed_lag", FixedLagEstimator),
+        ("batch", BatchEstimator),
+    ):
+        tr, el = _clock(cls(cfg).run, sc.records)
+        out[name] = {
+            "wall_s": el,
+            "realtime_factor": duration / el,
+            "pos_rmse_mm": ate(tr, sc.truth_at, 4.0).pos_rmse_m * 1e3,
+        }
+    return out
+
+
+def batch_scaling(sensor: str, lengths) -> list[dict]:
+    rows = []
+    for L_s in lengths:
+        sc = simulate(preset("flight", sensor, L_s), 3)
+        b = BatchEstimator(FusionConfig.from_scenario(sc), covariances=False)
+        _, el = _clock(b.run, sc.records)
+        rows.append(
+            {
+                "log_s": L_s,
+                "states": len(b._ekf_initial),
+                "wall_s": el,
+                "lm_iterations": b.iterations,
+            }
+        )
+    return rows
+
+
+def lag_scaling(sc, lags, duration: float) -> list[dict]:
+    rows = []
+    for lag in lags:
+        cfg = FusionConfig.from_scenario(sc, lag_s=lag)
+        fl = FixedLagEstimator(cfg, covariance_every=0)
+        tr, el = _clock(fl.run, sc.records)
+        rows.append(
+            {
+                "lag_s": lag,
+                "wall_s": el,
+                "realtime_factor": duration / el,
+                "pos_rmse_mm": ate(tr, sc.truth_at, 4.0).pos_rmse_m * 1e3,
+            }
+        )
+    return rows
+
+
+def custom_vs_builtin(duration: float = 10.0) -> dict:
+    sc = simulate(preset("flight", "ccd", duration), 4)
+    cfg = FusionConfig.from_scenario(sc, robust_k=None)
+    ekf = EkfEstimator(cfg)
+    tr = ekf.run(sc.records)
+    recs = sorted(sc.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
+    g_builtin, values, _ = build_batch_graph(cfg, recs, tr)
+    g_custom = gtsam.NonlinearFactorGraph()
+    R_bs, t_bs = np.eye(3), np.zeros(3)
+    n_ccd = 0
+    for i in range(g_builtin.size()):
+        f = g_builtin.at(i)
+        if isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+            continue
+        g_custom.add(f)
+    # rebuild the CCD factors as CustomFactors in the same order
+    times = list(tr.t_s)
+    k = 0
+    from gtsam.symbol_shorthand import L, X
+
+    for r in recs:
+        if isinstance(r, ImuSample) or r.t_s < times[0]:
+            continue
+        if k + 1 < len(times) and abs(r.t_s - times[k + 1]) < 1e-12:
+            k += 1
+            for u in np.flatnonzero(r.valid):
+                g_custom.add(
+                    ccd_reading.custom_factor(
+                        cfg.ccd_sensor.units[u],
+                        float(r.readings_m[u]),
+                        r.sigma_m,
+                        X(k),
+                        L(r.anchor_id),
+                        R_bs,
+                        t_bs,
+                    )
+                )
+                n_ccd += 1
+    res = {}
+    for name, g in (("builtin", g_builtin), ("custom", g_custom)):
+        p = gtsam.LevenbergMarquardtParams()
+        p.setMaxIterations(5)
+        opt = gtsam.LevenbergMarquardtOptimizer(g, values, p)
+        out, el = _clock(opt.optimize)
+        res[name] = {
+            "wall_s": el,
+            "error_final": g.error(out),
+            "iterations": opt.iterations(),
+            "linearize_s": _clock(g.linearize, values)[1],
+        }
+    res["ccd_factors"] = n_ccd
+    res["time_ratio_custom_over_builtin"] = res["custom"]["wall_s"] / res["builtin"]["wall_s"]
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    dur = 8.0 if args.quick else args.duration
+    t_start = time.perf_counter()
+    sc_ccd = simulate(preset("flight", "ccd", dur), 1)
+    sc_psd = simulate(preset("flight", "psd", dur), 1)
+    ops = {
+        "ccd": ekf_operations(sc_ccd),
+        "psd": ekf_operations(sc_psd),
+        "filterpy_plain_update_per_s": filterpy_plain_update(),
+    }
+    print("EKF operations (per second of wall time)")
+    print(
+        fmt_table(
+            ["sensor", "IMU props/s", "epochs/s", "updates/s", "update us", "epoch us"],
+            [
+                [
+                    s,
+                    o["imu_per_s"],
+                    o["epoch_propagations_per_s"],
+                    o["updates_per_s"],
+                    o["update_us"],
+                    o["epoch_us"],
+                ]
+                for s, o in ops.items()
+                if isinstance(o, dict)
+            ],
+        )
+    )
+    fp = ops["filterpy_plain_update_per_s"]
+    print(
+        f"filterpy plain ExtendedKalmanFilter.update: {fp:.0f}/s ({1e6 / fp:.1f} us); "
+        f"lumenpose CCD update = {ops['ccd']['update_us'] * fp / 1e6:.2f}x its cost"
+    )
+    rt = {"ccd": realtime(sc_ccd, dur), "psd": realtime(sc_psd, dur)}
+    print(f"\nReal-time factor on a {dur:g} s flight (1 kHz IMU + optical)")
+    print(
+        fmt_table(
+            ["sensor", "estimator", "wall s", "x real time", "pos RMSE mm"],
+            [
+                [s, e, v["wall_s"], v["realtime_factor"], v["pos_rmse_mm"]]
+                for s, d in rt.items()
+                for e, v in d.items()
+            ],
+        )
+    )
+    lengths = (2.0, 4.0, 8.0) if args.quick else (10.0, 20.0, 40.0, 60.0)
+    bs = {"ccd": batch_scaling("ccd", lengths), "psd": batch_scaling("psd", lengths)}
+    print("\nBatch cost against log length (flight)")
+    print(
+        fmt_table(
+            ["sensor", "log s", "states", "wall s", "LM iters"],
+            [
+                [s, r["log_s"], r["states"], r["wall_s"], r["lm_iterations"]]
+                for s, rows in bs.items()
+                for r in rows
+            ],
+        )
+    )
+    lags = (0.25, 0.5, 1.0) if args.quick else (0.25, 0.5, 1.0, 2.0)
+    ls = {"ccd": lag_scaling(sc_ccd, lags, dur)}
+    print("\nFixed-lag cost against the lag (CCD flight)")
+    print(
+        fmt_table(
+            ["lag s", "wall s", "x real time", "pos RMSE mm"],
+            [[r["lag_s"], r["wall_s"], r["realtime_factor"], r["pos_rmse_mm"]] for r in ls["ccd"]],
+        )
+    )
+    cb = custom_vs_builtin(4.0 if args.quick else 10.0)
+    print(
+        f"\nCCD-reading factor in a batch LM ({cb['ccd_factors']} CCD factors, 5 iterations):"
+        f" built-in {cb['builtin']['wall_s']:.2f} s, CustomFactor {cb['custom']['wall_s']:.2f}"
+        f" s ({cb['time_ratio_custom_over_builtin']:.1f}x); final errors "
+        f"{cb['builtin']['error_final']:.6g} vs {cb['custom']['error_final']:.6g}"
+    )
+    path = write_results(
+        "fusion_speed",
+        {
+            "duration_s": dur,
+            "operations": ops,
+            "realtime": rt,
+            "batch_scaling": bs,
+            "lag_scaling": ls,
+            "custom_vs_builtin": cb,
+            "wall_s": time.perf_counter() - t_start,
+        },
+    )
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
