@@ -17,9 +17,12 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python examples/reproduce_ccd_paper.py
+	$(BIN)/python examples/fusion_demo.py --out out
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/snapshot_accuracy.py
+	$(BIN)/python benchmarks/fusion_accuracy.py
+	$(BIN)/python benchmarks/fusion_speed.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

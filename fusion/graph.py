@@ -45,6 +45,11 @@ class _Factors:
             np.asarray(config.body_t_sensor_m, float),
         )
         s = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
+        self._cams = (
+            [ccd_reading.unit_camera(u) for u in config.ccd_sensor.units]
+            if config.ccd_sensor is not None
+            else []
+        )
         self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, s)
 
     def priors(self, init: InitialState, k: int = 0) -> list:
@@ -80,6 +85,7 @@ class _Factors:
                         lk,
                         self.bPs,
                         c.robust_k,
+                        camera=self._cams[u],
                     )
                 )
         elif isinstance(record, PsdObservation):

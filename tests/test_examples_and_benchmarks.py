@@ -50,3 +50,28 @@ def test_snapshot_benchmark_small_run_ml_is_efficient_and_rodrigues_is_not(scrip
     assert res["rodrigues"]["pos_ratio"] > 1.5 * res["ml"]["pos_ratio"]
     psd = mod.psd_block(3, rng)
     assert psd["positions"] > 5 and 0.6 < psd["pos_ratio"] < 1.4
+
+
+def test_fusion_demo_prints_the_table_and_writes_tum(script, tmp_path, capsys):
+    mod = script("examples/fusion_demo.py")
+    assert mod.main(["--duration", "5", "--sensor", "psd", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "batch" in out and "sequential snapshot" in out
+    assert len(list(tmp_path.glob("*.tum"))) == 4
+
+
+def test_fusion_accuracy_benchmark_small(script):
+    mod = script("benchmarks/fusion_accuracy.py")
+    res = mod.run_scenario("walk", "psd", 6.0, estimators=("snapshot", "ekf", "batch"))
+    rows = {r["estimator"]: r for r in res["rows"]}
+    assert rows["batch"]["pos_ratio_crb"] < 1.5
+    assert rows["ekf"]["pos_rmse_mm"] < rows["snapshot"]["pos_rmse_mm"] / 10
+    assert 2.0 < rows["ekf"]["nees"] < 12.0
+
+
+def test_fusion_speed_benchmark_small_builtin_factor_is_exact_and_faster(script):
+    mod = script("benchmarks/fusion_speed.py")
+    cb = mod.custom_vs_builtin(1.5)
+    assert cb["builtin"]["error_final"] == pytest.approx(cb["custom"]["error_final"], rel=1e-6)
+    assert cb["time_ratio_custom_over_builtin"] > 3.0
+    assert mod.filterpy_plain_update(500) > 0

@@ -91,12 +91,14 @@ def builtin_factor(
     anchor_key: int,
     body_P_sensor,
     robust_k: float | None = None,
+    camera=None,
 ):
     """Exact built-in CCD-reading factor: a projection factor whose second image
-    coordinate carries no weight (sigma ``UNWEIGHTED_SIGMA_M``)."""
+    coordinate carries no weight (sigma ``UNWEIGHTED_SIGMA_M``). ``camera``: a cached
+    :func:`unit_camera` result."""
     import gtsam
 
-    s_P_c, K = unit_camera(unit)
+    s_P_c, K = unit_camera(unit) if camera is None else camera
     base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_m, UNWEIGHTED_SIGMA_M]))
     noise = (
         base
