@@ -23,6 +23,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/snapshot_accuracy.py
 	$(BIN)/python benchmarks/fusion_accuracy.py
 	$(BIN)/python benchmarks/fusion_speed.py
+	$(BIN)/python benchmarks/ccd_centroid.py
+	$(BIN)/python benchmarks/psd_precision.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

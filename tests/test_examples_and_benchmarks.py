@@ -75,3 +75,20 @@ def test_fusion_speed_benchmark_small_builtin_factor_is_exact_and_faster(script)
     assert cb["builtin"]["error_final"] == pytest.approx(cb["custom"]["error_final"], rel=1e-6)
     assert cb["time_ratio_custom_over_builtin"] > 3.0
     assert mod.filterpy_plain_update(500) > 0
+
+
+def test_raw_signal_benchmarks_small(script):
+    cc = script("benchmarks/ccd_centroid.py")
+    res = cc.run(n_lines=150, spots=(7_000, 100_000), widths=(2.0,))
+    rows = {(r["spot_e"], r["method"]): r for r in res["rows"]}
+    assert rows[(100_000, "centroid")]["ratio_crb"] < 2.0
+    assert rows[(7_000, "centroid")]["default"]
+    pp = script("benchmarks/psd_precision.py")
+    rng = np.random.default_rng(0)
+    from sensors.psd_signal import PsdNoise
+
+    rows = {r["window_ms"]: r for r in pp.vs_integration((10, 100), 3.0, rng, PsdNoise())}
+    assert rows[10]["a_mean_mm"] == pytest.approx(5.9, rel=0.2)  # tuned to the paper
+    assert rows[100]["a_mean_mm"] == pytest.approx(rows[10]["a_mean_mm"] / np.sqrt(10), rel=0.3)
+    dist = pp.vs_distance([565.0, 1130.0], rng, PsdNoise(), 1.0)
+    assert dist[1]["ratio"] == pytest.approx(4.0, rel=0.25)  # precision falls with d^2
