@@ -28,8 +28,8 @@ class FusionConfig:
     gate_probability: float = 0.999  # chi-square innovation gate
     history_s: float = 0.5  # late records within this horizon are fused at their own time
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
-    gap_accel_sigma_m_s2: float = 5.0  # random-acceleration noise assumed across a gap
-    gap_gyro_sigma_rad_s: float = 1.0
+    gap_accel_sigma_m_s2: float = 2.0  # random-acceleration noise across a gap (walking pace)
+    gap_gyro_sigma_rad_s: float = 0.3  # tuned on the walk; a 200 deg/s flight is lost anyway
     init_window_s: float = 0.2  # detections collected for the snapshot start-up
     init_velocity_sigma_m_s: float = 0.3
     init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window

@@ -123,6 +123,7 @@ class EkfEstimator:
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self.kf = ExtendedKalmanFilter(dim_x=15, dim_z=1)
         self.counters = EkfCounters()
+        self._mask: np.ndarray | None = None  # readings of the current epoch that passed
         self.refused: list[tuple[object, Exception]] = []
         self.status: dict[tuple[str, int], AnchorStatus] = {}
         self.traj = EstimatedTrajectory()
@@ -353,6 +354,7 @@ class EkfEstimator:
         Xa = self.config.layout.position(det.anchor_id)
         key = ("ccd", det.anchor_id)
         surveyed = self.config.anchor_sigma_m > 0
+        mask = self._mask = np.zeros(len(det.readings_m), dtype=bool)
         for u in np.flatnonzero(det.valid):
             R, t = self._pose_rt()
             unit = sensor.units[u]
@@ -371,11 +373,16 @@ class EkfEstimator:
                 continue
             H = np.zeros((1, 15))
             H[0, :6] = H_pose
-            self._fuse(np.array([[det.readings_m[u]]]), np.array([[z_hat]]), H, Rm, key, det.t_s)
+            mask[u] = self._fuse(
+                np.array([[det.readings_m[u]]]), np.array([[z_hat]]), H, Rm, key, det.t_s
+            )
 
     def _update_psd(self, obs: PsdObservation) -> None:
         cam = self.config.psd_camera
-        for eid, m, cov in zip(obs.emitter_ids, obs.impacts_m, obs.covariances_m2, strict=True):
+        mask = self._mask = np.zeros(len(obs.emitter_ids), dtype=bool)
+        for j, (eid, m, cov) in enumerate(
+            zip(obs.emitter_ids, obs.impacts_m, obs.covariances_m2, strict=True)
+        ):
             R, t = self._pose_rt()
             Xa = self.config.layout.position(int(eid))
             pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, Xa)
@@ -387,7 +394,7 @@ class EkfEstimator:
             H = np.zeros((2, 15))
             H[:, :6] = pr.H_pose
             Rm = cov + self._anchor_cov(pr.H_anchor)
-            self._fuse(m.reshape(2, 1), pr.z_m.reshape(2, 1), H, Rm, key, obs.t_s)
+            mask[j] = self._fuse(m.reshape(2, 1), pr.z_m.reshape(2, 1), H, Rm, key, obs.t_s)
 
     def _fuse(self, z, h, H, Rm, key, t_s) -> bool:
         y = z - h
@@ -441,7 +448,9 @@ class EkfEstimator:
             self._nav.velocity(),
             self._bias.vector(),
             self.kf.P.copy(),
+            self._mask,
         )
+        self._mask = None
 
     def _checkpoint(self) -> None:
         self._checkpoints.append(

@@ -125,7 +125,7 @@ def cramer_rao(
     cfg = replace(config, robust_k=None)
     recs = sorted(records, key=lambda r: (r.t_s, 0 if type(r).__name__ == "ImuSample" else 1))
     tt = truth_trajectory(times, truth, P0)
-    graph, values, used = build_batch_graph(cfg, recs, tt)
+    graph, values, used = build_batch_graph(cfg, recs, tt, gated=False)
     marg = gtsam.Marginals(graph, values)
     out = EstimatedTrajectory()
     for k, t in enumerate(used):

@@ -69,13 +69,17 @@ class _Factors:
     def imu(self, k: int, pim) -> gtsam.CombinedImuFactor:
         return gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
 
-    def optical(self, record, pose_key: int, anchor_key) -> list:
-        """Factors of one optical record; ``anchor_key(anchor_id) -> key``."""
+    def optical(self, record, pose_key: int, anchor_key, accepted=None) -> list:
+        """Factors of one optical record; ``anchor_key(anchor_id) -> key``; ``accepted``:
+        the readings that passed the EKF's gate (None: all)."""
         c = self.config
         out = []
         if isinstance(record, CcdDetection):
+            use = record.valid if accepted is None else record.valid & accepted
+            if not use.any():
+                return out
             lk = anchor_key(record.anchor_id)
-            for u in np.flatnonzero(record.valid):
+            for u in np.flatnonzero(use):
                 out.append(
                     ccd_reading.builtin_factor(
                         c.ccd_sensor.units[u],
@@ -89,9 +93,12 @@ class _Factors:
                     )
                 )
         elif isinstance(record, PsdObservation):
-            for eid, m, cov in zip(
-                record.emitter_ids, record.impacts_m, record.covariances_m2, strict=True
+            use = np.ones(len(record.emitter_ids), bool) if accepted is None else accepted
+            for eid, m, cov, ok in zip(
+                record.emitter_ids, record.impacts_m, record.covariances_m2, use, strict=True
             ):
+                if not ok:
+                    continue
                 out.append(
                     psd_impact.builtin_factor(
                         c.psd_camera, m, cov, pose_key, anchor_key(int(eid)), self.bPs, c.robust_k
@@ -177,10 +184,12 @@ class BatchEstimator:
         return traj
 
 
-def build_batch_graph(config: FusionConfig, recs, tr: EstimatedTrajectory):
+def build_batch_graph(config: FusionConfig, recs, tr: EstimatedTrajectory, gated: bool = True):
     """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
 
     ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
+    ``gated``: only the readings the EKF's chi-square gate accepted get factors (the EKF is
+    the front-end that rejects gross outliers; the Huber kernel handles the rest).
     """
     F = _Factors(config)
     times = list(tr.t_s)
@@ -230,7 +239,8 @@ def build_batch_graph(config: FusionConfig, recs, tr: EstimatedTrajectory):
         pim = gtsam.PreintegratedCombinedMeasurements(
             F.params, gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
         )
-        for f in F.optical(r, X(k), key):
+        acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
+        for f in F.optical(r, X(k), key, acc):
             graph.add(f)
     return graph, values, times[: k + 1]
 
@@ -409,7 +419,10 @@ class FixedLagEstimator:
         values.insert(V(k), nav.velocity())
         values.insert(B(k), self.ekf.bias)
         stamps.update({X(k): t, V(k): t, B(k): t})
-        for f in self.F.optical(r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps)):
+        acc = self.ekf.trajectory().accepted[-1]
+        for f in self.F.optical(
+            r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps), acc
+        ):
             graph.add(f)
         self._harvest(t)
         try:

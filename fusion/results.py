@@ -22,8 +22,11 @@ class EstimatedTrajectory:
     v_m_s: list[np.ndarray] = field(default_factory=list)
     bias: list[np.ndarray] = field(default_factory=list)  # [acc, gyro]
     cov: list[np.ndarray] = field(default_factory=list)  # (15, 15) or (6, 6) pose only
+    # per epoch, which readings (CCD units / PSD emitters) of its record passed the EKF's gate
+    accepted: list[np.ndarray | None] = field(default_factory=list)
 
-    def append(self, t, R, p, v, bias, cov) -> None:
+    def append(self, t, R, p, v, bias, cov, accepted=None) -> None:
+        self.accepted.append(accepted)
         self.t_s.append(float(t))
         self.R.append(np.asarray(R))
         self.p_m.append(np.asarray(p))
@@ -34,7 +37,7 @@ class EstimatedTrajectory:
     def truncate_after(self, t_s: float) -> None:
         """Drop epochs later than ``t_s`` (a late record is being re-fused)."""
         k = int(np.searchsorted(np.asarray(self.t_s), t_s, side="right"))
-        for lst in (self.t_s, self.R, self.p_m, self.v_m_s, self.bias, self.cov):
+        for lst in (self.t_s, self.R, self.p_m, self.v_m_s, self.bias, self.cov, self.accepted):
             del lst[k:]
 
     def __len__(self) -> int:
