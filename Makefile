@@ -16,8 +16,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/python examples/reproduce_ccd_paper.py
-	$(BIN)/python examples/fusion_demo.py --out out
+	$(BIN)/lumenpose demo --out out
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/snapshot_accuracy.py

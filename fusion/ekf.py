@@ -142,6 +142,7 @@ class EkfEstimator:
         self._pending_imu: list[ImuSample] = []
         self.initialized = False
         self._t_last = -np.inf
+        self._last_optical = False
         if initial is not None:
             self._start(initial)
 
@@ -155,7 +156,11 @@ class EkfEstimator:
         if not self.initialized:
             self._bootstrap(record)
             return
-        if record.t_s < self._t_last:
+        # late: older than the newest record, or an IMU sample at the time of an optical
+        # record already fused (in time order the IMU sample comes first)
+        if record.t_s < self._t_last or (
+            record.t_s == self._t_last and isinstance(record, ImuSample) and self._last_optical
+        ):
             self._late(record)
             return
         self._apply(record)
@@ -247,7 +252,9 @@ class EkfEstimator:
     def _apply(self, record) -> None:
         if isinstance(record, ImuSample):
             self._integrate_imu(record)
+            self._last_optical = False
             return
+        self._last_optical = True
         self._propagate_to(record.t_s)
         if isinstance(record, CcdDetection):
             self.counters.ccd += not self._replaying
@@ -405,7 +412,7 @@ class EkfEstimator:
             nis = float((y.T @ np.linalg.solve(S, y))[0, 0])
         ratio = nis / self._gate[len(y)]
         if ratio > 1.0:
-            self.counters.gate_rejects += 1
+            self.counters.gate_rejects += not self._replaying
             self._consecutive_rejects += 1
             self._status(key, False, float(np.linalg.norm(y)), ratio, t_s)
             if self._consecutive_rejects >= self.config.reset_after_rejects:
@@ -415,7 +422,7 @@ class EkfEstimator:
         self.kf.x = np.zeros((15, 1))
         self.kf.update(z, lambda _x: H, lambda _x: h, R=Rm)  # Joseph form
         self._inject(self.kf.x.ravel())
-        self.counters.readings_fused += 1
+        self.counters.readings_fused += not self._replaying
         self._status(key, True, float(np.linalg.norm(y)), ratio, t_s)
         return True
 
@@ -485,7 +492,16 @@ class EkfEstimator:
                 f"record at t={record.t_s:.6f} s is older than the history "
                 f"horizon (oldest checkpoint {cps[0].t_s if cps else None})"
             )
-        k = bisect.bisect_right([c.t_s for c in cps], record.t_s) - 1
+        times = [c.t_s for c in cps]
+        if isinstance(record, ImuSample):  # it belongs before an epoch at the same time
+            k = bisect.bisect_left(times, record.t_s) - 1
+        else:
+            k = bisect.bisect_right(times, record.t_s) - 1
+        if k < 0:
+            self.counters.late_refused += 1
+            raise LateRecordError(
+                f"record at t={record.t_s:.6f} s precedes the oldest checkpoint ({times[0]:.6f} s)"
+            )
         cp = cps[k]
         while len(cps) > k + 1:
             cps.pop()

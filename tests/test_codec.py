@@ -1,0 +1,117 @@
+"""Wire format: round trips and precise refusals (no zenoh needed)."""
+
+import struct
+
+import numpy as np
+import pytest
+
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+from transport import codec
+
+
+def _round(msg):
+    return codec.decode(codec.encode(msg))
+
+
+def test_every_record_round_trips_exactly():
+    imu = ImuSample(1.25, np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.1, 9.81]))
+    back = _round(imu)
+    assert back.t_s == imu.t_s and np.array_equal(back.gyro_rad_s, imu.gyro_rad_s)
+    assert np.array_equal(back.accel_m_s2, imu.accel_m_s2)
+    assert len(codec.encode(imu)) == 4 + 56
+    ccd = CcdDetection(2.5, 17, np.array([0.071, np.nan, -0.08, np.nan]), 1e-6)
+    back = _round(ccd)
+    assert back.anchor_id == 17 and back.sigma_m == 1e-6
+    assert np.array_equal(np.isnan(back.readings_m), np.isnan(ccd.readings_m))
+    assert np.allclose(back.readings_m[[0, 2]], ccd.readings_m[[0, 2]], rtol=0, atol=0)
+    psd = PsdObservation(
+        3.0,
+        np.array([1, 4]),
+        np.array([[1e-3, -2e-3], [5e-4, 0.0]]),
+        np.array([np.diag([4e-11, 5e-11]), [[4e-11, 1e-12], [1e-12, 6e-11]]]),
+    )
+    back = _round(psd)
+    assert back.emitter_ids.tolist() == [1, 4]
+    assert np.array_equal(back.impacts_m, psd.impacts_m)
+    assert np.array_equal(back.covariances_m2, psd.covariances_m2)
+    cov = np.diag(np.arange(1, 7) * 1e-6)
+    cov[0, 3] = cov[3, 0] = 1e-7
+    pose = codec.PoseMsg(4.0, np.array([1.0, 2, 3]), np.array([1.0, 0, 0, 0]), np.zeros(3), cov)
+    back = _round(pose)
+    assert np.array_equal(back.cov, cov) and len(codec.encode(pose)) == 4 + 257
+    line = codec.RawCcdLine(5.0, 2, np.arange(3648, dtype=np.uint16))
+    assert np.array_equal(_round(line).pixels, line.pixels)
+    blk = codec.RawPsdBlock(6.0, 50_000.0, np.ones((500, 4), np.float32))
+    assert _round(blk).samples_v.shape == (500, 4)
+    doc = {"agent": "a", "n": 3}
+    assert codec.decode(codec.encode_json(codec.STATUS, doc)) == doc
+
+
+GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
+
+
+@pytest.mark.parametrize(
+    ("payload", "msg"),
+    [
+        (b"", "shorter than the 4-byte header"),
+        (b"XX" + GOOD[2:], "bad magic"),
+        (GOOD[:2] + bytes([2]) + GOOD[3:], "unsupported version 2"),
+        (GOOD[:3] + bytes([99]) + GOOD[4:], "unknown message type 99"),
+        (GOOD[:-1], "imu: body is 55 bytes, expected 56"),
+        (GOOD + b"\0", "imu: body is 57 bytes"),
+        (GOOD[:4] + struct.pack("<d3d3d", 1.0, np.nan, 0, 0, 0, 0, 9.81), "imu: non-finite"),
+        (codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan])))[:-4], "ccd: body is"),
+        (
+            GOOD[:2]
+            + bytes([1, codec.CCD])
+            + struct.pack("<dIdB", 1.0, 3, 1e-6, 2)
+            + np.array([np.nan, np.nan]).tobytes(),
+            "every reading is NaN",
+        ),
+        (
+            GOOD[:2]
+            + bytes([1, codec.CCD])
+            + struct.pack("<dIdB", 1.0, 3, -1.0, 1)
+            + np.array([0.07]).tobytes(),
+            "sigma_m must be positive",
+        ),
+        (
+            GOOD[:2]
+            + bytes([1, codec.PSD])
+            + struct.pack("<dB", 1.0, 1)
+            + struct.pack("<Iddddd", 1, 0, 0, 1e-12, 2e-12, 1e-12),
+            "not positive definite",
+        ),
+        (codec.encode_json(codec.STATUS, {})[:4] + b"{not json", "invalid JSON"),
+        (codec.encode_json(codec.STATUS, {})[:4] + b"[1, 2]", "expected a JSON object"),
+    ],
+)
+def test_malformed_payloads_are_refused_precisely(payload, msg):
+    with pytest.raises(codec.DecodeError, match=msg):
+        codec.decode(payload)
+
+
+def test_fuzzed_payloads_never_crash_the_decoder():
+    rng = np.random.default_rng(0)
+    samples = [
+        GOOD,
+        codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan, 0.08, 0.07]))),
+        codec.encode(PsdObservation(1.0, [1], [[0, 0]], [np.eye(2) * 1e-12])),
+    ]
+    n_ok = 0
+    for _ in range(3000):
+        b = bytearray(samples[rng.integers(len(samples))])
+        for _ in range(rng.integers(1, 4)):
+            op = rng.integers(3)
+            if op == 0 and b:
+                b[rng.integers(len(b))] = rng.integers(256)
+            elif op == 1 and b:
+                del b[rng.integers(len(b)) :]
+            else:
+                b += bytes(rng.integers(0, 256, rng.integers(1, 9), dtype=np.uint8))
+        try:
+            codec.decode(bytes(b))
+            n_ok += 1
+        except codec.DecodeError:
+            pass
+    assert n_ok < 3000  # most mutations are refused, none raised anything else

@@ -1,0 +1,283 @@
+"""Multi-process tests on loopback: real zenoh sessions, real processes, real MCAP files.
+
+Each test uses its own key prefix and explicit tcp/127.0.0.1 endpoints with multicast
+scouting off, so parallel runs on one machine never see each other. Every process is
+bounded in time and reaped in ``finally``.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+import zenoh
+
+from fusion.ekf import EkfEstimator
+from fusion.evaluation import ate
+from fusion.results import EstimatedTrajectory
+from transport import codec
+from transport.anchors import config_from_doc
+from transport.logs import read_log
+from transport.session import make_config
+from transport.smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Net:
+    def __init__(self):
+        self.port = free_port()
+        self.prefix = "t" + uuid.uuid4().hex[:8]
+        self.procs = []
+
+    @property
+    def hub(self):
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def flags(self, listen=False):
+        f = ["--no-multicast", "--prefix", self.prefix]
+        return f + (["--listen", self.hub] if listen else ["--connect", self.hub])
+
+    def spawn(self, *args):
+        # output to files, never to an unread pipe (a full pipe blocks the child)
+        import tempfile
+
+        err = tempfile.TemporaryFile()
+        p = subprocess.Popen(
+            [sys.executable, "-m", "transport.cli", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=True,
+        )
+        p.err_file = err
+        self.procs.append(p)
+        return p
+
+    def session(self):
+        return zenoh.open(make_config("peer", connect=[self.hub], multicast=False))
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+@pytest.fixture
+def net():
+    n = Net()
+    try:
+        yield n
+    finally:
+        n.close()
+
+
+def _wait(p, timeout):
+    try:
+        return p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"process {p.args} did not finish in {timeout} s")
+
+
+def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
+    log = tmp_path / "run.mcap"
+    rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
+    time.sleep(1.0)
+    fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
+    time.sleep(1.0)
+    pub = net.spawn(
+        "simulate",
+        "--agent",
+        "a1",
+        "--sensor",
+        "psd",
+        "--scenario",
+        "walk",
+        "--duration",
+        "6",
+        "--startup-s",
+        "2.0",
+        *net.flags(),
+    )
+    assert _wait(pub, 30) == 0
+    time.sleep(1.5)
+    fuse.send_signal(signal.SIGTERM)
+    _wait(fuse, 10)
+    time.sleep(0.5)
+    rec.send_signal(signal.SIGTERM)
+    assert _wait(rec, 10) == 0
+    agents = records_from_log(log, net.prefix)
+    a = agents["a1"]
+    assert a["anchors"] is not None and a["refused"] == 0
+    n_imu = sum(type(r).__name__ == "ImuSample" for r in a["records"])
+    assert n_imu == 6000  # reliable + BLOCK: nothing lost
+    # the live poses against the offline EKF on the same records (IMU-rate predictions)
+    ekf = EkfEstimator(config_from_doc(a["anchors"]), record_imu_rate=True)
+    ekf.run(a["records"])
+    off = {round(t, 6): n.pose().translation() for t, n in ekf.imu_rate}
+    live = {round(m.t_s, 6): m.p_m for m in a["pose"]}
+    common = sorted(set(off) & set(live))
+    assert len(common) > 0.9 * len(off)
+    d = np.array([np.linalg.norm(off[t] - live[t]) for t in common])
+    assert np.mean(d < 1e-9) > 0.9  # identical but for records later than the reorder window
+    tf, _ = truth_fn(a["truth"])
+    assert ate(poses_to_traj(a["pose"]), tf, 3.0).pos_rmse_m < 5e-3
+    status = [m for k, p, _ in read_log(log) if k.endswith("/status") for m in [codec.decode(p)]]
+    assert status and status[-1]["refused_payloads"] == 0 and status[-1]["initialized"]
+    rep = smooth_log(log, tmp_path / "out", net.prefix, plot=True)
+    e = rep["agents"]["a1"]
+    assert e["batch"]["pos_rmse_mm"] < 3.0 and (tmp_path / "out").exists()
+    assert os.path.exists(e["png"]) and os.path.exists(e["tum"])
+
+
+def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
+    fuse = net.spawn("-v", "fuse", *net.flags(listen=True), "--max-s", "30")
+    time.sleep(1.0)
+    from sensors.scenario import preset, simulate
+    from transport.anchors import map_doc
+
+    sc = simulate(preset("hover", "psd", 2.0), 3)
+    bad = [
+        b"",
+        b"garbage",
+        codec.encode(sc.records[0])[:-3],
+        codec.encode(sc.records[0])[:2] + bytes([9]) + codec.encode(sc.records[0])[3:],
+        codec.encode_json(codec.STATUS, {})[:4] + b"\xff\xfe",
+    ]
+    n_bad = 0
+    with net.session() as s:
+        doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "psd", sc.config.imu))
+        s.declare_queryable(
+            f"{net.prefix}/a2/anchors", lambda q: q.reply(f"{net.prefix}/a2/anchors", doc)
+        )
+        pubs = {
+            k: s.declare_publisher(
+                f"{net.prefix}/a2/{k}", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for k in ("imu", "psd", "ccd", "anchors")
+        }
+        got = []
+
+        seen = []
+
+        def on_status(m):
+            seen.append(str(m.key_expr))
+            if str(m.key_expr).endswith("/status"):
+                got.append(codec.decode(m.payload.to_bytes()))
+
+        s.declare_subscriber(f"{net.prefix}/**", on_status)
+        time.sleep(1.0)
+        valid = 0
+        for i, r in enumerate(sc.records):
+            pubs["imu" if type(r).__name__ == "ImuSample" else "psd"].put(codec.encode(r))
+            valid += 1
+            if i % 150 == 0:
+                for k in ("imu", "psd", "ccd", "anchors"):
+                    pubs[k].put(bad[(i // 150 + len(k)) % len(bad)])
+                    n_bad += 1
+            if i % 200 == 0:
+                time.sleep(0.01)
+        t_end = time.monotonic() + 20.0  # until the node has worked through its backlog
+        while time.monotonic() < t_end:
+            mine = [g for g in got if g.get("agent") == "a2"]
+            if mine and mine[-1]["received"] + mine[-1]["refused_payloads"] >= valid + n_bad:
+                break
+            time.sleep(0.2)
+    fuse.send_signal(signal.SIGTERM)
+    _wait(fuse, 10)
+    mine = [g for g in got if g.get("agent") == "a2"]
+    fuse.err_file.seek(0)
+    assert mine, f"no status from the node; saw {set(seen)} {len(seen)}"
+    last = mine[-1]
+    assert last["refused_payloads"] == n_bad
+    assert last["received"] == valid  # every valid record got through
+    assert last["records"] >= valid - 30  # and reached the EKF (but the last 20 ms)
+    assert last["initialized"]
+
+
+def test_late_joining_node_gets_the_anchor_map_by_query(net):
+    pub = net.spawn(
+        "simulate",
+        "--agent",
+        "a3",
+        "--sensor",
+        "ccd",
+        "--scenario",
+        "hover",
+        "--duration",
+        "8",
+        *net.flags(listen=True),
+    )
+    time.sleep(3.0)  # the publisher is well under way
+    got = []
+    fuse = net.spawn("fuse", *net.flags(), "--max-s", "20")
+    with net.session() as s:
+        s.declare_subscriber(
+            f"{net.prefix}/a3/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
+        )
+        _wait(pub, 30)
+        time.sleep(1.0)
+    fuse.send_signal(signal.SIGTERM)
+    _wait(fuse, 10)
+    assert len(got) > 1000
+    assert got[0].t_s > 1.0  # it joined late (records before it started are not replayed)
+
+
+def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
+    log = tmp_path / "killed.mcap"
+    rec = net.spawn("record", str(log), *net.flags(listen=True))
+    time.sleep(1.0)
+    with net.session() as s:
+        p = s.declare_publisher(
+            f"{net.prefix}/a4/imu", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        from sensors.records import ImuSample
+
+        for i in range(3000):
+            p.put(codec.encode(ImuSample(i * 1e-3, np.zeros(3), np.array([0, 0, 9.81]))))
+            if i % 100 == 0:
+                time.sleep(0.1)
+        time.sleep(1.5)
+    os.killpg(rec.pid, signal.SIGKILL)
+    rec.wait(5)
+    msgs = read_log(log)
+    assert len(msgs) >= 2000  # everything up to the last once-a-second flush
+    ts = [codec.decode(m[1]).t_s for m in msgs]
+    assert ts == sorted(ts) and ts[0] == 0.0
+
+
+def test_router_mode_with_two_clients(net):
+    router = net.spawn("router", "--listen", net.hub, "--no-multicast", "--max-s", "20")
+    time.sleep(1.0)
+    got = []
+    cfg = make_config("client", connect=[net.hub], multicast=False)
+    with (
+        zenoh.open(cfg) as a,
+        zenoh.open(make_config("client", connect=[net.hub], multicast=False)) as b,
+    ):
+        b.declare_subscriber(f"{net.prefix}/x/imu", lambda m: got.append(m.payload.to_bytes()))
+        time.sleep(0.5)
+        pub = a.declare_publisher(f"{net.prefix}/x/imu")
+        for i in range(50):
+            pub.put(bytes([i]))
+        time.sleep(0.5)
+    assert len(got) == 50
+    router.send_signal(signal.SIGTERM)
+    assert _wait(router, 10) == 0
+    _ = json, EstimatedTrajectory

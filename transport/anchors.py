@@ -1,0 +1,44 @@
+"""The anchor map message: layout + sensor kind + IMU spec, so a node starts from the network."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+
+from fusion.config import FusionConfig
+from sensors.imu import ImuSpec
+from sensors.layouts import Layout
+from sensors.lccd import LinearCcdSensor
+from sensors.psd import PsdCamera
+
+from .codec import DecodeError
+
+
+def map_doc(layout: Layout, sensor: str, imu: ImuSpec) -> dict:
+    anchors = []
+    for i, p, f in zip(layout.ids, layout.positions_m, layout.freqs_hz, strict=True):
+        e = {"id": int(i), "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+        if np.isfinite(f):
+            e["freq_hz"] = float(f)
+        anchors.append(e)
+    return {"sensor": sensor, "imu": asdict(imu), "anchors": anchors}
+
+
+def config_from_doc(doc: dict) -> FusionConfig:
+    try:
+        sensor = doc["sensor"]
+        imu = ImuSpec(**doc["imu"])
+        a = doc["anchors"]
+        layout = Layout(
+            np.array([e["id"] for e in a]),
+            np.array([[e["x"], e["y"], e["z"]] for e in a], dtype=float),
+            np.array([e.get("freq_hz", np.nan) for e in a], dtype=float),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DecodeError(f"anchors: malformed map ({exc})") from None
+    if sensor == "ccd":
+        return FusionConfig(layout=layout, imu=imu, ccd_sensor=LinearCcdSensor.paper())
+    if sensor == "psd":
+        return FusionConfig(layout=layout, imu=imu, psd_camera=PsdCamera.paper())
+    raise DecodeError(f"anchors: unknown sensor {sensor!r}")

@@ -1,0 +1,161 @@
+"""``lumenpose`` command: demo, simulate, fuse, router, record, replay, smooth, reproduce.
+
+Every process takes ``--mode/--connect/--listen/--no-multicast/--prefix``; with no flags it
+uses the embedded default (peer sessions on loopback, no router). ``--config FILE.toml``
+supplies defaults for any flag (keys as the long option names, e.g. ``speed = 2.0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from .session import add_session_args, config_from_args, stop_event
+
+
+def _load_toml(path: str) -> dict:
+    import tomllib
+
+    with open(path, "rb") as f:
+        return {k.replace("-", "_"): v for k, v in tomllib.load(f).items()}
+
+
+def _sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--agent", default="agent1")
+    p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
+    p.add_argument("--scenario", choices=("hover", "walk", "flight"), default="flight")
+    p.add_argument("--psd-mode", choices=("fdma", "sequential"), default="fdma")
+    p.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--speed", type=float, default=1.0, help="x real time")
+    p.add_argument("--start-s", type=float, default=0.0, help="skip records before this time")
+    p.add_argument("--startup-s", type=float, default=0.5, help="wait before publishing")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="lumenpose", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML file with defaults for the flags")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("demo", help="the main job: 2 simulated agents, fusion, recorder")
+    add_session_args(p)
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--out", default="out")
+    p.add_argument("--speed", type=float, default=1.0)
+
+    p = sub.add_parser("simulate", help="publish a simulated agent's sensor records")
+    add_session_args(p)
+    _sim_args(p)
+
+    p = sub.add_parser("fuse", help="fusion node: EKF per agent, pose at IMU rate")
+    add_session_args(p)
+    p.add_argument("--agent", default="*", help="agent name, or * for all")
+    p.add_argument("--max-s", type=float, default=0.0, help="stop after (0: never)")
+    p.add_argument(
+        "--reorder-ms",
+        type=float,
+        default=20.0,
+        help="records wait this long (record time) to be fused in time order",
+    )
+
+    p = sub.add_parser("router", help="a zenoh router for several machines")
+    add_session_args(p)
+    p.set_defaults(mode="router")
+    p.add_argument("--max-s", type=float, default=0.0)
+
+    p = sub.add_parser("record", help="write every payload to an MCAP file")
+    add_session_args(p)
+    p.add_argument("out", help="MCAP file to write")
+    p.add_argument("--max-s", type=float, default=0.0)
+
+    p = sub.add_parser("replay", help="play an MCAP log back onto zenoh")
+    add_session_args(p)
+    p.add_argument("log")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--prefix-from", default="", help="rewrite this prefix to --prefix")
+    p.add_argument("--startup-s", type=float, default=0.5)
+
+    p = sub.add_parser("smooth", help="batch-smooth a log: TUM, JSON report, PNG plot")
+    p.add_argument("log")
+    p.add_argument("--out", default="out")
+    p.add_argument("--prefix", default="lumenpose")
+    p.add_argument("--no-plot", action="store_true")
+
+    p = sub.add_parser("reproduce", help="the papers' tables (CCD and PSD)")
+    p.add_argument("paper", choices=("ccd", "psd"))
+    p.add_argument("--json")
+
+    sub.add_parser("publish-device", help="(not built yet) device front-end publisher")
+    return ap
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.config:
+        ap.set_defaults(**_load_toml(args.config))
+        args = ap.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    from . import nodes
+
+    if args.cmd == "simulate":
+        return nodes.run_simulated_publisher(args)
+    if args.cmd == "fuse":
+        return nodes.run_fusion_node(args)
+    if args.cmd == "record":
+        return nodes.run_recorder(args)
+    if args.cmd == "replay":
+        return nodes.run_replay(args)
+    if args.cmd == "router":
+        import zenoh
+
+        stop = stop_event()
+        t_end = time.monotonic() + args.max_s if args.max_s else None
+        with zenoh.open(config_from_args(args)):
+            print(f"router listening on {args.listen or 'the default endpoint'}", flush=True)
+            while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+                time.sleep(0.1)
+        return 0
+    if args.cmd == "smooth":
+        from .smooth import smooth_log
+
+        rep = smooth_log(args.log, args.out, args.prefix, plot=not args.no_plot)
+        import json
+
+        print(json.dumps(rep, indent=1))
+        return 0
+    if args.cmd == "reproduce":
+        import runpy
+        from pathlib import Path
+
+        script = (
+            Path(__file__).resolve().parents[1]
+            / "examples"
+            / ("reproduce_ccd_paper.py" if args.paper == "ccd" else "reproduce_psd_paper.py")
+        )
+        sys.argv = [str(script)] + (["--json", args.json] if args.json else [])
+        runpy.run_path(str(script), run_name="__main__")
+        return 0
+    if args.cmd == "demo":
+        from .demo import run_demo
+
+        return run_demo(args)
+    if args.cmd == "publish-device":
+        print(
+            "publish-device is not built yet: the raw-signal front-ends exist "
+            "(sensors.ccd_line, sensors.psd_signal) but no device stream reader does",
+            file=sys.stderr,
+        )
+        return 2
+    return 1  # pragma: no cover
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,241 @@
+"""Wire format: a versioned, compact binary encoding of every lumenpose record.
+
+Every payload starts with a 4-byte header ``b"LP"``, ``version`` (u8, = 1), ``type`` (u8),
+then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
+
+    1 IMU      t f8 | gyro 3 f8 (rad/s) | accel 3 f8 (m/s^2)                        56
+    2 CCD      t f8 | anchor u4 | sigma_m f8 | n u1 | readings n f8 (m, NaN = none) 21+8n
+    3 PSD      t f8 | k u1 | k x (id u4 | x f8 | y f8 | cxx f8 | cxy f8 | cyy f8)   9+44k
+    4 POSE     t f8 | p 3 f8 | q_wxyz 4 f8 | v 3 f8 | cov 21 f8 (upper triangle of the
+               6x6 pose covariance, [omega, p] order, row-major) | flags u1          257
+    5 STATUS   UTF-8 JSON object (once a second; human-readable on purpose)
+    6 RAWCCD   t f8 | unit u1 | n u2 | pixels n u2 (ADC counts)                     11+2n
+    7 RAWPSD   t0 f8 | fs f8 | n u4 | samples n x 4 f4 (V, anodes X1 X2 Y1 Y2)       20+16n
+    8 ANCHORS  UTF-8 JSON: {"sensor": "ccd"|"psd", "imu": name, "anchors": [{id,x,y,z,..}]}
+
+The zenoh ``encoding`` is ``application/octet-stream;lumenpose/<type>/v1``. Decoding
+validates the magic, version, type, exact length, finite values (NaN only where the format
+says so), positive covariances - and raises :class:`DecodeError` naming what is wrong. It
+never returns a half-read record.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from sensors.errors import LumenposeError
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+
+MAGIC = b"LP"
+VERSION = 1
+IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS = range(1, 9)
+TYPE_NAMES = {
+    IMU: "imu",
+    CCD: "ccd",
+    PSD: "psd",
+    POSE: "pose",
+    STATUS: "status",
+    RAWCCD: "rawccd",
+    RAWPSD: "rawpsd",
+    ANCHORS: "anchors",
+}
+_HDR = struct.Struct("<2sBB")
+_IMU = struct.Struct("<d3d3d")
+_CCD = struct.Struct("<dIdB")
+_PSD_HEAD = struct.Struct("<dB")
+_PSD_ITEM = struct.Struct("<Iddddd")
+_POSE = struct.Struct("<d3d4d3d21dB")
+_RAWCCD = struct.Struct("<dBH")
+_RAWPSD = struct.Struct("<ddI")
+_IU = np.triu_indices(6)
+
+
+class DecodeError(LumenposeError, ValueError):
+    """A payload that is not a valid lumenpose message; the message says why."""
+
+
+@dataclass(frozen=True)
+class PoseMsg:
+    t_s: float
+    p_m: np.ndarray  # (3,)
+    q_wxyz: np.ndarray  # (4,)
+    v_m_s: np.ndarray  # (3,)
+    cov: np.ndarray  # (6, 6) [omega, p]
+    flags: int = 0  # bit 0: smoothed
+
+
+@dataclass(frozen=True)
+class RawCcdLine:
+    t_s: float
+    unit: int
+    pixels: np.ndarray  # uint16
+
+
+@dataclass(frozen=True)
+class RawPsdBlock:
+    t0_s: float
+    fs_hz: float
+    samples_v: np.ndarray  # (n, 4) float32
+
+
+def encoding_schema(msg_type: int) -> str:
+    return f"lumenpose/{TYPE_NAMES[msg_type]}/v1"
+
+
+def _hdr(t: int) -> bytes:
+    return _HDR.pack(MAGIC, VERSION, t)
+
+
+def encode(msg) -> bytes:
+    """Bytes of one record/message (see the module docstring for the layout)."""
+    if isinstance(msg, ImuSample):
+        return _hdr(IMU) + _IMU.pack(msg.t_s, *msg.gyro_rad_s, *msg.accel_m_s2)
+    if isinstance(msg, CcdDetection):
+        r = msg.readings_m
+        return (
+            _hdr(CCD)
+            + _CCD.pack(msg.t_s, msg.anchor_id, msg.sigma_m, len(r))
+            + r.astype("<f8").tobytes()
+        )
+    if isinstance(msg, PsdObservation):
+        out = [_hdr(PSD), _PSD_HEAD.pack(msg.t_s, len(msg.emitter_ids))]
+        for i, m, c in zip(msg.emitter_ids, msg.impacts_m, msg.covariances_m2, strict=True):
+            out.append(_PSD_ITEM.pack(int(i), m[0], m[1], c[0, 0], c[0, 1], c[1, 1]))
+        return b"".join(out)
+    if isinstance(msg, PoseMsg):
+        return _hdr(POSE) + _POSE.pack(
+            msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s, *np.asarray(msg.cov)[_IU], msg.flags
+        )
+    if isinstance(msg, RawCcdLine):
+        px = np.asarray(msg.pixels, dtype="<u2")
+        return _hdr(RAWCCD) + _RAWCCD.pack(msg.t_s, msg.unit, len(px)) + px.tobytes()
+    if isinstance(msg, RawPsdBlock):
+        s = np.asarray(msg.samples_v, dtype="<f4").reshape(-1, 4)
+        return _hdr(RAWPSD) + _RAWPSD.pack(msg.t0_s, msg.fs_hz, len(s)) + s.tobytes()
+    raise TypeError(f"cannot encode {type(msg).__name__}")
+
+
+def encode_json(msg_type: int, doc: dict) -> bytes:
+    if msg_type not in (STATUS, ANCHORS):
+        raise ValueError("only STATUS and ANCHORS are JSON messages")
+    return _hdr(msg_type) + json.dumps(doc, separators=(",", ":")).encode()
+
+
+def _finite(name: str, *vals) -> None:
+    if not np.all(np.isfinite(np.asarray(vals, dtype=float))):
+        raise DecodeError(f"{name}: non-finite value")
+
+
+def _size(name: str, got: int, want: int) -> None:
+    if got != want:
+        raise DecodeError(f"{name}: body is {got} bytes, expected {want}")
+
+
+def peek_type(payload: bytes) -> int:
+    """The message type of a payload, after checking its header."""
+    if len(payload) < _HDR.size:
+        raise DecodeError(f"payload of {len(payload)} bytes is shorter than the 4-byte header")
+    magic, ver, t = _HDR.unpack_from(payload)
+    if magic != MAGIC:
+        raise DecodeError(f"bad magic {magic!r} (expected b'LP')")
+    if ver != VERSION:
+        raise DecodeError(f"unsupported version {ver} (this is version {VERSION})")
+    if t not in TYPE_NAMES:
+        raise DecodeError(f"unknown message type {t}")
+    return t
+
+
+def decode(payload) -> object:
+    """The record/message in ``payload`` (bytes-like), or :class:`DecodeError`."""
+    b = bytes(payload)
+    t = peek_type(b)
+    body = memoryview(b)[_HDR.size :]
+    try:
+        if t == IMU:
+            _size("imu", len(body), _IMU.size)
+            v = _IMU.unpack(body)
+            _finite("imu", *v)
+            return ImuSample(v[0], np.array(v[1:4]), np.array(v[4:7]))
+        if t == CCD:
+            if len(body) < _CCD.size:
+                raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")
+            ts, aid, sigma, n = _CCD.unpack_from(body)
+            _size("ccd", len(body), _CCD.size + 8 * n)
+            if n == 0:
+                raise DecodeError("ccd: no readings")
+            _finite("ccd", ts, sigma)
+            r = np.frombuffer(body, "<f8", n, _CCD.size).copy()
+            if np.any(np.isinf(r)):
+                raise DecodeError("ccd: infinite reading")
+            if not np.isfinite(r).any():
+                raise DecodeError("ccd: every reading is NaN")
+            if not sigma > 0:
+                raise DecodeError(f"ccd: sigma_m must be positive, got {sigma}")
+            return CcdDetection(ts, aid, r, sigma)
+        if t == PSD:
+            if len(body) < _PSD_HEAD.size:
+                raise DecodeError("psd: truncated header")
+            ts, k = _PSD_HEAD.unpack_from(body)
+            _size("psd", len(body), _PSD_HEAD.size + k * _PSD_ITEM.size)
+            _finite("psd", ts)
+            ids, m, c = [], [], []
+            for j in range(k):
+                i, x, y, cxx, cxy, cyy = _PSD_ITEM.unpack_from(
+                    body, _PSD_HEAD.size + j * _PSD_ITEM.size
+                )
+                _finite("psd", x, y, cxx, cxy, cyy)
+                if not (cxx > 0 and cyy > 0 and cxx * cyy - cxy * cxy > 0):
+                    raise DecodeError(f"psd: covariance of emitter {i} is not positive definite")
+                ids.append(i)
+                m.append((x, y))
+                c.append(((cxx, cxy), (cxy, cyy)))
+            return PsdObservation(
+                ts,
+                np.array(ids, np.int64),
+                np.array(m).reshape(-1, 2),
+                np.array(c).reshape(-1, 2, 2),
+            )
+        if t == POSE:
+            _size("pose", len(body), _POSE.size)
+            v = _POSE.unpack(body)
+            _finite("pose", *v[:-1])
+            cov = np.zeros((6, 6))
+            cov[_IU] = v[11:32]
+            cov = cov + np.triu(cov, 1).T
+            return PoseMsg(v[0], np.array(v[1:4]), np.array(v[4:8]), np.array(v[8:11]), cov, v[32])
+        if t in (STATUS, ANCHORS):
+            try:
+                doc = json.loads(bytes(body).decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise DecodeError(f"{TYPE_NAMES[t]}: invalid JSON ({exc})") from None
+            if not isinstance(doc, dict):
+                raise DecodeError(f"{TYPE_NAMES[t]}: expected a JSON object")
+            return doc
+        if t == RAWCCD:
+            if len(body) < _RAWCCD.size:
+                raise DecodeError("rawccd: truncated header")
+            ts, unit, n = _RAWCCD.unpack_from(body)
+            _size("rawccd", len(body), _RAWCCD.size + 2 * n)
+            _finite("rawccd", ts)
+            return RawCcdLine(ts, unit, np.frombuffer(body, "<u2", n, _RAWCCD.size).copy())
+        if t == RAWPSD:
+            if len(body) < _RAWPSD.size:
+                raise DecodeError("rawpsd: truncated header")
+            t0, fs, n = _RAWPSD.unpack_from(body)
+            _size("rawpsd", len(body), _RAWPSD.size + 16 * n)
+            _finite("rawpsd", t0, fs)
+            s = np.frombuffer(body, "<f4", 4 * n, _RAWPSD.size).reshape(n, 4).copy()
+            if not np.all(np.isfinite(s)):
+                raise DecodeError("rawpsd: non-finite sample")
+            return RawPsdBlock(t0, fs, s)
+    except struct.error as exc:
+        raise DecodeError(f"{TYPE_NAMES[t]}: {exc}") from None
+    except LumenposeError as exc:
+        if isinstance(exc, DecodeError):
+            raise
+        raise DecodeError(f"{TYPE_NAMES[t]}: {exc}") from None
+    raise DecodeError(f"unhandled type {t}")  # pragma: no cover

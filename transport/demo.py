@@ -1,0 +1,177 @@
+"""``lumenpose demo``: the main job, as separate processes on the embedded default.
+
+Starts a recorder, the fusion node, a simulated CCD agent (``ccd1``) and a simulated PSD
+agent (``psd1``, one emitter at a time) flying a 2 m/s, 200 deg/s figure-eight; prints a
+live line per second from the published poses and status; then stops every process, smooths
+the MCAP log offline and prints the accuracy table against ground truth. Leaves the log, TUM
+trajectories, a JSON report and PNG plots in ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from fusion.baselines import sequential_snapshot
+from fusion.evaluation import ate
+
+from . import codec
+from .anchors import config_from_doc
+from .session import config_from_args
+from .smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
+
+AGENTS = (("ccd1", "ccd", "fdma"), ("psd1", "psd", "sequential"))
+
+
+def _session_flags(args) -> list[str]:
+    out = ["--mode", "peer" if args.mode == "router" else args.mode, "--prefix", args.prefix]
+    for e in args.connect:
+        out += ["--connect", e]
+    if args.no_multicast:
+        out.append("--no-multicast")
+    return out
+
+
+def _spawn(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "transport.cli", *cmd],
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def _stop(procs: list[subprocess.Popen], timeout_s: float = 10.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    t_end = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def run_demo(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "demo.mcap"
+    flags = _session_flags(args)
+    procs = [_spawn(["record", str(log_path), *flags]), _spawn(["fuse", *flags])]
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        with zenoh.open(config_from_args(args)) as s:
+            s.declare_subscriber(
+                f"{args.prefix}/*/pose", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
+            )
+            s.declare_subscriber(
+                f"{args.prefix}/*/status", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
+            )
+            time.sleep(1.5)
+            pubs = [
+                _spawn(
+                    [
+                        "simulate",
+                        "--agent",
+                        a,
+                        "--sensor",
+                        sen,
+                        "--psd-mode",
+                        mode,
+                        "--scenario",
+                        "flight",
+                        "--duration",
+                        str(args.duration),
+                        "--speed",
+                        str(args.speed),
+                        *flags,
+                    ]
+                )
+                for a, sen, mode in AGENTS
+            ]
+            procs += pubs
+            print(
+                f"lumenpose demo: {args.duration:g} s flight at x{args.speed:g}, agents "
+                f"{', '.join(a for a, _, _ in AGENTS)}; log {log_path}",
+                flush=True,
+            )
+            last: dict[str, codec.PoseMsg] = {}
+            status: dict[str, dict] = {}
+            t_next = time.monotonic() + 1.0
+            t_end = time.monotonic() + args.duration / args.speed + 30.0
+            while any(p.poll() is None for p in pubs) and time.monotonic() < t_end:
+                try:
+                    k, payload = q.get(timeout=0.1)
+                    msg = codec.decode(payload)
+                    agent = k.split("/")[-2]
+                    if k.endswith("/pose"):
+                        last[agent] = msg
+                    else:
+                        status[agent] = msg
+                except queue.Empty:
+                    pass
+                except codec.DecodeError:
+                    continue
+                if time.monotonic() >= t_next:
+                    t_next += 1.0
+                    parts = []
+                    for a, _, _ in AGENTS:
+                        m, st = last.get(a), status.get(a, {})
+                        if m is None:
+                            parts.append(f"{a}: waiting")
+                            continue
+                        sig = np.sqrt(np.trace(m.cov[3:, 3:])) * 1e3
+                        parts.append(
+                            f"{a}: t={m.t_s:5.1f} s p=({m.p_m[0]:.3f}, {m.p_m[1]:.3f}, "
+                            f"{m.p_m[2]:.3f}) m sigma={sig:.2f} mm "
+                            f"fused={st.get('readings_fused', 0)} "
+                            f"rej={st.get('gate_rejects', 0)} "
+                            f"replays={st.get('replays', 0)} "
+                            f"resets={st.get('resets', 0)}"
+                        )
+                    print(" | ".join(parts), flush=True)
+        time.sleep(1.0)
+    finally:
+        _stop(procs)
+    return _report(log_path, out, args.prefix)
+
+
+def _report(log_path: Path, out: Path, prefix: str) -> int:
+    agents = records_from_log(log_path, prefix)
+    rep = smooth_log(log_path, out, prefix)
+    print(f"\naccuracy against ground truth (after the 3 s ramp-up) - log {log_path}")
+    print(
+        f"{'agent':>6} {'records':>8} {'snapshot mm':>12} {'live EKF mm':>12} "
+        f"{'batch mm':>9} {'live EKF deg':>13} {'batch deg':>10}"
+    )
+    ok = True
+    for agent, a in sorted(agents.items()):
+        if agent not in rep["agents"] or not a["truth"]:
+            continue
+        e = rep["agents"][agent]
+        tf, _ = truth_fn(a["truth"])
+        t0 = a["truth"][0].t_s + 3.0
+        snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, t0)
+        live = poses_to_traj(a["pose"])
+        live.to_tum(out / f"demo_{agent}_live_ekf.tum")
+        la = ate(live, tf, t0)
+        b = e.get("batch", {})
+        print(
+            f"{agent:>6} {e['records']:8d} {snap.pos_rmse_m * 1e3:12.2f} "
+            f"{la.pos_rmse_m * 1e3:12.3f} {b.get('pos_rmse_mm', np.nan):9.3f} "
+            f"{np.rad2deg(la.att_rmse_rad):13.4f} {b.get('att_rmse_deg', np.nan):10.4f}"
+        )
+        ok &= bool(np.isfinite(la.pos_rmse_m))
+    print(f"\nfiles in {out}/: demo.mcap, *_live_ekf.tum, *_batch.tum, *.png, demo_report.json")
+    (out / "demo_summary.json").write_text(json.dumps(rep, indent=1))
+    return 0 if ok else 1

@@ -1,0 +1,360 @@
+"""The processes: simulated sensor publisher, fusion node, recorder, replay.
+
+Each ``run_*`` takes parsed arguments, opens one zenoh session with ``with``, loops until
+its work is done or SIGINT/SIGTERM, and returns an exit code. Heavy work never runs in a
+zenoh callback: callbacks put payloads on a queue that the node's main loop drains.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+import os
+import pickle
+import queue
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
+
+from fusion.config import FusionConfig
+from fusion.ekf import EkfEstimator
+from sensors.errors import LumenposeError
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+from sensors.scenario import PsdSchedule, preset, simulate
+
+from . import codec
+from .anchors import config_from_doc, map_doc
+from .session import config_from_args, octet, stop_event
+from .topics import agent_of, key
+
+log = logging.getLogger("lumenpose")
+_KIND = {
+    ImuSample: ("imu", codec.IMU),
+    CcdDetection: ("ccd", codec.CCD),
+    PsdObservation: ("psd", codec.PSD),
+}
+
+
+def _publisher(session, k: str, msg_type: int):
+    return session.declare_publisher(
+        k,
+        encoding=octet(codec.encoding_schema(msg_type)),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+def pose_msg(t_s: float, nav, P: np.ndarray | None, flags: int = 0) -> codec.PoseMsg:
+    pose = nav.pose()
+    q = Rotation.from_matrix(pose.rotation().matrix()).as_quat()  # x y z w
+    cov = np.zeros((6, 6)) if P is None else np.asarray(P)[:6, :6]
+    return codec.PoseMsg(
+        t_s, pose.translation(), np.array([q[3], q[0], q[1], q[2]]), nav.velocity(), cov, flags
+    )
+
+
+# -- simulated publisher ---------------------------------------------------------------------
+def scenario_from_args(args):
+    kw = {"psd": PsdSchedule(mode=args.psd_mode)} if args.sensor == "psd" else {}
+    return simulate(preset(args.scenario, args.sensor, args.duration, **kw), args.seed)
+
+
+def run_simulated_publisher(args) -> int:
+    """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
+    stop = stop_event()
+    sc = scenario_from_args(args)
+    doc = map_doc(sc.layout, args.sensor, sc.config.imu)
+    anchors_payload = codec.encode_json(codec.ANCHORS, doc)
+    with zenoh.open(config_from_args(args)) as s:
+        pubs = {
+            k: _publisher(s, key(args.prefix, args.agent, k), t)
+            for k, t in (
+                ("imu", codec.IMU),
+                ("ccd", codec.CCD),
+                ("psd", codec.PSD),
+                ("truth", codec.POSE),
+                ("anchors", codec.ANCHORS),
+            )
+        }
+        s.declare_queryable(
+            key(args.prefix, args.agent, "anchors"),
+            lambda q: q.reply(key(args.prefix, args.agent, "anchors"), anchors_payload),
+        )
+        time.sleep(args.startup_s)  # let subscribers discover us
+        pubs["anchors"].put(anchors_payload)
+        t0 = time.monotonic()
+        next_truth, next_map = 0.0, 1.0
+        for r in sc.records:
+            if stop.is_set():
+                break
+            if r.t_s < args.start_s:
+                continue
+            wait = t0 + (r.t_s - args.start_s) / args.speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            kind, _ = _KIND[type(r)]
+            pubs[kind].put(codec.encode(r))
+            if r.t_s >= next_truth:
+                st = sc.trajectory.state(r.t_s)
+                q = Rotation.from_matrix(st.R).as_quat()
+                pubs["truth"].put(
+                    codec.encode(
+                        codec.PoseMsg(
+                            r.t_s,
+                            st.p_m,
+                            np.array([q[3], q[0], q[1], q[2]]),
+                            st.v_m_s,
+                            np.zeros((6, 6)),
+                            2,
+                        )
+                    )
+                )
+                next_truth += 0.01
+            if r.t_s >= next_map:
+                pubs["anchors"].put(anchors_payload)
+                next_map += 1.0
+        time.sleep(0.2)
+    return 0
+
+
+# -- fusion node -----------------------------------------------------------------------------
+class FusionNode:
+    """One EKF per agent, fed from a queue; publishes pose at IMU rate and status at 1 Hz.
+
+    Diagnostics: with ``LUMENPOSE_DUMP_ORDER=path`` in the environment, ``lumenpose fuse``
+    pickles every payload in the order it arrived when it exits, so a live run can be
+    replayed offline exactly as the node saw it."""
+
+    def __init__(
+        self,
+        session,
+        prefix: str,
+        agent: str = "*",
+        map_timeout_s: float = 2.0,
+        reorder_s: float = 0.02,
+    ):
+        self.s, self.prefix, self.agent = session, prefix, agent
+        # zenoh delivers each key's samples in order, but interleaves keys (imu / ccd / psd)
+        # in batches: records wait ``reorder_s`` (record time) in a heap per agent, so they
+        # reach the EKF in time order and every published pose includes every record before
+        # it; later ones still go in (the EKF re-fuses them at their own time).
+        self.reorder_s = reorder_s
+        self._heaps: dict[str, list] = defaultdict(list)
+        self._newest: dict[str, float] = {}
+        self._seq = 0
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.ekfs: dict[str, EkfEstimator] = {}
+        self.pending: dict[str, list] = defaultdict(list)
+        self.refused: dict[str, int] = defaultdict(int)
+        self.counts: dict[str, int] = defaultdict(int)  # records handed to the EKF
+        self.received_ok: dict[str, int] = defaultdict(int)  # valid sensor records received
+        self.errors: dict[str, int] = defaultdict(int)
+        self.latency: list[float] = []
+        self.map_timeout_s = map_timeout_s
+        self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
+        self._pubs: dict[tuple[str, str], object] = {}
+        self._subs = [
+            session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
+            for k in ("imu", "ccd", "psd", "anchors")
+        ]
+
+    def _on_sample(self, sample) -> None:  # zenoh thread: no work here
+        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+    def _pub(self, agent: str, kind: str, msg_type: int):
+        k = (agent, kind)
+        if k not in self._pubs:
+            self._pubs[k] = _publisher(self.s, key(self.prefix, agent, kind), msg_type)
+        return self._pubs[k]
+
+    def _config(self, agent: str, doc: dict | None = None) -> FusionConfig | None:
+        if doc is None:
+            for reply in self.s.get(key(self.prefix, agent, "anchors"), timeout=self.map_timeout_s):
+                if reply.ok is not None:
+                    doc = codec.decode(reply.ok.payload.to_bytes())
+                    break
+        return None if doc is None else config_from_doc(doc)
+
+    def step(self, timeout_s: float = 0.05) -> bool:
+        try:
+            k, payload, t_rx = self.q.get(timeout=timeout_s)
+        except queue.Empty:
+            return False
+        agent, kind = agent_of(self.prefix, k)
+        if self.received is not None:
+            self.received.append(payload)
+        try:
+            msg = codec.decode(payload)
+        except codec.DecodeError as exc:
+            self.refused[agent] += 1
+            log.warning("refused payload on %s: %s", k, exc)
+            return True
+        if kind != "anchors":
+            self.received_ok[agent] += 1
+        if kind == "anchors":
+            if agent not in self.ekfs:
+                try:
+                    self._start(agent, self._config(agent, msg))
+                except codec.DecodeError as exc:
+                    self.refused[agent] += 1
+                    log.warning("refused anchor map on %s: %s", k, exc)
+            return True
+        if agent not in self.ekfs:
+            self.pending[agent].append(msg)
+            if len(self.pending[agent]) == 1:
+                try:
+                    cfg = self._config(agent)
+                except codec.DecodeError:
+                    cfg = None
+                if cfg is not None:
+                    self._start(agent, cfg)
+            if len(self.pending[agent]) > 20000:  # bounded while no map is known
+                self.pending[agent] = self.pending[agent][-10000:]
+            return True
+        self._push(agent, msg, t_rx)
+        return True
+
+    def _push(self, agent: str, msg, t_rx) -> None:
+        h = self._heaps[agent]
+        self._seq += 1
+        heapq.heappush(h, (msg.t_s, 0 if isinstance(msg, ImuSample) else 1, self._seq, msg, t_rx))
+        newest = max(msg.t_s, self._newest.get(agent, -np.inf))
+        self._newest[agent] = newest
+        while h and h[0][0] <= newest - self.reorder_s:
+            _, _, _, m, tr = heapq.heappop(h)
+            self._fuse(agent, m, tr)
+
+    def flush(self) -> None:
+        for agent, h in self._heaps.items():
+            while h:
+                _, _, _, m, tr = heapq.heappop(h)
+                self._fuse(agent, m, tr)
+
+    def _start(self, agent: str, cfg: FusionConfig) -> None:
+        self.ekfs[agent] = EkfEstimator(cfg)
+        log.info("agent %s: anchor map with %d anchors, EKF started", agent, len(cfg.layout))
+        for m in self.pending.pop(agent, []):
+            self._push(agent, m, None)
+
+    def _fuse(self, agent: str, msg, t_rx) -> None:
+        ekf = self.ekfs[agent]
+        self.counts[agent] += 1
+        try:
+            ekf.process(msg)
+        except LumenposeError as exc:
+            self.errors[agent] += 1
+            log.info("agent %s: record refused: %s", agent, exc)
+            return
+        if isinstance(msg, ImuSample) and ekf.initialized:
+            self._pub(agent, "pose", codec.POSE).put(
+                codec.encode(pose_msg(msg.t_s, ekf.predict_now(), ekf.P))
+            )
+            if t_rx is not None:
+                self.latency.append(time.monotonic() - t_rx)
+
+    def publish_status(self) -> None:
+        lat = np.array(self.latency[-5000:]) * 1e3
+        for agent, ekf in self.ekfs.items():
+            c = ekf.counters
+            doc = {
+                "agent": agent,
+                "records": self.counts[agent],
+                "received": self.received_ok[agent],
+                "refused_payloads": self.refused[agent],
+                "refused_records": self.errors[agent],
+                "imu": c.imu,
+                "ccd": c.ccd,
+                "psd": c.psd,
+                "readings_fused": c.readings_fused,
+                "gate_rejects": c.gate_rejects,
+                "replays": c.replays,
+                "resets": c.resets,
+                "late_refused": c.late_refused,
+                "initialized": ekf.initialized,
+                "latency_ms_median": float(np.median(lat)) if lat.size else None,
+                "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+                "t_s": ekf.trajectory().t_s[-1] if len(ekf.trajectory()) else None,
+            }
+            self._pub(agent, "status", codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
+
+
+def run_fusion_node(args) -> int:
+    stop = stop_event()
+    with zenoh.open(config_from_args(args)) as s:
+        node = FusionNode(s, args.prefix, args.agent, reorder_s=args.reorder_ms * 1e-3)
+        next_status = time.monotonic() + 1.0
+        deadline = time.monotonic() + args.max_s if args.max_s else None
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            node.step()
+            budget = time.monotonic() + 0.05  # status stays on time under a backlog
+            while time.monotonic() < budget and node.step(0.0):
+                pass
+            if time.monotonic() >= next_status:
+                node.publish_status()
+                next_status += 1.0
+        node.flush()
+        node.publish_status()
+        if os.environ.get("LUMENPOSE_DUMP_ORDER"):
+            with open(os.environ["LUMENPOSE_DUMP_ORDER"], "wb") as f:
+                pickle.dump(node.received, f)
+    return 0
+
+
+# -- recorder / replay -----------------------------------------------------------------------
+def run_recorder(args) -> int:
+    from .logs import McapLogWriter
+
+    stop = stop_event()
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    with zenoh.open(config_from_args(args)) as s, McapLogWriter(args.out) as w:
+        s.declare_subscriber(
+            f"{args.prefix}/**",
+            lambda smp: q.put((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns())),
+        )
+        deadline = time.monotonic() + args.max_s if args.max_s else None
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            try:
+                k, payload, t_ns = q.get(timeout=0.1)
+            except queue.Empty:
+                w.maybe_flush()
+                continue
+            w.write(k, payload, t_ns)
+            w.maybe_flush()
+        while not q.empty():
+            w.write(*q.get())
+    return 0
+
+
+def run_replay(args) -> int:
+    from .logs import read_log
+
+    stop = stop_event()
+    msgs = read_log(args.log)
+    with zenoh.open(config_from_args(args)) as s:
+        pubs = {}
+        time.sleep(args.startup_s)
+        t0_log = msgs[0][2] if msgs else 0
+        t0 = time.monotonic()
+        for k, payload, t_ns in msgs:
+            if stop.is_set():
+                break
+            if args.prefix_from and k.startswith(args.prefix_from + "/"):
+                k = args.prefix + k[len(args.prefix_from) :]
+            wait = t0 + (t_ns - t0_log) * 1e-9 / args.speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            if k not in pubs:
+                pubs[k] = s.declare_publisher(
+                    k,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
+            pubs[k].put(payload)
+        time.sleep(0.2)
+    print(json.dumps({"replayed": len(msgs)}), file=sys.stderr)
+    return 0

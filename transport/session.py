@@ -1,0 +1,61 @@
+"""Zenoh sessions: the embedded default and the flags every process takes.
+
+Embedded default (no flags): a peer session that finds its peers by multicast scouting on
+the local machine - zero configuration, no router. ``--connect`` / ``--listen`` endpoints
+(e.g. ``tcp/127.0.0.1:7447``) and ``--mode peer|client|router`` for several machines; tests
+use explicit loopback endpoints with multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+
+import zenoh
+
+
+def add_session_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--mode", choices=("peer", "client", "router"), default="peer")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    ap.add_argument(
+        "--no-multicast",
+        action="store_true",
+        help="disable multicast scouting (use explicit endpoints)",
+    )
+    ap.add_argument("--prefix", default="lumenpose", help="key-expression prefix")
+
+
+def make_config(mode: str = "peer", connect=(), listen=(), multicast: bool = True) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def config_from_args(args) -> zenoh.Config:
+    return make_config(args.mode, args.connect, args.listen, not args.no_multicast)
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGINT/SIGTERM, so a node leaves its loop and closes its session
+    (a process exiting with a live subscriber and no ``close()`` hangs - DESIGN.md)."""
+    ev = threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001
+        ev.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return ev
+
+
+def octet(schema: str) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(schema)

@@ -1,0 +1,163 @@
+"""Offline smoothing of a log: ``lumenpose smooth LOG.mcap`` -> TUM, JSON report, PNG plot."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from fusion.evaluation import ate
+from fusion.graph import BatchEstimator
+from fusion.results import EstimatedTrajectory
+from sensors.records import CcdDetection, ImuSample, PsdObservation
+
+from . import codec
+from .anchors import config_from_doc
+from .logs import read_log
+from .topics import agent_of
+
+
+def records_from_log(path, prefix: str = "lumenpose"):
+    """Per agent: ``{"records": [...], "anchors": doc, "truth": [PoseMsg], "pose": [PoseMsg],
+    "refused": n}`` decoded from a log (refused payloads are counted, never fatal)."""
+    agents: dict[str, dict] = defaultdict(
+        lambda: {"records": [], "anchors": None, "truth": [], "pose": [], "refused": 0}
+    )
+    for k, payload, _ in read_log(path):
+        agent, kind = agent_of(prefix, k)
+        a = agents[agent]
+        try:
+            msg = codec.decode(payload)
+        except codec.DecodeError:
+            a["refused"] += 1
+            continue
+        if kind == "anchors":
+            a["anchors"] = msg
+        elif kind == "truth":
+            a["truth"].append(msg)
+        elif kind == "pose":
+            a["pose"].append(msg)
+        elif isinstance(msg, ImuSample | CcdDetection | PsdObservation):
+            a["records"].append(msg)
+    return dict(agents)
+
+
+def truth_fn(truth_msgs):
+    """Ground truth at any time from the logged truth samples: cubic Hermite interpolation
+    of position (from p and v at both ends), slerp of attitude."""
+    from scipy.spatial.transform import Slerp
+
+    t = np.array([m.t_s for m in truth_msgs])
+    P = np.array([m.p_m for m in truth_msgs])
+    V = np.array([m.v_m_s for m in truth_msgs])
+    rot = Rotation.from_quat(
+        [[m.q_wxyz[1], m.q_wxyz[2], m.q_wxyz[3], m.q_wxyz[0]] for m in truth_msgs]
+    )
+    slerp = Slerp(t, rot)
+
+    def f(ts: float):
+        ts = float(np.clip(ts, t[0], t[-1]))
+        k = int(np.clip(np.searchsorted(t, ts) - 1, 0, len(t) - 2))
+        h = t[k + 1] - t[k]
+        s = (ts - t[k]) / h
+        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        p = h00 * P[k] + h10 * h * V[k] + h01 * P[k + 1] + h11 * h * V[k + 1]
+        return slerp([ts]).as_matrix()[0], p, np.zeros(3), np.zeros(3), np.zeros(3)
+
+    return f, t
+
+
+def poses_to_traj(msgs) -> EstimatedTrajectory:
+    tr = EstimatedTrajectory()
+    for m in msgs:
+        R = Rotation.from_quat([m.q_wxyz[1], m.q_wxyz[2], m.q_wxyz[3], m.q_wxyz[0]]).as_matrix()
+        cov = np.full((15, 15), np.nan)
+        if np.any(m.cov):
+            cov[:6, :6] = m.cov
+        tr.append(m.t_s, R, m.p_m, m.v_m_s, np.zeros(6), cov)
+    return tr
+
+
+def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = {"log": str(path), "agents": {}}
+    for agent, a in records_from_log(path, prefix).items():
+        if a["anchors"] is None or not a["records"]:
+            continue
+        cfg = config_from_doc(a["anchors"])
+        traj = BatchEstimator(cfg, covariances=True).run(a["records"])
+        stem = Path(path).stem
+        tum = out_dir / f"{stem}_{agent}_batch.tum"
+        traj.to_tum(tum)
+        entry = {
+            "records": len(a["records"]),
+            "refused_payloads": a["refused"],
+            "states": len(traj),
+            "tum": str(tum),
+        }
+        if a["truth"]:
+            tf, _ = truth_fn(a["truth"])
+            t_min = traj.t_s[0] + 3.0
+            acc = ate(traj, tf, t_min)
+            entry["batch"] = {
+                "pos_rmse_mm": acc.pos_rmse_m * 1e3,
+                "att_rmse_deg": float(np.rad2deg(acc.att_rmse_rad)),
+                "pos_max_mm": acc.pos_max_m * 1e3,
+            }
+            if a["pose"]:
+                live = ate(poses_to_traj(a["pose"]), tf, t_min)
+                entry["live_ekf"] = {
+                    "pos_rmse_mm": live.pos_rmse_m * 1e3,
+                    "att_rmse_deg": float(np.rad2deg(live.att_rmse_rad)),
+                }
+        if plot:
+            entry["png"] = str(_plot(traj, a["truth"], out_dir / f"{stem}_{agent}.png", agent))
+        report["agents"][agent] = entry
+    (out_dir / f"{Path(path).stem}_report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def _plot(traj: EstimatedTrajectory, truth_msgs, path: Path, agent: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    P = traj.positions
+    ax[0].plot(P[:, 0], P[:, 1], lw=1, label="batch")
+    t = traj.times
+    if truth_msgs:
+        T = np.array([m.p_m for m in truth_msgs])
+        ax[0].plot(T[:, 0], T[:, 1], "k--", lw=0.7, label="truth")
+        tf, _ = truth_fn(truth_msgs)
+        err = np.array([p - tf(ti)[1] for ti, p in zip(t, P, strict=True)]) * 1e3
+        sig = (
+            np.sqrt(
+                np.array(
+                    [np.diag(traj.R[k] @ c[3:6, 3:6] @ traj.R[k].T) for k, c in enumerate(traj.cov)]
+                )
+            )
+            * 1e3
+        )
+        for i, (name, col) in enumerate(zip("xyz", ("C0", "C1", "C2"), strict=True)):
+            ax[1].plot(t, err[:, i], color=col, lw=0.7, label=f"{name} error")
+            ax[1].fill_between(t, -3 * sig[:, i], 3 * sig[:, i], color=col, alpha=0.15)
+        ax[1].set_ylim(-5 * np.nanmedian(sig) - 0.05, 5 * np.nanmedian(sig) + 0.05)
+        ax[1].set_ylabel("error (mm), shaded: 3 sigma")
+    ax[0].set_xlabel("x (m)")
+    ax[0].set_ylabel("y (m)")
+    ax[0].set_title(f"{agent}: trajectory")
+    ax[0].axis("equal")
+    ax[0].legend()
+    ax[1].set_xlabel("t (s)")
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
