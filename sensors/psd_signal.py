@@ -249,3 +249,46 @@ def calibrate_gains(
     )
     A = d.amplitudes(samples).mean(axis=0)[0]  # (4,)
     return A / A.mean()
+
+
+def simulate_receiver(
+    camera,
+    world_R_sensor,
+    world_t_sensor_m,
+    emitters_m,
+    freqs_hz,
+    duration_s: float,
+    rng: np.random.Generator,
+    adc: AdcSpec | None = None,
+    noise: PsdNoise | None = None,
+    gains=None,
+    amplitude_at_1m_v: float = 0.5,
+):
+    """Anode samples of a static receiver at a world pose: each emitter's impact point
+    through the lens model (pinhole + distortion, ``sensors.psd.PsdCamera``) and its
+    amplitude from the distance (1/d^2), the Lambertian emission angle (emitters face
+    down, -z) and the incidence angle on the receiver. Emitters outside the usable PSD
+    disc are left out. Returns ``(samples (N, 4), gains (4,), seen (K,) bool,
+    impacts_m (K, 2) distorted impact points, NaN where unseen)``."""
+    from .frames import transform_to
+
+    E = np.atleast_2d(np.asarray(emitters_m, dtype=float))
+    p = transform_to(world_R_sensor, world_t_sensor_m, E)
+    seen = camera.in_view(p)
+    with np.errstate(invalid="ignore"):
+        imp = camera.distort(camera.project(p))
+    d = np.linalg.norm(p, axis=1)
+    cos_inc = np.clip(p[:, 2] / d, 0, 1)
+    world_dir = (np.asarray(world_t_sensor_m) - E) / d[:, None]
+    cos_em = np.clip(-world_dir[:, 2], 0, 1)
+    amp = np.array(
+        [
+            received_amplitude_v(di, ce, ci, amplitude_at_1m_v)
+            for di, ce, ci in zip(d, cos_em, cos_inc, strict=True)
+        ]
+    )
+    f = np.asarray(freqs_hz, dtype=float)
+    v, g = simulate_anodes(
+        imp[seen], amp[seen], f[seen], duration_s, rng, adc or AdcSpec(), noise or PsdNoise(), gains
+    )
+    return v, g, seen, np.where(seen[:, None], imp, np.nan)

@@ -146,3 +146,21 @@ def test_colliding_or_off_grid_frequencies_are_refused():
         Demodulator(FREQS).process(np.full((1000, 4), np.nan))
     with pytest.raises(InputError, match=r"\(N, 4\)"):
         Demodulator(FREQS).process(np.zeros((1000, 3)))
+
+
+def test_receiver_simulation_through_the_lens_recovers_the_impact_points():
+    from sensors.frames import rot_z
+    from sensors.layouts import psd_paper_emitters
+    from sensors.psd import PsdCamera
+    from sensors.psd_signal import simulate_receiver
+
+    cam = PsdCamera(k1=-0.05)
+    E = psd_paper_emitters()
+    R, t = rot_z(0.4), np.array([3.75, 4.85, 2.274 - 2.478])
+    rng = np.random.default_rng(5)
+    v, _, seen, imp = simulate_receiver(cam, R, t, E, FREQS, 1.0, rng)
+    assert seen.sum() >= 3
+    r = Demodulator(np.array(FREQS)[seen]).process(v)
+    est = r.impacts_m.mean(axis=0)
+    assert np.abs(est - imp[seen]).max() < 3e-6  # 100 windows of ~7 um noise
+    assert np.allclose(cam.undistort(est), cam.project((E[seen] - t) @ R), atol=3e-6)
