@@ -83,6 +83,16 @@ class Layout:
             raise KeyError(f"unknown anchor id {anchor_id}")
         return self.positions_m[k[0]].copy()
 
+    def entries(self) -> list[dict]:
+        """One dict per anchor: ``id, x, y, z`` (m) and ``freq_hz`` where known."""
+        out = []
+        for aid, p, f in zip(self.ids, self.positions_m, self.freqs_hz, strict=True):
+            e = {"id": int(aid), "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+            if np.isfinite(f):
+                e["freq_hz"] = float(f)
+            out.append(e)
+        return out
+
     def index(self, anchor_id: int) -> int:
         k = np.flatnonzero(self.ids == anchor_id)
         if k.size == 0:
@@ -231,12 +241,7 @@ def save_layout(layout: Layout, path: str | Path) -> None:
     """Write ``layout`` as ``.csv``, ``.json`` or ``.toml`` (by suffix); round-trips exactly."""
     path = Path(path)
     suffix = path.suffix.lower()
-    entries = []
-    for aid, p, f in zip(layout.ids, layout.positions_m, layout.freqs_hz, strict=True):
-        e = {"id": int(aid), "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        if np.isfinite(f):
-            e["freq_hz"] = float(f)
-        entries.append(e)
+    entries = layout.entries()
     if suffix == ".csv":
         out = io.StringIO()
         w = csv.writer(out, lineterminator="\n")

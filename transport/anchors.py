@@ -16,13 +16,7 @@ from .codec import DecodeError
 
 
 def map_doc(layout: Layout, sensor: str, imu: ImuSpec) -> dict:
-    anchors = []
-    for i, p, f in zip(layout.ids, layout.positions_m, layout.freqs_hz, strict=True):
-        e = {"id": int(i), "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        if np.isfinite(f):
-            e["freq_hz"] = float(f)
-        anchors.append(e)
-    return {"sensor": sensor, "imu": asdict(imu), "anchors": anchors}
+    return {"sensor": sensor, "imu": asdict(imu), "anchors": layout.entries()}
 
 
 def config_from_doc(doc: dict) -> FusionConfig:

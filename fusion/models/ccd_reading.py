@@ -19,7 +19,7 @@ import numpy as np
 
 from sensors.lccd import Odiu
 
-from .chain import point_in_sensor
+from .chain import point_in_sensor, robust_noise
 
 #: sigma of the built-in factor's second image coordinate, which the 1-D pinhole does not
 #: measure. A zero precision is exact but makes ISAM2's Cholesky report an indeterminate
@@ -99,13 +99,8 @@ def builtin_factor(
     import gtsam
 
     s_P_c, K = unit_camera(unit) if camera is None else camera
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_m, UNWEIGHTED_SIGMA_M]))
-    noise = (
-        base
-        if robust_k is None
-        else gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
-        )
+    noise = robust_noise(
+        gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_m, UNWEIGHTED_SIGMA_M])), robust_k
     )
     return gtsam.GenericProjectionFactorCal3_S2(
         gtsam.Point2(z_m, 0.0), noise, pose_key, anchor_key, K, body_P_sensor.compose(s_P_c)

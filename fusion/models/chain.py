@@ -42,3 +42,12 @@ def point_in_sensor(
     p_s = R_bs.T @ (p_b - t_bs)
     J_pose = R_bs.T @ _skew_minus_eye(p_b)
     return PointInSensor(p_s, J_pose, _skew_minus_eye(p_s), R_bs.T @ R.T)
+
+
+def robust_noise(base, robust_k: float | None):
+    """``base`` wrapped in a Huber kernel of threshold ``robust_k`` (whitened); None: as is."""
+    if robust_k is None:
+        return base
+    import gtsam
+
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base)

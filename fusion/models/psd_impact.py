@@ -15,7 +15,7 @@ import numpy as np
 
 from sensors.psd import PsdCamera
 
-from .chain import point_in_sensor
+from .chain import point_in_sensor, robust_noise
 
 
 @dataclass(frozen=True)
@@ -49,13 +49,8 @@ def builtin_factor(
     import gtsam
 
     K = gtsam.Cal3_S2(camera.focal_length_m, camera.focal_length_m, 0.0, camera.cx_m, camera.cy_m)
-    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_m2, dtype=float))
-    noise = (
-        base
-        if robust_k is None
-        else gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
-        )
+    noise = robust_noise(
+        gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_m2, dtype=float)), robust_k
     )
     return gtsam.GenericProjectionFactorCal3_S2(
         gtsam.Point2(*z_m), noise, pose_key, anchor_key, K, body_P_sensor
