@@ -171,30 +171,29 @@ def detect_spots(
         L = L[None, :]
     if L.ndim != 2 or L.shape[1] != spec.n_pixels:
         raise InputError(f"lines must have shape (N, {spec.n_pixels}), got {L.shape}")
-    L = L.astype(np.float32)
     N, P = L.shape
-    sub = L[:, ::background_stride]
+    sub = L[:, ::background_stride].astype(np.float32)
     bg = np.median(sub, axis=1)
     noise = 1.4826 * np.median(np.abs(sub - bg[:, None]), axis=1)
     noise = np.maximum(noise, 0.5)
-    S = L - bg[:, None]
-    ipk = np.argmax(S, axis=1)
+    ipk = np.argmax(L, axis=1)  # the background is constant per line: argmax of the raw line
     rows = np.arange(N)
-    peak = S[rows, ipk]
+    peak = L[rows, ipk].astype(np.float32) - bg
     status = np.full(N, OK, dtype=np.int8)
     status[peak < k_sigma * noise] = NO_SPOT
-    # two spots: mask the main spot, look again
+    # two spots: blank the main spot (+-3 windows) in a copy, look again
     w = half_window_px
-    idx = np.arange(P)[None, :]
-    far = np.abs(idx - ipk[:, None]) > 3 * w
-    second = np.max(np.where(far, S, -np.inf), axis=1)
+    L2 = L.copy()
+    blank = np.clip(ipk[:, None] + np.arange(-3 * w, 3 * w + 1)[None, :], 0, P - 1)
+    L2[rows[:, None], blank] = 0
+    second = L2.max(axis=1).astype(np.float32) - bg
     status[(status == OK) & (second > np.maximum(0.5 * peak, k_sigma * noise))] = TWO_SPOTS
     # window around the peak: +-3 RMS widths (two passes), masked inside a fixed maximum
     W = max_half_window_px
     lo = np.clip(ipk - W, 0, P - 2 * W - 1)
     win_idx = lo[:, None] + np.arange(2 * W + 1)[None, :]
-    win = S[rows[:, None], win_idx]
-    raw_win = L[rows[:, None], win_idx]
+    raw_win = L[rows[:, None], win_idx].astype(np.float32)
+    win = raw_win - bg[:, None]
     centres = win_idx + 0.5
     near = np.abs(win_idx - ipk[:, None]) <= w
     status[(status == OK) & np.any((raw_win >= spec.adc_max) & near, axis=1)] = SATURATED
@@ -220,7 +219,7 @@ def detect_spots(
         x = xc
     else:
         i0 = np.clip(ipk, 1, P - 2)
-        ym, y0, yp = S[rows, i0 - 1], S[rows, i0], S[rows, i0 + 1]
+        ym, y0, yp = (L[rows, i0 + d].astype(np.float32) - bg for d in (-1, 0, 1))
         if method == "gaussian":
             ym, y0, yp = (np.log(np.maximum(v, 1e-3)) for v in (ym, y0, yp))
         den = ym - 2 * y0 + yp
