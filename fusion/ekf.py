@@ -96,6 +96,7 @@ class _Checkpoint:
     n_epochs: int
     t_imu_real: float
     in_gap: bool
+    consecutive_rejects: int
 
 
 @dataclass(order=True)
@@ -471,6 +472,7 @@ class EkfEstimator:
                 len(self.traj),
                 self._t_imu_real,
                 self._in_gap,
+                self._consecutive_rejects,
             )
         )
         horizon = self._t_last - self.config.history_s
@@ -508,6 +510,9 @@ class EkfEstimator:
         self._nav, self._bias, self.kf.P = cp.nav, cp.bias, cp.P.copy()
         self._t_epoch, self._t_imu, self._last_imu = cp.t_s, cp.t_imu, cp.last_imu
         self._t_imu_real, self._in_gap, self._gap_s = cp.t_imu_real, cp.in_gap, 0.0
+        # rejects seen before the late record arrived were decided on a state without it:
+        # the replay decides again, and only its decisions can declare divergence
+        self._consecutive_rejects, self._diverged = cp.consecutive_rejects, False
         self._pim.resetIntegrationAndSetBias(self._bias)
         self.traj.truncate_after(cp.t_s)
         self._seq += 1

@@ -146,6 +146,7 @@ class FusionNode:
         self.reorder_s = reorder_s
         self._heaps: dict[str, list] = defaultdict(list)
         self._newest: dict[str, float] = {}
+        self._last_pose_t: dict[str, float] = {}
         self._seq = 0
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.ekfs: dict[str, EkfEstimator] = {}
@@ -187,7 +188,7 @@ class FusionNode:
             return False
         agent, kind = agent_of(self.prefix, k)
         if self.received is not None:
-            self.received.append(payload)
+            self.received.append((k, payload))
         try:
             msg = codec.decode(payload)
         except codec.DecodeError as exc:
