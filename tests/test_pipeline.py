@@ -144,6 +144,53 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     e = rep["agents"]["a1"]
     assert e["batch"]["pos_rmse_mm"] < 3.0 and (tmp_path / "out").exists()
     assert os.path.exists(e["png"]) and os.path.exists(e["tum"])
+    # smoothing the log == smoothing the simulator's records directly
+    from fusion.graph import BatchEstimator
+    from fusion.results import read_tum
+    from sensors.scenario import preset, simulate
+
+    sc = simulate(preset("walk", "psd", 6.0), 1)
+    direct = BatchEstimator(config_from_doc(a["anchors"]), covariances=False).run(sc.records)
+    _, p_log, _ = read_tum(e["tum"])
+    assert p_log.shape == direct.positions.shape
+    assert np.abs(p_log - direct.positions).max() < 1e-8
+    # replayed at x4 under another prefix and recorded again: the same records
+    other = net.prefix + "r"
+    log2 = tmp_path / "replayed.mcap"
+    rec2 = net.spawn(
+        "record",
+        str(log2),
+        "--no-multicast",
+        "--listen",
+        net.hub,
+        "--prefix",
+        other,
+        "--max-s",
+        "40",
+    )
+    time.sleep(1.0)
+    rp = net.spawn(
+        "replay",
+        str(log),
+        "--speed",
+        "4",
+        "--prefix-from",
+        net.prefix,
+        "--prefix",
+        other,
+        "--connect",
+        net.hub,
+        "--no-multicast",
+        "--startup-s",
+        "1.0",
+    )
+    assert _wait(rp, 30) == 0
+    time.sleep(1.0)
+    rec2.send_signal(signal.SIGTERM)
+    assert _wait(rec2, 10) == 0
+    b = records_from_log(log2, other)["a1"]
+    assert len(b["records"]) == len(a["records"])
+    assert [r.t_s for r in b["records"]] == [r.t_s for r in a["records"]]
 
 
 def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
@@ -281,3 +328,43 @@ def test_router_mode_with_two_clients(net):
     router.send_signal(signal.SIGTERM)
     assert _wait(router, 10) == 0
     _ = json, EstimatedTrajectory
+
+
+def test_publisher_killed_and_restarted_mid_run(net):
+    fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "40")
+    time.sleep(1.0)
+    got = []
+    with net.session() as s:
+        s.declare_subscriber(
+            f"{net.prefix}/a5/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
+        )
+        args = (
+            "simulate",
+            "--agent",
+            "a5",
+            "--sensor",
+            "ccd",
+            "--scenario",
+            "hover",
+            "--duration",
+            "9",
+            *net.flags(),
+        )
+        pub = net.spawn(*args)
+        time.sleep(3.5)
+        os.killpg(pub.pid, signal.SIGKILL)  # crash
+        pub.wait(5)
+        t_crash = max(m.t_s for m in got)
+        time.sleep(1.0)
+        pub2 = net.spawn(*args, "--start-s", str(round(t_crash + 1.5, 3)))
+        assert _wait(pub2, 30) == 0
+        time.sleep(1.0)
+    fuse.send_signal(signal.SIGTERM)
+    _wait(fuse, 10)
+    after = [m for m in got if m.t_s > t_crash + 2.5]
+    assert len(after) > 2000  # the node kept going and fused the restarted stream
+    from sensors.scenario import preset, simulate
+
+    sc = simulate(preset("hover", "ccd", 9.0), 1)
+    err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after]
+    assert np.sqrt(np.mean(np.square(err))) < 2e-3
