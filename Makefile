@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/fusion_speed.py
 	$(BIN)/python benchmarks/ccd_centroid.py
 	$(BIN)/python benchmarks/psd_precision.py
+	$(BIN)/python benchmarks/transport.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

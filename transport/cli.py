@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paper", choices=("ccd", "psd"))
     p.add_argument("--json")
 
+    p = sub.add_parser("relay", help="benchmark baseline: republish <agent>/imu as <agent>/pose")
+    add_session_args(p)
+    p.add_argument("--max-s", type=float, default=0.0)
+
     sub.add_parser("publish-device", help="(not built yet) device front-end publisher")
     return ap
 
@@ -113,6 +117,8 @@ def main(argv=None) -> int:
         return nodes.run_recorder(args)
     if args.cmd == "replay":
         return nodes.run_replay(args)
+    if args.cmd == "relay":
+        return nodes.run_relay(args)
     if args.cmd == "router":
         import zenoh
 

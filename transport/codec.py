@@ -157,9 +157,10 @@ def decode(payload) -> object:
     try:
         if t == IMU:
             _size("imu", len(body), _IMU.size)
-            v = _IMU.unpack(body)
-            _finite("imu", *v)
-            return ImuSample(v[0], np.array(v[1:4]), np.array(v[4:7]))
+            a = np.frombuffer(body, "<f8", 7)
+            if not np.isfinite(a).all():
+                raise DecodeError("imu: non-finite value")
+            return ImuSample(float(a[0]), a[1:4].copy(), a[4:7].copy())
         if t == CCD:
             if len(body) < _CCD.size:
                 raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")

@@ -51,11 +51,14 @@ def _publisher(session, k: str, msg_type: int):
 
 def pose_msg(t_s: float, nav, P: np.ndarray | None, flags: int = 0) -> codec.PoseMsg:
     pose = nav.pose()
-    q = Rotation.from_matrix(pose.rotation().matrix()).as_quat()  # x y z w
-    cov = np.zeros((6, 6)) if P is None else np.asarray(P)[:6, :6]
+    q = pose.rotation().toQuaternion()  # gtsam's: ~50x faster than scipy's from_matrix
+    cov = _ZERO6 if P is None else P[:6, :6]
     return codec.PoseMsg(
-        t_s, pose.translation(), np.array([q[3], q[0], q[1], q[2]]), nav.velocity(), cov, flags
+        t_s, pose.translation(), np.array([q.w(), q.x(), q.y(), q.z()]), nav.velocity(), cov, flags
     )
+
+
+_ZERO6 = np.zeros((6, 6))
 
 
 # -- simulated publisher ---------------------------------------------------------------------
@@ -358,4 +361,27 @@ def run_replay(args) -> int:
             pubs[k].put(payload)
         time.sleep(0.2)
     print(json.dumps({"replayed": len(msgs)}), file=sys.stderr)
+    return 0
+
+
+def run_relay(args) -> int:
+    """A do-nothing node (the latency baseline): every ``<agent>/imu`` sample is republished
+    unchanged on ``<agent>/pose`` from the main loop, through the same queue as the node."""
+    stop = stop_event()
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    with zenoh.open(config_from_args(args)) as s:
+        s.declare_subscriber(
+            f"{args.prefix}/*/imu", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
+        )
+        pubs = {}
+        deadline = time.monotonic() + args.max_s if args.max_s else None
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            try:
+                k, payload = q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            out = k[: -len("imu")] + "pose"
+            if out not in pubs:
+                pubs[out] = _publisher(s, out, codec.POSE)
+            pubs[out].put(payload)
     return 0

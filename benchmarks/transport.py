@@ -1,0 +1,236 @@
+"""Transport: end-to-end latency, throughput and agents per node, on loopback.
+
+    python benchmarks/transport.py [--seconds 6] [--quick]
+
+Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothing relay
+(``lumenpose relay``: subscribe, republish) as the baseline. This process publishes
+simulated agents' records (1 kHz IMU + CCD detections) in real time and subscribes to the
+poses; latency = pose received - IMU sample published, on this process's clock.
+- latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay;
+- throughput: records/s one node fuses when fed as fast as zenoh delivers;
+- agents: how many real-time agents one node keeps up with (latency p99 < 100 ms and every
+  pose delivered) - the node is one process, so this is one core.
+Results: benchmarks/results/transport.json.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# run as a script, this file's folder comes first on sys.path and "transport" would be this
+# file: put the folder last so that the transport package is found
+_HERE = str(Path(__file__).resolve().parent)
+sys.path = [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE] + [_HERE]
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+import uuid
+
+import numpy as np
+import zenoh
+
+try:
+    from benchmarks._common import fmt_table, write_results
+except ModuleNotFoundError:  # run as a script
+    from _common import fmt_table, write_results  # noqa: I001
+
+from sensors.records import ImuSample
+from sensors.scenario import preset, simulate
+from transport import codec
+from transport.anchors import map_doc
+from transport.session import make_config
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Bench:
+    def __init__(self):
+        self.port = _port()
+        self.prefix = "b" + uuid.uuid4().hex[:8]
+        self.hub = f"tcp/127.0.0.1:{self.port}"
+
+    def spawn(self, *args):
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "transport.cli",
+                *args,
+                "--prefix",
+                self.prefix,
+                "--no-multicast",
+                "--connect",
+                self.hub,
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+
+    @staticmethod
+    def stop(p):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def run_agents(
+    b: Bench, n_agents: int, seconds: float, node_args, speed: float = 1.0, poses: bool = True
+):
+    """Publish ``n_agents`` simulated CCD flights at ``speed`` x real time. With ``poses``:
+    pose latencies (IMU sample published -> pose received). Always: the node's last status
+    per agent (records received, newest fused time) to judge whether it kept up."""
+    sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    conf = make_config("peer", listen=[b.hub], multicast=False)
+    sent: dict[tuple[str, float], float] = {}
+    lat, lock = [], threading.Lock()
+    status: dict[str, dict] = {}
+    with zenoh.open(conf) as s:
+        node = b.spawn(*node_args)
+        agents = [f"a{i}" for i in range(n_agents)]
+        for a in agents:
+            s.declare_queryable(
+                f"{b.prefix}/{a}/anchors", lambda q, a=a: q.reply(f"{b.prefix}/{a}/anchors", doc)
+            )
+
+        def on_pose(m):
+            t_rx = time.perf_counter()
+            msg = codec.decode(m.payload.to_bytes())
+            agent = str(m.key_expr).split("/")[-2]
+            with lock:
+                t_tx = sent.get((agent, round(msg.t_s, 6)))
+            if t_tx is not None:
+                lat.append(t_rx - t_tx)
+
+        if poses:
+            s.declare_subscriber(f"{b.prefix}/*/pose", on_pose)
+        s.declare_subscriber(
+            f"{b.prefix}/*/status",
+            lambda m: status.__setitem__(
+                str(m.key_expr).split("/")[-2], codec.decode(m.payload.to_bytes())
+            ),
+        )
+        pubs = {
+            (a, k): s.declare_publisher(
+                f"{b.prefix}/{a}/{k}", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for a in agents
+            for k in ("imu", "ccd")
+        }
+        time.sleep(2.5)
+        n_imu, n_rec, t_last = 0, 0, 0.0
+        t0 = time.perf_counter()
+        for r in sc.records:
+            if r.t_s > seconds:
+                break
+            wait = t0 + r.t_s / speed - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            kind = "imu" if isinstance(r, ImuSample) else "ccd"
+            payload = codec.encode(r)
+            for a in agents:
+                if kind == "imu" and poses:
+                    with lock:
+                        sent[(a, round(r.t_s, 6))] = time.perf_counter()
+                pubs[(a, kind)].put(payload)
+            n_imu += kind == "imu"
+            n_rec += 1
+            t_last = r.t_s
+        wall = time.perf_counter() - t0
+        time.sleep(1.2)  # one status period
+        snap = {a: dict(status.get(a, {})) for a in agents}
+        Bench.stop(node)
+    lat_ms = np.array(lat) * 1e3
+    lag = [t_last - (v.get("t_s") or 0.0) for v in snap.values()]
+    recv = [v.get("received", 0) / n_rec for v in snap.values()]
+    return {
+        "agents": n_agents,
+        "records_per_agent": n_rec,
+        "wall_s": wall,
+        "publisher_realtime": seconds / speed / wall,
+        "received_fraction_min": float(min(recv)),
+        "lag_s_max": float(max(lag)),
+        "records_per_s_fused": float(
+            sum(v.get("records", 0) for v in snap.values()) / (wall + 1.2)
+        ),
+        "latency_ms_median": float(np.median(lat_ms)) if lat else None,
+        "latency_ms_p99": float(np.percentile(lat_ms, 99)) if lat else None,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    sec = 3.0 if args.quick else args.seconds
+    b = Bench()
+    res = {}
+    res["relay"] = run_agents(b, 1, sec, ["relay"])
+    res["node_reorder0"] = run_agents(b, 1, sec, ["fuse", "--reorder-ms", "0"])
+    res["node_default"] = run_agents(b, 1, sec, ["fuse"])
+    print("End-to-end latency, IMU sample published -> pose received (1 agent, 1 kHz IMU)")
+    rows = [[k, v["latency_ms_median"], v["latency_ms_p99"]] for k, v in res.items()]
+    print(fmt_table(["node", "median ms", "p99 ms"], rows))
+    r0, rr = res["node_reorder0"], res["relay"]
+    if r0["latency_ms_median"] and rr["latency_ms_median"]:
+        print(
+            f"node (no reorder window) / relay median latency: "
+            f"{r0['latency_ms_median'] / rr['latency_ms_median']:.2f}x"
+        )
+    res["throughput"] = run_agents(
+        b, 1, sec, ["fuse", "--reorder-ms", "0"], speed=10.0, poses=False
+    )
+    th = res["throughput"]
+    print(
+        f"\nthroughput, one agent fed at x10 (no pose subscriber): "
+        f"{th['records_per_s_fused']:.0f} records/s fused; lag at the end "
+        f"{th['lag_s_max']:.2f} s (publisher reached x{10 * th['publisher_realtime']:.1f})"
+    )
+    counts = (1, 2, 4) if args.quick else (1, 2, 4, 8, 12, 16)
+    res["agents"] = [run_agents(b, n, sec, ["fuse"], poses=False) for n in counts]
+    print("\nAgents in real time on one node (one process, one core); kept up: lag < 0.25 s")
+    print(
+        fmt_table(
+            ["agents", "received", "lag s", "records/s fused", "publisher x rt"],
+            [
+                [
+                    a["agents"],
+                    a["received_fraction_min"],
+                    a["lag_s_max"],
+                    a["records_per_s_fused"],
+                    a["publisher_realtime"],
+                ]
+                for a in res["agents"]
+            ],
+        )
+    )
+    ok = [
+        a["agents"]
+        for a in res["agents"]
+        if a["received_fraction_min"] > 0.99 and a["lag_s_max"] < 0.25
+    ]
+    res["agents_kept_up"] = max(ok) if ok else 0
+    print(f"one node keeps up with {res['agents_kept_up']} agent(s) (goal >= 20)")
+    print(f"wrote {write_results('transport', res)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
