@@ -34,6 +34,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_port(port: int, timeout_s: float = 20.0) -> None:
+    """Wait until a spawned process listens (its imports take a second or two)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    pytest.fail(f"nothing listens on port {port} after {timeout_s} s")
+
+
 class Net:
     def __init__(self):
         self.port = free_port()
@@ -43,6 +54,9 @@ class Net:
     @property
     def hub(self):
         return f"tcp/127.0.0.1:{self.port}"
+
+    def listening(self):
+        wait_port(self.port)
 
     def flags(self, listen=False):
         f = ["--no-multicast", "--prefix", self.prefix]
@@ -98,7 +112,7 @@ def _wait(p, timeout):
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
     log = tmp_path / "run.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
-    time.sleep(1.0)
+    net.listening()
     fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
     time.sleep(1.0)
     pub = net.spawn(
@@ -168,7 +182,7 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         "--max-s",
         "40",
     )
-    time.sleep(1.0)
+    net.listening()
     rp = net.spawn(
         "replay",
         str(log),
@@ -195,7 +209,7 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
 
 def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     fuse = net.spawn("-v", "fuse", *net.flags(listen=True), "--max-s", "30")
-    time.sleep(1.0)
+    net.listening()
     from sensors.scenario import preset, simulate
     from transport.anchors import map_doc
 
@@ -289,7 +303,7 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
 def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
     log = tmp_path / "killed.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True))
-    time.sleep(1.0)
+    net.listening()
     with net.session() as s:
         p = s.declare_publisher(
             f"{net.prefix}/a4/imu", congestion_control=zenoh.CongestionControl.BLOCK
@@ -311,7 +325,7 @@ def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
 
 def test_router_mode_with_two_clients(net):
     router = net.spawn("router", "--listen", net.hub, "--no-multicast", "--max-s", "20")
-    time.sleep(1.0)
+    net.listening()
     got = []
     cfg = make_config("client", connect=[net.hub], multicast=False)
     with (
@@ -332,7 +346,7 @@ def test_router_mode_with_two_clients(net):
 
 def test_publisher_killed_and_restarted_mid_run(net):
     fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "40")
-    time.sleep(1.0)
+    net.listening()
     got = []
     with net.session() as s:
         s.declare_subscriber(
