@@ -382,3 +382,48 @@ def test_publisher_killed_and_restarted_mid_run(net):
     sc = simulate(preset("hover", "ccd", 9.0), 1)
     err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after]
     assert np.sqrt(np.mean(np.square(err))) < 2e-3
+
+
+def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
+    pub = net.spawn(
+        "simulate",
+        "--agent",
+        "a6",
+        "--sensor",
+        "psd",
+        "--scenario",
+        "walk",
+        "--duration",
+        "8",
+        "--startup-s",
+        "3.0",
+        *net.flags(listen=True),
+    )
+    net.listening()
+    fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
+    smooth = net.spawn("fuse", "--estimator", "fixed_lag", *net.flags(), "--max-s", "40")
+    got = {"pose": [], "pose/smoothed": []}
+    with net.session() as s:
+        for k in got:
+            s.declare_subscriber(
+                f"{net.prefix}/a6/{k}",
+                lambda m, k=k: got[k].append(codec.decode(m.payload.to_bytes())),
+            )
+        _wait(pub, 40)
+        time.sleep(2.0)
+    for p in (fuse, smooth):
+        p.send_signal(signal.SIGTERM)
+        _wait(p, 10)
+    from sensors.scenario import preset, simulate
+
+    sc = simulate(preset("walk", "psd", 8.0), 1)
+
+    def rmse(msgs):
+        e = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in msgs if m.t_s > 3.0]
+        return np.sqrt(np.mean(np.square(e))), len(e)
+
+    r_ekf, n_ekf = rmse(got["pose"])
+    r_fl, n_fl = rmse(got["pose/smoothed"])
+    assert n_ekf > 4000 and n_fl > 400  # IMU rate vs one state per PSD window
+    assert all(m.flags == 1 for m in got["pose/smoothed"])
+    assert r_fl < 5e-3 and r_ekf < 5e-3

@@ -45,6 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--out", default="out")
     p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument(
+        "--fixed-lag",
+        action="store_true",
+        help="also run the fixed-lag smoother process (pose/smoothed)",
+    )
 
     p = sub.add_parser("simulate", help="publish a simulated agent's sensor records")
     add_session_args(p)
@@ -57,8 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--reorder-ms",
         type=float,
-        default=20.0,
+        default=50.0,
         help="records wait this long (record time) to be fused in time order",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=("ekf", "fixed_lag"),
+        default="ekf",
+        help="fixed_lag: the 1 s fixed-lag smoother, publishing on pose/smoothed "
+        "(run it as its own process beside the EKF node)",
     )
 
     p = sub.add_parser("router", help="a zenoh router for several machines")

@@ -68,6 +68,8 @@ def run_demo(args) -> int:
     log_path = out / "demo.mcap"
     flags = _session_flags(args)
     procs = [_spawn(["record", str(log_path), *flags]), _spawn(["fuse", *flags])]
+    if getattr(args, "fixed_lag", False):  # the smoother as its own process (~half a core)
+        procs.append(_spawn(["fuse", "--estimator", "fixed_lag", *flags]))
     q: queue.SimpleQueue = queue.SimpleQueue()
     try:
         with zenoh.open(config_from_args(args)) as s:
@@ -151,10 +153,20 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
     rep = smooth_log(log_path, out, prefix)
     print(f"\naccuracy against ground truth (after the 3 s ramp-up) - log {log_path}")
     print(
-        f"{'agent':>6} {'records':>8} {'snapshot mm':>12} {'live EKF mm':>12} "
-        f"{'batch mm':>9} {'live EKF deg':>13} {'batch deg':>10}"
+        "position RMSE mm (attitude RMSE deg): the papers' sequential snapshot, the live EKF"
+        " node, the live fixed-lag process, the batch smoother over the log"
+    )
+    print(
+        f"{'agent':>6} {'records':>8} {'snapshot':>16} {'live EKF':>16} {'live fixed-lag':>16}"
+        f" {'batch (log)':>16}"
     )
     ok = True
+
+    def cell(acc) -> str:
+        if acc is None or not np.isfinite(acc.pos_rmse_m):
+            return f"{'-':>16}"
+        return f"{acc.pos_rmse_m * 1e3:8.3f} ({np.rad2deg(acc.att_rmse_rad):5.3f})"
+
     for agent, a in sorted(agents.items()):
         if agent not in rep["agents"] or not a["truth"]:
             continue
@@ -165,13 +177,27 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
         live = poses_to_traj(a["pose"])
         live.to_tum(out / f"demo_{agent}_live_ekf.tum")
         la = ate(live, tf, t0)
-        b = e.get("batch", {})
-        print(
-            f"{agent:>6} {e['records']:8d} {snap.pos_rmse_m * 1e3:12.2f} "
-            f"{la.pos_rmse_m * 1e3:12.3f} {b.get('pos_rmse_mm', np.nan):9.3f} "
-            f"{np.rad2deg(la.att_rmse_rad):13.4f} {b.get('att_rmse_deg', np.nan):10.4f}"
-        )
+        fl = None
+        if a["smoothed"]:
+            sm = poses_to_traj(a["smoothed"])
+            sm.to_tum(out / f"demo_{agent}_live_fixed_lag.tum")
+            fl = ate(sm, tf, t0)
+        batch = ate(poses_to_traj_from_tum(e["tum"]), tf, t0)
+        print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {cell(batch)}")
         ok &= bool(np.isfinite(la.pos_rmse_m))
-    print(f"\nfiles in {out}/: demo.mcap, *_live_ekf.tum, *_batch.tum, *.png, demo_report.json")
+    print(
+        f"\nfiles in {out}/: demo.mcap, *_live_ekf.tum, *_live_fixed_lag.tum, *_batch.tum, "
+        f"*.png, demo_report.json"
+    )
     (out / "demo_summary.json").write_text(json.dumps(rep, indent=1))
     return 0 if ok else 1
+
+
+def poses_to_traj_from_tum(path):
+    from fusion.results import EstimatedTrajectory, read_tum
+
+    t, p, R = read_tum(path)
+    tr = EstimatedTrajectory()
+    for ti, pi, Ri in zip(t, p, R, strict=True):
+        tr.append(ti, Ri, pi, np.zeros(3), np.zeros(6), np.full((15, 15), np.nan))
+    return tr

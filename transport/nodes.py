@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
+from fusion.graph import FixedLagEstimator
 from sensors.errors import LumenposeError
 from sensors.records import CcdDetection, ImuSample, PsdObservation
 from sensors.scenario import PsdSchedule, preset, simulate
@@ -59,6 +60,13 @@ def pose_msg(t_s: float, nav, P: np.ndarray | None, flags: int = 0) -> codec.Pos
 
 
 _ZERO6 = np.zeros((6, 6))
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    q = gtsam.Rot3(R).toQuaternion()
+    return np.array([q.w(), q.x(), q.y(), q.z()])
 
 
 # -- simulated publisher ---------------------------------------------------------------------
@@ -127,7 +135,10 @@ def run_simulated_publisher(args) -> int:
 
 # -- fusion node -----------------------------------------------------------------------------
 class FusionNode:
-    """One EKF per agent, fed from a queue; publishes pose at IMU rate and status at 1 Hz.
+    """One estimator per agent, fed from a queue. ``estimator="ekf"``: pose at IMU rate on
+    ``<agent>/pose``; ``"fixed_lag"``: the fixed-lag smoother (run as its own process, GTSAM
+    holds the GIL while it optimises), the newest state on ``<agent>/pose/smoothed``. Status
+    at 1 Hz either way.
 
     Diagnostics: with ``LUMENPOSE_DUMP_ORDER=path`` in the environment, ``lumenpose fuse``
     pickles every payload in the order it arrived when it exits, so a live run can be
@@ -139,9 +150,14 @@ class FusionNode:
         prefix: str,
         agent: str = "*",
         map_timeout_s: float = 2.0,
-        reorder_s: float = 0.02,
+        reorder_s: float = 0.05,
+        estimator: str = "ekf",
     ):
         self.s, self.prefix, self.agent = session, prefix, agent
+        if estimator not in ("ekf", "fixed_lag"):
+            raise ValueError(f"estimator must be 'ekf' or 'fixed_lag', got {estimator!r}")
+        self.estimator = estimator
+        self.smoothers: dict[str, FixedLagEstimator] = {}
         # zenoh delivers each key's samples in order, but interleaves keys (imu / ccd / psd)
         # in batches: records wait ``reorder_s`` (record time) in a heap per agent, so they
         # reach the EKF in time order and every published pose includes every record before
@@ -240,21 +256,51 @@ class FusionNode:
                 self._fuse(agent, m, tr)
 
     def _start(self, agent: str, cfg: FusionConfig) -> None:
-        self.ekfs[agent] = EkfEstimator(cfg)
-        log.info("agent %s: anchor map with %d anchors, EKF started", agent, len(cfg.layout))
+        if self.estimator == "fixed_lag":
+            self.smoothers[agent] = FixedLagEstimator(cfg, record_online=True)
+            self.ekfs[agent] = self.smoothers[agent].ekf
+        else:
+            self.ekfs[agent] = EkfEstimator(cfg)
+        log.info(
+            "agent %s: anchor map with %d anchors, %s started",
+            agent,
+            len(cfg.layout),
+            self.estimator,
+        )
         for m in self.pending.pop(agent, []):
             self._push(agent, m, None)
 
     def _fuse(self, agent: str, msg, t_rx) -> None:
-        ekf = self.ekfs[agent]
         self.counts[agent] += 1
+        sm = self.smoothers.get(agent)
+        est = sm if sm is not None else self.ekfs[agent]
+        n_before = len(sm.online) if sm is not None else 0
         try:
-            ekf.process(msg)
+            est.process(msg)
         except LumenposeError as exc:
             self.errors[agent] += 1
             log.info("agent %s: record refused: %s", agent, exc)
             return
-        if isinstance(msg, ImuSample) and ekf.initialized:
+        if sm is not None:  # the smoother: the newest state's estimate, on pose/smoothed
+            for k in range(n_before, len(sm.online)):
+                o = sm.online
+                self._pub(agent, "pose/smoothed", codec.POSE).put(
+                    codec.encode(
+                        codec.PoseMsg(
+                            o.t_s[k], o.p_m[k], _quat_wxyz(o.R[k]), np.zeros(3), _ZERO6, 1
+                        )
+                    )
+                )
+            return
+        ekf = self.ekfs[agent]
+        if (
+            isinstance(msg, ImuSample)
+            and ekf.initialized
+            and msg.t_s > self._last_pose_t.get(agent, -np.inf)
+        ):
+            # a late sample was re-fused inside the EKF; predict_now() is the newest state,
+            # so a pose is published only for samples newer than the last one published
+            self._last_pose_t[agent] = msg.t_s
             self._pub(agent, "pose", codec.POSE).put(
                 codec.encode(pose_msg(msg.t_s, ekf.predict_now(), ekf.P))
             )
@@ -284,13 +330,25 @@ class FusionNode:
                 "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "t_s": ekf.trajectory().t_s[-1] if len(ekf.trajectory()) else None,
             }
-            self._pub(agent, "status", codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
+            doc["estimator"] = self.estimator
+            kind = "status"
+            if agent in self.smoothers:
+                doc["smoother_resets"] = self.smoothers[agent].resets
+                doc["smoothed_states"] = len(self.smoothers[agent].online)
+                kind = "status/smoothed"
+            self._pub(agent, kind, codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
 
 
 def run_fusion_node(args) -> int:
     stop = stop_event()
     with zenoh.open(config_from_args(args)) as s:
-        node = FusionNode(s, args.prefix, args.agent, reorder_s=args.reorder_ms * 1e-3)
+        node = FusionNode(
+            s,
+            args.prefix,
+            args.agent,
+            reorder_s=args.reorder_ms * 1e-3,
+            estimator=getattr(args, "estimator", "ekf"),
+        )
         next_status = time.monotonic() + 1.0
         deadline = time.monotonic() + args.max_s if args.max_s else None
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):

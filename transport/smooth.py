@@ -24,7 +24,14 @@ def records_from_log(path, prefix: str = "lumenpose"):
     """Per agent: ``{"records": [...], "anchors": doc, "truth": [PoseMsg], "pose": [PoseMsg],
     "refused": n}`` decoded from a log (refused payloads are counted, never fatal)."""
     agents: dict[str, dict] = defaultdict(
-        lambda: {"records": [], "anchors": None, "truth": [], "pose": [], "refused": 0}
+        lambda: {
+            "records": [],
+            "anchors": None,
+            "truth": [],
+            "pose": [],
+            "smoothed": [],
+            "refused": 0,
+        }
     )
     for k, payload, _ in read_log(path):
         agent, kind = agent_of(prefix, k)
@@ -40,6 +47,8 @@ def records_from_log(path, prefix: str = "lumenpose"):
             a["truth"].append(msg)
         elif kind == "pose":
             a["pose"].append(msg)
+        elif kind == "pose/smoothed":
+            a["smoothed"].append(msg)
         elif isinstance(msg, ImuSample | CcdDetection | PsdObservation):
             a["records"].append(msg)
     return dict(agents)
