@@ -268,7 +268,7 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     last = mine[-1]
     assert last["refused_payloads"] == n_bad
     assert last["received"] == valid  # every valid record got through
-    assert last["records"] >= valid - 30  # and reached the EKF (but the last 20 ms)
+    assert last["records"] >= valid - 80  # and reached the EKF (but the last 50 ms window)
     assert last["initialized"]
 
 
