@@ -44,7 +44,7 @@ def _dr_init(tr) -> InitialState:
     return InitialState(tr.t_s[0], nav, gtsam.imuBias.ConstantBias(), tr.cov[0])
 
 
-def _row(label, est, acc, crb_p, crb_a, el, dur):
+def _row(label, acc, crb_p, crb_a, el, dur):
     return {
         "estimator": label,
         "pos_rmse_mm": acc.pos_rmse_m * 1e3,
@@ -91,7 +91,7 @@ def run_scenario(
             out = BatchEstimator(cfg).run(sc.records)
         if est != "ekf":
             el = time.perf_counter() - t0
-        rows.append(_row(est, est, ate(out, sc.truth_at, T_MIN), bp, ba, el, duration))
+        rows.append(_row(est, ate(out, sc.truth_at, T_MIN), bp, ba, el, duration))
     label = f"{name}-{sensor}" + ("-1at1" if mode == "sequential" else "")
     return {
         "scenario": label,

@@ -1,7 +1,5 @@
 """EKF, fixed-lag and batch estimators on simulated trajectories with ground truth."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -14,7 +12,7 @@ from fusion.results import read_tum
 from fusion.startup import InitialState
 from sensors import faults
 from sensors.errors import InputError
-from sensors.records import CcdDetection, ImuSample
+from sensors.records import CcdDetection
 from sensors.scenario import PsdSchedule, preset, simulate
 
 
@@ -209,5 +207,3 @@ def test_initial_state_can_be_given_explicitly(hover_ccd):
     tr = EkfEstimator(cfg, init).run([r for r in sc.records if r.t_s >= 0.5])
     assert tr.t_s[0] == 0.5
     assert ate(tr, sc.truth_at, 1.0).pos_rmse_m < 0.3e-3
-    assert isinstance(sc.records[0], ImuSample | CcdDetection)
-    _ = replace

@@ -5,7 +5,6 @@ scouting off, so parallel runs on one machine never see each other. Every proces
 bounded in time and reaped in ``finally``.
 """
 
-import json
 import os
 import signal
 import socket
@@ -20,7 +19,6 @@ import zenoh
 
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
-from fusion.results import EstimatedTrajectory
 from transport import codec
 from transport.anchors import config_from_doc
 from transport.logs import read_log
@@ -341,7 +339,6 @@ def test_router_mode_with_two_clients(net):
     assert len(got) == 50
     router.send_signal(signal.SIGTERM)
     assert _wait(router, 10) == 0
-    _ = json, EstimatedTrajectory
 
 
 def test_publisher_killed_and_restarted_mid_run(net):
