@@ -30,7 +30,6 @@ from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
 from fusion.graph import BatchEstimator, FixedLagEstimator, build_batch_graph
-from fusion.models import ccd_reading
 from sensors.records import CcdDetection, ImuSample
 from sensors.scenario import preset, simulate
 
@@ -160,37 +159,11 @@ def custom_vs_builtin(duration: float = 10.0) -> dict:
     tr = ekf.run(sc.records)
     recs = sorted(sc.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
     g_builtin, values, _ = build_batch_graph(cfg, recs, tr)
-    g_custom = gtsam.NonlinearFactorGraph()
-    R_bs, t_bs = np.eye(3), np.zeros(3)
-    n_ccd = 0
-    for i in range(g_builtin.size()):
-        f = g_builtin.at(i)
-        if isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
-            continue
-        g_custom.add(f)
-    # rebuild the CCD factors as CustomFactors in the same order
-    times = list(tr.t_s)
-    k = 0
-    from gtsam.symbol_shorthand import L, X
-
-    for r in recs:
-        if isinstance(r, ImuSample) or r.t_s < times[0]:
-            continue
-        if k + 1 < len(times) and abs(r.t_s - times[k + 1]) < 1e-12:
-            k += 1
-            for u in np.flatnonzero(r.valid):
-                g_custom.add(
-                    ccd_reading.custom_factor(
-                        cfg.ccd_sensor.units[u],
-                        float(r.readings_m[u]),
-                        r.sigma_m,
-                        X(k),
-                        L(r.anchor_id),
-                        R_bs,
-                        t_bs,
-                    )
-                )
-                n_ccd += 1
+    g_custom, _, _ = build_batch_graph(cfg, recs, tr, custom_ccd=True)
+    n_ccd = sum(
+        isinstance(g_builtin.at(i), gtsam.GenericProjectionFactorCal3_S2)
+        for i in range(g_builtin.size())
+    )
     res = {}
     for name, g in (("builtin", g_builtin), ("custom", g_custom)):
         p = gtsam.LevenbergMarquardtParams()

@@ -37,8 +37,9 @@ from .startup import InitialState
 class _Factors:
     """Builds the factors of one configuration (shared by both smoothers)."""
 
-    def __init__(self, config: FusionConfig):
+    def __init__(self, config: FusionConfig, custom_ccd: bool = False):
         self.config = config
+        self.custom_ccd = custom_ccd
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self.bPs = gtsam.Pose3(
             gtsam.Rot3(np.asarray(config.body_R_sensor, float)),
@@ -80,6 +81,20 @@ class _Factors:
                 return out
             lk = anchor_key(record.anchor_id)
             for u in np.flatnonzero(use):
+                if self.custom_ccd:  # the Python CustomFactor on the same model (benchmarks)
+                    out.append(
+                        ccd_reading.custom_factor(
+                            c.ccd_sensor.units[u],
+                            float(record.readings_m[u]),
+                            record.sigma_m,
+                            pose_key,
+                            lk,
+                            np.asarray(c.body_R_sensor, float),
+                            np.asarray(c.body_t_sensor_m, float),
+                            c.robust_k,
+                        )
+                    )
+                    continue
                 out.append(
                     ccd_reading.builtin_factor(
                         c.ccd_sensor.units[u],
@@ -184,14 +199,21 @@ class BatchEstimator:
         return traj
 
 
-def build_batch_graph(config: FusionConfig, recs, tr: EstimatedTrajectory, gated: bool = True):
+def build_batch_graph(
+    config: FusionConfig,
+    recs,
+    tr: EstimatedTrajectory,
+    gated: bool = True,
+    custom_ccd: bool = False,
+):
     """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
 
     ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
     ``gated``: only the readings the EKF's chi-square gate accepted get factors (the EKF is
     the front-end that rejects gross outliers; the Huber kernel handles the rest).
+    ``custom_ccd``: CCD readings as Python CustomFactors instead of the built-in equivalent.
     """
-    F = _Factors(config)
+    F = _Factors(config, custom_ccd)
     times = list(tr.t_s)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()

@@ -115,11 +115,12 @@ def custom_factor(
     anchor_key: int,
     R_bs: np.ndarray,
     t_bs: np.ndarray,
+    robust_k: float | None = None,
 ):
     """The same factor as a Python ``gtsam.CustomFactor`` (slower; for comparison)."""
     import gtsam
 
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m)
+    noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, sigma_m), robust_k)
 
     def error(this, values, H):
         pose = values.atPose3(pose_key)
