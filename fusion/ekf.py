@@ -140,7 +140,7 @@ class EkfEstimator:
         self._seq = 0
         self._replaying = False
         self._init = SnapshotInitializer(config)
-        self._pending_imu: list[ImuSample] = []
+        self._pre_init_imu: ImuSample | None = None  # newest sample before the start
         self.initialized = False
         self._t_last = -np.inf
         self._last_optical = False
@@ -201,13 +201,13 @@ class EkfEstimator:
     # -- start-up ------------------------------------------------------------------------
     def _bootstrap(self, record) -> None:
         if isinstance(record, ImuSample):
-            self._pending_imu = [record]  # only the newest IMU sample matters for the ZOH
+            self._pre_init_imu = record  # only the newest sample matters for the ZOH
             return
         init = self._init.add(record)
         if init is not None:
             self._start(init)
-            if self._pending_imu:
-                s = self._pending_imu[-1]
+            if self._pre_init_imu is not None:
+                s = self._pre_init_imu
                 self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
 
     def _start(self, init: InitialState) -> None:

@@ -182,8 +182,8 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
             sm = poses_to_traj(a["smoothed"])
             sm.to_tum(out / f"demo_{agent}_live_fixed_lag.tum")
             fl = ate(sm, tf, t0)
-        batch = ate(poses_to_traj_from_tum(e["tum"]), tf, t0)
-        print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {cell(batch)}")
+        batch = _cell_dict(e.get("batch"))
+        print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {batch}")
         ok &= bool(np.isfinite(la.pos_rmse_m))
     print(
         f"\nfiles in {out}/: demo.mcap, *_live_ekf.tum, *_live_fixed_lag.tum, *_batch.tum, "
@@ -193,11 +193,8 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
     return 0 if ok else 1
 
 
-def poses_to_traj_from_tum(path):
-    from fusion.results import EstimatedTrajectory, read_tum
-
-    t, p, R = read_tum(path)
-    tr = EstimatedTrajectory()
-    for ti, pi, Ri in zip(t, p, R, strict=True):
-        tr.append(ti, Ri, pi, np.zeros(3), np.zeros(6), np.full((15, 15), np.nan))
-    return tr
+def _cell_dict(b: dict | None) -> str:
+    """The batch entry of ``smooth_log``'s report, formatted like the other columns."""
+    if not b:
+        return f"{'-':>16}"
+    return f"{b['pos_rmse_mm']:8.3f} ({b['att_rmse_deg']:5.3f})"

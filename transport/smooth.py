@@ -111,7 +111,7 @@ def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> d
         }
         if a["truth"]:
             tf, _ = truth_fn(a["truth"])
-            t_min = traj.t_s[0] + 3.0
+            t_min = a["truth"][0].t_s + 3.0  # after the scenarios' 3 s ramp from rest
             acc = ate(traj, tf, t_min)
             entry["batch"] = {
                 "pos_rmse_mm": acc.pos_rmse_m * 1e3,
