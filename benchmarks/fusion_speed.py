@@ -30,6 +30,7 @@ from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
 from fusion.graph import BatchEstimator, FixedLagEstimator, build_batch_graph
+from fusion.imu import epoch_transition, factor_transition, preintegration_params
 from sensors.records import CcdDetection, ImuSample
 from sensors.scenario import preset, simulate
 
@@ -83,10 +84,33 @@ def ekf_operations(sc, n_imu: int = 20000) -> dict:
     return {
         "imu_per_s": imu_rate,
         "epoch_propagations_per_s": n_ep / t_prop,
-        "updates_per_s": n_upd / t_upd,
-        "update_us": 1e6 * t_upd / n_upd,
+        "readings_per_s": n_upd / t_upd,
+        "update_us": 1e6 * t_upd / n_ep,  # one stacked update per optical record
+        "readings_per_update": n_upd / n_ep,
         "epoch_us": 1e6 * t_prop / n_ep,
     }
+
+
+def transition_costs(sc, n: int = 2000) -> dict:
+    """Closed-form ``epoch_transition`` against linearising the ``CombinedImuFactor`` (the
+    first design), on the same 5-sample PIMs, same run."""
+    params = preintegration_params(sc.config.imu)
+    bias = gtsam.imuBias.ConstantBias()
+    nav = gtsam.NavState(gtsam.Pose3(), np.zeros(3))
+    imu = [r for r in sc.records if isinstance(r, ImuSample)][: 5 * n]
+    pims = []
+    for k in range(0, len(imu) - 5, 5):
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        for r in imu[k : k + 5]:
+            pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, 1e-3)
+        pims.append(pim)
+    out = {}
+    for name, fn in (("closed_form_us", epoch_transition), ("factor_us", factor_transition)):
+        t0 = time.perf_counter()
+        for pim in pims:
+            fn(pim, nav, bias)
+        out[name] = 1e6 * (time.perf_counter() - t0) / len(pims)
+    return out
 
 
 def filterpy_plain_update(n: int = 20000) -> float:
@@ -194,29 +218,44 @@ def main(argv=None) -> int:
         "ccd": ekf_operations(sc_ccd),
         "psd": ekf_operations(sc_psd),
         "filterpy_plain_update_per_s": filterpy_plain_update(),
+        "transition": transition_costs(sc_ccd),
     }
     print("EKF operations (per second of wall time)")
     print(
         fmt_table(
-            ["sensor", "IMU props/s", "epochs/s", "updates/s", "update us", "epoch us"],
+            [
+                "sensor",
+                "IMU props/s",
+                "epochs/s",
+                "readings/s",
+                "rows/update",
+                "update us",
+                "epoch us",
+            ],
             [
                 [
                     s,
-                    o["imu_per_s"],
-                    o["epoch_propagations_per_s"],
-                    o["updates_per_s"],
-                    o["update_us"],
-                    o["epoch_us"],
+                    ops[s]["imu_per_s"],
+                    ops[s]["epoch_propagations_per_s"],
+                    ops[s]["readings_per_s"],
+                    ops[s]["readings_per_update"],
+                    ops[s]["update_us"],
+                    ops[s]["epoch_us"],
                 ]
-                for s, o in ops.items()
-                if isinstance(o, dict)
+                for s in ("ccd", "psd")
             ],
         )
     )
     fp = ops["filterpy_plain_update_per_s"]
     print(
         f"filterpy plain ExtendedKalmanFilter.update: {fp:.0f}/s ({1e6 / fp:.1f} us); "
-        f"lumenpose CCD update = {ops['ccd']['update_us'] * fp / 1e6:.2f}x its cost"
+        f"lumenpose CCD update (all rows of a detection, with prediction, gate, injection)"
+        f" = {ops['ccd']['update_us'] * fp / 1e6:.2f}x its cost"
+    )
+    tc = ops["transition"]
+    print(
+        f"epoch transition: closed form {tc['closed_form_us']:.1f} us, CombinedImuFactor "
+        f"linearisation {tc['factor_us']:.1f} us ({tc['factor_us'] / tc['closed_form_us']:.2f}x)"
     )
     rt = {"ccd": realtime(sc_ccd, dur), "psd": realtime(sc_psd, dur)}
     print(f"\nReal-time factor on a {dur:g} s flight (1 kHz IMU + optical)")

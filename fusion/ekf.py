@@ -8,19 +8,19 @@ the order is NavState's; the velocity increment is world-frame here so that the 
 the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marginals.)
 
 Propagation. IMU samples go into a ``PreintegratedCombinedMeasurements`` (C++, ~2 us each).
-At an optical epoch the nominal state is ``pim.predict`` and the covariance follows from the
-``CombinedImuFactor`` linearised there: with whitened ``A_i dx_i + A_j dx_j = n``,
+At an optical epoch the nominal state is ``pim.predict`` and ``P <- Phi P Phi^T + Q`` with
+``(Phi, Q)`` from :func:`fusion.imu.epoch_transition`: closed form from the preintegrated
+deltas, equal to the linearised ``CombinedImuFactor`` the smoothers use (tested), so the
+filter and the graphs share one IMU model; filterpy's ``ExtendedKalmanFilter.predict`` does
+the covariance algebra.
 
-    Phi = -A_j^-1 A_i,     Q = A_j^-1 A_j^-T,     P <- Phi P Phi^T + Q
-
-so the filter and the smoothers use the same IMU model to the last term; filterpy's
-``ExtendedKalmanFilter.predict`` does ``P = F P F^T + Q``.
-
-Update. Every CCD reading is one scalar update (a dead unit is simply absent), every PSD
-impact point a 2-row update, with filterpy's Joseph-form ``ExtendedKalmanFilter.update``.
-Each innovation passes a chi-square gate first (NIS > chi2(dof, ``gate_probability``): rejected
-and counted per sensor and anchor). The error state is injected into the nominal state
-(``Pose3.retract``) and reset.
+Update. A CCD detection gives one row per valid unit (a dead unit is simply absent), a PSD
+observation two rows per emitter. Each unit (emitter) passes its own chi-square gate first
+(NIS against its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected
+and counted per sensor and anchor); the rows that pass make one filterpy Joseph-form
+``ExtendedKalmanFilter.update`` - for this linearisation the same result as sequential
+scalar updates, at a third of the cost, and a surveyed anchor's error correlates the rows as
+it should. The error state is injected into the nominal state (``Pose3.retract``) and reset.
 
 Late and out-of-order records. Processed records and a checkpoint per epoch are kept for
 ``history_s``; a record older than the newest one rolls the filter back to the last
@@ -32,19 +32,18 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from gtsam.symbol_shorthand import B, V, X
 from scipy.stats import chi2
 
 from sensors.errors import InputError, LumenposeError
 from sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from .config import FusionConfig
-from .imu import preintegration_params
+from .imu import epoch_transition, preintegration_params
 from .models import ccd_reading, psd_impact
 from .results import EstimatedTrajectory
 from .startup import InitialState, SnapshotInitializer
@@ -99,16 +98,10 @@ class _Checkpoint:
     consecutive_rejects: int
 
 
-@dataclass(order=True)
-class _Buffered:
-    t_s: float
-    kind: int  # IMU before optical at equal times
-    seq: int
-    record: object = field(compare=False)
-
-
-def _kind(record) -> int:
-    return 0 if isinstance(record, ImuSample) else 1
+def _buffered(record, seq: int) -> tuple[float, int, int, object]:
+    """History entry ``(t_s, kind, seq, record)``: sorts by time, IMU (kind 0) before an
+    optical record at the same time, then arrival (``seq`` is unique: records never compare)."""
+    return (record.t_s, 0 if type(record) is ImuSample else 1, seq, record)
 
 
 class EkfEstimator:
@@ -133,13 +126,17 @@ class EkfEstimator:
             1: chi2.ppf(config.gate_probability, 1),
             2: chi2.ppf(config.gate_probability, 2),
         }
+        lay = config.layout
+        self._positions = {int(i): lay.positions_m[k] for k, i in enumerate(lay.ids)}
         self._R_bs = np.asarray(config.body_R_sensor, float)
         self._t_bs = np.asarray(config.body_t_sensor_m, float)
-        self._buffer: deque[_Buffered] = deque()
+        self._buffer: deque[tuple[float, int, int, object]] = deque()
         self._checkpoints: deque[_Checkpoint] = deque()
         self._seq = 0
         self._replaying = False
         self._init = SnapshotInitializer(config)
+        if config.ccd_sensor is not None:
+            self._units = ccd_reading.UnitStack.of(config.ccd_sensor.units)
         self._pre_init_imu: ImuSample | None = None  # newest sample before the start
         self.initialized = False
         self._t_last = -np.inf
@@ -151,6 +148,17 @@ class EkfEstimator:
     def process(self, record) -> None:
         """Fuse one record. Raises ``InputError``, ``UnknownAnchorError`` or
         ``LateRecordError`` for records it cannot use (after counting them)."""
+        if (
+            type(record) is ImuSample
+            and self.initialized
+            and (
+                record.t_s > self._t_last or (record.t_s == self._t_last and not self._last_optical)
+            )
+        ):  # the common case, in time order
+            self._integrate_imu(record)
+            self._last_optical = False
+            self._remember(record)
+            return
         if not isinstance(record, ImuSample | CcdDetection | PsdObservation):
             raise InputError(f"unsupported record type {type(record).__name__}")
         self._validate(record)
@@ -228,7 +236,6 @@ class EkfEstimator:
 
     # -- validation ----------------------------------------------------------------------
     def _validate(self, record) -> None:
-        lay = self.config.layout
         if isinstance(record, CcdDetection):
             if self.config.ccd_sensor is None:
                 raise InputError("CCD detection but no ccd_sensor configured")
@@ -245,7 +252,7 @@ class EkfEstimator:
         else:
             return
         for i in ids:
-            if not np.any(lay.ids == i):
+            if i not in self._positions:
                 self.counters.unknown_anchor += 1
                 raise UnknownAnchorError(f"anchor id {i} is not in the layout")
 
@@ -303,21 +310,7 @@ class EkfEstimator:
             self._t_imu = t_s
         if self._pim.deltaTij() <= 0:
             return
-        nav_j = self._pim.predict(self._nav, self._bias)
-        f = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), self._pim)
-        vals = gtsam.Values()
-        vals.insert(X(0), self._nav.pose())
-        vals.insert(V(0), self._nav.velocity())
-        vals.insert(X(1), nav_j.pose())
-        vals.insert(V(1), nav_j.velocity())
-        vals.insert(B(0), self._bias)
-        vals.insert(B(1), self._bias)
-        A, _ = f.linearize(vals).jacobian()  # columns X0 V0 X1 V1 B0 B1 (6 3 6 3 6 6)
-        Ai = np.hstack([A[:, 0:9], A[:, 18:24]])
-        Aj = np.hstack([A[:, 9:18], A[:, 24:30]])
-        Aj_inv = np.linalg.inv(Aj)
-        self.kf.F = -Aj_inv @ Ai
-        self.kf.Q = Aj_inv @ Aj_inv.T
+        nav_j, self.kf.F, self.kf.Q = epoch_transition(self._pim, self._nav, self._bias)
         if self._gap_s > 0:
             self.kf.Q = self.kf.Q + self._gap_noise(self._gap_s)
             self._gap_s = 0.0
@@ -351,88 +344,97 @@ class EkfEstimator:
         return pose.rotation().matrix(), pose.translation()
 
     def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray | float:
+        """Rows' covariance from the anchor's survey error (correlated across rows)."""
         s = self.config.anchor_sigma_m
         if s == 0.0:
             return 0.0
-        H = np.atleast_2d(H_anchor)
-        return (s * s) * (H @ H.T)
+        return (s * s) * (H_anchor @ H_anchor.T)
 
     def _update_ccd(self, det: CcdDetection) -> None:
-        sensor = self.config.ccd_sensor
-        Xa = self.config.layout.position(det.anchor_id)
+        """One row per valid unit (a dead unit is absent), each gated on its own; the rows
+        that pass make one Joseph update (the sequential scalar updates' result to first
+        order, and a surveyed anchor's error correlates the rows as it should)."""
         key = ("ccd", det.anchor_id)
-        surveyed = self.config.anchor_sigma_m > 0
-        mask = self._mask = np.zeros(len(det.readings_m), dtype=bool)
-        for u in np.flatnonzero(det.valid):
-            R, t = self._pose_rt()
-            unit = sensor.units[u]
-            if surveyed:
-                pr = ccd_reading.predict(unit, R, t, self._R_bs, self._t_bs, Xa)
-                z_hat, H_pose, front = pr.z_m, pr.H_pose, pr.in_front
-                Rm = np.array([[det.sigma_m**2]]) + self._anchor_cov(pr.H_anchor)
-            else:
-                z_hat, H_pose, front = ccd_reading.predict_pose(
-                    unit, R, t, self._R_bs, self._t_bs, Xa
-                )
-                Rm = np.array([[det.sigma_m**2]])
-            if not (front and np.isfinite(z_hat)):
+        rows = np.flatnonzero(det.valid)
+        self._mask = np.zeros(len(det.readings_m), dtype=bool)
+        if rows.size == 0:
+            return
+        R, t = self._pose_rt()
+        Xa = self._positions[det.anchor_id]
+        z_hat, H_pose, H_anchor, front = ccd_reading.predict_stack(
+            self._units, rows, R, t, self._R_bs, self._t_bs, Xa
+        )
+        Rm = det.sigma_m**2 * np.eye(rows.size) + self._anchor_cov(H_anchor)
+        usable = front & np.isfinite(z_hat)
+        if not usable.all():
+            for _ in range(int(np.count_nonzero(~usable))):
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, det.t_s)
-                continue
-            H = np.zeros((1, 15))
-            H[0, :6] = H_pose
-            mask[u] = self._fuse(
-                np.array([[det.readings_m[u]]]), np.array([[z_hat]]), H, Rm, key, det.t_s
-            )
+        H = np.zeros((rows.size, 15))
+        H[:, :6] = H_pose
+        ok = self._fuse(det.readings_m[rows], z_hat, H, Rm, usable, [key] * rows.size, 1, det.t_s)
+        self._mask[rows] = ok
 
     def _update_psd(self, obs: PsdObservation) -> None:
+        """Two rows per emitter, gated per emitter; the emitters that pass: one update."""
         cam = self.config.psd_camera
-        mask = self._mask = np.zeros(len(obs.emitter_ids), dtype=bool)
-        for j, (eid, m, cov) in enumerate(
-            zip(obs.emitter_ids, obs.impacts_m, obs.covariances_m2, strict=True)
-        ):
-            R, t = self._pose_rt()
-            Xa = self.config.layout.position(int(eid))
-            pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, Xa)
-            key = ("psd", int(eid))
+        n = len(obs.emitter_ids)
+        R, t = self._pose_rt()
+        z_hat = np.empty(2 * n)
+        H = np.zeros((2 * n, 15))
+        H_anchor = np.empty((2 * n, 3))
+        Rm = np.zeros((2 * n, 2 * n))
+        usable = np.ones(n, dtype=bool)
+        keys = [("psd", int(e)) for e in obs.emitter_ids]
+        for j, eid in enumerate(obs.emitter_ids):
+            pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, self._positions[int(eid)])
+            sl = slice(2 * j, 2 * j + 2)
+            z_hat[sl], H[sl, :6], H_anchor[sl] = pr.z_m, pr.H_pose, pr.H_anchor
+            Rm[sl, sl] = obs.covariances_m2[j]
             if not pr.in_front:
+                usable[j] = False
                 self.counters.behind_sensor += 1
-                self._status(key, False, np.nan, np.inf, obs.t_s)
-                continue
-            H = np.zeros((2, 15))
-            H[:, :6] = pr.H_pose
-            Rm = cov + self._anchor_cov(pr.H_anchor)
-            mask[j] = self._fuse(m.reshape(2, 1), pr.z_m.reshape(2, 1), H, Rm, key, obs.t_s)
+                self._status(keys[j], False, np.nan, np.inf, obs.t_s)
+        Rm = Rm + self._anchor_cov(H_anchor)
+        self._mask = self._fuse(obs.impacts_m.ravel(), z_hat, H, Rm, usable, keys, 2, obs.t_s)
 
-    def _fuse(self, z, h, H, Rm, key, t_s) -> bool:
+    def _fuse(self, z, h, H, Rm, usable, keys, dof: int, t_s: float) -> np.ndarray:
+        """Gate each block of ``dof`` rows (NIS against its own marginal ``S``), then one
+        filterpy Joseph update with the blocks that pass. Returns the accepted blocks."""
         y = z - h
         S = H @ self.kf.P @ H.T + Rm
-        if len(y) == 1:
-            nis = float(y[0, 0] ** 2 / S[0, 0])
-        else:
-            nis = float((y.T @ np.linalg.solve(S, y))[0, 0])
-        ratio = nis / self._gate[len(y)]
-        if ratio > 1.0:
+        ok = np.zeros(len(keys), dtype=bool)
+        for j in [k for k, u in enumerate(usable.tolist()) if u]:
+            sl = slice(dof * j, dof * j + dof)
+            yj = y[sl]
+            nis = float(yj @ np.linalg.solve(S[sl, sl], yj)) if dof > 1 else yj[0] ** 2 / S[j, j]
+            ratio = nis / self._gate[dof]
+            ok[j] = ratio <= 1.0
+            self._status(keys[j], bool(ok[j]), float(np.linalg.norm(yj)), ratio, t_s)
+            if ok[j]:
+                self._consecutive_rejects = 0
+                continue
             self.counters.gate_rejects += not self._replaying
             self._consecutive_rejects += 1
-            self._status(key, False, float(np.linalg.norm(y)), ratio, t_s)
             if self._consecutive_rejects >= self.config.reset_after_rejects:
                 self._diverged = True
-            return False
-        self._consecutive_rejects = 0
+        if not ok.any():
+            return ok
+        if not ok.all():
+            idx = np.flatnonzero(np.repeat(ok, dof))
+            z, h, H, Rm = z[idx], h[idx], H[idx], Rm[idx][:, idx]
+        hs = h.reshape(-1, 1)
         self.kf.x = np.zeros((15, 1))
-        self.kf.update(z, lambda _x: H, lambda _x: h, R=Rm)  # Joseph form
+        self.kf.update(z.reshape(-1, 1), lambda _x: H, lambda _x: hs, R=Rm)  # Joseph form
         self._inject(self.kf.x.ravel())
-        self.counters.readings_fused += not self._replaying
-        self._status(key, True, float(np.linalg.norm(y)), ratio, t_s)
-        return True
+        self.counters.readings_fused += (not self._replaying) * int(np.count_nonzero(ok))
+        return ok
 
     def _inject(self, dx: np.ndarray) -> None:
         pose = self._nav.pose().retract(dx[0:6])
         vel = self._nav.velocity() + dx[6:9]
         self._nav = gtsam.NavState(pose, vel)
-        b = self._bias.vector() + dx[9:15]
-        self._bias = gtsam.imuBias.ConstantBias(b[0:3], b[3:6])
+        self._bias = self._bias.retract(dx[9:15])
         self.kf.x = np.zeros((15, 1))  # the PIM takes the new bias once the epoch is done
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
@@ -481,9 +483,9 @@ class EkfEstimator:
 
     def _remember(self, record) -> None:
         self._seq += 1
-        self._buffer.append(_Buffered(record.t_s, _kind(record), self._seq, record))
+        self._buffer.append(_buffered(record, self._seq))
         horizon = self._t_last - self.config.history_s - 0.1
-        while self._buffer and self._buffer[0].t_s < horizon:
+        while self._buffer[0][0] < horizon:
             self._buffer.popleft()
 
     def _late(self, record) -> None:
@@ -522,14 +524,13 @@ class EkfEstimator:
             self.counters.psd += 1
         else:
             self.counters.imu += 1
-        insort = _Buffered(record.t_s, _kind(record), self._seq, record)
-        items = sorted([b for b in self._buffer if b.t_s > cp.t_s] + [insort])
-        self._buffer = deque([b for b in self._buffer if b.t_s <= cp.t_s] + items)
+        items = sorted([b for b in self._buffer if b[0] > cp.t_s] + [_buffered(record, self._seq)])
+        self._buffer = deque([b for b in self._buffer if b[0] <= cp.t_s] + items)
         self._t_last = cp.t_s
         self._replaying = True
         self.counters.replays += 1
         try:
             for b in items:
-                self._apply(b.record)
+                self._apply(b[3])
         finally:
             self._replaying = False

@@ -128,6 +128,27 @@ def test_outliers_are_rejected_by_the_gate(flight_ccd):
     assert ate(out, sc.truth_at, 3.0).pos_rmse_m < 2.0 * ref
 
 
+def test_one_bad_unit_in_a_detection_is_rejected_alone(flight_ccd):
+    """Per-unit gating inside the stacked update: a 50-sigma error on one unit's reading
+    rejects that unit only; the detection's other readings are fused."""
+    sc, cfg, _ = flight_ccd
+    recs = list(sc.records)
+    k = next(
+        i
+        for i, r in enumerate(recs)
+        if isinstance(r, CcdDetection) and r.t_s > 3.0 and r.valid.all()
+    )
+    d = recs[k]
+    readings = d.readings_m.copy()
+    readings[1] += 50 * d.sigma_m
+    recs[k] = CcdDetection(d.t_s, d.anchor_id, readings, d.sigma_m)
+    ekf = EkfEstimator(cfg)
+    out = ekf.run(recs[: k + 1])
+    assert out.accepted[-1].tolist() == [True, False, True, True]
+    st = ekf.status[("ccd", d.anchor_id)]
+    assert st.last_test_ratio < 1.0 and st.rejected >= 1
+
+
 def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
     # walking pace: the zero-order hold across the gap plus gap noise keeps the filter;
     # (a 200 deg/s flight does not survive a 0.5 s gap: see the accuracy benchmark)

@@ -41,9 +41,11 @@ def test_ccd_reading_jacobians_match_numerical(u):
     )
     h = lambda x: np.array([ccd_reading.predict(unit, R, T, R_BS, T_BS, x).z_m])  # noqa
     assert np.allclose(pr.H_anchor, numerical_jacobian(h, X)[0], rtol=1e-6, atol=1e-10)
-    z, H, front = ccd_reading.predict_pose(unit, R, T, R_BS, T_BS, X)  # the filter's path
-    assert z == pr.z_m and front == pr.in_front
-    assert np.allclose(H, pr.H_pose, rtol=1e-12, atol=1e-15)
+    stack = ccd_reading.UnitStack.of(CCD.units)  # the filter's path, all units at once
+    z, H, Ha, front = ccd_reading.predict_stack(stack, np.array([u]), R, T, R_BS, T_BS, X)
+    assert z[0] == pytest.approx(pr.z_m, rel=1e-14) and front[0] == pr.in_front
+    assert np.allclose(H[0], pr.H_pose, rtol=1e-12, atol=1e-15)
+    assert np.allclose(Ha[0], pr.H_anchor, rtol=1e-12, atol=1e-15)
 
 
 def test_psd_impact_jacobians_match_numerical():

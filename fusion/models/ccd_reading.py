@@ -48,21 +48,53 @@ def predict(unit: Odiu, R, t, R_bs, t_bs, X) -> ReadingPrediction:
     )
 
 
-def predict_pose(unit: Odiu, R, t, R_bs, t_bs, X) -> tuple[float, np.ndarray, bool]:
-    """Fast path for the filter: ``(z, H_pose (6,), in_front)`` only.
+@dataclass(frozen=True)
+class UnitStack:
+    """A sensor's units as arrays, to predict every reading of one detection at once."""
 
-    With ``g = R_bs dh/dp_s`` (row vector ``dh R_bs^T``), ``H_pose = [g x p_b, -g]`` because
-    ``g^T [p_b]x = (g x p_b)^T`` - the same Jacobian as :func:`predict` (tested)."""
+    lens_a: np.ndarray  # (n, 3) lens axis point a_u, m
+    axis: np.ndarray  # (n, 3) CCD direction e_u
+    optical_axis: np.ndarray  # (n, 3) o_u
+    a_e: np.ndarray  # (n,) a_u . e_u, m
+    focal_m: np.ndarray  # (n,)
+
+    @classmethod
+    def of(cls, units) -> UnitStack:
+        return cls(
+            np.array([u.lens_a for u in units]),
+            np.array([u.axis for u in units]),
+            np.array([u.optical_axis for u in units]),
+            np.array([u.lens_a @ u.axis for u in units]),
+            np.array([u.focal_length_m for u in units]),
+        )
+
+
+def predict_stack(
+    stack: UnitStack, rows: np.ndarray, R, t, R_bs, t_bs, X
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fast path for the filter: readings of units ``rows`` at once.
+
+    Returns ``(z (k,), H_pose (k, 6), H_anchor (k, 3), in_front (k,))``. Per unit, with
+    ``q = p_s - a``, ``alpha = q.e``, ``gamma = q.o``: ``z = a.e - f alpha / gamma`` and
+    ``dz/dp_s = -f (gamma e - alpha o) / gamma^2`` (``Odiu.reading_and_jacobian_1``). With
+    ``g = R_bs dz/dp_s``: ``H_pose = [g x p_b, -g]`` (``g^T [p_b]x = (g x p_b)^T``) and
+    ``H_anchor = g^T R^T`` - the same numbers as :func:`predict` (tested)."""
     p_b = R.T @ (X - t)
     p_s = R_bs.T @ (p_b - t_bs)
-    z, dh, front = unit.reading_and_jacobian_1(p_s)
-    g = R_bs @ dh
-    H = np.empty(6)
-    H[0] = g[1] * p_b[2] - g[2] * p_b[1]
-    H[1] = g[2] * p_b[0] - g[0] * p_b[2]
-    H[2] = g[0] * p_b[1] - g[1] * p_b[0]
-    H[3:] = -g
-    return z, H, front
+    e, o, f = stack.axis[rows], stack.optical_axis[rows], stack.focal_m[rows]
+    q = p_s - stack.lens_a[rows]
+    alpha = (q * e).sum(axis=1)
+    gamma = (q * o).sum(axis=1)
+    front = gamma > 1e-9
+    gamma = np.where(front, gamma, 1.0)  # behind the lens: reported, never fused
+    z = stack.a_e[rows] - f * alpha / gamma
+    dh = (-f / (gamma * gamma))[:, None] * (gamma[:, None] * e - alpha[:, None] * o)
+    g = dh @ R_bs.T  # rows g_u^T
+    x, y, w = p_b.tolist()
+    H = np.empty((len(rows), 6))
+    H[:, :3] = g @ np.array([[0.0, -w, y], [w, 0.0, -x], [-y, x, 0.0]])  # g x p_b = g [p_b]x
+    H[:, 3:] = -g
+    return z, H, g @ R.T, front
 
 
 def unit_camera(unit: Odiu):
