@@ -4,6 +4,9 @@ from pathlib import Path
 
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import net  # noqa: E402,F401 - the fixture
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

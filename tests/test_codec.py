@@ -39,7 +39,7 @@ def test_every_record_round_trips_exactly():
     pose = codec.PoseMsg(4.0, np.array([1.0, 2, 3]), np.array([1.0, 0, 0, 0]), np.zeros(3), cov)
     back = _round(pose)
     assert np.array_equal(back.cov, cov) and len(codec.encode(pose)) == 4 + 257
-    line = codec.RawCcdLine(5.0, 2, np.arange(3648, dtype=np.uint16))
+    line = codec.RawCcdLine(5.0, 7, 2, np.arange(3648, dtype=np.uint16))
     assert np.array_equal(_round(line).pixels, line.pixels)
     blk = codec.RawPsdBlock(6.0, 50_000.0, np.ones((500, 4), np.float32))
     assert _round(blk).samples_v.shape == (500, 4)

@@ -7,15 +7,11 @@ bounded in time and reaped in ``finally``.
 
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
-import uuid
 
 import numpy as np
-import pytest
 import zenoh
+from procs import wait_done
 
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
@@ -24,87 +20,6 @@ from transport.anchors import config_from_doc
 from transport.logs import read_log
 from transport.session import make_config
 from transport.smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_port(port: int, timeout_s: float = 20.0) -> None:
-    """Wait until a spawned process listens (its imports take a second or two)."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    pytest.fail(f"nothing listens on port {port} after {timeout_s} s")
-
-
-class Net:
-    def __init__(self):
-        self.port = free_port()
-        self.prefix = "t" + uuid.uuid4().hex[:8]
-        self.procs = []
-
-    @property
-    def hub(self):
-        return f"tcp/127.0.0.1:{self.port}"
-
-    def listening(self):
-        wait_port(self.port)
-
-    def flags(self, listen=False):
-        f = ["--no-multicast", "--prefix", self.prefix]
-        return f + (["--listen", self.hub] if listen else ["--connect", self.hub])
-
-    def spawn(self, *args):
-        # output to files, never to an unread pipe (a full pipe blocks the child)
-        import tempfile
-
-        err = tempfile.TemporaryFile()
-        p = subprocess.Popen(
-            [sys.executable, "-m", "transport.cli", *args],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-            start_new_session=True,
-        )
-        p.err_file = err
-        self.procs.append(p)
-        return p
-
-    def session(self):
-        return zenoh.open(make_config("peer", connect=[self.hub], multicast=False))
-
-    def close(self):
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-
-
-@pytest.fixture
-def net():
-    n = Net()
-    try:
-        yield n
-    finally:
-        n.close()
-
-
-def _wait(p, timeout):
-    try:
-        return p.wait(timeout)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"process {p.args} did not finish in {timeout} s")
 
 
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
@@ -127,13 +42,13 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         "2.0",
         *net.flags(),
     )
-    assert _wait(pub, 30) == 0
+    assert wait_done(pub, 30) == 0
     time.sleep(1.5)
     fuse.send_signal(signal.SIGTERM)
-    _wait(fuse, 10)
+    wait_done(fuse, 10)
     time.sleep(0.5)
     rec.send_signal(signal.SIGTERM)
-    assert _wait(rec, 10) == 0
+    assert wait_done(rec, 10) == 0
     agents = records_from_log(log, net.prefix)
     a = agents["a1"]
     assert a["anchors"] is not None and a["refused"] == 0
@@ -196,10 +111,10 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         "--startup-s",
         "1.0",
     )
-    assert _wait(rp, 30) == 0
+    assert wait_done(rp, 30) == 0
     time.sleep(1.0)
     rec2.send_signal(signal.SIGTERM)
-    assert _wait(rec2, 10) == 0
+    assert wait_done(rec2, 10) == 0
     b = records_from_log(log2, other)["a1"]
     assert len(b["records"]) == len(a["records"])
     assert [r.t_s for r in b["records"]] == [r.t_s for r in a["records"]]
@@ -259,7 +174,7 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
                 break
             time.sleep(0.2)
     fuse.send_signal(signal.SIGTERM)
-    _wait(fuse, 10)
+    wait_done(fuse, 10)
     mine = [g for g in got if g.get("agent") == "a2"]
     fuse.err_file.seek(0)
     assert mine, f"no status from the node; saw {set(seen)} {len(seen)}"
@@ -290,10 +205,10 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         s.declare_subscriber(
             f"{net.prefix}/a3/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
         )
-        _wait(pub, 30)
+        wait_done(pub, 30)
         time.sleep(1.0)
     fuse.send_signal(signal.SIGTERM)
-    _wait(fuse, 10)
+    wait_done(fuse, 10)
     assert len(got) > 1000
     assert got[0].t_s > 1.0  # it joined late (records before it started are not replayed)
 
@@ -338,7 +253,7 @@ def test_router_mode_with_two_clients(net):
         time.sleep(0.5)
     assert len(got) == 50
     router.send_signal(signal.SIGTERM)
-    assert _wait(router, 10) == 0
+    assert wait_done(router, 10) == 0
 
 
 def test_publisher_killed_and_restarted_mid_run(net):
@@ -368,10 +283,10 @@ def test_publisher_killed_and_restarted_mid_run(net):
         t_crash = max(m.t_s for m in got)
         time.sleep(1.0)
         pub2 = net.spawn(*args, "--start-s", str(round(t_crash + 1.5, 3)))
-        assert _wait(pub2, 30) == 0
+        assert wait_done(pub2, 30) == 0
         time.sleep(1.0)
     fuse.send_signal(signal.SIGTERM)
-    _wait(fuse, 10)
+    wait_done(fuse, 10)
     after = [m for m in got if m.t_s > t_crash + 2.5]
     assert len(after) > 2000  # the node kept going and fused the restarted stream
     from sensors.scenario import preset, simulate
@@ -406,11 +321,11 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
                 f"{net.prefix}/a6/{k}",
                 lambda m, k=k: got[k].append(codec.decode(m.payload.to_bytes())),
             )
-        _wait(pub, 40)
+        wait_done(pub, 40)
         time.sleep(2.0)
     for p in (fuse, smooth):
         p.send_signal(signal.SIGTERM)
-        _wait(p, 10)
+        wait_done(p, 10)
     from sensors.scenario import preset, simulate
 
     sc = simulate(preset("walk", "psd", 8.0), 1)

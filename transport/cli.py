@@ -104,7 +104,27 @@ def build_parser() -> argparse.ArgumentParser:
     add_session_args(p)
     p.add_argument("--max-s", type=float, default=0.0)
 
-    sub.add_parser("publish-device", help="(not built yet) device front-end publisher")
+    p = sub.add_parser(
+        "publish-device",
+        help="read a device's raw frame stream, run the front-ends, publish records",
+        description="Frame format: transport/device.py and the README.",
+    )
+    add_session_args(p)
+    p.add_argument("--source", required=True, help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT")
+    p.add_argument("--agent", default="device1")
+    p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
+    p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
+    p.add_argument("--imu", choices=("bmi088", "adis16470"), default="bmi088")
+    p.add_argument("--publish-raw", action="store_true", help="also publish raw/ccd, raw/psd")
+    p.add_argument("--speed", type=float, default=1.0, help="file: x real time (0: no pacing)")
+    p.add_argument("--max-s", type=float, default=0.0, help="stop after (0: at the end)")
+    p.add_argument("--startup-s", type=float, default=0.5)
+
+    p = sub.add_parser(
+        "device-frames", help="write a simulated device's raw frame stream (for publish-device)"
+    )
+    _sim_args(p)
+    p.add_argument("out", help="file to write")
     return ap
 
 
@@ -166,12 +186,17 @@ def main(argv=None) -> int:
 
         return run_demo(args)
     if args.cmd == "publish-device":
-        print(
-            "publish-device is not built yet: the raw-signal front-ends exist "
-            "(sensors.ccd_line, sensors.psd_signal) but no device stream reader does",
-            file=sys.stderr,
-        )
-        return 2
+        from .device import run_device_publisher
+
+        return run_device_publisher(args)
+    if args.cmd == "device-frames":
+        from .device import simulated_frames
+
+        sc = nodes.scenario_from_args(args)
+        with open(args.out, "wb") as f:
+            n = sum(f.write(frame) > 0 for _, frame in simulated_frames(sc, args.seed))
+        print(f"wrote {n} frames ({sc.config.duration_s:g} s) to {args.out}")
+        return 0
     return 1  # pragma: no cover
 
 

@@ -9,7 +9,7 @@ then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
     4 POSE     t f8 | p 3 f8 | q_wxyz 4 f8 | v 3 f8 | cov 21 f8 (upper triangle of the
                6x6 pose covariance, [omega, p] order, row-major) | flags u1          257
     5 STATUS   UTF-8 JSON object (once a second; human-readable on purpose)
-    6 RAWCCD   t f8 | unit u1 | n u2 | pixels n u2 (ADC counts)                     11+2n
+    6 RAWCCD   t f8 | anchor u4 | unit u1 | n u2 | pixels n u2 (ADC counts)        15+2n
     7 RAWPSD   t0 f8 | fs f8 | n u4 | samples n x 4 f4 (V, anodes X1 X2 Y1 Y2)       20+16n
     8 ANCHORS  UTF-8 JSON: {"sensor": "ccd"|"psd", "imu": name, "anchors": [{id,x,y,z,..}]}
 
@@ -49,7 +49,7 @@ _CCD = struct.Struct("<dIdB")
 _PSD_HEAD = struct.Struct("<dB")
 _PSD_ITEM = struct.Struct("<Iddddd")
 _POSE = struct.Struct("<d3d4d3d21dB")
-_RAWCCD = struct.Struct("<dBH")
+_RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
 _IU = np.triu_indices(6)
 
@@ -70,7 +70,10 @@ class PoseMsg:
 
 @dataclass(frozen=True)
 class RawCcdLine:
+    """One unit's line image of one exposure; ``anchor_id``: the LED flashing in its slot."""
+
     t_s: float
+    anchor_id: int
     unit: int
     pixels: np.ndarray  # uint16
 
@@ -112,7 +115,7 @@ def encode(msg) -> bytes:
         )
     if isinstance(msg, RawCcdLine):
         px = np.asarray(msg.pixels, dtype="<u2")
-        return _hdr(RAWCCD) + _RAWCCD.pack(msg.t_s, msg.unit, len(px)) + px.tobytes()
+        return _hdr(RAWCCD) + _RAWCCD.pack(msg.t_s, msg.anchor_id, msg.unit, len(px)) + px.tobytes()
     if isinstance(msg, RawPsdBlock):
         s = np.asarray(msg.samples_v, dtype="<f4").reshape(-1, 4)
         return _hdr(RAWPSD) + _RAWPSD.pack(msg.t0_s, msg.fs_hz, len(s)) + s.tobytes()
@@ -219,10 +222,10 @@ def decode(payload) -> object:
         if t == RAWCCD:
             if len(body) < _RAWCCD.size:
                 raise DecodeError("rawccd: truncated header")
-            ts, unit, n = _RAWCCD.unpack_from(body)
+            ts, anchor, unit, n = _RAWCCD.unpack_from(body)
             _size("rawccd", len(body), _RAWCCD.size + 2 * n)
             _finite("rawccd", ts)
-            return RawCcdLine(ts, unit, np.frombuffer(body, "<u2", n, _RAWCCD.size).copy())
+            return RawCcdLine(ts, anchor, unit, np.frombuffer(body, "<u2", n, _RAWCCD.size).copy())
         if t == RAWPSD:
             if len(body) < _RAWPSD.size:
                 raise DecodeError("rawpsd: truncated header")

@@ -6,6 +6,7 @@
     <prefix>/<agent>/status                                node status, once a second (JSON)
     <prefix>/<agent>/truth                                 ground truth (simulated agents only)
     <prefix>/<agent>/anchors                               anchor map (queryable)
+    <prefix>/<agent>/device/status                         device publisher counters (JSON, 1 Hz)
 
 The default prefix is ``lumenpose``; tests use a unique prefix each, so that runs on one
 machine (zenoh scouts peers by multicast on loopback) never see each other's topics.
