@@ -168,15 +168,21 @@ class BatchEstimator:
     def process(self, record) -> None:
         self.records.append(record)
 
-    def run(self, records=None) -> EstimatedTrajectory:
+    def run(self, records=None, stage=None) -> EstimatedTrajectory:
+        """Smooth every record given so far. ``stage(name)``, if given, is called as each
+        stage starts: ``"ekf"`` (initial pass), ``"graph"``, ``"lm"``, ``"marginals"``."""
+        stage = stage or (lambda _name: None)
         if records is not None:
             self.records.extend(records)
         recs = sorted(self.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
+        stage("ekf")
         ekf = EkfEstimator(self.config, self.initial)
         for r in recs:
             ekf.process(r)
         init_traj = ekf.trajectory()
+        stage("graph")
         graph, values, times = build_batch_graph(self.config, recs, init_traj)
+        stage("lm")
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.max_iterations)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
@@ -186,6 +192,8 @@ class BatchEstimator:
         self.error_final = graph.error(self.result)
         self.graph = graph
         traj = EstimatedTrajectory()
+        if self.covariances:
+            stage("marginals")
         marg = gtsam.Marginals(graph, self.result) if self.covariances else None
         for k, t in enumerate(times):
             cov = np.full((15, 15), np.nan)

@@ -238,12 +238,17 @@ def test_publish_device_over_loopback_udp_with_a_corrupted_datagram(net, ccd_wal
     assert json.loads(json.dumps(final))["spots"]["ok"] > 0
 
 
-def test_device_frames_file_is_published_to_its_end(net, tmp_path):
+def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monkeypatch):
     from transport.cli import main
 
     path = tmp_path / "psd.lpf"
     args = ["--sensor", "psd", "--scenario", "hover", "--duration", "1", "--seed", "3"]
+    assert main(["device-frames", *args, str(tmp_path / "quiet.lpf")]) == 0
+    assert "frame/s" not in capsys.readouterr().err  # no bar when stderr is not a terminal
+    monkeypatch.setenv("LUMENPOSE_PROGRESS", "1")
     assert main(["device-frames", *args, str(path)]) == 0
+    assert "device-frames" in capsys.readouterr().err  # the bar, forced on
+    assert path.read_bytes() == (tmp_path / "quiet.lpf").read_bytes()  # seeded: same stream
     p = net.spawn(
         "publish-device", "--source", f"file:{path}", "--sensor", "psd", "--agent", "dev3",
         "--speed", "0", *net.flags(listen=True), "--startup-s", "2", "--max-s", "60",

@@ -191,10 +191,12 @@ def main(argv=None) -> int:
         return run_device_publisher(args)
     if args.cmd == "device-frames":
         from .device import simulated_frames
+        from .progress import progress
 
         sc = nodes.scenario_from_args(args)
+        frames = progress(simulated_frames(sc, args.seed), desc="device-frames", unit="frame")
         with open(args.out, "wb") as f:
-            n = sum(f.write(frame) > 0 for _, frame in simulated_frames(sc, args.seed))
+            n = sum(f.write(frame) > 0 for _, frame in frames)
         print(f"wrote {n} frames ({sc.config.duration_s:g} s) to {args.out}")
         return 0
     return 1  # pragma: no cover

@@ -30,6 +30,7 @@ from sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
 from .anchors import config_from_doc, map_doc
+from .progress import progress
 from .session import config_from_args, octet, stop_event
 from .topics import agent_of, key
 
@@ -402,7 +403,7 @@ def run_replay(args) -> int:
         time.sleep(args.startup_s)
         t0_log = msgs[0][2] if msgs else 0
         t0 = time.monotonic()
-        for k, payload, t_ns in msgs:
+        for k, payload, t_ns in progress(msgs, desc="replay", unit="msg"):
             if stop.is_set():
                 break
             if args.prefix_from and k.startswith(args.prefix_from + "/"):

@@ -17,6 +17,7 @@ from sensors.records import CcdDetection, ImuSample, PsdObservation
 from . import codec
 from .anchors import config_from_doc
 from .logs import read_log
+from .progress import progress
 from .topics import agent_of
 
 
@@ -95,11 +96,18 @@ def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> d
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = {"log": str(path), "agents": {}}
-    for agent, a in records_from_log(path, prefix).items():
-        if a["anchors"] is None or not a["records"]:
-            continue
+    agents = {
+        k: a for k, a in records_from_log(path, prefix).items() if a["anchors"] and a["records"]
+    }
+    bar = progress(total=4 * len(agents), desc="smooth", unit="stage")
+    for agent, a in agents.items():
         cfg = config_from_doc(a["anchors"])
-        traj = BatchEstimator(cfg, covariances=True).run(a["records"])
+
+        def stage(name: str, agent=agent) -> None:
+            bar.set_description(f"smooth {agent}: {name}")
+            bar.update(1)
+
+        traj = BatchEstimator(cfg, covariances=True).run(a["records"], stage=stage)
         stem = Path(path).stem
         tum = out_dir / f"{stem}_{agent}_batch.tum"
         traj.to_tum(tum)
@@ -127,6 +135,7 @@ def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> d
         if plot:
             entry["png"] = str(_plot(traj, a["truth"], out_dir / f"{stem}_{agent}.png", agent))
         report["agents"][agent] = entry
+    bar.close()
     (out_dir / f"{Path(path).stem}_report.json").write_text(json.dumps(report, indent=1))
     return report
 
