@@ -49,6 +49,16 @@ class ImuSample:
         object.__setattr__(self, "gyro_rad_s", g)
         object.__setattr__(self, "accel_m_s2", a)
 
+    @classmethod
+    def trusted(cls, t_s: float, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> ImuSample:
+        """Without the checks, for a decoder that has already made them (finite float64
+        arrays of shape (3,), finite float time): 5x cheaper on the node's hot path."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "t_s", t_s)
+        object.__setattr__(obj, "gyro_rad_s", gyro_rad_s)
+        object.__setattr__(obj, "accel_m_s2", accel_m_s2)
+        return obj
+
 
 @dataclass(frozen=True, eq=False)
 class CcdDetection:

@@ -339,3 +339,29 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     assert n_ekf > 4000 and n_fl > 400  # IMU rate vs one state per PSD window
     assert all(m.flags == 1 for m in got["pose/smoothed"])
     assert r_fl < 5e-3 and r_ekf < 5e-3
+
+
+def test_node_asks_for_a_missing_map_without_blocking_its_loop():
+    from sensors.imu import ImuSpec
+    from sensors.layouts import ccd_paper_layout
+    from sensors.records import ImuSample
+    from transport.anchors import map_doc
+    from transport.nodes import FusionNode
+
+    prefix = "m" + os.urandom(4).hex()
+    imu = codec.encode(ImuSample(0.001, np.zeros(3), np.array([0.0, 0.0, 9.81])))
+    with zenoh.open(make_config("peer", multicast=False)) as s:
+        node = FusionNode(s, prefix, map_timeout_s=2.0, reorder_s=0.0)
+        node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
+        t0 = time.monotonic()
+        assert node.step(0.0)
+        assert time.monotonic() - t0 < 0.2  # the query is in flight, the loop goes on
+        assert "x" not in node.ekfs and len(node.pending["x"]) == 1
+        doc = codec.encode_json(codec.ANCHORS, map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088()))
+        s.declare_queryable(f"{prefix}/x/anchors", lambda q: q.reply(f"{prefix}/x/anchors", doc))
+        node._map_asked.clear()  # as if the first query had timed out
+        node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
+        t_end = time.monotonic() + 5.0
+        while "x" not in node.ekfs and time.monotonic() < t_end:
+            node.step(0.05)
+        assert "x" in node.ekfs and node.received_ok["x"] == 2

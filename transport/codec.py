@@ -163,7 +163,7 @@ def decode(payload) -> object:
             a = np.frombuffer(body, "<f8", 7)
             if not np.isfinite(a).all():
                 raise DecodeError("imu: non-finite value")
-            return ImuSample(float(a[0]), a[1:4].copy(), a[4:7].copy())
+            return ImuSample.trusted(float(a[0]), a[1:4].copy(), a[4:7].copy())
         if t == CCD:
             if len(body) < _CCD.size:
                 raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")

@@ -15,7 +15,8 @@ import pickle
 import queue
 import sys
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
+from dataclasses import replace
 
 import numpy as np
 import zenoh
@@ -175,10 +176,11 @@ class FusionNode:
         self.counts: dict[str, int] = defaultdict(int)  # records handed to the EKF
         self.received_ok: dict[str, int] = defaultdict(int)  # valid sensor records received
         self.errors: dict[str, int] = defaultdict(int)
-        self.latency: list[float] = []
+        self.latency: deque[float] = deque(maxlen=5000)  # the status's window
         self.map_timeout_s = map_timeout_s
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._pubs: dict[tuple[str, str], object] = {}
+        self._map_asked: dict[str, float] = {}
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
             for k in ("imu", "ccd", "psd", "anchors")
@@ -193,13 +195,20 @@ class FusionNode:
             self._pubs[k] = _publisher(self.s, key(self.prefix, agent, kind), msg_type)
         return self._pubs[k]
 
-    def _config(self, agent: str, doc: dict | None = None) -> FusionConfig | None:
-        if doc is None:
-            for reply in self.s.get(key(self.prefix, agent, "anchors"), timeout=self.map_timeout_s):
-                if reply.ok is not None:
-                    doc = codec.decode(reply.ok.payload.to_bytes())
-                    break
-        return None if doc is None else config_from_doc(doc)
+    def _query_map(self, agent: str) -> None:
+        """Ask for the agent's anchor map without waiting: the reply comes back through the
+        queue as an ``anchors`` payload (re-asked every ``map_timeout_s`` until it does)."""
+        now = time.monotonic()
+        if now - self._map_asked.get(agent, -np.inf) < self.map_timeout_s:
+            return
+        self._map_asked[agent] = now
+        k = key(self.prefix, agent, "anchors")
+
+        def on_reply(reply, k=k) -> None:  # zenoh thread: no work here
+            if reply.ok is not None:
+                self.q.put((k, reply.ok.payload.to_bytes(), time.monotonic()))
+
+        self.s.get(k, on_reply, timeout=self.map_timeout_s)
 
     def step(self, timeout_s: float = 0.05) -> bool:
         try:
@@ -220,20 +229,14 @@ class FusionNode:
         if kind == "anchors":
             if agent not in self.ekfs:
                 try:
-                    self._start(agent, self._config(agent, msg))
+                    self._start(agent, config_from_doc(msg))
                 except codec.DecodeError as exc:
                     self.refused[agent] += 1
                     log.warning("refused anchor map on %s: %s", k, exc)
             return True
         if agent not in self.ekfs:
             self.pending[agent].append(msg)
-            if len(self.pending[agent]) == 1:
-                try:
-                    cfg = self._config(agent)
-                except codec.DecodeError:
-                    cfg = None
-                if cfg is not None:
-                    self._start(agent, cfg)
+            self._query_map(agent)
             if len(self.pending[agent]) > 20000:  # bounded while no map is known
                 self.pending[agent] = self.pending[agent][-10000:]
             return True
@@ -258,7 +261,11 @@ class FusionNode:
 
     def _start(self, agent: str, cfg: FusionConfig) -> None:
         if self.estimator == "fixed_lag":
-            self.smoothers[agent] = FixedLagEstimator(cfg, record_online=True)
+            # the node's heap already puts records in time order: a second 50 ms window
+            # inside the smoother would only delay its poses
+            self.smoothers[agent] = FixedLagEstimator(
+                replace(cfg, reorder_s=0.0), record_online=True
+            )
             self.ekfs[agent] = self.smoothers[agent].ekf
         else:
             self.ekfs[agent] = EkfEstimator(cfg)
@@ -309,7 +316,7 @@ class FusionNode:
                 self.latency.append(time.monotonic() - t_rx)
 
     def publish_status(self) -> None:
-        lat = np.array(self.latency[-5000:]) * 1e3
+        lat = np.array(self.latency) * 1e3
         for agent, ekf in self.ekfs.items():
             c = ekf.counters
             doc = {
