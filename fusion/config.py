@@ -35,6 +35,12 @@ class FusionConfig:
     init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
     init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
     reset_after_rejects: int = 40  # consecutive gate rejects that trigger a re-start
+    restart_window_s: float = 0.03  # a restart's snapshot window (the agent may be moving)
+    restart_velocity_sigma_m_s: float = 3.0
+    restart_motion_sigma_m: float = 0.05
+    restart_motion_sigma_rad: float = 0.1
+    iterate_above_m: float = 2e-3  # prior position sigma above which updates iterate (IEKF)
+    iterations_max: int = 4
     lag_s: float = 1.0
     isam2_factorization: str = "QR"  # CHOLESKY met "indeterminate system" on 1 um readings
     isam2_relinearize_skip: int = 10

@@ -282,7 +282,7 @@ class EkfEstimator:
         """Every reading rejected for a while: the state is lost. Start again from a snapshot."""
         self.counters.resets += 1
         self.initialized = False
-        self._init = SnapshotInitializer(self.config)
+        self._init = SnapshotInitializer(self.config, restart=True)
         self._checkpoints.clear()
         self._buffer.clear()
 
@@ -312,6 +312,11 @@ class EkfEstimator:
             return
         nav_j, self.kf.F, self.kf.Q = epoch_transition(self._pim, self._nav, self._bias)
         if self._gap_s > 0:
+            # across an IMU gap the held sample is no gyro/accelerometer measurement: the
+            # biases do not act on that part of the prediction, and optical updates must not
+            # explain the hold's error as a bias (they would, through Phi's bias columns)
+            held = min(1.0, self._gap_s / self._pim.deltaTij())
+            self.kf.F[0:9, 9:15] *= 1.0 - held
             self.kf.Q = self.kf.Q + self._gap_noise(self._gap_s)
             self._gap_s = 0.0
         self.kf.x = np.zeros((15, 1))
@@ -359,48 +364,69 @@ class EkfEstimator:
         self._mask = np.zeros(len(det.readings_m), dtype=bool)
         if rows.size == 0:
             return
-        R, t = self._pose_rt()
         Xa = self._positions[det.anchor_id]
-        z_hat, H_pose, H_anchor, front = ccd_reading.predict_stack(
-            self._units, rows, R, t, self._R_bs, self._t_bs, Xa
-        )
+
+        def model(R, t):
+            z_hat, H_pose, H_anchor, front = ccd_reading.predict_stack(
+                self._units, rows, R, t, self._R_bs, self._t_bs, Xa
+            )
+            H = np.zeros((rows.size, 15))
+            H[:, :6] = H_pose
+            return z_hat, H, H_anchor, front
+
+        z_hat, H, H_anchor, front = model(*self._pose_rt())
         Rm = det.sigma_m**2 * np.eye(rows.size) + self._anchor_cov(H_anchor)
         usable = front & np.isfinite(z_hat)
         if not usable.all():
             for _ in range(int(np.count_nonzero(~usable))):
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, det.t_s)
-        H = np.zeros((rows.size, 15))
-        H[:, :6] = H_pose
-        ok = self._fuse(det.readings_m[rows], z_hat, H, Rm, usable, [key] * rows.size, 1, det.t_s)
+        z = det.readings_m[rows]
+        ok = self._fuse(z, z_hat, H, Rm, usable, [key] * rows.size, 1, det.t_s, model)
         self._mask[rows] = ok
 
     def _update_psd(self, obs: PsdObservation) -> None:
         """Two rows per emitter, gated per emitter; the emitters that pass: one update."""
         cam = self.config.psd_camera
         n = len(obs.emitter_ids)
-        R, t = self._pose_rt()
-        z_hat = np.empty(2 * n)
-        H = np.zeros((2 * n, 15))
-        H_anchor = np.empty((2 * n, 3))
-        Rm = np.zeros((2 * n, 2 * n))
-        usable = np.ones(n, dtype=bool)
         keys = [("psd", int(e)) for e in obs.emitter_ids]
-        for j, eid in enumerate(obs.emitter_ids):
-            pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, self._positions[int(eid)])
-            sl = slice(2 * j, 2 * j + 2)
-            z_hat[sl], H[sl, :6], H_anchor[sl] = pr.z_m, pr.H_pose, pr.H_anchor
-            Rm[sl, sl] = obs.covariances_m2[j]
-            if not pr.in_front:
-                usable[j] = False
+        X = [self._positions[int(e)] for e in obs.emitter_ids]
+
+        def model(R, t):
+            z_hat = np.empty(2 * n)
+            H = np.zeros((2 * n, 15))
+            H_anchor = np.empty((2 * n, 3))
+            front = np.ones(n, dtype=bool)
+            for j in range(n):
+                pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, X[j])
+                sl = slice(2 * j, 2 * j + 2)
+                z_hat[sl], H[sl, :6], H_anchor[sl], front[j] = (
+                    pr.z_m,
+                    pr.H_pose,
+                    pr.H_anchor,
+                    pr.in_front,
+                )
+            return z_hat, H, H_anchor, front
+
+        z_hat, H, H_anchor, usable = model(*self._pose_rt())
+        Rm = np.zeros((2 * n, 2 * n))
+        for j in range(n):
+            Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] = obs.covariances_m2[j]
+            if not usable[j]:
                 self.counters.behind_sensor += 1
                 self._status(keys[j], False, np.nan, np.inf, obs.t_s)
         Rm = Rm + self._anchor_cov(H_anchor)
-        self._mask = self._fuse(obs.impacts_m.ravel(), z_hat, H, Rm, usable, keys, 2, obs.t_s)
+        z = obs.impacts_m.ravel()
+        self._mask = self._fuse(z, z_hat, H, Rm, usable, keys, 2, obs.t_s, model)
 
-    def _fuse(self, z, h, H, Rm, usable, keys, dof: int, t_s: float) -> np.ndarray:
+    def _fuse(self, z, h, H, Rm, usable, keys, dof: int, t_s: float, model) -> np.ndarray:
         """Gate each block of ``dof`` rows (NIS against its own marginal ``S``), then one
-        filterpy Joseph update with the blocks that pass. Returns the accepted blocks."""
+        filterpy Joseph update with the blocks that pass. Returns the accepted blocks.
+
+        ``model(R, t) -> (h, H, H_anchor, front)`` re-predicts the rows at another pose:
+        while the prior position sigma exceeds ``config.iterate_above_m`` (after a gap, at
+        start-up) the update is iterated (IEKF), relinearising at the updated state - a
+        1 um reading is then more precise than the model's linearisation is accurate."""
         y = z - h
         S = H @ self.kf.P @ H.T + Rm
         ok = np.zeros(len(keys), dtype=bool)
@@ -420,21 +446,39 @@ class EkfEstimator:
                 self._diverged = True
         if not ok.any():
             return ok
+        idx = None
         if not ok.all():
             idx = np.flatnonzero(np.repeat(ok, dof))
             z, h, H, Rm = z[idx], h[idx], H[idx], Rm[idx][:, idx]
-        hs = h.reshape(-1, 1)
-        self.kf.x = np.zeros((15, 1))
-        self.kf.update(z.reshape(-1, 1), lambda _x: H, lambda _x: hs, R=Rm)  # Joseph form
-        self._inject(self.kf.x.ravel())
+        zc = z.reshape(-1, 1)
+        iterate = np.sqrt(self.kf.P[3:6, 3:6].diagonal().max()) > self.config.iterate_above_m
+        P0 = self.kf.P.copy() if iterate else None
+        dx = np.zeros(15)
+        for it in range(self.config.iterations_max if iterate else 1):
+            if it:  # relinearise at the updated state; the prior stays (P0, mean dx = 0)
+                nav, _ = self._retract(dx)
+                pose = nav.pose()
+                h, H, _, _ = model(pose.rotation().matrix(), pose.translation())
+                if idx is not None:
+                    h, H = h[idx], H[idx]
+                h = h - H @ dx  # the prediction at the prior mean, linearised at dx
+                self.kf.P = P0.copy()
+            hs = h.reshape(-1, 1)
+            self.kf.x = np.zeros((15, 1))
+            self.kf.update(zc, lambda _x, H=H: H, lambda _x, hs=hs: hs, R=Rm)  # Joseph form
+            step, dx = self.kf.x.ravel() - dx, self.kf.x.ravel()
+            if it and np.abs(step[0:6]).max() < 1e-7:
+                break
+        self._inject(dx)
         self.counters.readings_fused += (not self._replaying) * int(np.count_nonzero(ok))
         return ok
 
-    def _inject(self, dx: np.ndarray) -> None:
+    def _retract(self, dx: np.ndarray):
         pose = self._nav.pose().retract(dx[0:6])
-        vel = self._nav.velocity() + dx[6:9]
-        self._nav = gtsam.NavState(pose, vel)
-        self._bias = self._bias.retract(dx[9:15])
+        return gtsam.NavState(pose, self._nav.velocity() + dx[6:9]), self._bias.retract(dx[9:15])
+
+    def _inject(self, dx: np.ndarray) -> None:
+        self._nav, self._bias = self._retract(dx)
         self.kf.x = np.zeros((15, 1))  # the PIM takes the new bias once the epoch is done
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:

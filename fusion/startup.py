@@ -6,7 +6,9 @@ ML over every reading of the window; PSD: PnP on each emitter's mean impact poin
 body pose follows from ``body_T_sensor``. The covariance is the snapshot's, inflated by
 ``init_motion_sigma_m`` and ``init_motion_sigma_rad`` for motion during the window;
 velocity starts at zero with ``init_velocity_sigma_m_s``, the biases at zero with the IMU's
-turn-on sigmas. The start-up assumes the agent nearly at rest during the window.
+turn-on sigmas. The start-up assumes the agent nearly at rest during the window; a restart
+after divergence does not (shorter window, wide velocity and motion sigmas) and leaves the
+rest to the iterated updates.
 """
 
 from __future__ import annotations
@@ -45,8 +47,18 @@ class SnapshotInitializer:
 
     OUTLIER_SIGMA = 8.0
 
-    def __init__(self, config: FusionConfig):
+    def __init__(self, config: FusionConfig, restart: bool = False):
+        """``restart``: the agent may be moving fast (the filter lost it in flight): a
+        short window (``restart_window_s``) and wide velocity and motion sigmas."""
         self.config = config
+        if restart:
+            self.window_s = config.restart_window_s
+            self.velocity_sigma = config.restart_velocity_sigma_m_s
+            self.motion_sigmas = (config.restart_motion_sigma_rad, config.restart_motion_sigma_m)
+        else:
+            self.window_s = config.init_window_s
+            self.velocity_sigma = config.init_velocity_sigma_m_s
+            self.motion_sigmas = (config.init_motion_sigma_rad, config.init_motion_sigma_m)
         self.records: list = []
         self.result: InitialState | None = None
         self.failures = 0
@@ -54,7 +66,7 @@ class SnapshotInitializer:
     def add(self, record) -> InitialState | None:
         self.records.append(record)
         t0 = self.records[0].t_s
-        if record.t_s - t0 < self.config.init_window_s:
+        if record.t_s - t0 < self.window_s:
             return None
         try:
             self.result = self._solve(record.t_s)
@@ -115,9 +127,9 @@ class SnapshotInitializer:
         P = np.zeros((15, 15))
         Ad = gtsam.Pose3(gtsam.Rot3(R_bs), t_bs).AdjointMap()  # sensor -> body tangent
         P[:6, :6] = 4.0 * Ad @ sol.covariance @ Ad.T
-        P[0:3, 0:3] += cfg.init_motion_sigma_rad**2 * np.eye(3)
-        P[3:6, 3:6] += cfg.init_motion_sigma_m**2 * np.eye(3)
-        P[6:9, 6:9] = cfg.init_velocity_sigma_m_s**2 * np.eye(3)
+        P[0:3, 0:3] += self.motion_sigmas[0] ** 2 * np.eye(3)
+        P[3:6, 3:6] += self.motion_sigmas[1] ** 2 * np.eye(3)
+        P[6:9, 6:9] = self.velocity_sigma**2 * np.eye(3)
         P[9:15, 9:15] = np.diag(bias_prior_sigmas(cfg.imu) ** 2)
         nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_b), t_b), np.zeros(3))
         return InitialState(t_s, nav, gtsam.imuBias.ConstantBias(), P)

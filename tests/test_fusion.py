@@ -150,8 +150,7 @@ def test_one_bad_unit_in_a_detection_is_rejected_alone(flight_ccd):
 
 
 def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
-    # walking pace: the zero-order hold across the gap plus gap noise keeps the filter;
-    # (a 200 deg/s flight does not survive a 0.5 s gap: see the accuracy benchmark)
+    # walking pace: the zero-order hold across the gap plus gap noise keeps the filter
     sc = simulate(preset("walk", "ccd", 6.0), seed=8)
     cfg = FusionConfig.from_scenario(sc)
     ekf = EkfEstimator(cfg)
@@ -160,6 +159,28 @@ def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
     during = ate(tr, sc.truth_at, 4.0)
     assert during.pos_max_m < 0.05 and during.nees_mean < 15  # consistent while blind
     assert ate(tr, sc.truth_at, 5.0).pos_rmse_m < 0.5e-3
+
+
+@pytest.mark.parametrize("sensor", ["ccd", "psd"])
+def test_half_second_imu_gap_in_a_200_deg_s_flight(sensor):
+    """The hold across the gap decouples the biases (no bias explains the hold's error) and
+    the updates iterate while the prior is wide: the CCD filter rides through the gap; the
+    PSD's bearings cannot hold attitude for 0.5 s at 200 deg/s, the filter diverges and
+    restarts from a short in-motion snapshot."""
+    sc = simulate(preset("flight", sensor, 10.0), seed=8)
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    tr = ekf.run(faults.imu_gap(sc.records, 5.0, 0.5))
+    assert ekf.counters.imu_gaps == 1
+    before = ate(tr, sc.truth_at, 3.0)
+    after = ate(tr, sc.truth_at, 7.0)
+    if sensor == "ccd":
+        assert ekf.counters.resets == 0
+        assert ate(tr, sc.truth_at, 5.0).pos_max_m < 0.05  # during the gap
+        assert after.pos_rmse_m < 0.5e-3
+    else:
+        assert ekf.counters.resets <= 2
+        assert after.pos_rmse_m < 5e-3
+    assert before.n > after.n > 0
 
 
 def test_batch_is_better_than_the_ekf_and_near_the_cramer_rao_bound(hover_ccd):
