@@ -5,7 +5,8 @@
 Table 1 - {hover, walk 0.5 m/s, flight 2 m/s 200 deg/s} x {CCD, PSD fdma, PSD one emitter
 at a time} x {sequential snapshot (the papers' methods on a moving agent), IMU dead
 reckoning, EKF, fixed-lag (1 s), batch}: position / attitude RMSE, ratio to the CRB (the
-batch graph linearised at the truth), mean pose NEES, PSD mean 3-D error.
+batch graph linearised at the truth: the smoothing bound), ratio to the filtering bound
+(the EKF's recursion along the truth: the floor of any causal estimator), mean pose NEES.
 Table 2 - faults on the CCD flight: one unit dead, 30 % dropped, 5 % outliers, a 0.5 s IMU
 gap (also on the walk), 20 % of detections up to 50 ms late.
 Table 3 - Monte-Carlo NEES (``--mc`` seeds, 10 s each) of the EKF and the batch, with the
@@ -30,7 +31,14 @@ except ModuleNotFoundError:  # run as a script
 from fusion.baselines import dead_reckoning, sequential_snapshot
 from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate, bound_rms, cramer_rao, nees_band, pose_errors
+from fusion.evaluation import (
+    ate,
+    bound_rms,
+    cramer_rao,
+    filtering_bound,
+    nees_band,
+    pose_errors,
+)
 from fusion.graph import BatchEstimator, FixedLagEstimator
 from fusion.startup import InitialState
 from sensors import faults
@@ -44,7 +52,7 @@ def _dr_init(tr) -> InitialState:
     return InitialState(tr.t_s[0], nav, gtsam.imuBias.ConstantBias(), tr.cov[0])
 
 
-def _row(label, acc, crb_p, crb_a, el, dur):
+def _row(label, acc, crb_p, crb_a, el, dur, fb_p):
     return {
         "estimator": label,
         "pos_rmse_mm": acc.pos_rmse_m * 1e3,
@@ -53,6 +61,7 @@ def _row(label, acc, crb_p, crb_a, el, dur):
         "pos_max_mm": acc.pos_max_m * 1e3,
         "pos_ratio_crb": acc.pos_rmse_m / crb_p,
         "att_ratio_crb": acc.att_rmse_rad / crb_a,
+        "pos_ratio_filter_bound": acc.pos_rmse_m / fb_p,
         "nees": acc.nees_mean,
         "n": acc.n,
         "realtime_factor": dur / el if el else np.nan,
@@ -68,7 +77,8 @@ def run_scenario(
     estimators=("snapshot", "dead_reckoning", "ekf", "fixed_lag", "batch"),
 ) -> dict:
     kw = {"psd": PsdSchedule(mode=mode)} if sensor == "psd" else {}
-    sc = simulate(preset(name, sensor, duration, **kw), seed)
+    sc_cfg = preset(name, sensor, duration, **kw)
+    sc = simulate(sc_cfg, seed)
     cfg = FusionConfig.from_scenario(sc)
     t0 = time.perf_counter()
     ekf = EkfEstimator(cfg)
@@ -76,6 +86,7 @@ def run_scenario(
     el_ekf = time.perf_counter() - t0
     crb = cramer_rao(cfg, sc.records, tr.t_s, sc.truth_at, tr.cov[0])
     bp, ba = bound_rms(crb, T_MIN)
+    fbp, fba = bound_rms(filtering_bound(sc_cfg, seed, cfg), T_MIN)
     rows = []
     for est in estimators:
         t0 = time.perf_counter()
@@ -91,12 +102,14 @@ def run_scenario(
             out = BatchEstimator(cfg).run(sc.records)
         if est != "ekf":
             el = time.perf_counter() - t0
-        rows.append(_row(est, ate(out, sc.truth_at, T_MIN), bp, ba, el, duration))
+        rows.append(_row(est, ate(out, sc.truth_at, T_MIN), bp, ba, el, duration, fbp))
     label = f"{name}-{sensor}" + ("-1at1" if mode == "sequential" else "")
     return {
         "scenario": label,
         "crb_pos_mm": bp * 1e3,
         "crb_att_deg": float(np.rad2deg(ba)),
+        "filter_bound_pos_mm": fbp * 1e3,
+        "filter_bound_att_deg": float(np.rad2deg(fba)),
         "epochs": len(tr),
         "ekf_resets": ekf.counters.resets,
         "rows": rows,
@@ -199,7 +212,8 @@ def main(argv=None) -> int:
             s = scen[-1]
             print(
                 f"\n{s['scenario']}: {s['epochs']} epochs, CRB {s['crb_pos_mm']:.4f} mm / "
-                f"{s['crb_att_deg']:.5f} deg"
+                f"{s['crb_att_deg']:.5f} deg (smoothing); filtering bound "
+                f"{s['filter_bound_pos_mm']:.4f} mm / {s['filter_bound_att_deg']:.5f} deg"
             )
             print(
                 fmt_table(
@@ -209,6 +223,7 @@ def main(argv=None) -> int:
                         "att RMSE deg",
                         "pos/CRB",
                         "att/CRB",
+                        "pos/filt bound",
                         "NEES",
                         "pos mean mm",
                         "x real time",
@@ -220,6 +235,7 @@ def main(argv=None) -> int:
                             r["att_rmse_deg"],
                             r["pos_ratio_crb"],
                             r["att_ratio_crb"],
+                            r["pos_ratio_filter_bound"],
                             r["nees"],
                             r["pos_mean_mm"],
                             r["realtime_factor"],

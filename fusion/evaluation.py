@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
-from sensors.frames import so3_log
+from sensors.frames import so3_log, transform_to
 
 from .config import FusionConfig
 from .results import EstimatedTrajectory
@@ -143,3 +143,51 @@ def bound_rms(crb: EstimatedTrajectory, t_min_s: float = -np.inf) -> tuple[float
         float(np.sqrt(np.mean(np.trace(C[:, 3:, 3:], axis1=1, axis2=2)))),
         float(np.sqrt(np.mean(np.trace(C[:, :3, :3], axis1=1, axis2=2)))),
     )
+
+
+def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> EstimatedTrajectory:
+    """The causal bound: the EKF's covariance recursion along the truth.
+
+    The scenario is simulated again with a perfect IMU and every optical value replaced by
+    its exact prediction at the true pose; the EKF, started at the truth (sigmas as the
+    snapshot start-up's), then sees zero innovations, linearises at the truth, and its ``P``
+    is the Kalman posterior of the system linearised along the truth - the filtering
+    Cramer-Rao bound (Gaussian case; Tichavsky, Muravchik & Nehorai 1998) of any estimator
+    that uses only past records. :func:`cramer_rao` (the batch graph) is the smoothing
+    bound, which a filter cannot reach: the EKF's RMSE is judged against this one."""
+    from sensors.imu import ImuSpec
+    from sensors.records import CcdDetection, ImuSample, PsdObservation
+    from sensors.scenario import sensor_pose, simulate
+
+    from .ekf import EkfEstimator
+    from .imu import bias_prior_sigmas
+    from .startup import initial_state_from_truth
+
+    sc = simulate(replace(scenario_config, imu=ImuSpec.ideal()), seed)
+    lay = sc.layout
+    exact = []
+    for r in sc.records:
+        if isinstance(r, ImuSample):
+            exact.append(r)
+            continue
+        R, p = sensor_pose(scenario_config, r.t_s)
+        if isinstance(r, CcdDetection):
+            s, _ = sc.ccd_sensor.project(transform_to(R, p, lay.position(r.anchor_id)[None]))
+            exact.append(
+                CcdDetection(r.t_s, r.anchor_id, np.where(r.valid, s[0], np.nan), r.sigma_m)
+            )
+        elif isinstance(r, PsdObservation):
+            E = np.array([lay.position(int(i)) for i in r.emitter_ids])
+            m = sc.psd_camera.project(transform_to(R, p, E))
+            exact.append(PsdObservation(r.t_s, r.emitter_ids, m, r.covariances_m2))
+    t0 = next(r.t_s for r in exact if not isinstance(r, ImuSample))
+    st = scenario_config.trajectory.state(t0)
+    c = config
+    sig = np.r_[
+        [c.init_motion_sigma_rad] * 3,
+        [c.init_motion_sigma_m] * 3,
+        [c.init_velocity_sigma_m_s] * 3,
+        bias_prior_sigmas(c.imu),
+    ]
+    ekf = EkfEstimator(c, initial_state_from_truth(t0, st.R, st.p_m, st.v_m_s, sig))
+    return ekf.run([r for r in exact if r.t_s > t0])

@@ -6,7 +6,7 @@ import pytest
 from fusion.baselines import dead_reckoning, sequential_snapshot
 from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator, LateRecordError, UnknownAnchorError
-from fusion.evaluation import ate, bound_rms, cramer_rao, nees_band, rpe
+from fusion.evaluation import ate, bound_rms, cramer_rao, filtering_bound, nees_band, rpe
 from fusion.graph import BatchEstimator, FixedLagEstimator
 from fusion.results import read_tum
 from fusion.startup import InitialState
@@ -194,6 +194,11 @@ def test_batch_is_better_than_the_ekf_and_near_the_cramer_rao_bound(hover_ccd):
     assert eb.pos_rmse_m < ee.pos_rmse_m
     assert 0.6 < eb.pos_rmse_m / bp < 1.5  # one 4 s run; the benchmark has the MC figure
     assert 3.0 < eb.nees_mean < 10.0
+    # the EKF sits at the filtering bound, which lies above the smoothing bound: the
+    # filter/smoother gap, not the filter, is why the EKF is ~2x the batch CRB
+    fp, _ = bound_rms(filtering_bound(preset("hover", "ccd", 4.0), 5, cfg), 1.0)
+    assert 0.7 < ee.pos_rmse_m / fp < 1.4
+    assert fp > 1.4 * bp
 
 
 def test_fixed_lag_smoother_beats_the_ekf_and_covers_every_state(hover_ccd):
