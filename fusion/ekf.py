@@ -11,14 +11,15 @@ Propagation. IMU samples go into a ``PreintegratedCombinedMeasurements`` (C++, ~
 At an optical epoch the nominal state is ``pim.predict`` and ``P <- Phi P Phi^T + Q`` with
 ``(Phi, Q)`` from :func:`fusion.imu.epoch_transition`: closed form from the preintegrated
 deltas, equal to the linearised ``CombinedImuFactor`` the smoothers use (tested), so the
-filter and the graphs share one IMU model; filterpy's ``ExtendedKalmanFilter.predict`` does
-the covariance algebra.
+filter and the graphs share one IMU model; filterpy's ``kalman.predict`` does the
+covariance algebra.
 
 Update. A CCD detection gives one row per valid unit (a dead unit is simply absent), a PSD
 observation two rows per emitter. Each unit (emitter) passes its own chi-square gate first
 (NIS against its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected
 and counted per sensor and anchor); the rows that pass make one filterpy Joseph-form
-``ExtendedKalmanFilter.update`` - for this linearisation the same result as sequential
+``kalman.update`` (the functional form of ``ExtendedKalmanFilter.update``: same numbers,
+none of the object's bookkeeping) - for this linearisation the same result as sequential
 scalar updates, at a third of the cost, and a surveyed anchor's error correlates the rows as
 it should. The error state is injected into the nominal state (``Pose3.retract``) and reset.
 
@@ -36,7 +37,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from filterpy import kalman
 from scipy.stats import chi2
 
 from sensors.errors import InputError, LumenposeError
@@ -47,6 +48,8 @@ from .imu import epoch_transition, preintegration_params
 from .models import ccd_reading, psd_impact
 from .results import EstimatedTrajectory
 from .startup import InitialState, SnapshotInitializer
+
+_ZERO15 = np.zeros(15)
 
 
 class LateRecordError(LumenposeError, ValueError):
@@ -115,7 +118,7 @@ class EkfEstimator:
     ):
         self.config = config
         self.params = preintegration_params(config.imu, config.integration_sigma)
-        self.kf = ExtendedKalmanFilter(dim_x=15, dim_z=1)
+        self._P = np.zeros((15, 15))  # error-state covariance; replaced, never mutated
         self.counters = EkfCounters()
         self._mask: np.ndarray | None = None  # readings of the current epoch that passed
         self.refused: list[tuple[object, Exception]] = []
@@ -200,7 +203,7 @@ class EkfEstimator:
 
     @property
     def P(self) -> np.ndarray:
-        return self.kf.P
+        return self._P
 
     def predict_now(self) -> gtsam.NavState:
         """The state at the newest IMU time (epoch state + preintegrated IMU)."""
@@ -220,8 +223,7 @@ class EkfEstimator:
 
     def _start(self, init: InitialState) -> None:
         self._nav, self._bias = init.nav, init.bias
-        self.kf.P = np.array(init.P, dtype=float)
-        self.kf.x = np.zeros((15, 1))
+        self._P = np.array(init.P, dtype=float)
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self._bias)
         self._t_epoch = self._t_imu = self._t_last = init.t_s
         self._last_imu = (np.zeros(3), np.zeros(3))
@@ -310,17 +312,16 @@ class EkfEstimator:
             self._t_imu = t_s
         if self._pim.deltaTij() <= 0:
             return
-        nav_j, self.kf.F, self.kf.Q = epoch_transition(self._pim, self._nav, self._bias)
+        nav_j, F, Q = epoch_transition(self._pim, self._nav, self._bias)
         if self._gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the
             # biases do not act on that part of the prediction, and optical updates must not
             # explain the hold's error as a bias (they would, through Phi's bias columns)
             held = min(1.0, self._gap_s / self._pim.deltaTij())
-            self.kf.F[0:9, 9:15] *= 1.0 - held
-            self.kf.Q = self.kf.Q + self._gap_noise(self._gap_s)
+            F[0:9, 9:15] *= 1.0 - held
+            Q = Q + self._gap_noise(self._gap_s)
             self._gap_s = 0.0
-        self.kf.x = np.zeros((15, 1))
-        self.kf.predict()  # filterpy: P = F P F^T + Q
+        _, self._P = kalman.predict(_ZERO15, self._P, F, Q)  # filterpy: F P F^T + Q
         self._nav = nav_j
         self._t_epoch = t_s
         self._pim.resetIntegrationAndSetBias(self._bias)
@@ -428,16 +429,24 @@ class EkfEstimator:
         start-up) the update is iterated (IEKF), relinearising at the updated state - a
         1 um reading is then more precise than the model's linearisation is accurate."""
         y = z - h
-        S = H @ self.kf.P @ H.T + Rm
-        ok = np.zeros(len(keys), dtype=bool)
-        for j in [k for k, u in enumerate(usable.tolist()) if u]:
-            sl = slice(dof * j, dof * j + dof)
-            yj = y[sl]
-            nis = float(yj @ np.linalg.solve(S[sl, sl], yj)) if dof > 1 else yj[0] ** 2 / S[j, j]
-            ratio = nis / self._gate[dof]
-            ok[j] = ratio <= 1.0
-            self._status(keys[j], bool(ok[j]), float(np.linalg.norm(yj)), ratio, t_s)
-            if ok[j]:
+        n = len(keys)
+        HP = H @ self._P
+        if dof == 1:  # NIS of each row against its own S_jj = H_j P H_j^T + R_jj
+            ratios = y * y / ((HP * H).sum(axis=1) + Rm.diagonal()) / self._gate[1]
+            innov = np.abs(y)
+        else:
+            ratios, innov = np.empty(n), np.empty(n)
+            for j in range(n):
+                sl = slice(dof * j, dof * j + dof)
+                S_j = HP[sl] @ H[sl].T + Rm[sl, sl]
+                ratios[j] = y[sl] @ np.linalg.solve(S_j, y[sl]) / self._gate[dof]
+                innov[j] = np.linalg.norm(y[sl])
+        ok = usable & (ratios <= 1.0)
+        for j, (u, good) in enumerate(zip(usable.tolist(), ok.tolist(), strict=True)):
+            if not u:
+                continue
+            self._status(keys[j], good, float(innov[j]), float(ratios[j]), t_s)
+            if good:
                 self._consecutive_rejects = 0
                 continue
             self.counters.gate_rejects += not self._replaying
@@ -450,10 +459,9 @@ class EkfEstimator:
         if not ok.all():
             idx = np.flatnonzero(np.repeat(ok, dof))
             z, h, H, Rm = z[idx], h[idx], H[idx], Rm[idx][:, idx]
-        zc = z.reshape(-1, 1)
-        iterate = np.sqrt(self.kf.P[3:6, 3:6].diagonal().max()) > self.config.iterate_above_m
-        P0 = self.kf.P.copy() if iterate else None
-        dx = np.zeros(15)
+        iterate = np.sqrt(self._P[3:6, 3:6].diagonal().max()) > self.config.iterate_above_m
+        P0 = self._P
+        dx = _ZERO15
         for it in range(self.config.iterations_max if iterate else 1):
             if it:  # relinearise at the updated state; the prior stays (P0, mean dx = 0)
                 nav, _ = self._retract(dx)
@@ -462,11 +470,9 @@ class EkfEstimator:
                 if idx is not None:
                     h, H = h[idx], H[idx]
                 h = h - H @ dx  # the prediction at the prior mean, linearised at dx
-                self.kf.P = P0.copy()
-            hs = h.reshape(-1, 1)
-            self.kf.x = np.zeros((15, 1))
-            self.kf.update(zc, lambda _x, H=H: H, lambda _x, hs=hs: hs, R=Rm)  # Joseph form
-            step, dx = self.kf.x.ravel() - dx, self.kf.x.ravel()
+            # filterpy, Joseph form: x = K (z - h), P = (I - KH) P0 (I - KH)^T + K R K^T
+            new, self._P = kalman.update(_ZERO15, P0, z - h, Rm, H)
+            step, dx = new - dx, new
             if it and np.abs(step[0:6]).max() < 1e-7:
                 break
         self._inject(dx)
@@ -478,8 +484,7 @@ class EkfEstimator:
         return gtsam.NavState(pose, self._nav.velocity() + dx[6:9]), self._bias.retract(dx[9:15])
 
     def _inject(self, dx: np.ndarray) -> None:
-        self._nav, self._bias = self._retract(dx)
-        self.kf.x = np.zeros((15, 1))  # the PIM takes the new bias once the epoch is done
+        self._nav, self._bias = self._retract(dx)  # the PIM takes the new bias after the epoch
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.setdefault(key, AnchorStatus())
@@ -501,7 +506,7 @@ class EkfEstimator:
             pose.translation(),
             self._nav.velocity(),
             self._bias.vector(),
-            self.kf.P.copy(),
+            self._P,
             self._mask,
         )
         self._mask = None
@@ -512,7 +517,7 @@ class EkfEstimator:
                 self._t_epoch,
                 self._nav,
                 self._bias,
-                self.kf.P.copy(),
+                self._P,
                 self._t_imu,
                 self._last_imu,
                 len(self.traj),
@@ -553,7 +558,7 @@ class EkfEstimator:
         cp = cps[k]
         while len(cps) > k + 1:
             cps.pop()
-        self._nav, self._bias, self.kf.P = cp.nav, cp.bias, cp.P.copy()
+        self._nav, self._bias, self._P = cp.nav, cp.bias, cp.P
         self._t_epoch, self._t_imu, self._last_imu = cp.t_s, cp.t_imu, cp.last_imu
         self._t_imu_real, self._in_gap, self._gap_s = cp.t_imu_real, cp.in_gap, 0.0
         # rejects seen before the late record arrived were decided on a state without it:
