@@ -293,7 +293,7 @@ class FixedLagEstimator:
         self,
         config: FusionConfig,
         initial: InitialState | None = None,
-        covariance_every: int = 50,
+        covariance_every: int = 200,
         record_online: bool = False,
         harvest_every_s: float = 0.1,
         harvest_margin_s: float = 0.2,
