@@ -90,11 +90,18 @@ class Bench:
 
 
 def run_agents(
-    b: Bench, n_agents: int, seconds: float, node_args, speed: float = 1.0, poses: bool = True
+    b: Bench,
+    n_agents: int,
+    seconds: float,
+    node_args,
+    speed: float = 1.0,
+    poses: bool = True,
+    shards: int = 1,
 ):
     """Publish ``n_agents`` simulated CCD flights at ``speed`` x real time. With ``poses``:
     pose latencies (IMU sample published -> pose received). Always: the node's last status
-    per agent (records received, newest fused time) to judge whether it kept up."""
+    per agent (records received, newest fused time) to judge whether it kept up. ``shards``
+    node processes split the agents by name (``--agent s<i>a$*``: zenoh's in-chunk wildcard)."""
     sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
     conf = make_config("peer", listen=[b.hub], multicast=False)
@@ -102,8 +109,12 @@ def run_agents(
     lat, lock = [], threading.Lock()
     status: dict[str, dict] = {}
     with zenoh.open(conf) as s:
-        node = b.spawn(*node_args)
-        agents = [f"a{i}" for i in range(n_agents)]
+        if shards == 1:
+            nodes = [b.spawn(*node_args)]
+            agents = [f"a{i}" for i in range(n_agents)]
+        else:
+            nodes = [b.spawn(*node_args, "--agent", f"s{j}a$*") for j in range(shards)]
+            agents = [f"s{i % shards}a{i}" for i in range(n_agents)]
         for a in agents:
             s.declare_queryable(
                 f"{b.prefix}/{a}/anchors", lambda q, a=a: q.reply(f"{b.prefix}/{a}/anchors", doc)
@@ -155,7 +166,8 @@ def run_agents(
         wall = time.perf_counter() - t0
         time.sleep(1.2)  # one status period
         snap = {a: dict(status.get(a, {})) for a in agents}
-        Bench.stop(node)
+        for node in nodes:
+            Bench.stop(node)
     lat_ms = np.array(lat) * 1e3
     lag = [t_last - (v.get("t_s") or 0.0) for v in snap.values()]
     recv = [v.get("received", 0) / n_rec for v in snap.values()]
@@ -172,6 +184,48 @@ def run_agents(
         "latency_ms_median": float(np.median(lat_ms)) if lat else None,
         "latency_ms_p99": float(np.percentile(lat_ms, 99)) if lat else None,
     }
+
+
+def node_ceiling(seconds: float) -> dict:
+    """The node's own work without the network: a FusionNode in this process fed from its
+    queue (one CCD flight), poses put on a session nobody listens to. Records/s, and the
+    agents (1 kHz IMU + detections) that would make one core busy."""
+    from transport.nodes import FusionNode
+
+    sc = simulate(preset("flight", "ccd", seconds), 1)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    with zenoh.open(make_config("peer", multicast=False)) as s:
+        node = FusionNode(s, "ceiling", reorder_s=0.0)
+        node.q.put(("ceiling/a0/anchors", doc, time.monotonic()))
+        for r in sc.records:
+            kind = "imu" if isinstance(r, ImuSample) else "ccd"
+            node.q.put((f"ceiling/a0/{kind}", codec.encode(r), time.monotonic()))
+        n = node.q.qsize()
+        t0 = time.perf_counter()
+        while node.step(0.0):
+            pass
+        wall = time.perf_counter() - t0
+    per_agent = n / seconds
+    return {
+        "records": n,
+        "wall_s": wall,
+        "records_per_s": n / wall,
+        "agents_per_core": n / wall / per_agent,
+    }
+
+
+def _agents_table(rows: list[dict], title: str) -> int:
+    """Print the rows; return the most agents kept up with (all received, lag < 0.25 s)."""
+    print(f"\n{title}; kept up: every record received, lag < 0.25 s")
+    cols = ["agents", "received_fraction_min", "lag_s_max", "records_per_s_fused"]
+    print(
+        fmt_table(
+            ["agents", "received", "lag s", "records/s fused", "publisher x rt"],
+            [[a[c] for c in cols] + [a["publisher_realtime"]] for a in rows],
+        )
+    )
+    ok = [a["agents"] for a in rows if a["received_fraction_min"] > 0.99 and a["lag_s_max"] < 0.25]
+    return max(ok) if ok else 0
 
 
 def main(argv=None) -> int:
@@ -203,31 +257,26 @@ def main(argv=None) -> int:
         f"{th['records_per_s_fused']:.0f} records/s fused; lag at the end "
         f"{th['lag_s_max']:.2f} s (publisher reached x{10 * th['publisher_realtime']:.1f})"
     )
+    res["ceiling"] = ce = node_ceiling(sec)
+    print(
+        f"node work alone (no network, one core): {ce['records_per_s']:.0f} records/s = "
+        f"{ce['agents_per_core']:.1f} agents' worth (CCD flight, 1 kHz IMU + detections)"
+    )
     counts = (1, 2, 4) if args.quick else (1, 2, 4, 8, 12, 16)
     res["agents"] = [run_agents(b, n, sec, ["fuse"], poses=False) for n in counts]
-    print("\nAgents in real time on one node (one process, one core); kept up: lag < 0.25 s")
-    print(
-        fmt_table(
-            ["agents", "received", "lag s", "records/s fused", "publisher x rt"],
-            [
-                [
-                    a["agents"],
-                    a["received_fraction_min"],
-                    a["lag_s_max"],
-                    a["records_per_s_fused"],
-                    a["publisher_realtime"],
-                ]
-                for a in res["agents"]
-            ],
-        )
+    res["agents_kept_up"] = _agents_table(
+        res["agents"], "Agents in real time on one node (one process, one core)"
     )
-    ok = [
-        a["agents"]
-        for a in res["agents"]
-        if a["received_fraction_min"] > 0.99 and a["lag_s_max"] < 0.25
-    ]
-    res["agents_kept_up"] = max(ok) if ok else 0
     print(f"one node keeps up with {res['agents_kept_up']} agent(s) (goal >= 20)")
+    counts2 = (4, 8) if args.quick else (8, 12, 16, 20)
+    res["machine"] = [run_agents(b, n, sec, ["fuse"], poses=False, shards=2) for n in counts2]
+    res["machine_agents_kept_up"] = _agents_table(
+        res["machine"], "Agents on the 2-core machine: two node processes, agents split by name"
+    )
+    print(
+        f"two node processes keep up with {res['machine_agents_kept_up']} agent(s) "
+        "(this process publishes them all, on the same 2 cores)"
+    )
     print(f"wrote {write_results('transport', res)}")
     return 0
 
