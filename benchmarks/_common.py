@@ -27,7 +27,7 @@ def write_results(name: str, doc: dict) -> Path:
 
 def fmt_table(header: list[str], rows: list[list]) -> str:
     cells = [[str(h) for h in header]] + [
-        [c if isinstance(c, str) else f"{c:.4g}" for c in r] for r in rows
+        [c if isinstance(c, str) else "-" if c is None else f"{c:.4g}" for c in r] for r in rows
     ]
     w = [max(len(r[i]) for r in cells) for i in range(len(header))]
     lines = ["  ".join(c.rjust(w[i]) for i, c in enumerate(r)) for r in cells]

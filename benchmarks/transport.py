@@ -181,6 +181,9 @@ def run_agents(
         "records_per_s_fused": float(
             sum(v.get("records", 0) for v in snap.values()) / (wall + 1.2)
         ),
+        "node_internal_latency_ms_median": next(
+            (v.get("latency_ms_median") for v in snap.values()), None
+        ),
         "latency_ms_median": float(np.median(lat_ms)) if lat else None,
         "latency_ms_p99": float(np.percentile(lat_ms, 99)) if lat else None,
     }
@@ -240,8 +243,11 @@ def main(argv=None) -> int:
     res["node_reorder0"] = run_agents(b, 1, sec, ["fuse", "--reorder-ms", "0"])
     res["node_default"] = run_agents(b, 1, sec, ["fuse"])
     print("End-to-end latency, IMU sample published -> pose received (1 agent, 1 kHz IMU)")
-    rows = [[k, v["latency_ms_median"], v["latency_ms_p99"]] for k, v in res.items()]
-    print(fmt_table(["node", "median ms", "p99 ms"], rows))
+    rows = [
+        [k, v["latency_ms_median"], v["latency_ms_p99"], v["node_internal_latency_ms_median"]]
+        for k, v in res.items()
+    ]
+    print(fmt_table(["node", "median ms", "p99 ms", "in-node median ms"], rows))
     r0, rr = res["node_reorder0"], res["relay"]
     if r0["latency_ms_median"] and rr["latency_ms_median"]:
         print(
