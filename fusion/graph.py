@@ -197,11 +197,9 @@ class BatchEstimator:
         marg = gtsam.Marginals(graph, self.result) if self.covariances else None
         for k, t in enumerate(times):
             cov = np.full((15, 15), np.nan)
-            if marg is not None:
-                cov = np.zeros((15, 15))
-                cov[0:6, 0:6] = marg.marginalCovariance(X(k))
-                cov[6:9, 6:9] = marg.marginalCovariance(V(k))
-                cov[9:15, 9:15] = marg.marginalCovariance(B(k))
+            if marg is not None:  # one joint call: the cross terms too, 3x cheaper than 3
+                keys = gtsam.KeyVector([X(k), V(k), B(k)])
+                cov = marg.jointMarginalCovariance(keys).fullMatrix()
             _append_state(traj, t, self.result, k, cov)
         self._ekf_initial = init_traj
         return traj
