@@ -97,11 +97,13 @@ def run_agents(
     speed: float = 1.0,
     poses: bool = True,
     shards: int = 1,
+    imu_batch: int = 1,
 ):
     """Publish ``n_agents`` simulated CCD flights at ``speed`` x real time. With ``poses``:
     pose latencies (IMU sample published -> pose received). Always: the node's last status
     per agent (records received, newest fused time) to judge whether it kept up. ``shards``
-    node processes split the agents by name (``--agent s<i>a$*``: zenoh's in-chunk wildcard)."""
+    node processes split the agents by name (``--agent s<i>a$*``: zenoh's in-chunk wildcard).
+    ``imu_batch``: IMU samples per message (IMUBATCH; the node answers with POSEBATCH)."""
     sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
     conf = make_config("peer", listen=[b.hub], multicast=False)
@@ -124,10 +126,10 @@ def run_agents(
             t_rx = time.perf_counter()
             msg = codec.decode(m.payload.to_bytes())
             agent = str(m.key_expr).split("/")[-2]
+            poses = msg.poses if isinstance(msg, codec.PoseBatch) else (msg,)
             with lock:
-                t_tx = sent.get((agent, round(msg.t_s, 6)))
-            if t_tx is not None:
-                lat.append(t_rx - t_tx)
+                t_tx = [sent.get((agent, round(p.t_s, 6))) for p in poses]
+            lat.extend(t_rx - t for t in t_tx if t is not None)
 
         if poses:
             s.declare_subscriber(f"{b.prefix}/*/pose", on_pose)
@@ -146,6 +148,7 @@ def run_agents(
         }
         time.sleep(2.5)
         n_imu, n_rec, t_last = 0, 0, 0.0
+        batch: list = []
         t0 = time.perf_counter()
         for r in sc.records:
             if r.t_s > seconds:
@@ -154,15 +157,21 @@ def run_agents(
             if wait > 0:
                 time.sleep(wait)
             kind = "imu" if isinstance(r, ImuSample) else "ccd"
-            payload = codec.encode(r)
+            n_imu += kind == "imu"
+            n_rec += 1
+            t_last = r.t_s
+            if kind == "imu" and imu_batch > 1:
+                batch.append(r)
+                if len(batch) < imu_batch:
+                    continue
+                payload, batch = codec.encode(codec.ImuBatch(tuple(batch))), []
+            else:
+                payload = codec.encode(r)
             for a in agents:
                 if kind == "imu" and poses:
                     with lock:
                         sent[(a, round(r.t_s, 6))] = time.perf_counter()
                 pubs[(a, kind)].put(payload)
-            n_imu += kind == "imu"
-            n_rec += 1
-            t_last = r.t_s
         wall = time.perf_counter() - t0
         time.sleep(1.2)  # one status period
         snap = {a: dict(status.get(a, {})) for a in agents}
@@ -282,6 +291,21 @@ def main(argv=None) -> int:
     print(
         f"two node processes keep up with {res['machine_agents_kept_up']} agent(s) "
         "(this process publishes them all, on the same 2 cores)"
+    )
+    counts3 = (8, 12) if args.quick else (12, 16, 20, 24)
+    res["machine_batched"] = [
+        run_agents(b, n, sec, ["fuse"], poses=False, shards=2, imu_batch=10) for n in counts3
+    ]
+    res["machine_batched_agents_kept_up"] = _agents_table(
+        res["machine_batched"], "The same with IMU in batches of 10 (IMUBATCH / POSEBATCH)"
+    )
+    print(f"two node processes, IMU batched: {res['machine_batched_agents_kept_up']} agent(s)")
+    res["batched_latency"] = run_agents(b, 1, sec, ["fuse", "--reorder-ms", "0"], imu_batch=10)
+    bl = res["batched_latency"]
+    print(
+        f"latency with IMU batches of 10 (batch published -> its poses received; samples "
+        f"also wait up to 9 ms for their batch): median {bl['latency_ms_median']:.2f} ms, "
+        f"p99 {bl['latency_ms_p99']:.2f} ms"
     )
     print(f"wrote {write_results('transport', res)}")
     return 0

@@ -115,3 +115,30 @@ def test_fuzzed_payloads_never_crash_the_decoder():
         except codec.DecodeError:
             pass
     assert n_ok < 3000  # most mutations are refused, none raised anything else
+
+
+def test_batches_round_trip_and_refuse_what_a_batch_cannot_be():
+    s = [
+        ImuSample(0.001 * k, np.array([0.1, 0.2, k]), np.array([0, 0, 9.81])) for k in range(1, 11)
+    ]
+    b = codec.decode(codec.encode(codec.ImuBatch(tuple(s))))
+    assert isinstance(b, codec.ImuBatch) and len(b.samples) == 10
+    assert all(
+        x.t_s == y.t_s and np.array_equal(x.gyro_rad_s, y.gyro_rad_s)
+        for x, y in zip(b.samples, s, strict=True)
+    )
+    pose = codec.PoseMsg(1.0, np.ones(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.eye(6) * 1e-6)
+    pb = codec.decode(codec.encode(codec.PoseBatch((pose, pose))))
+    assert len(pb.poses) == 2 and np.array_equal(pb.poses[1].cov, pose.cov)
+    assert len(codec.encode(codec.ImuBatch(tuple(s)))) == 4 + 2 + 56 * 10
+    good = codec.encode(codec.ImuBatch(tuple(s[:3])))
+    with pytest.raises(codec.DecodeError, match="not increasing"):
+        codec.decode(codec.encode(codec.ImuBatch((s[1], s[0]))))
+    with pytest.raises(codec.DecodeError, match="empty batch"):
+        codec.decode(good[:4] + b"\x00\x00")
+    with pytest.raises(codec.DecodeError, match="expected"):
+        codec.decode(good[:-8])
+    nan = bytearray(good)
+    nan[4 + 2 + 8 : 4 + 2 + 16] = np.array([np.nan]).tobytes()
+    with pytest.raises(codec.DecodeError, match="non-finite"):
+        codec.decode(bytes(nan))

@@ -170,7 +170,8 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
         t_end = time.monotonic() + 20.0  # until the node has worked through its backlog
         while time.monotonic() < t_end:
             mine = [g for g in got if g.get("agent") == "a2"]
-            if mine and mine[-1]["received"] + mine[-1]["refused_payloads"] >= valid + n_bad:
+            done = mine and mine[-1]["received"] + mine[-1]["refused_payloads"] >= valid + n_bad
+            if done and mine[-1]["records"] >= valid - 80:
                 break
             time.sleep(0.2)
     fuse.send_signal(signal.SIGTERM)
@@ -179,10 +180,11 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     fuse.err_file.seek(0)
     assert mine, f"no status from the node; saw {set(seen)} {len(seen)}"
     last = mine[-1]
-    assert last["refused_payloads"] == n_bad
-    assert last["received"] == valid  # every valid record got through
-    assert last["records"] >= valid - 80  # and reached the EKF (but the last 50 ms window)
-    assert last["initialized"]
+    why = f"valid {valid}, bad {n_bad}, last status {last}"
+    assert last["refused_payloads"] == n_bad, why
+    assert last["received"] == valid, why  # every valid record got through
+    assert last["records"] >= valid - 80, why  # and reached the EKF (but the last 50 ms)
+    assert last["initialized"], why
 
 
 def test_late_joining_node_gets_the_anchor_map_by_query(net):
@@ -365,3 +367,50 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
         while "x" not in node.ekfs and time.monotonic() < t_end:
             node.step(0.05)
         assert "x" in node.ekfs and node.received_ok["x"] == 2
+
+
+def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses():
+    from sensors.records import ImuSample
+    from sensors.scenario import preset, simulate
+    from transport.anchors import map_doc
+    from transport.nodes import FusionNode
+
+    sc = simulate(preset("hover", "ccd", 1.0), seed=3)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    out = {}
+    for batched in (False, True):
+        prefix = "b" + os.urandom(4).hex()
+        got = []
+        with zenoh.open(make_config("peer", multicast=False)) as s:
+            s.declare_subscriber(
+                f"{prefix}/a/pose", lambda m, g=got: g.append(m.payload.to_bytes())
+            )
+            node = FusionNode(s, prefix, reorder_s=0.0)
+            node.q.put((f"{prefix}/a/anchors", doc, None))
+            batch = []
+            for r in sc.records:
+                if isinstance(r, ImuSample) and batched:
+                    batch.append(r)
+                    if len(batch) == 10:
+                        payload = codec.encode(codec.ImuBatch(tuple(batch)))
+                        node.q.put((f"{prefix}/a/imu", payload, None))
+                        batch = []
+                    continue
+                kind = "imu" if isinstance(r, ImuSample) else "ccd"
+                node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+            while node.step(0.0):
+                pass
+            time.sleep(0.3)
+        msgs = [codec.decode(p) for p in got]
+        out[batched] = [p for m in msgs for p in getattr(m, "poses", (m,))]
+        if batched:
+            assert any(isinstance(m, codec.PoseBatch) and len(m.poses) == 10 for m in msgs)
+    single, batch = out[False], out[True]
+    assert len(single) > 500
+    t_single = {round(p.t_s, 6): p for p in single}
+    common = [p for p in batch if round(p.t_s, 6) in t_single]
+    assert len(common) > 0.9 * len(single)
+    # a batch's samples are fused before the detections that arrive after it: the
+    # poses agree to the EKF's own precision, not bit for bit
+    d = [np.linalg.norm(p.p_m - t_single[round(p.t_s, 6)].p_m) for p in common]
+    assert np.median(d) < 1e-4

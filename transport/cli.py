@@ -32,6 +32,9 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="x real time")
     p.add_argument("--start-s", type=float, default=0.0, help="skip records before this time")
     p.add_argument("--startup-s", type=float, default=0.5, help="wait before publishing")
+    p.add_argument(
+        "--imu-batch", type=int, default=1, help="IMU samples per message (IMUBATCH if > 1)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

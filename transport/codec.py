@@ -12,6 +12,12 @@ then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
     6 RAWCCD   t f8 | anchor u4 | unit u1 | n u2 | pixels n u2 (ADC counts)        15+2n
     7 RAWPSD   t0 f8 | fs f8 | n u4 | samples n x 4 f4 (V, anodes X1 X2 Y1 Y2)       20+16n
     8 ANCHORS  UTF-8 JSON: {"sensor": "ccd"|"psd", "imu": name, "anchors": [{id,x,y,z,..}]}
+    9 IMUBATCH n u2 | n x IMU body (time-ordered samples)                          2+56n
+   10 POSEBATCH n u2 | n x POSE body                                             2+257n
+
+Batches carry exactly the single messages' bodies: a publisher may send its IMU in batches
+(``--imu-batch N``) to cut the per-message cost on the network and in the node, and the
+node then answers with one POSEBATCH per IMU batch (a pose per sample, as always).
 
 The zenoh ``encoding`` is ``application/octet-stream;lumenpose/<type>/v1``. Decoding
 validates the magic, version, type, exact length, finite values (NaN only where the format
@@ -32,7 +38,7 @@ from sensors.records import CcdDetection, ImuSample, PsdObservation
 
 MAGIC = b"LP"
 VERSION = 1
-IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS = range(1, 9)
+IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS, IMUBATCH, POSEBATCH = range(1, 11)
 TYPE_NAMES = {
     IMU: "imu",
     CCD: "ccd",
@@ -42,6 +48,8 @@ TYPE_NAMES = {
     RAWCCD: "rawccd",
     RAWPSD: "rawpsd",
     ANCHORS: "anchors",
+    IMUBATCH: "imubatch",
+    POSEBATCH: "posebatch",
 }
 _HDR = struct.Struct("<2sBB")
 _IMU = struct.Struct("<d3d3d")
@@ -51,6 +59,7 @@ _PSD_ITEM = struct.Struct("<Iddddd")
 _POSE = struct.Struct("<d3d4d3d21dB")
 _RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
+_COUNT = struct.Struct("<H")
 _IU = np.triu_indices(6)
 
 
@@ -76,6 +85,16 @@ class RawCcdLine:
     anchor_id: int
     unit: int
     pixels: np.ndarray  # uint16
+
+
+@dataclass(frozen=True)
+class ImuBatch:
+    samples: tuple  # ImuSample, time-ordered
+
+
+@dataclass(frozen=True)
+class PoseBatch:
+    poses: tuple  # PoseMsg
 
 
 @dataclass(frozen=True)
@@ -110,9 +129,16 @@ def encode(msg) -> bytes:
             out.append(_PSD_ITEM.pack(int(i), m[0], m[1], c[0, 0], c[0, 1], c[1, 1]))
         return b"".join(out)
     if isinstance(msg, PoseMsg):
-        return _hdr(POSE) + _POSE.pack(
-            msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s, *np.asarray(msg.cov)[_IU], msg.flags
+        return _hdr(POSE) + _pose_body(msg)
+    if isinstance(msg, ImuBatch):
+        n = _batch_size("imubatch", len(msg.samples))
+        return b"".join(
+            [_hdr(IMUBATCH), _COUNT.pack(n)]
+            + [_IMU.pack(s.t_s, *s.gyro_rad_s, *s.accel_m_s2) for s in msg.samples]
         )
+    if isinstance(msg, PoseBatch):
+        n = _batch_size("posebatch", len(msg.poses))
+        return b"".join([_hdr(POSEBATCH), _COUNT.pack(n)] + [_pose_body(p) for p in msg.poses])
     if isinstance(msg, RawCcdLine):
         px = np.asarray(msg.pixels, dtype="<u2")
         return _hdr(RAWCCD) + _RAWCCD.pack(msg.t_s, msg.anchor_id, msg.unit, len(px)) + px.tobytes()
@@ -120,6 +146,36 @@ def encode(msg) -> bytes:
         s = np.asarray(msg.samples_v, dtype="<f4").reshape(-1, 4)
         return _hdr(RAWPSD) + _RAWPSD.pack(msg.t0_s, msg.fs_hz, len(s)) + s.tobytes()
     raise TypeError(f"cannot encode {type(msg).__name__}")
+
+
+def _pose_body(msg: PoseMsg) -> bytes:
+    return _POSE.pack(
+        msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s, *np.asarray(msg.cov)[_IU], msg.flags
+    )
+
+
+def _batch_size(name: str, n: int) -> int:
+    if not 1 <= n <= 65535:
+        raise ValueError(f"{name}: 1 to 65535 items, got {n}")
+    return n
+
+
+def _pose(v) -> PoseMsg:
+    _finite("pose", *v[:-1])
+    cov = np.zeros((6, 6))
+    cov[_IU] = v[11:32]
+    cov = cov + np.triu(cov, 1).T
+    return PoseMsg(v[0], np.array(v[1:4]), np.array(v[4:8]), np.array(v[8:11]), cov, v[32])
+
+
+def _count(name: str, body, item: int) -> int:
+    if len(body) < _COUNT.size:
+        raise DecodeError(f"{name}: truncated header")
+    (n,) = _COUNT.unpack_from(body)
+    if n == 0:
+        raise DecodeError(f"{name}: empty batch")
+    _size(name, len(body), _COUNT.size + item * n)
+    return n
 
 
 def encode_json(msg_type: int, doc: dict) -> bytes:
@@ -205,12 +261,24 @@ def decode(payload) -> object:
             )
         if t == POSE:
             _size("pose", len(body), _POSE.size)
-            v = _POSE.unpack(body)
-            _finite("pose", *v[:-1])
-            cov = np.zeros((6, 6))
-            cov[_IU] = v[11:32]
-            cov = cov + np.triu(cov, 1).T
-            return PoseMsg(v[0], np.array(v[1:4]), np.array(v[4:8]), np.array(v[8:11]), cov, v[32])
+            return _pose(_POSE.unpack(body))
+        if t == IMUBATCH:
+            n = _count("imubatch", body, _IMU.size)
+            a = np.frombuffer(body, "<f8", 7 * n, _COUNT.size).reshape(n, 7)
+            if not np.isfinite(a).all():
+                raise DecodeError("imubatch: non-finite value")
+            if n > 1 and not np.all(np.diff(a[:, 0]) > 0):
+                raise DecodeError("imubatch: sample times are not increasing")
+            return ImuBatch(
+                tuple(ImuSample.trusted(float(r[0]), r[1:4].copy(), r[4:7].copy()) for r in a)
+            )
+        if t == POSEBATCH:
+            n = _count("posebatch", body, _POSE.size)
+            return PoseBatch(
+                tuple(
+                    _pose(_POSE.unpack_from(body, _COUNT.size + j * _POSE.size)) for j in range(n)
+                )
+            )
         if t in (STATUS, ANCHORS):
             try:
                 doc = json.loads(bytes(body).decode("utf-8"))

@@ -117,7 +117,7 @@ def run_demo(args) -> int:
                     msg = codec.decode(payload)
                     agent = k.split("/")[-2]
                     if k.endswith("/pose"):
-                        last[agent] = msg
+                        last[agent] = msg.poses[-1] if isinstance(msg, codec.PoseBatch) else msg
                     else:
                         status[agent] = msg
                 except queue.Empty:

@@ -102,6 +102,8 @@ def run_simulated_publisher(args) -> int:
         pubs["anchors"].put(anchors_payload)
         t0 = time.monotonic()
         next_truth, next_map = 0.0, 1.0
+        batch_n = max(1, getattr(args, "imu_batch", 1))
+        batch: list[ImuSample] = []
         for r in sc.records:
             if stop.is_set():
                 break
@@ -111,7 +113,13 @@ def run_simulated_publisher(args) -> int:
             if wait > 0:
                 time.sleep(wait)
             kind, _ = _KIND[type(r)]
-            pubs[kind].put(codec.encode(r))
+            if kind == "imu" and batch_n > 1:  # sent when the batch is full
+                batch.append(r)
+                if len(batch) == batch_n:
+                    pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
+                    batch = []
+            else:
+                pubs[kind].put(codec.encode(r))
             if r.t_s >= next_truth:
                 st = sc.trajectory.state(r.t_s)
                 q = Rotation.from_matrix(st.R).as_quat()
@@ -131,6 +139,8 @@ def run_simulated_publisher(args) -> int:
             if r.t_s >= next_map:
                 pubs["anchors"].put(anchors_payload)
                 next_map += 1.0
+        if batch:
+            pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
         time.sleep(0.2)
     return 0
 
@@ -181,6 +191,7 @@ class FusionNode:
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._pubs: dict[tuple[str, str], object] = {}
         self._map_asked: dict[str, float] = {}
+        self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
             for k in ("imu", "ccd", "psd", "anchors")
@@ -224,8 +235,9 @@ class FusionNode:
             self.refused[agent] += 1
             log.warning("refused payload on %s: %s", k, exc)
             return True
+        items = msg.samples if isinstance(msg, codec.ImuBatch) else (msg,)
         if kind != "anchors":
-            self.received_ok[agent] += 1
+            self.received_ok[agent] += len(items)
         if kind == "anchors":
             if agent not in self.ekfs:
                 try:
@@ -235,13 +247,31 @@ class FusionNode:
                     log.warning("refused anchor map on %s: %s", k, exc)
             return True
         if agent not in self.ekfs:
-            self.pending[agent].append(msg)
+            self.pending[agent].extend(items)
             self._query_map(agent)
             if len(self.pending[agent]) > 20000:  # bounded while no map is known
                 self.pending[agent] = self.pending[agent][-10000:]
             return True
-        self._push(agent, msg, t_rx)
+        for m in items:
+            self._push(agent, m, t_rx)
+        self._publish_poses(batch=len(items) > 1)
         return True
+
+    def _publish_poses(self, batch: bool) -> None:
+        """The poses made while handling one message: one POSEBATCH per agent if that
+        message was an IMU batch, else one POSE each."""
+        out, self._out = self._out, []
+        by_agent: dict[str, list] = defaultdict(list)
+        for agent, pose, t_rx in out:
+            by_agent[agent].append(pose)
+            if not batch:
+                self._pub(agent, "pose", codec.POSE).put(codec.encode(pose))
+            if t_rx is not None:
+                self.latency.append(time.monotonic() - t_rx)
+        if batch:
+            for agent, poses in by_agent.items():
+                msg = poses[0] if len(poses) == 1 else codec.PoseBatch(tuple(poses))
+                self._pub(agent, "pose", codec.POSE).put(codec.encode(msg))
 
     def _push(self, agent: str, msg, t_rx) -> None:
         h = self._heaps[agent]
@@ -258,6 +288,7 @@ class FusionNode:
             while h:
                 _, _, _, m, tr = heapq.heappop(h)
                 self._fuse(agent, m, tr)
+        self._publish_poses(batch=False)
 
     def _start(self, agent: str, cfg: FusionConfig) -> None:
         if self.estimator == "fixed_lag":
@@ -277,6 +308,7 @@ class FusionNode:
         )
         for m in self.pending.pop(agent, []):
             self._push(agent, m, None)
+        self._publish_poses(batch=False)
 
     def _fuse(self, agent: str, msg, t_rx) -> None:
         self.counts[agent] += 1
@@ -309,11 +341,7 @@ class FusionNode:
             # a late sample was re-fused inside the EKF; predict_now() is the newest state,
             # so a pose is published only for samples newer than the last one published
             self._last_pose_t[agent] = msg.t_s
-            self._pub(agent, "pose", codec.POSE).put(
-                codec.encode(pose_msg(msg.t_s, ekf.predict_now(), ekf.P))
-            )
-            if t_rx is not None:
-                self.latency.append(time.monotonic() - t_rx)
+            self._out.append((agent, pose_msg(msg.t_s, ekf.predict_now(), ekf.P), t_rx))
 
     def publish_status(self) -> None:
         lat = np.array(self.latency) * 1e3

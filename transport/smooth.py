@@ -47,9 +47,11 @@ def records_from_log(path, prefix: str = "lumenpose"):
         elif kind == "truth":
             a["truth"].append(msg)
         elif kind == "pose":
-            a["pose"].append(msg)
+            a["pose"].extend(msg.poses if isinstance(msg, codec.PoseBatch) else [msg])
         elif kind == "pose/smoothed":
             a["smoothed"].append(msg)
+        elif isinstance(msg, codec.ImuBatch):
+            a["records"].extend(msg.samples)
         elif isinstance(msg, ImuSample | CcdDetection | PsdObservation):
             a["records"].append(msg)
     return dict(agents)
