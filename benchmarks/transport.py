@@ -166,12 +166,23 @@ def run_agents(
                     continue
                 payload, batch = codec.encode(codec.ImuBatch(tuple(batch))), []
             else:
+                if batch:  # as lumenpose simulate: the batch goes before an optical record
+                    held = codec.encode(codec.ImuBatch(tuple(batch)))
+                    for a in agents:
+                        if poses:
+                            with lock:
+                                sent[(a, round(batch[-1].t_s, 6))] = time.perf_counter()
+                        pubs[(a, "imu")].put(held)
+                    batch = []
                 payload = codec.encode(r)
             for a in agents:
                 if kind == "imu" and poses:
                     with lock:
                         sent[(a, round(r.t_s, 6))] = time.perf_counter()
                 pubs[(a, kind)].put(payload)
+        if batch:
+            for a in agents:
+                pubs[(a, "imu")].put(codec.encode(codec.ImuBatch(tuple(batch))))
         wall = time.perf_counter() - t0
         time.sleep(1.2)  # one status period
         snap = {a: dict(status.get(a, {})) for a in agents}
@@ -292,7 +303,7 @@ def main(argv=None) -> int:
         f"two node processes keep up with {res['machine_agents_kept_up']} agent(s) "
         "(this process publishes them all, on the same 2 cores)"
     )
-    counts3 = (8, 12) if args.quick else (12, 16, 20, 24)
+    counts3 = (8, 12) if args.quick else (16, 20, 24, 28)
     res["machine_batched"] = [
         run_agents(b, n, sec, ["fuse"], poses=False, shards=2, imu_batch=10) for n in counts3
     ]

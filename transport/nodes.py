@@ -113,12 +113,15 @@ def run_simulated_publisher(args) -> int:
             if wait > 0:
                 time.sleep(wait)
             kind, _ = _KIND[type(r)]
-            if kind == "imu" and batch_n > 1:  # sent when the batch is full
+            if kind == "imu" and batch_n > 1:  # sent when full, or before an optical record
                 batch.append(r)
                 if len(batch) == batch_n:
                     pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
                     batch = []
             else:
+                if batch:  # no record overtakes an older one on the wire
+                    pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
+                    batch = []
                 pubs[kind].put(codec.encode(r))
             if r.t_s >= next_truth:
                 st = sc.trajectory.state(r.t_s)
