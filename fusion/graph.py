@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -41,6 +42,14 @@ class _Factors:
         self.config = config
         self.custom_ccd = custom_ccd
         self.params = preintegration_params(config.imu, config.integration_sigma)
+        # across an IMU gap the held sample is integrated with the EKF's gap noise as the
+        # white-noise densities (the same sigma^2 g, sigma^2 g^3 / 3 the EKF adds)
+        gap = replace(
+            config.imu,
+            gyro_noise_rad_s_rthz=config.gap_gyro_sigma_rad_s,
+            accel_noise_m_s2_rthz=config.gap_accel_sigma_m_s2,
+        )
+        self.gap_params = preintegration_params(gap, config.integration_sigma)
         self.bPs = gtsam.Pose3(
             gtsam.Rot3(np.asarray(config.body_R_sensor, float)),
             np.asarray(config.body_t_sensor_m, float),
@@ -125,6 +134,37 @@ class _Factors:
         return gtsam.PriorFactorPoint3(
             key, self.config.layout.position(anchor_id), self.anchor_noise
         )
+
+
+class _EpochImu:
+    """The IMU samples of one epoch -> its PIM. The newest sample is held up to the epoch;
+    an epoch reaching more than ``imu_gap_s`` past the last real sample is integrated with
+    the gap noise (``_Factors.gap_params``), as the EKF does, or the factor would claim
+    the hold is an IMU measurement."""
+
+    def __init__(self, F: _Factors, t_s: float, last: ImuSample | None = None):
+        self.F, self.t, self.last = F, t_s, last
+        self.t_real = last.t_s if last is not None else t_s
+        self.samples: list[tuple] = []
+
+    def add(self, r: ImuSample) -> None:
+        if r.t_s > self.t:
+            self.samples.append((r.accel_m_s2, r.gyro_rad_s, r.t_s - self.t))
+            self.t = r.t_s
+        self.last, self.t_real = r, max(self.t_real, r.t_s)
+
+    def pim_to(self, t_s: float, bias):
+        if t_s > self.t and self.last is not None:
+            self.samples.append((self.last.accel_m_s2, self.last.gyro_rad_s, t_s - self.t))
+            self.t = t_s
+        gap = t_s - self.t_real > self.F.config.imu_gap_s
+        pim = gtsam.PreintegratedCombinedMeasurements(
+            self.F.gap_params if gap else self.F.params, bias
+        )
+        for a, g, dt in self.samples:
+            pim.integrateMeasurement(a, g, dt)
+        self.samples = []
+        return pim
 
 
 def _ids(record) -> list[int]:
@@ -244,29 +284,24 @@ def build_batch_graph(
             graph.add(F.anchor_prior(L(aid), aid))
         return L(aid)
 
-    pim = gtsam.PreintegratedCombinedMeasurements(F.params, init.bias)
-    k, t_imu, last = 0, times[0], None
+    k, last = 0, None
+    for r in recs:  # the newest IMU sample before the start is held into the first epoch
+        if r.t_s >= times[0]:
+            break
+        if isinstance(r, ImuSample):
+            last = r
+    imu = _EpochImu(F, times[0], last)
     for r in recs:
         if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
-            if isinstance(r, ImuSample):
-                last = r
             continue
         if isinstance(r, ImuSample):
-            if r.t_s > t_imu:
-                pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - t_imu)
-                t_imu = r.t_s
-            last = r
+            imu.add(r)
             continue
         if k + 1 >= len(times) or abs(r.t_s - times[k + 1]) > 1e-12:
             continue  # an optical record the EKF did not make an epoch of
-        if r.t_s > t_imu and last is not None:
-            pim.integrateMeasurement(last.accel_m_s2, last.gyro_rad_s, r.t_s - t_imu)
-            t_imu = r.t_s
+        bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
         k += 1
-        graph.add(F.imu(k, pim))
-        pim = gtsam.PreintegratedCombinedMeasurements(
-            F.params, gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
-        )
+        graph.add(F.imu(k, imu.pim_to(r.t_s, bias)))
         acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
         for f in F.optical(r, X(k), key, acc):
             graph.add(f)
@@ -356,9 +391,8 @@ class FixedLagEstimator:
         n_before = len(self.ekf.trajectory())
         self.ekf.process(r)
         if isinstance(r, ImuSample):
-            if self._smoother is not None and r.t_s > self._t_imu:
-                self._pim.integrateMeasurement(r.accel_m_s2, r.gyro_rad_s, r.t_s - self._t_imu)
-                self._t_imu = r.t_s
+            if self._smoother is not None:
+                self._imu.add(r)
             self._last = r
             return
         if not self.ekf.initialized:
@@ -410,8 +444,8 @@ class FixedLagEstimator:
         self._anchor_keys: dict[int, tuple[int, float]] = {}
         self._generation = getattr(self, "_generation", 0) + 1
         self._smoother.update(graph, values, stamps)
-        self._pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, init.bias)
-        self._t_imu = t
+        self._imu = _EpochImu(self.F, t, getattr(self, "_last", None))
+        self._bias_i = init.bias
         self._record_online(k, t)
 
     def _anchor_key(self, aid: int, t: float, graph, values, stamps) -> int:
@@ -432,16 +466,11 @@ class FixedLagEstimator:
         return key
 
     def _add_state(self, r) -> None:
-        if r.t_s > self._t_imu:
-            self._pim.integrateMeasurement(
-                self._last.accel_m_s2, self._last.gyro_rad_s, r.t_s - self._t_imu
-            )
-            self._t_imu = r.t_s
         self._k += 1
         k, t = self._k, r.t_s
         self._times[k] = t
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        graph.add(self.F.imu(k, self._pim))
+        graph.add(self.F.imu(k, self._imu.pim_to(t, self._bias_i)))
         nav = self.ekf.nav
         values.insert(X(k), nav.pose())
         values.insert(V(k), nav.velocity())
@@ -460,7 +489,7 @@ class FixedLagEstimator:
             self.last_error = str(exc)
             self._reset_from_ekf()
             return
-        self._pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, self.ekf.bias)
+        self._bias_i = self.ekf.bias
         self._record_online(k, t)
 
     def _harvest(self, t: float) -> None:

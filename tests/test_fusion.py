@@ -177,6 +177,11 @@ def test_half_second_imu_gap_in_a_200_deg_s_flight(sensor):
         assert ekf.counters.resets == 0
         assert ate(tr, sc.truth_at, 5.0).pos_max_m < 0.05  # during the gap
         assert after.pos_rmse_m < 0.5e-3
+        # the batch models the gap as the EKF does (hold + gap noise): no 0.1 m excursion
+        gap = ate(
+            BatchEstimator(ekf.config).run(faults.imu_gap(sc.records, 5.0, 0.5)), sc.truth_at, 4.0
+        )
+        assert gap.pos_max_m < 0.02  # (its NEES is high: the gap noise is tuned on the walk)
     else:
         assert ekf.counters.resets <= 2
         assert after.pos_rmse_m < 5e-3
