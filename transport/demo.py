@@ -185,11 +185,8 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
         batch = _cell_dict(e.get("batch"))
         print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {batch}")
         ok &= bool(np.isfinite(la.pos_rmse_m))
-    print(
-        f"\nfiles in {out}/: demo.mcap, *_live_ekf.tum, *_live_fixed_lag.tum, *_batch.tum, "
-        f"*.png, demo_report.json"
-    )
     (out / "demo_summary.json").write_text(json.dumps(rep, indent=1))
+    print(f"\nfiles in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir())))
     return 0 if ok else 1
 
 
