@@ -396,9 +396,8 @@ def run_device_publisher(args) -> int:
     from sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
 
     from .anchors import map_doc
-    from .nodes import _publisher
+    from .nodes import agent_publishers
     from .session import config_from_args, stop_event
-    from .topics import key
 
     stop = stop_event()
     if args.layout:
@@ -413,20 +412,8 @@ def run_device_publisher(args) -> int:
     t_end = time.monotonic() + args.max_s if args.max_s else None
     speed = args.speed if args.source.startswith("file:") else 0.0
     with zenoh.open(config_from_args(args)) as s:
-        k = lambda kind: key(args.prefix, args.agent, kind)  # noqa: E731
-        pubs = {
-            kind: _publisher(s, k(kind), t)
-            for kind, t in (
-                ("imu", codec.IMU),
-                ("ccd", codec.CCD),
-                ("psd", codec.PSD),
-                ("raw/ccd", codec.RAWCCD),
-                ("raw/psd", codec.RAWPSD),
-                ("anchors", codec.ANCHORS),
-                ("device/status", codec.STATUS),
-            )
-        }
-        s.declare_queryable(k("anchors"), lambda q: q.reply(k("anchors"), anchors))
+        extra = {"raw/ccd": codec.RAWCCD, "raw/psd": codec.RAWPSD, "device/status": codec.STATUS}
+        pubs = agent_publishers(s, args.prefix, args.agent, anchors, extra)
         time.sleep(args.startup_s)
         pubs["anchors"].put(anchors)
         t_wall0 = t_rec0 = None

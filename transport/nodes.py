@@ -52,6 +52,19 @@ def _publisher(session, k: str, msg_type: int):
     )
 
 
+def agent_publishers(
+    session, prefix: str, agent: str, anchors: bytes, extra: dict[str, int] | None = None
+) -> dict:
+    """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``anchors`` and the ``extra``
+    kinds with their message types), and its anchor map served as a queryable."""
+    kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "anchors": codec.ANCHORS}
+    kinds.update(extra or {})
+    pubs = {k: _publisher(session, key(prefix, agent, k), t) for k, t in kinds.items()}
+    k_map = key(prefix, agent, "anchors")
+    session.declare_queryable(k_map, lambda q: q.reply(k_map, anchors))
+    return pubs
+
+
 def pose_msg(t_s: float, nav, P: np.ndarray | None, flags: int = 0) -> codec.PoseMsg:
     pose = nav.pose()
     q = pose.rotation().toQuaternion()  # gtsam's: ~50x faster than scipy's from_matrix
@@ -84,20 +97,7 @@ def run_simulated_publisher(args) -> int:
     doc = map_doc(sc.layout, args.sensor, sc.config.imu)
     anchors_payload = codec.encode_json(codec.ANCHORS, doc)
     with zenoh.open(config_from_args(args)) as s:
-        pubs = {
-            k: _publisher(s, key(args.prefix, args.agent, k), t)
-            for k, t in (
-                ("imu", codec.IMU),
-                ("ccd", codec.CCD),
-                ("psd", codec.PSD),
-                ("truth", codec.POSE),
-                ("anchors", codec.ANCHORS),
-            )
-        }
-        s.declare_queryable(
-            key(args.prefix, args.agent, "anchors"),
-            lambda q: q.reply(key(args.prefix, args.agent, "anchors"), anchors_payload),
-        )
+        pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})
         time.sleep(args.startup_s)  # let subscribers discover us
         pubs["anchors"].put(anchors_payload)
         t0 = time.monotonic()
