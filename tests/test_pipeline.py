@@ -279,7 +279,10 @@ def test_publisher_killed_and_restarted_mid_run(net):
             *net.flags(),
         )
         pub = net.spawn(*args)
-        time.sleep(3.5)
+        t_end = time.monotonic() + 20.0  # a loaded machine starts processes slowly
+        while len(got) < 1500 and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert len(got) >= 1500, f"only {len(got)} poses before the crash"
         os.killpg(pub.pid, signal.SIGKILL)  # crash
         pub.wait(5)
         t_crash = max(m.t_s for m in got)

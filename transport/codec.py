@@ -149,9 +149,24 @@ def encode(msg) -> bytes:
 
 
 def _pose_body(msg: PoseMsg) -> bytes:
-    return _POSE.pack(
-        msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s, *np.asarray(msg.cov)[_IU], msg.flags
-    )
+    return pose_body(msg.t_s, msg.p_m, msg.q_wxyz, msg.v_m_s, cov_triu(msg.cov), msg.flags)
+
+
+def cov_triu(cov) -> tuple:
+    """The 21 upper-triangle entries of a 6x6 pose covariance, in wire order."""
+    return tuple(np.asarray(cov)[_IU].tolist())
+
+
+def pose_body(t_s: float, p, q_wxyz, v, triu: tuple, flags: int = 0) -> bytes:
+    """A POSE body without building a :class:`PoseMsg` (the node's per-sample path)."""
+    return _POSE.pack(t_s, *p, *q_wxyz, *v, *triu, flags)
+
+
+def pose_payload(bodies: list[bytes]) -> bytes:
+    """One POSE message for one body, else one POSEBATCH."""
+    if len(bodies) == 1:
+        return _hdr(POSE) + bodies[0]
+    return b"".join([_hdr(POSEBATCH), _COUNT.pack(_batch_size("posebatch", len(bodies)))] + bodies)
 
 
 def _batch_size(name: str, n: int) -> int:

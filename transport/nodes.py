@@ -65,15 +65,6 @@ def agent_publishers(
     return pubs
 
 
-def pose_msg(t_s: float, nav, P: np.ndarray | None, flags: int = 0) -> codec.PoseMsg:
-    pose = nav.pose()
-    q = pose.rotation().toQuaternion()  # gtsam's: ~50x faster than scipy's from_matrix
-    cov = _ZERO6 if P is None else P[:6, :6]
-    return codec.PoseMsg(
-        t_s, pose.translation(), np.array([q.w(), q.x(), q.y(), q.z()]), nav.velocity(), cov, flags
-    )
-
-
 _ZERO6 = np.zeros((6, 6))
 
 
@@ -194,7 +185,8 @@ class FusionNode:
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._pubs: dict[tuple[str, str], object] = {}
         self._map_asked: dict[str, float] = {}
-        self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
+        self._out: list = []  # (agent, POSE body, t_rx) made while handling one message
+        self._triu: dict[str, tuple] = {}  # agent -> (P, its flattened pose covariance)
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
             for k in ("imu", "ccd", "psd", "anchors")
@@ -260,21 +252,34 @@ class FusionNode:
         self._publish_poses(batch=len(items) > 1)
         return True
 
+    def _pose_body(self, agent: str, t_s: float, ekf: EkfEstimator) -> bytes:
+        """The POSE body of the newest state; the covariance (the epoch's, shared by every
+        IMU sample until the next epoch) is flattened once per epoch."""
+        nav = ekf.predict_now()
+        pose = nav.pose()
+        q = pose.rotation().toQuaternion()  # gtsam's: ~50x faster than scipy's from_matrix
+        P = ekf.P
+        cached = self._triu.get(agent)
+        if cached is None or cached[0] is not P:
+            cached = self._triu[agent] = (P, codec.cov_triu(P[:6, :6]))
+        return codec.pose_body(
+            t_s, pose.translation(), (q.w(), q.x(), q.y(), q.z()), nav.velocity(), cached[1]
+        )
+
     def _publish_poses(self, batch: bool) -> None:
         """The poses made while handling one message: one POSEBATCH per agent if that
         message was an IMU batch, else one POSE each."""
         out, self._out = self._out, []
         by_agent: dict[str, list] = defaultdict(list)
-        for agent, pose, t_rx in out:
-            by_agent[agent].append(pose)
-            if not batch:
-                self._pub(agent, "pose", codec.POSE).put(codec.encode(pose))
+        for agent, body, t_rx in out:
+            if batch:
+                by_agent[agent].append(body)
+            else:
+                self._pub(agent, "pose", codec.POSE).put(codec.pose_payload([body]))
             if t_rx is not None:
                 self.latency.append(time.monotonic() - t_rx)
-        if batch:
-            for agent, poses in by_agent.items():
-                msg = poses[0] if len(poses) == 1 else codec.PoseBatch(tuple(poses))
-                self._pub(agent, "pose", codec.POSE).put(codec.encode(msg))
+        for agent, bodies in by_agent.items():
+            self._pub(agent, "pose", codec.POSE).put(codec.pose_payload(bodies))
 
     def _push(self, agent: str, msg, t_rx) -> None:
         h = self._heaps[agent]
@@ -344,7 +349,7 @@ class FusionNode:
             # a late sample was re-fused inside the EKF; predict_now() is the newest state,
             # so a pose is published only for samples newer than the last one published
             self._last_pose_t[agent] = msg.t_s
-            self._out.append((agent, pose_msg(msg.t_s, ekf.predict_now(), ekf.P), t_rx))
+            self._out.append((agent, self._pose_body(agent, msg.t_s, ekf), t_rx))
 
     def publish_status(self) -> None:
         lat = np.array(self.latency) * 1e3
