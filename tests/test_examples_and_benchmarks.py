@@ -92,3 +92,13 @@ def test_raw_signal_benchmarks_small(script):
     assert rows[100]["a_mean_mm"] == pytest.approx(rows[10]["a_mean_mm"] / np.sqrt(10), rel=0.3)
     dist = pp.vs_distance([565.0, 1130.0], rng, PsdNoise(), 1.0)
     assert dist[1]["ratio"] == pytest.approx(4.0, rel=0.25)  # precision falls with d^2
+
+
+def test_device_stream_example_fuses_what_the_front_ends_make(script, tmp_path, capsys):
+    mod = script("examples/device_stream.py")
+    out = tmp_path / "psd.lpf"
+    assert mod.main(["--sensor", "psd", "--duration", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "0 CRC errors, 0 refused" in text and out.stat().st_size > 100_000
+    rmse_mm = float(text.split("EKF on the device's records: ")[1].split(" mm")[0])
+    assert rmse_mm < 5.0
