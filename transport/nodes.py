@@ -187,6 +187,7 @@ class FusionNode:
         self._map_asked: dict[str, float] = {}
         self._out: list = []  # (agent, POSE body, t_rx) made while handling one message
         self._triu: dict[str, tuple] = {}  # agent -> (P, its flattened pose covariance)
+        self._rate_base: dict[str, tuple] = {}  # agent -> (time, counts) of the last status
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
             for k in ("imu", "ccd", "psd", "anchors")
@@ -353,8 +354,15 @@ class FusionNode:
 
     def publish_status(self) -> None:
         lat = np.array(self.latency) * 1e3
+        now = time.monotonic()
         for agent, ekf in self.ekfs.items():
             c = ekf.counters
+            # rates over the last status period: records received, IMU, optical
+            counts = (self.received_ok[agent], c.imu, c.ccd + c.psd)
+            t_prev, prev = self._rate_base.get(agent, (None, counts))
+            dt = now - t_prev if t_prev is not None else 0.0
+            rates = [(a - b) / dt if dt > 0 else None for a, b in zip(counts, prev, strict=True)]
+            self._rate_base[agent] = (now, counts)
             doc = {
                 "agent": agent,
                 "records": self.counts[agent],
@@ -373,6 +381,9 @@ class FusionNode:
                 "latency_ms_median": float(np.median(lat)) if lat.size else None,
                 "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "t_s": ekf.trajectory().t_s[-1] if len(ekf.trajectory()) else None,
+                "received_per_s": rates[0],
+                "imu_per_s": rates[1],
+                "optical_per_s": rates[2],
             }
             doc["estimator"] = self.estimator
             kind = "status"
