@@ -262,3 +262,27 @@ def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monke
         s.close()
     assert final["imu"] == 1000 and final["psd"] == 100 == len(got["psd"])
     assert final["crc_errors"] == final["refused"] == final["skipped_bytes"] == 0
+
+
+def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path, capsys):
+    from transport.cli import main
+
+    toml = tmp_path / "lumenpose.toml"
+    toml.write_text(
+        'sensor = "ccd"\nduration = 9.0\n\n[device-frames]\nsensor = "psd"\n'
+        'scenario = "hover"\nduration = 0.5\n'
+    )
+    out = tmp_path / "f.lpf"
+    assert main(["--config", str(toml), "device-frames", str(out)]) == 0
+    r = FrameReader()
+    kinds = [codec.peek_type(p) for p in r.feed(out.read_bytes())]
+    assert kinds.count(codec.IMU) == 500 and kinds.count(codec.RAWPSD) == 50  # psd, 0.5 s
+    assert main(["--config", str(toml), "device-frames", "--duration", "0.2", str(out)]) == 0
+    assert [codec.peek_type(p) for p in FrameReader().feed(out.read_bytes())].count(1) == 200
+    capsys.readouterr()
+    toml.write_text(f'[publish-device]\nsource = "file:{tmp_path}/missing.lpf"\n')
+    assert main(["--config", str(toml), "publish-device", "--no-multicast"]) == 2
+    assert "cannot open file:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["publish-device"])  # no --source anywhere
+    assert "needs --source" in capsys.readouterr().err

@@ -15,11 +15,16 @@ import time
 from .session import add_session_args, config_from_args, stop_event
 
 
-def _load_toml(path: str) -> dict:
+def _load_toml(path: str, cmd: str) -> dict:
+    """Flag defaults from a TOML file: top-level keys, then a table named after the command
+    (``[publish-device]``) over them. Keys are flag names, ``-`` or ``_`` alike."""
     import tomllib
 
     with open(path, "rb") as f:
-        return {k.replace("-", "_"): v for k, v in tomllib.load(f).items()}
+        doc = tomllib.load(f)
+    flat = {k: v for k, v in doc.items() if not isinstance(v, dict)}
+    flat.update(doc.get(cmd, {}))
+    return {k.replace("-", "_"): v for k, v in flat.items()}
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
@@ -42,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", help="TOML file with defaults for the flags")
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
+    ap.set_defaults(_commands=sub.choices)  # for --config: defaults go on the command's parser
 
     p = sub.add_parser("demo", help="the main job: 2 simulated agents, fusion, recorder")
     add_session_args(p)
@@ -113,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Frame format: transport/device.py and the README.",
     )
     add_session_args(p)
-    p.add_argument("--source", required=True, help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT")
+    p.add_argument(  # not argparse-required: a --config TOML may give it
+        "--source", help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT (required)"
+    )
     p.add_argument("--agent", default="device1")
     p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
     p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
@@ -135,8 +143,8 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     ap = build_parser()
     args = ap.parse_args(argv)
-    if args.config:
-        ap.set_defaults(**_load_toml(args.config))
+    if args.config:  # the command's own parser: a parent's defaults do not reach its flags
+        args._commands[args.cmd].set_defaults(**_load_toml(args.config, args.cmd))
         args = ap.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
@@ -190,6 +198,9 @@ def main(argv=None) -> int:
         return run_demo(args)
     if args.cmd == "publish-device":
         from .device import run_device_publisher
+
+        if not args.source:
+            ap.error("publish-device needs --source (on the command line or in --config)")
 
         return run_device_publisher(args)
     if args.cmd == "device-frames":

@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import socket
 import struct
+import sys
 import time
 import zlib
 from collections.abc import Iterator
@@ -408,7 +409,11 @@ def run_device_publisher(args) -> int:
     pipe = DevicePipeline(fe)
     imu = getattr(ImuSpec, args.imu)()
     anchors = codec.encode_json(codec.ANCHORS, map_doc(layout, args.sensor, imu))
-    read, close = open_source(args.source)
+    try:
+        read, close = open_source(args.source)
+    except OSError as exc:  # no such file / port, address in use: say which, exit 2
+        print(f"publish-device: cannot open {args.source}: {exc}", file=sys.stderr)
+        return 2
     t_end = time.monotonic() + args.max_s if args.max_s else None
     speed = args.speed if args.source.startswith("file:") else 0.0
     with zenoh.open(config_from_args(args)) as s:
