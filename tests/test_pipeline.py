@@ -185,8 +185,8 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     assert last["received"] == valid, why  # every valid record got through
     assert last["records"] >= valid - 80, why  # and reached the EKF (but the last 50 ms)
     assert last["initialized"], why
-    rates = [g["received_per_s"] for g in mine if g["received_per_s"] is not None]
-    assert rates and max(rates) > 100 and all(0 <= r <= 2 * (valid + n_bad) for r in rates), why
+    rates = [g["received_per_s"] for g in mine]  # every status has them, the first too
+    assert all(r is not None and r >= 0 for r in rates) and max(rates) > 100, why
 
 
 def test_late_joining_node_gets_the_anchor_map_by_query(net):

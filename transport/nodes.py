@@ -309,6 +309,8 @@ class FusionNode:
             self.ekfs[agent] = self.smoothers[agent].ekf
         else:
             self.ekfs[agent] = EkfEstimator(cfg)
+        # the first status's rates run from here (records that waited for the map included)
+        self._rate_base[agent] = (time.monotonic(), (0, 0, 0))
         log.info(
             "agent %s: anchor map with %d anchors, %s started",
             agent,
@@ -359,8 +361,8 @@ class FusionNode:
             c = ekf.counters
             # rates over the last status period: records received, IMU, optical
             counts = (self.received_ok[agent], c.imu, c.ccd + c.psd)
-            t_prev, prev = self._rate_base.get(agent, (None, counts))
-            dt = now - t_prev if t_prev is not None else 0.0
+            t_prev, prev = self._rate_base.get(agent, (now, counts))
+            dt = now - t_prev
             rates = [(a - b) / dt if dt > 0 else None for a, b in zip(counts, prev, strict=True)]
             self._rate_base[agent] = (now, counts)
             doc = {
