@@ -35,6 +35,7 @@ class FusionConfig:
     init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
     init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
     reset_after_rejects: int = 40  # consecutive gate rejects that trigger a re-start
+    lost_sigma_m: float = 0.1  # prior position sigma at an update above which: re-start
     restart_window_s: float = 0.03  # a restart's snapshot window (the agent may be moving)
     restart_velocity_sigma_m_s: float = 3.0
     restart_motion_sigma_m: float = 0.05

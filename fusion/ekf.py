@@ -266,6 +266,15 @@ class EkfEstimator:
             return
         self._last_optical = True
         self._propagate_to(record.t_s)
+        if (
+            not self._replaying
+            and np.sqrt(self._P[3:6, 3:6].diagonal().max()) > self.config.lost_sigma_m
+        ):
+            # a long blackout (no IMU, no optical): the prior is too wide for any
+            # linearised update to be trusted - start again from a snapshot
+            self._restart()
+            self._bootstrap(record)
+            return
         if isinstance(record, CcdDetection):
             self.counters.ccd += not self._replaying
             self._update_ccd(record)

@@ -188,6 +188,18 @@ def test_half_second_imu_gap_in_a_200_deg_s_flight(sensor):
     assert before.n > after.n > 0
 
 
+@pytest.mark.parametrize("t_gap", [1.5, 2.13, 3.6, 5.49])
+def test_a_blackout_of_every_record_restarts_from_a_snapshot_and_recovers(t_gap):
+    """1.5 s with neither IMU nor optical records (a crashed publisher): the prior grows to
+    metres, no linearised update can be trusted, the filter starts again (these times
+    failed before the lost_sigma_m check: 0.1 to 1.9 m off for good)."""
+    sc = simulate(preset("hover", "ccd", 9.0), seed=1)
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    tr = ekf.run([r for r in sc.records if r.t_s < t_gap or r.t_s >= t_gap + 1.5])
+    assert ekf.counters.resets >= 1
+    assert ate(tr, sc.truth_at, t_gap + 2.5).pos_rmse_m < 1e-3
+
+
 def test_batch_is_better_than_the_ekf_and_near_the_cramer_rao_bound(hover_ccd):
     sc, cfg, tr = hover_ccd
     b = BatchEstimator(cfg)
