@@ -148,7 +148,19 @@ def run_agents(
         }
         time.sleep(2.5)
         n_imu, n_rec, t_last = 0, 0, 0.0
-        batch: list = []
+        batcher = codec.ImuBatcher(imu_batch)  # as lumenpose simulate --imu-batch
+
+        def send(msgs) -> None:
+            for m in msgs:
+                imu = isinstance(m, ImuSample | codec.ImuBatch)
+                payload = codec.encode(m)
+                t_s = m.samples[-1].t_s if isinstance(m, codec.ImuBatch) else m.t_s
+                for a in agents:
+                    if imu and poses:  # a batch: timed by its newest sample
+                        with lock:
+                            sent[(a, round(t_s, 6))] = time.perf_counter()
+                    pubs[(a, "imu" if imu else "ccd")].put(payload)
+
         t0 = time.perf_counter()
         for r in sc.records:
             if r.t_s > seconds:
@@ -156,33 +168,11 @@ def run_agents(
             wait = t0 + r.t_s / speed - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-            kind = "imu" if isinstance(r, ImuSample) else "ccd"
-            n_imu += kind == "imu"
+            n_imu += isinstance(r, ImuSample)
             n_rec += 1
             t_last = r.t_s
-            if kind == "imu" and imu_batch > 1:
-                batch.append(r)
-                if len(batch) < imu_batch:
-                    continue
-                payload, batch = codec.encode(codec.ImuBatch(tuple(batch))), []
-            else:
-                if batch:  # as lumenpose simulate: the batch goes before an optical record
-                    held = codec.encode(codec.ImuBatch(tuple(batch)))
-                    for a in agents:
-                        if poses:
-                            with lock:
-                                sent[(a, round(batch[-1].t_s, 6))] = time.perf_counter()
-                        pubs[(a, "imu")].put(held)
-                    batch = []
-                payload = codec.encode(r)
-            for a in agents:
-                if kind == "imu" and poses:
-                    with lock:
-                        sent[(a, round(r.t_s, 6))] = time.perf_counter()
-                pubs[(a, kind)].put(payload)
-        if batch:
-            for a in agents:
-                pubs[(a, "imu")].put(codec.encode(codec.ImuBatch(tuple(batch))))
+            send(batcher.add(r))
+        send(batcher.flush())
         wall = time.perf_counter() - t0
         time.sleep(1.2)  # one status period
         snap = {a: dict(status.get(a, {})) for a in agents}

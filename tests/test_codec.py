@@ -142,3 +142,16 @@ def test_batches_round_trip_and_refuse_what_a_batch_cannot_be():
     nan[4 + 2 + 8 : 4 + 2 + 16] = np.array([np.nan]).tobytes()
     with pytest.raises(codec.DecodeError, match="non-finite"):
         codec.decode(bytes(nan))
+
+
+def test_imu_batcher_keeps_wire_order_and_batch_sizes():
+    imu = [ImuSample(0.001 * k, np.zeros(3), np.array([0, 0, 9.81])) for k in range(1, 24)]
+    ccd = CcdDetection(0.0125, 3, np.array([0.07, np.nan, -0.08, 0.07]), 1e-6)
+    recs = sorted(imu + [ccd], key=lambda r: r.t_s)
+    b = codec.ImuBatcher(10)
+    out = [m for r in recs for m in b.add(r)] + b.flush()
+    sizes = [len(m.samples) if isinstance(m, codec.ImuBatch) else "ccd" for m in out]
+    assert sizes == [10, 2, "ccd", 10, 1]  # the partial batch goes before the detection
+    flat = [s for m in out for s in (m.samples if isinstance(m, codec.ImuBatch) else (m,))]
+    assert [r.t_s for r in flat] == [r.t_s for r in recs]  # nothing overtaken, nothing lost
+    assert [m for r in recs for m in codec.ImuBatcher(1).add(r)] == recs

@@ -97,6 +97,29 @@ class PoseBatch:
     poses: tuple  # PoseMsg
 
 
+class ImuBatcher:
+    """Records -> wire messages with IMU samples in IMUBATCHes of up to ``n``. A partial
+    batch goes out before any other record, so that no record overtakes an older one on
+    the wire, and at :meth:`flush`; ``n = 1`` passes every record through."""
+
+    def __init__(self, n: int = 1):
+        self.n = max(1, int(n))
+        self._held: list = []
+
+    def add(self, record) -> list:
+        if self.n == 1:
+            return [record]
+        if isinstance(record, ImuSample):
+            self._held.append(record)
+            return self.flush() if len(self._held) == self.n else []
+        return self.flush() + [record]
+
+    def flush(self) -> list:
+        out = [ImuBatch(tuple(self._held))] if self._held else []
+        self._held = []
+        return out
+
+
 @dataclass(frozen=True)
 class RawPsdBlock:
     t0_s: float

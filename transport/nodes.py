@@ -93,8 +93,7 @@ def run_simulated_publisher(args) -> int:
         pubs["anchors"].put(anchors_payload)
         t0 = time.monotonic()
         next_truth, next_map = 0.0, 1.0
-        batch_n = max(1, getattr(args, "imu_batch", 1))
-        batch: list[ImuSample] = []
+        batcher = codec.ImuBatcher(getattr(args, "imu_batch", 1))
         for r in sc.records:
             if stop.is_set():
                 break
@@ -103,17 +102,10 @@ def run_simulated_publisher(args) -> int:
             wait = t0 + (r.t_s - args.start_s) / args.speed - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-            kind, _ = _KIND[type(r)]
-            if kind == "imu" and batch_n > 1:  # sent when full, or before an optical record
-                batch.append(r)
-                if len(batch) == batch_n:
-                    pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
-                    batch = []
-            else:
-                if batch:  # no record overtakes an older one on the wire
-                    pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
-                    batch = []
-                pubs[kind].put(codec.encode(r))
+            for m in batcher.add(r):
+                pubs["imu" if isinstance(m, codec.ImuBatch) else _KIND[type(m)][0]].put(
+                    codec.encode(m)
+                )
             if r.t_s >= next_truth:
                 st = sc.trajectory.state(r.t_s)
                 q = Rotation.from_matrix(st.R).as_quat()
@@ -133,8 +125,8 @@ def run_simulated_publisher(args) -> int:
             if r.t_s >= next_map:
                 pubs["anchors"].put(anchors_payload)
                 next_map += 1.0
-        if batch:
-            pubs["imu"].put(codec.encode(codec.ImuBatch(tuple(batch))))
+        for m in batcher.flush():
+            pubs["imu"].put(codec.encode(m))
         time.sleep(0.2)
     return 0
 
@@ -270,6 +262,8 @@ class FusionNode:
     def _publish_poses(self, batch: bool) -> None:
         """The poses made while handling one message: one POSEBATCH per agent if that
         message was an IMU batch, else one POSE each."""
+        if not self._out:  # most optical records make no pose
+            return
         out, self._out = self._out, []
         by_agent: dict[str, list] = defaultdict(list)
         for agent, body, t_rx in out:
