@@ -151,15 +151,8 @@ class EkfEstimator:
     def process(self, record) -> None:
         """Fuse one record. Raises ``InputError``, ``UnknownAnchorError`` or
         ``LateRecordError`` for records it cannot use (after counting them)."""
-        if (
-            type(record) is ImuSample
-            and self.initialized
-            and (
-                record.t_s > self._t_last or (record.t_s == self._t_last and not self._last_optical)
-            )
-        ):  # the common case, in time order
-            self._integrate_imu(record)
-            self._last_optical = False
+        if type(record) is ImuSample and self.initialized and not self._is_late(record):
+            self._apply(record)  # the common case, checked cheaply first
             self._remember(record)
             return
         if not isinstance(record, ImuSample | CcdDetection | PsdObservation):
@@ -168,15 +161,18 @@ class EkfEstimator:
         if not self.initialized:
             self._bootstrap(record)
             return
-        # late: older than the newest record, or an IMU sample at the time of an optical
-        # record already fused (in time order the IMU sample comes first)
-        if record.t_s < self._t_last or (
-            record.t_s == self._t_last and isinstance(record, ImuSample) and self._last_optical
-        ):
+        if self._is_late(record):
             self._late(record)
             return
         self._apply(record)
         self._remember(record)
+
+    def _is_late(self, record) -> bool:
+        """Older than the newest record, or an IMU sample at the time of an optical record
+        already fused (in time order the IMU sample comes first)."""
+        return record.t_s < self._t_last or (
+            record.t_s == self._t_last and type(record) is ImuSample and self._last_optical
+        )
 
     def run(self, records, strict: bool = False) -> EstimatedTrajectory:
         """Process a sequence. ``strict=False``: a refused record is counted in
@@ -266,10 +262,7 @@ class EkfEstimator:
             return
         self._last_optical = True
         self._propagate_to(record.t_s)
-        if (
-            not self._replaying
-            and np.sqrt(self._P[3:6, 3:6].diagonal().max()) > self.config.lost_sigma_m
-        ):
+        if not self._replaying and self._pos_sigma_m() > self.config.lost_sigma_m:
             # a long blackout (no IMU, no optical): the prior is too wide for any
             # linearised update to be trusted - start again from a snapshot
             self._restart()
@@ -468,7 +461,7 @@ class EkfEstimator:
         if not ok.all():
             idx = np.flatnonzero(np.repeat(ok, dof))
             z, h, H, Rm = z[idx], h[idx], H[idx], Rm[idx][:, idx]
-        iterate = np.sqrt(self._P[3:6, 3:6].diagonal().max()) > self.config.iterate_above_m
+        iterate = self._pos_sigma_m() > self.config.iterate_above_m
         P0 = self._P
         dx = _ZERO15
         for it in range(self.config.iterations_max if iterate else 1):
@@ -487,6 +480,10 @@ class EkfEstimator:
         self._inject(dx)
         self.counters.readings_fused += (not self._replaying) * int(np.count_nonzero(ok))
         return ok
+
+    def _pos_sigma_m(self) -> float:
+        """The prior's largest position sigma (body axes), m."""
+        return float(np.sqrt(self._P[3:6, 3:6].diagonal().max()))
 
     def _retract(self, dx: np.ndarray):
         pose = self._nav.pose().retract(dx[0:6])

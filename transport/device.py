@@ -131,12 +131,13 @@ class CcdFrontEnd:
     spec: LineSensorSpec = field(default_factory=LineSensorSpec)
     method: str = "centroid"
     sigma_floor_m: float = 1e-7
-    counts: dict = field(default_factory=dict)
+    counts: dict = field(  # lines per spot status, and exposures with no reading at all
+        default_factory=lambda: {name: 0 for name in (*STATUS_NAMES.values(), "empty")}
+    )
     _groups: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         self._signs = unit_signs(self.sensor)
-        self.counts = {name: 0 for name in STATUS_NAMES.values()} | {"empty": 0, **self.counts}
 
     def add(self, line: codec.RawCcdLine) -> list[CcdDetection]:
         n = self.sensor.n_units
@@ -325,20 +326,6 @@ class DeviceCounters:
     refused: int = 0  # payloads that did not decode or a front-end refused
     unexpected: int = 0  # valid messages a device does not send (pose, status, ...)
 
-    def as_dict(self, reader: FrameReader, fe) -> dict:
-        d = dict(self.__dict__)
-        d.update(
-            frames=reader.frames,
-            crc_errors=reader.crc_errors,
-            bad_lengths=reader.bad_lengths,
-            skipped_bytes=reader.skipped_bytes,
-        )
-        if isinstance(fe, CcdFrontEnd):
-            d["spots"] = dict(fe.counts)
-        elif isinstance(fe, PsdFrontEnd):
-            d["below_snr"] = fe.below_snr
-        return d
-
 
 class DevicePipeline:
     """Bytes in, records out (no zenoh): what the publisher runs, testable on its own."""
@@ -360,6 +347,22 @@ class DevicePipeline:
                 self.counters.refused += 1
                 log.warning("refused a device payload: %s", exc)
         return out
+
+    def status(self) -> dict:
+        """Every counter: records, the frame reader's damage, the front-end's own."""
+        r = self.reader
+        d = dict(self.counters.__dict__)
+        d.update(
+            frames=r.frames,
+            crc_errors=r.crc_errors,
+            bad_lengths=r.bad_lengths,
+            skipped_bytes=r.skipped_bytes,
+        )
+        if isinstance(self.fe, CcdFrontEnd):
+            d["spots"] = dict(self.fe.counts)
+        else:
+            d["below_snr"] = self.fe.below_snr
+        return d
 
     def flush(self) -> list[tuple[str, object, bytes]]:
         recs = self.fe.flush() if isinstance(self.fe, CcdFrontEnd) else []
@@ -449,16 +452,13 @@ def run_device_publisher(args) -> int:
                 publish(pipe.feed(data))
                 now = time.monotonic()
                 if now >= next_status:
-                    doc = {"agent": args.agent, "source": args.source} | pipe.counters.as_dict(
-                        pipe.reader, fe
-                    )
+                    doc = {"agent": args.agent, "source": args.source} | pipe.status()
                     pubs["device/status"].put(codec.encode_json(codec.STATUS, doc))
                     pubs["anchors"].put(anchors)
                     log.info("device %s", json.dumps(doc))
                     next_status = now + 1.0
             publish(pipe.flush())
-            doc = {"agent": args.agent, "source": args.source, "final": True}
-            doc |= pipe.counters.as_dict(pipe.reader, fe)
+            doc = {"agent": args.agent, "source": args.source, "final": True} | pipe.status()
             pubs["device/status"].put(codec.encode_json(codec.STATUS, doc))
             print(json.dumps(doc), flush=True)
             time.sleep(0.2)
