@@ -9,19 +9,20 @@ the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marg
 
 Propagation. IMU samples go into a ``PreintegratedCombinedMeasurements`` (C++, ~2 us each).
 At an optical epoch the nominal state is ``pim.predict`` and ``P <- Phi P Phi^T + Q`` with
-``(Phi, Q)`` from :func:`fusion.imu.epoch_transition`: closed form from the preintegrated
-deltas, equal to the linearised ``CombinedImuFactor`` the smoothers use (tested), so the
-filter and the graphs share one IMU model; filterpy's ``kalman.predict`` does the
-covariance algebra.
+``(Phi, Q)`` from :func:`fusion.imu.epoch_transition`: GTSAM's own prediction Jacobians,
+equal to the linearised ``CombinedImuFactor`` the smoothers use (tested), so the filter and
+the graphs share one IMU model; filterpy's ``kalman.predict`` does the covariance algebra.
 
 Update. A CCD detection gives one row per valid unit (a dead unit is simply absent), a PSD
-observation two rows per emitter. Each unit (emitter) passes its own chi-square gate first
-(NIS against its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected
-and counted per sensor and anchor); the rows that pass make one filterpy Joseph-form
-``kalman.update`` (the functional form of ``ExtendedKalmanFilter.update``: same numbers,
-none of the object's bookkeeping) - for this linearisation the same result as sequential
-scalar updates, at a third of the cost, and a surveyed anchor's error correlates the rows as
-it should. The error state is injected into the nominal state (``Pose3.retract``) and reset.
+observation two rows per emitter, predicted for all at once by the models' compiled
+``predict_stack``. Each unit (emitter) passes its own chi-square gate first (NIS against
+its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected and counted
+per sensor and anchor); the rows that pass make one Joseph-form update
+(:func:`fusion.update.joseph_update`: filterpy's ``kalman.update`` algebra at rank k,
+compiled - the same numbers, tested, at a tenth of the cost). For this linearisation that
+is the result of sequential scalar updates, and a surveyed anchor's error correlates the
+rows as it should. The error state is injected into the nominal state (``Pose3.retract``)
+and reset.
 
 Late and out-of-order records. Processed records and a checkpoint per epoch are kept for
 ``history_s``; a record older than the newest one rolls the filter back to the last
@@ -32,6 +33,7 @@ horizon: :class:`LateRecordError` (counted).
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -43,6 +45,7 @@ from scipy.stats import chi2
 from sensors.errors import InputError, LumenposeError
 from sensors.records import CcdDetection, ImuSample, PsdObservation
 
+from . import update
 from .config import FusionConfig
 from .imu import epoch_transition, preintegration_params
 from .models import ccd_reading, psd_impact
@@ -87,7 +90,7 @@ class EkfCounters:
     resets: int = 0  # divergence detected (consecutive gate rejects): re-started
 
 
-@dataclass
+@dataclass(slots=True)
 class _Checkpoint:
     t_s: float
     nav: gtsam.NavState
@@ -140,6 +143,7 @@ class EkfEstimator:
         self._init = SnapshotInitializer(config)
         if config.ccd_sensor is not None:
             self._units = ccd_reading.UnitStack.of(config.ccd_sensor.units)
+            self._all_units = np.arange(config.ccd_sensor.n_units)
         self._pre_init_imu: ImuSample | None = None  # newest sample before the start
         self.initialized = False
         self._t_last = -np.inf
@@ -152,7 +156,8 @@ class EkfEstimator:
         """Fuse one record. Raises ``InputError``, ``UnknownAnchorError`` or
         ``LateRecordError`` for records it cannot use (after counting them)."""
         if type(record) is ImuSample and self.initialized and not self._is_late(record):
-            self._apply(record)  # the common case, checked cheaply first
+            self._integrate_imu(record)  # the common case, checked cheaply first
+            self._last_optical = False
             self._remember(record)
             return
         if not isinstance(record, ImuSample | CcdDetection | PsdObservation):
@@ -296,12 +301,14 @@ class EkfEstimator:
         if dt <= 0:
             self.counters.duplicates += not self._replaying
             return
-        self._note_gap(self._t_imu, s.t_s)
+        if s.t_s > self._t_imu_real + self.config.imu_gap_s:
+            self._note_gap(self._t_imu, s.t_s)
         self._pim.integrateMeasurement(s.accel_m_s2, s.gyro_rad_s, dt)
         self._t_imu_real = s.t_s
         self._in_gap = False
         self._t_imu = s.t_s
-        self._t_last = max(self._t_last, s.t_s)
+        if s.t_s > self._t_last:
+            self._t_last = s.t_s
         self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
         if self.imu_rate is not None and not self._replaying:
             self.imu_rate.append((s.t_s, self._pim.predict(self._nav, self._bias)))
@@ -351,11 +358,11 @@ class EkfEstimator:
         pose = self._nav.pose()
         return pose.rotation().matrix(), pose.translation()
 
-    def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray | float:
+    def _anchor_cov(self, H_anchor: np.ndarray) -> np.ndarray:
         """Rows' covariance from the anchor's survey error (correlated across rows)."""
         s = self.config.anchor_sigma_m
         if s == 0.0:
-            return 0.0
+            return np.zeros((len(H_anchor), len(H_anchor)))
         return (s * s) * (H_anchor @ H_anchor.T)
 
     def _update_ccd(self, det: CcdDetection) -> None:
@@ -363,55 +370,43 @@ class EkfEstimator:
         that pass make one Joseph update (the sequential scalar updates' result to first
         order, and a surveyed anchor's error correlates the rows as it should)."""
         key = ("ccd", det.anchor_id)
-        rows = np.flatnonzero(det.valid)
-        self._mask = np.zeros(len(det.readings_m), dtype=bool)
+        every = bool(det.valid.all())
+        rows = self._all_units if every else np.flatnonzero(det.valid)
         if rows.size == 0:
+            self._mask = np.zeros(len(det.readings_m), dtype=bool)
             return
         Xa = self._positions[det.anchor_id]
 
         def model(R, t):
-            z_hat, H_pose, H_anchor, front = ccd_reading.predict_stack(
-                self._units, rows, R, t, self._R_bs, self._t_bs, Xa
-            )
-            H = np.zeros((rows.size, 15))
-            H[:, :6] = H_pose
-            return z_hat, H, H_anchor, front
+            return ccd_reading.predict_stack(self._units, rows, R, t, self._R_bs, self._t_bs, Xa)
 
-        z_hat, H, H_anchor, front = model(*self._pose_rt())
-        Rm = det.sigma_m**2 * np.eye(rows.size) + self._anchor_cov(H_anchor)
-        usable = front & np.isfinite(z_hat)
+        z_hat, H6, H_anchor, front = model(*self._pose_rt())
+        Rm = self._anchor_cov(H_anchor)
+        Rm.flat[:: rows.size + 1] += det.sigma_m**2
+        usable = front  # False also for a non-finite prediction
         if not usable.all():
             for _ in range(int(np.count_nonzero(~usable))):
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, det.t_s)
-        z = det.readings_m[rows]
-        ok = self._fuse(z, z_hat, H, Rm, usable, [key] * rows.size, 1, det.t_s, model)
-        self._mask[rows] = ok
+        z = det.readings_m if every else det.readings_m[rows]
+        ok = self._fuse(z, z_hat, H6, Rm, usable, [key] * rows.size, 1, det.t_s, model)
+        if every:
+            self._mask = ok
+        else:
+            self._mask = np.zeros(len(det.readings_m), dtype=bool)
+            self._mask[rows] = ok
 
     def _update_psd(self, obs: PsdObservation) -> None:
         """Two rows per emitter, gated per emitter; the emitters that pass: one update."""
         cam = self.config.psd_camera
         n = len(obs.emitter_ids)
         keys = [("psd", int(e)) for e in obs.emitter_ids]
-        X = [self._positions[int(e)] for e in obs.emitter_ids]
+        X = np.array([self._positions[int(e)] for e in obs.emitter_ids])
 
         def model(R, t):
-            z_hat = np.empty(2 * n)
-            H = np.zeros((2 * n, 15))
-            H_anchor = np.empty((2 * n, 3))
-            front = np.ones(n, dtype=bool)
-            for j in range(n):
-                pr = psd_impact.predict(cam, R, t, self._R_bs, self._t_bs, X[j])
-                sl = slice(2 * j, 2 * j + 2)
-                z_hat[sl], H[sl, :6], H_anchor[sl], front[j] = (
-                    pr.z_m,
-                    pr.H_pose,
-                    pr.H_anchor,
-                    pr.in_front,
-                )
-            return z_hat, H, H_anchor, front
+            return psd_impact.predict_stack(cam, R, t, self._R_bs, self._t_bs, X)
 
-        z_hat, H, H_anchor, usable = model(*self._pose_rt())
+        z_hat, H6, H_anchor, usable = model(*self._pose_rt())
         Rm = np.zeros((2 * n, 2 * n))
         for j in range(n):
             Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] = obs.covariances_m2[j]
@@ -420,34 +415,27 @@ class EkfEstimator:
                 self._status(keys[j], False, np.nan, np.inf, obs.t_s)
         Rm = Rm + self._anchor_cov(H_anchor)
         z = obs.impacts_m.ravel()
-        self._mask = self._fuse(z, z_hat, H, Rm, usable, keys, 2, obs.t_s, model)
+        self._mask = self._fuse(z, z_hat, H6, Rm, usable, keys, 2, obs.t_s, model)
 
-    def _fuse(self, z, h, H, Rm, usable, keys, dof: int, t_s: float, model) -> np.ndarray:
+    def _fuse(self, z, h, H6, Rm, usable, keys, dof: int, t_s: float, model) -> np.ndarray:
         """Gate each block of ``dof`` rows (NIS against its own marginal ``S``), then one
-        filterpy Joseph update with the blocks that pass. Returns the accepted blocks.
+        Joseph update with the blocks that pass (:mod:`fusion.update`; the rows are
+        ``[H6, 0]``: optical readings measure the pose alone). Returns the accepted blocks.
 
-        ``model(R, t) -> (h, H, H_anchor, front)`` re-predicts the rows at another pose:
+        ``model(R, t) -> (h, H6, H_anchor, front)`` re-predicts the rows at another pose:
         while the prior position sigma exceeds ``config.iterate_above_m`` (after a gap, at
         start-up) the update is iterated (IEKF), relinearising at the updated state - a
         1 um reading is then more precise than the model's linearisation is accurate."""
         y = z - h
-        n = len(keys)
-        HP = H @ self._P
-        if dof == 1:  # NIS of each row against its own S_jj = H_j P H_j^T + R_jj
-            ratios = y * y / ((HP * H).sum(axis=1) + Rm.diagonal()) / self._gate[1]
-            innov = np.abs(y)
-        else:
-            ratios, innov = np.empty(n), np.empty(n)
-            for j in range(n):
-                sl = slice(dof * j, dof * j + dof)
-                S_j = HP[sl] @ H[sl].T + Rm[sl, sl]
-                ratios[j] = y[sl] @ np.linalg.solve(S_j, y[sl]) / self._gate[dof]
-                innov[j] = np.linalg.norm(y[sl])
+        ratios = update.block_nis(self._P, H6, y, Rm, dof) / self._gate[dof]
+        innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = usable & (ratios <= 1.0)
-        for j, (u, good) in enumerate(zip(usable.tolist(), ok.tolist(), strict=True)):
+        oks = ok.tolist()
+        blocks = zip(keys, usable.tolist(), oks, innov.tolist(), ratios.tolist(), strict=True)
+        for key, u, good, inn, ratio in blocks:
             if not u:
                 continue
-            self._status(keys[j], good, float(innov[j]), float(ratios[j]), t_s)
+            self._status(key, good, inn, ratio, t_s)
             if good:
                 self._consecutive_rejects = 0
                 continue
@@ -455,35 +443,37 @@ class EkfEstimator:
             self._consecutive_rejects += 1
             if self._consecutive_rejects >= self.config.reset_after_rejects:
                 self._diverged = True
-        if not ok.any():
+        n_ok = sum(oks)
+        if n_ok == 0:
             return ok
         idx = None
-        if not ok.all():
+        if n_ok < len(oks):
             idx = np.flatnonzero(np.repeat(ok, dof))
-            z, h, H, Rm = z[idx], h[idx], H[idx], Rm[idx][:, idx]
+            z, h, H6, Rm = z[idx], h[idx], H6[idx], Rm[idx][:, idx]
         iterate = self._pos_sigma_m() > self.config.iterate_above_m
         P0 = self._P
-        dx = _ZERO15
-        for it in range(self.config.iterations_max if iterate else 1):
-            if it:  # relinearise at the updated state; the prior stays (P0, mean dx = 0)
-                nav, _ = self._retract(dx)
-                pose = nav.pose()
-                h, H, _, _ = model(pose.rotation().matrix(), pose.translation())
-                if idx is not None:
-                    h, H = h[idx], H[idx]
-                h = h - H @ dx  # the prediction at the prior mean, linearised at dx
-            # filterpy, Joseph form: x = K (z - h), P = (I - KH) P0 (I - KH)^T + K R K^T
-            new, self._P = kalman.update(_ZERO15, P0, z - h, Rm, H)
+        dx, self._P = update.joseph_update(P0, H6, z - h, Rm)
+        for _ in range(1, self.config.iterations_max if iterate else 1):
+            # relinearise at the updated state; the prior stays (P0, mean dx = 0)
+            nav, _ = self._retract(dx)
+            pose = nav.pose()
+            h, H6, _, _ = model(pose.rotation().matrix(), pose.translation())
+            if idx is not None:
+                h, H6 = h[idx], H6[idx]
+            h = h - H6 @ dx[0:6]  # the prediction at the prior mean, linearised at dx
+            new, self._P = update.joseph_update(P0, H6, z - h, Rm)
             step, dx = new - dx, new
-            if it and np.abs(step[0:6]).max() < 1e-7:
+            if np.abs(step[0:6]).max() < 1e-7:
                 break
         self._inject(dx)
-        self.counters.readings_fused += (not self._replaying) * int(np.count_nonzero(ok))
+        if not self._replaying:
+            self.counters.readings_fused += n_ok
         return ok
 
     def _pos_sigma_m(self) -> float:
         """The prior's largest position sigma (body axes), m."""
-        return float(np.sqrt(self._P[3:6, 3:6].diagonal().max()))
+        P = self._P
+        return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
 
     def _retract(self, dx: np.ndarray):
         pose = self._nav.pose().retract(dx[0:6])
@@ -493,7 +483,9 @@ class EkfEstimator:
         self._nav, self._bias = self._retract(dx)  # the PIM takes the new bias after the epoch
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
-        st = self.status.setdefault(key, AnchorStatus())
+        st = self.status.get(key)
+        if st is None:
+            st = self.status[key] = AnchorStatus()
         if not self._replaying:
             if ok:
                 st.accepted += 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from numba import njit
 
 from sensors.imu import GRAVITY_M_S2, ImuSpec
 
@@ -33,64 +34,62 @@ def bias_prior_sigmas(spec: ImuSpec) -> np.ndarray:
     )
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = v.tolist()
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-#: forward-difference steps of the bias columns: [acc m/s^2] * 3 + [gyro rad/s] * 3. The
-#: preintegration's bias correction is linear in acc and Expmap-curved in gyro; at these
-#: steps the truncation (~1e-7 relative) and round-off (~1e-9) errors are both negligible.
-_BIAS_STEP = np.array([1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4])
-_BIAS_DELTAS = [
-    gtsam.imuBias.ConstantBias(np.diag(_BIAS_STEP)[k, :3], np.diag(_BIAS_STEP)[k, 3:])
-    for k in range(6)
-]
-
-
 def epoch_transition(
     pim, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias
 ) -> tuple[gtsam.NavState, np.ndarray, np.ndarray]:
     """Nominal state at ``j`` and ``(Phi, Q)`` of the 15-dim error state over the PIM.
 
-    Error state ``[dtheta, dp (body), dv (world), db_acc, db_gyro]``. With the PIM's deltas
-    ``(dR, dp, dv)`` in frame ``i`` and ``R_j = R_i dR`` (GTSAM ``NavState`` prediction
-    ``p_j = p_i + v_i dt + g dt^2/2 + R_i dp``, ``v_j = v_i + g dt + R_i dv``), first order:
+    Error state ``[dtheta, dp (body), dv (world), db_acc, db_gyro]``. ``pim.predict`` fills
+    its own Jacobians: ``H1 = d nav_j / d nav_i`` and ``H2 = d nav_j / d bias`` in
+    ``NavState``'s tangent ``[dtheta, dp, dv]``, all body-frame; the bias columns are the
+    preintegration's first-order bias corrections (Forster et al. 2017, eq. 44). Our
+    velocity error is in the world frame (``dv_w = R dv_body``), so
 
-        dtheta_j = dR^T dtheta_i                             + dR/dbg db_g
-        dp_j     = dR^T (dp_i - [dp]x dtheta_i) + R_j^T dt dv_i + dR^T dP/db db
-        dv_j     = dv_i - R_i [dv]x dtheta_i                  + R_i dV/db db
+        Phi[0:9, 0:9]  = T_j H1 T_i^-1,   Phi[0:9, 9:15] = T_j H2,   T = diag(I, I, R)
 
-    The bias Jacobians ``dR/dbg, dP/db, dV/db`` are the preintegration's own (GTSAM keeps them
-    but its Python wrapper does not expose them): read back by forward differences of
-    ``pim.predict``, which applies exactly those first-order corrections. ``Q`` is the PIM's
+    and the biases are random walks (identity block). ``Q`` is the PIM's
     ``residualCovariance`` (the preintegration covariance in the factor's residual
-    coordinates, order ``[theta, p, v, b_acc, b_gyro]``) with the velocity block taken to the
-    world frame. The same ``(Phi, Q)`` as linearising GTSAM's ``CombinedImuFactor``
-    (:func:`factor_transition`, tested) at a third of the cost - except that the factor's
+    coordinates, order ``[theta, p, v, b_acc, b_gyro]``) with the velocity block taken to
+    the world frame. The same ``(Phi, Q)`` as linearising GTSAM's ``CombinedImuFactor``
+    (:func:`factor_transition`, tested) at a fifth of the cost - except that the factor's
     noise model loses every covariance entry when all are below 1e-9 (GTSAM's "smart"
     diagonal test, absolute), as they are over a few ms; ``Q`` keeps them.
     """
-    nav_j = pim.predict(nav, bias)
-    dt = pim.deltaTij()
-    dR = pim.deltaRij().matrix()
-    R_i = nav.attitude().matrix()
-    R_j = R_i @ dR
-    dRt = dR.T
-    Phi = np.eye(15)
-    Phi[0:3, 0:3] = dRt
-    Phi[3:6, 0:3] = -dRt @ _skew(pim.deltaPij())
-    Phi[3:6, 3:6] = dRt
-    Phi[3:6, 6:9] = R_j.T * dt
-    Phi[6:9, 0:3] = -R_i @ _skew(pim.deltaVij())
-    D = np.array([nav_j.localCoordinates(pim.predict(nav, bias + d)) for d in _BIAS_DELTAS])
-    D /= _BIAS_STEP[:, None]
-    D[:, 6:9] = D[:, 6:9] @ R_j.T  # NavState's body-frame velocity increment -> world
-    Phi[0:9, 9:15] = D.T
-    Q = np.array(pim.residualCovariance())
-    Q[6:9, :] = R_j @ Q[6:9, :]
-    Q[:, 6:9] = Q[:, 6:9] @ R_j.T
+    H1 = np.empty((9, 9), order="F")  # column-major: GTSAM writes into the buffers
+    H2 = np.empty((9, 6), order="F")
+    nav_j = pim.predict(nav, bias, H1, H2)
+    Phi, Q = _to_world_velocity(
+        H1, H2, pim.residualCovariance(), nav.attitude().matrix(), nav_j.attitude().matrix()
+    )
     return nav_j, Phi, Q
+
+
+@njit(cache=True)
+def _to_world_velocity(H1, H2, Q, R_i, R_j):
+    """``Phi`` from ``(H1, H2)`` and ``Q`` with the velocity rows/columns in world frame:
+    ``Phi = T_j [H1, H2] T_i^-1``, ``Q = T_j Q T_j^T``, ``T = diag(I, I, R, I, I)``."""
+    Phi = np.eye(15)
+    Phi[0:9, 0:6] = H1[:, 0:6]
+    Phi[0:9, 9:15] = H2
+    for r in range(9):  # dv_body_i = R_i^T dv_w_i
+        for c in range(3):
+            Phi[r, 6 + c] = H1[r, 6] * R_i[c, 0] + H1[r, 7] * R_i[c, 1] + H1[r, 8] * R_i[c, 2]
+    Phi[6:9, :] = _rotate_rows(R_j, Phi[6:9, :])  # dv_w_j = R_j dv_body_j
+    Qw = np.empty((15, 15))
+    Qw[:, :] = Q
+    Qw[6:9, :] = _rotate_rows(R_j, Qw[6:9, :])
+    Qw[:, 6:9] = _rotate_rows(R_j, Qw[:, 6:9].T).T
+    return Phi, Qw
+
+
+@njit(cache=True)
+def _rotate_rows(R, M):
+    """``R @ M`` for a (3, n) block ``M``."""
+    out = np.empty((3, M.shape[1]))
+    for r in range(3):
+        for c in range(M.shape[1]):
+            out[r, c] = R[r, 0] * M[0, c] + R[r, 1] * M[1, c] + R[r, 2] * M[2, c]
+    return out
 
 
 def factor_transition(

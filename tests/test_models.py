@@ -60,6 +60,30 @@ def test_psd_impact_jacobians_match_numerical():
     assert np.allclose(pr.H_anchor, numerical_jacobian(h, X), rtol=1e-6, atol=1e-11)
 
 
+def test_psd_predict_stack_is_predict_for_every_emitter():
+    """The filter's path (all emitters of an observation at once) against the model."""
+    Xs = np.array([X, X + [0.4, -0.3, 0.1], X + [-0.5, 0.2, -0.2], [2.4, 2.6, 0.5]])
+    z, H, Ha, front = psd_impact.predict_stack(CAM, R, T, R_BS, T_BS, Xs)
+    assert z.shape == (8,) and H.shape == (8, 6) and Ha.shape == (8, 3)
+    for j, Xj in enumerate(Xs):
+        pr = psd_impact.predict(CAM, R, T, R_BS, T_BS, Xj)
+        sl = slice(2 * j, 2 * j + 2)
+        assert front[j] == pr.in_front
+        assert np.allclose(z[sl], pr.z_m, rtol=1e-13, atol=1e-16)
+        assert np.allclose(H[sl], pr.H_pose, rtol=1e-12, atol=1e-15)
+        assert np.allclose(Ha[sl], pr.H_anchor, rtol=1e-12, atol=1e-15)
+    assert front.tolist() == [True, True, True, False]  # the last one is below the sensor
+
+
+def test_ccd_predict_stack_flags_a_point_behind_the_lens():
+    stack = ccd_reading.UnitStack.of(CCD.units)
+    below = T + R @ (R_BS @ np.array([0.0, 0.0, -0.5]) + T_BS)  # under the sensor plane
+    _, _, _, front = ccd_reading.predict_stack(stack, np.arange(4), R, T, R_BS, T_BS, below)
+    assert not front.any()
+    _, _, _, front = ccd_reading.predict_stack(stack, np.arange(4), R, T, R_BS, T_BS, X)
+    assert front.all()
+
+
 def _values():
     v = gtsam.Values()
     v.insert(0, gtsam.Pose3(gtsam.Rot3(R), T))

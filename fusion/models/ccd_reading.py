@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sensors.lccd import Odiu
 
@@ -72,29 +73,48 @@ class UnitStack:
 def predict_stack(
     stack: UnitStack, rows: np.ndarray, R, t, R_bs, t_bs, X
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Fast path for the filter: readings of units ``rows`` at once.
+    """Fast path for the filter: readings of units ``rows`` at once (compiled).
 
     Returns ``(z (k,), H_pose (k, 6), H_anchor (k, 3), in_front (k,))``. Per unit, with
     ``q = p_s - a``, ``alpha = q.e``, ``gamma = q.o``: ``z = a.e - f alpha / gamma`` and
     ``dz/dp_s = -f (gamma e - alpha o) / gamma^2`` (``Odiu.reading_and_jacobian_1``). With
     ``g = R_bs dz/dp_s``: ``H_pose = [g x p_b, -g]`` (``g^T [p_b]x = (g x p_b)^T``) and
-    ``H_anchor = g^T R^T`` - the same numbers as :func:`predict` (tested)."""
+    ``H_anchor = g^T R^T`` - the same numbers as :func:`predict` (tested). A unit behind
+    its lens (``gamma <= 1e-9``, or not finite) is reported ``in_front = False``: never
+    fused."""
+    return _stack_kernel(
+        stack.lens_a, stack.axis, stack.optical_axis, stack.a_e, stack.focal_m,
+        np.asarray(rows, dtype=np.int64), R, t, R_bs, t_bs, X,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _stack_kernel(lens_a, axis, optical_axis, a_e, focal_m, rows, R, t, R_bs, t_bs, X):
+    k = rows.shape[0]
     p_b = R.T @ (X - t)
     p_s = R_bs.T @ (p_b - t_bs)
-    e, o, f = stack.axis[rows], stack.optical_axis[rows], stack.focal_m[rows]
-    q = p_s - stack.lens_a[rows]
-    alpha = (q * e).sum(axis=1)
-    gamma = (q * o).sum(axis=1)
-    front = gamma > 1e-9
-    gamma = np.where(front, gamma, 1.0)  # behind the lens: reported, never fused
-    z = stack.a_e[rows] - f * alpha / gamma
-    dh = (-f / (gamma * gamma))[:, None] * (gamma[:, None] * e - alpha[:, None] * o)
-    g = dh @ R_bs.T  # rows g_u^T
-    x, y, w = p_b.tolist()
-    H = np.empty((len(rows), 6))
-    H[:, :3] = g @ np.array([[0.0, -w, y], [w, 0.0, -x], [-y, x, 0.0]])  # g x p_b = g [p_b]x
-    H[:, 3:] = -g
-    return z, H, g @ R.T, front
+    z = np.empty(k)
+    H = np.empty((k, 6))
+    Ha = np.empty((k, 3))
+    front = np.empty(k, dtype=np.bool_)
+    for r in range(k):
+        u = rows[r]
+        q = p_s - lens_a[u]
+        alpha = q @ axis[u]
+        gamma = q @ optical_axis[u]
+        front[r] = gamma > 1e-9
+        if not front[r]:
+            gamma = 1.0  # behind the lens: reported, never fused
+        f = focal_m[u]
+        z[r] = a_e[u] - f * alpha / gamma
+        dh = (-f / (gamma * gamma)) * (gamma * axis[u] - alpha * optical_axis[u])
+        g = R_bs @ dh
+        H[r, 0] = g[1] * p_b[2] - g[2] * p_b[1]  # g x p_b
+        H[r, 1] = g[2] * p_b[0] - g[0] * p_b[2]
+        H[r, 2] = g[0] * p_b[1] - g[1] * p_b[0]
+        H[r, 3:] = -g
+        Ha[r] = R @ g
+    return z, H, Ha, front
 
 
 def unit_camera(unit: Odiu):

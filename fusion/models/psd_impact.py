@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sensors.psd import PsdCamera
 
@@ -35,6 +36,50 @@ def predict(camera: PsdCamera, R, t, R_bs, t_bs, X) -> ImpactPrediction:
     z = camera.project(p[None])[0]
     dpi = camera.jacobian(p[None])[0]
     return ImpactPrediction(z, dpi @ c.J_pose, dpi @ c.J_extrinsic, dpi @ c.J_anchor, front, c.p_s)
+
+
+def predict_stack(
+    camera: PsdCamera, R, t, R_bs, t_bs, X: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fast path for the filter: the impact points of emitters ``X`` (n, 3) at once
+    (compiled). Returns ``(z (2n,), H_pose (2n, 6), H_anchor (2n, 3), in_front (n,))``,
+    rows ``[x_0, y_0, x_1, ...]``. With ``d pi / d p_s = (f / p_z) [[1, 0, -x_n],
+    [0, 1, -y_n]]`` (``x_n = p_x / p_z``) and ``g_r = R_bs (d pi_r / d p_s)^T``:
+    ``H_pose = [g x p_b, -g]``, ``H_anchor = g^T R^T`` - the same numbers as
+    :func:`predict` (tested)."""
+    return _stack_kernel(
+        camera.focal_length_m, camera.cx_m, camera.cy_m, R, t, R_bs, t_bs,
+        np.ascontiguousarray(X, dtype=float),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _stack_kernel(f, cx, cy, R, t, R_bs, t_bs, X):
+    n = X.shape[0]
+    z = np.empty(2 * n)
+    H = np.empty((2 * n, 6))
+    Ha = np.empty((2 * n, 3))
+    front = np.empty(n, dtype=np.bool_)
+    c = np.array([cx, cy])
+    for j in range(n):
+        p_b = R.T @ (X[j] - t)
+        p_s = R_bs.T @ (p_b - t_bs)
+        front[j] = p_s[2] > 1e-9
+        pz = p_s[2] if front[j] else 1e-9  # behind the lens: reported, never fused
+        for m in range(2):
+            r = 2 * j + m
+            xn = p_s[m] / pz
+            z[r] = f * xn + c[m]
+            dpi = np.zeros(3)
+            dpi[m] = f / pz
+            dpi[2] = -f * xn / pz
+            g = R_bs @ dpi
+            H[r, 0] = g[1] * p_b[2] - g[2] * p_b[1]  # g x p_b
+            H[r, 1] = g[2] * p_b[0] - g[0] * p_b[2]
+            H[r, 2] = g[0] * p_b[1] - g[1] * p_b[0]
+            H[r, 3:] = -g
+            Ha[r] = R @ g
+    return z, H, Ha, front
 
 
 def builtin_factor(

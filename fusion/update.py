@@ -1,0 +1,134 @@
+"""The EKF's measurement update on pose-only rows, compiled with numba.
+
+Every optical model here (``fusion.models``) measures the pose alone: its rows of ``H``
+are ``[H6, 0]`` with ``H6 = d z / d[omega, v]`` of the body pose, the velocity and bias
+columns zero. With ``A = P H^T = P[:, :6] H6^T`` (15 x k) the update is
+
+    S  = H6 P[:6, :6] H6^T + R                          innovation covariance
+    K  = A S^-1                                         gain
+    dx = K y                                            (prior error mean zero)
+    P+ = (I - K H) P (I - K H)^T + K R K^T              Joseph form
+       = P - K A^T - A K^T + K S K^T
+
+- filterpy's ``kalman.update`` algebra (DESIGN.md: Joseph form) at rank k instead of
+  through dense 15 x 15 products, and compiled: the same numbers to 1e-12 (tested against
+  filterpy), ~2 us against filterpy's ~26 us for two rows, which is the difference between
+  the filter running 30x and 50x real time (``benchmarks/fusion_speed.py``).
+- ``K S K^T`` is computed as written, not folded into ``A K^T``: the Joseph form's
+  point is to stay symmetric positive semi-definite when ``K`` is not exactly optimal.
+- The result is symmetrised exactly (upper triangle mirrored).
+
+:func:`block_nis` gives each block of ``dof`` rows its own chi-square statistic against its
+marginal ``S`` (a CCD unit: 1 row; a PSD emitter: 2), for gating before the update.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _pht(P: np.ndarray, H6: np.ndarray) -> np.ndarray:
+    """``A = P[:, :6] H6^T`` (n, k)."""
+    n, k = P.shape[0], H6.shape[0]
+    A = np.empty((n, k))
+    for i in range(n):
+        for r in range(k):
+            s = 0.0
+            for c in range(6):
+                s += P[i, c] * H6[r, c]
+            A[i, r] = s
+    return A
+
+
+@njit(cache=True)
+def _solve_right(S: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``A S^-1`` for symmetric positive-definite ``S`` (k x k), by Cholesky ``S = L L^T``
+    (written out: LAPACK's call overhead exceeds the work at k <= 8)."""
+    k = S.shape[0]
+    L = np.zeros((k, k))
+    for j in range(k):
+        d = S[j, j]
+        for c in range(j):
+            d -= L[j, c] * L[j, c]
+        if d <= 0.0:
+            raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, k):
+            v = S[i, j]
+            for c in range(j):
+                v -= L[i, c] * L[j, c]
+            L[i, j] = v / L[j, j]
+    X = A.copy()  # rows x: solve x S = a, i.e. L L^T x^T = a^T
+    for i in range(X.shape[0]):
+        for j in range(k):  # forward: L w = a
+            v = X[i, j]
+            for c in range(j):
+                v -= L[j, c] * X[i, c]
+            X[i, j] = v / L[j, j]
+        for j in range(k - 1, -1, -1):  # back: L^T x = w
+            v = X[i, j]
+            for c in range(j + 1, k):
+                v -= L[c, j] * X[i, c]
+            X[i, j] = v / L[j, j]
+    return X
+
+
+@njit(cache=True)
+def block_nis(P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray, dof: int) -> np.ndarray:
+    """NIS ``y_j^T S_jj^-1 y_j`` of each block ``j`` of ``dof`` rows (``dof`` 1 or 2)."""
+    A = _pht(P, H6)
+    n = y.shape[0] // dof
+    out = np.empty(n)
+    for j in range(n):
+        a = j * dof
+        S = np.empty((dof, dof))
+        for r in range(dof):
+            for q in range(dof):
+                s = R[a + r, a + q]
+                for c in range(6):
+                    s += H6[a + r, c] * A[c, a + q]
+                S[r, q] = s
+        if dof == 1:
+            out[j] = y[a] * y[a] / S[0, 0]
+        else:  # 2 x 2 inverse in closed form
+            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+            y0, y1 = y[a], y[a + 1]
+            out[j] = (S[1, 1] * y0 * y0 - (S[0, 1] + S[1, 0]) * y0 * y1 + S[0, 0] * y1 * y1) / det
+    return out
+
+
+@njit(cache=True)
+def joseph_update(
+    P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(dx, P+)`` of one update with rows ``[H6, 0]``, innovation ``y`` and noise ``R``."""
+    n, k = P.shape[0], H6.shape[0]
+    A = _pht(P, H6)
+    S = R.copy()
+    for r in range(k):
+        for q in range(k):
+            s = 0.0
+            for c in range(6):
+                s += H6[r, c] * A[c, q]
+            S[r, q] += s
+    K = _solve_right(S, A)
+    dx = np.zeros(n)
+    for i in range(n):
+        for r in range(k):
+            dx[i] += K[i, r] * y[r]
+    KS = np.zeros((n, k))
+    for i in range(n):
+        for r in range(k):
+            for q in range(k):
+                KS[i, r] += K[i, q] * S[q, r]
+    P2 = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            s = P[i, j]
+            for r in range(k):
+                s += KS[i, r] * K[j, r] - K[i, r] * A[j, r] - A[i, r] * K[j, r]
+            P2[i, j] = s
+            P2[j, i] = s
+    return dx, P2
