@@ -43,6 +43,7 @@ class FusionConfig:
     iterate_above_m: float = 2e-3  # prior position sigma above which updates iterate (IEKF)
     iterations_max: int = 4
     lag_s: float = 1.0
+    lag_step_s: float = 0.1  # fixed-lag: the window moves (marginalises) in these steps
     isam2_factorization: str = "QR"  # CHOLESKY met "indeterminate system" on 1 um readings
     isam2_relinearize_skip: int = 10
     isam2_relinearize_threshold: float = 0.1

@@ -1,5 +1,7 @@
 """EKF, fixed-lag and batch estimators on simulated trajectories with ground truth."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -231,6 +233,19 @@ def test_fixed_lag_smoother_beats_the_ekf_and_covers_every_state(hover_ccd):
     tl = fl.run(sc.records)
     assert len(tl) == len(tr) and fl.resets == 0
     assert ate(tl, sc.truth_at, 1.0).pos_rmse_m < ate(tr, sc.truth_at, 1.0).pos_rmse_m
+
+
+def test_fixed_lag_window_in_steps_keeps_every_state_smoothed_over_the_full_lag(flight_ccd):
+    """0.1 s steps against marginalising one state per update (lag_step_s = 0): each
+    state is still taken just before it leaves, so the two agree to ~1 um - far closer
+    than either is to the EKF's estimate (a state taken early would be EKF-like)."""
+    sc, cfg, tr = flight_ccd
+    stepped = FixedLagEstimator(cfg).run(sc.records)
+    per_state = FixedLagEstimator(replace(cfg, lag_step_s=0.0)).run(sc.records)
+    assert len(stepped) == len(per_state) == len(tr)
+    d = np.linalg.norm(stepped.positions - per_state.positions, axis=1)
+    d_ekf = np.linalg.norm(stepped.positions - tr.positions, axis=1)
+    assert np.median(d) < 5e-6 and np.median(d) < 0.05 * np.median(d_ekf)
 
 
 def test_fixed_lag_refuses_records_behind_its_reorder_window(hover_ccd):
