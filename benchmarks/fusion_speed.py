@@ -4,9 +4,11 @@
 
 Measured in one run, so compare ratios (the machine is shared):
 - EKF IMU propagations/s, CCD scalar updates/s and PSD updates/s, epoch propagation cost,
-  beside filterpy's plain ``ExtendedKalmanFilter.update`` (dim_x = 15, dim_z = 1);
+  beside filterpy's plain ``ExtendedKalmanFilter.update`` (dim_x = 15, dim_z = 1); the
+  compiled Joseph update beside filterpy's ``kalman.update`` on the same rows;
 - real-time factor on a ``--duration`` flight (1 kHz IMU + detections): EKF, fixed-lag, batch;
-- batch wall time against log length, fixed-lag against the lag;
+- batch wall time against log length, fixed-lag against the lag and against moving its
+  window one state at a time;
 - the CCD-reading factor: built-in ``GenericProjectionFactorCal3_S2`` against the Python
   ``CustomFactor`` on the same model, inside the same LM batch (same result, time ratio).
 Results: benchmarks/results/fusion_speed.json.
@@ -19,6 +21,7 @@ import time
 
 import gtsam
 import numpy as np
+from filterpy import kalman
 from filterpy.kalman import ExtendedKalmanFilter
 
 try:
@@ -26,6 +29,7 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
 
+from fusion import update
 from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
@@ -125,6 +129,44 @@ def filterpy_plain_update(n: int = 20000) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def update_costs(n: int = 20000, k: int = 2) -> dict:
+    """The filter's compiled rank-k Joseph update (``fusion.update.joseph_update``) beside
+    filterpy's functional ``kalman.update`` on the same inputs (k pose-only rows)."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(15, 15))
+    P = A @ A.T * 1e-6
+    H = np.zeros((k, 15))
+    H[:, :6] = rng.normal(size=(k, 6))
+    H6 = np.ascontiguousarray(H[:, :6])
+    R, y, x0 = np.eye(k) * 1e-12, rng.normal(size=k) * 1e-6, np.zeros(15)
+    update.joseph_update(P, H6, y, R)  # compiled (or loaded from the cache) before timing
+    out = {"rows": k}
+    for name, fn in (
+        ("filterpy_us", lambda: kalman.update(x0, P, y, R, H)),
+        ("compiled_us", lambda: update.joseph_update(P, H6, y, R)),
+    ):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out[name] = 1e6 * (time.perf_counter() - t0) / n
+    return out
+
+
+def lag_step_costs(sc, duration: float) -> dict:
+    """The fixed-lag smoother with its window moving in ``lag_step_s`` steps (default)
+    against marginalising one state per update (``lag_step_s = 0``), same records."""
+    out = {}
+    for step in (FusionConfig.lag_step_s, 0.0):
+        cfg = FusionConfig.from_scenario(sc, lag_step_s=step)
+        tr, el = _clock(FixedLagEstimator(cfg).run, sc.records)
+        out[f"{step:g}"] = {
+            "wall_s": el,
+            "realtime_factor": duration / el,
+            "pos_rmse_mm": ate(tr, sc.truth_at, 4.0).pos_rmse_m * 1e3,
+        }
+    return out
+
+
 def realtime(sc, duration: float) -> dict:
     cfg = FusionConfig.from_scenario(sc)
     out = {}
@@ -219,6 +261,7 @@ def main(argv=None) -> int:
         "psd": ekf_operations(sc_psd),
         "filterpy_plain_update_per_s": filterpy_plain_update(),
         "transition": transition_costs(sc_ccd),
+        "update": update_costs(),
     }
     print("EKF operations (per second of wall time)")
     print(
@@ -257,6 +300,12 @@ def main(argv=None) -> int:
         f"epoch transition: closed form {tc['closed_form_us']:.1f} us, CombinedImuFactor "
         f"linearisation {tc['factor_us']:.1f} us ({tc['factor_us'] / tc['closed_form_us']:.2f}x)"
     )
+    uc = ops["update"]
+    print(
+        f"Joseph update, {uc['rows']} rows: filterpy kalman.update {uc['filterpy_us']:.1f} us, "
+        f"compiled rank-k {uc['compiled_us']:.1f} us "
+        f"({uc['filterpy_us'] / uc['compiled_us']:.1f}x)"
+    )
     rt = {"ccd": realtime(sc_ccd, dur), "psd": realtime(sc_psd, dur)}
     print(f"\nReal-time factor on a {dur:g} s flight (1 kHz IMU + optical)")
     print(
@@ -291,6 +340,14 @@ def main(argv=None) -> int:
             [[r["lag_s"], r["wall_s"], r["realtime_factor"], r["pos_rmse_mm"]] for r in ls["ccd"]],
         )
     )
+    steps = lag_step_costs(sc_ccd, dur)
+    print("\nFixed-lag window moved in steps against one state per update (CCD flight)")
+    print(
+        fmt_table(
+            ["lag_step_s", "wall s", "x real time", "pos RMSE mm"],
+            [[k, v["wall_s"], v["realtime_factor"], v["pos_rmse_mm"]] for k, v in steps.items()],
+        )
+    )
     cb = custom_vs_builtin(4.0 if args.quick else 10.0)
     print(
         f"\nCCD-reading factor in a batch LM ({cb['ccd_factors']} CCD factors, 5 iterations):"
@@ -306,6 +363,7 @@ def main(argv=None) -> int:
             "realtime": rt,
             "batch_scaling": bs,
             "lag_scaling": ls,
+            "lag_step": steps,
             "custom_vs_builtin": cb,
             "wall_s": time.perf_counter() - t_start,
         },

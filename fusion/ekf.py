@@ -571,8 +571,12 @@ class EkfEstimator:
             self.counters.psd += 1
         else:
             self.counters.imu += 1
-        items = sorted([b for b in self._buffer if b[0] > cp.t_s] + [_buffered(record, self._seq)])
-        self._buffer = deque([b for b in self._buffer if b[0] <= cp.t_s] + items)
+        # the buffer is in fusion (= time) order: what follows the checkpoint is its tail
+        items = [_buffered(record, self._seq)]
+        while self._buffer and self._buffer[-1][0] > cp.t_s:
+            items.append(self._buffer.pop())
+        items.sort()
+        self._buffer.extend(items)
         self._t_last = cp.t_s
         self._replaying = True
         self.counters.replays += 1

@@ -75,6 +75,8 @@ def test_fusion_speed_benchmark_small_builtin_factor_is_exact_and_faster(script)
     assert cb["builtin"]["error_final"] == pytest.approx(cb["custom"]["error_final"], rel=1e-6)
     assert cb["time_ratio_custom_over_builtin"] > 3.0
     assert mod.filterpy_plain_update(500) > 0
+    uc = mod.update_costs(500)
+    assert uc["rows"] == 2 and uc["filterpy_us"] > 0 and uc["compiled_us"] > 0
 
 
 def test_raw_signal_benchmarks_small(script):
