@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# compile the EKF's numba kernels once into their cache (~10 s), not in the first node
+	$(BIN)/python -c "from transport.nodes import warm_up_estimators as w; w()"
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -256,6 +256,8 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     sc_ccd = simulate(preset("flight", "ccd", dur), 1)
     sc_psd = simulate(preset("flight", "psd", dur), 1)
+    for sc in (sc_ccd, sc_psd):  # load the compiled kernels (numba cache) before timing
+        EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records[:3000])
     ops = {
         "ccd": ekf_operations(sc_ccd),
         "psd": ekf_operations(sc_psd),

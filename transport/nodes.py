@@ -390,8 +390,21 @@ class FusionNode:
             self._pub(agent, kind, codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
 
 
+def warm_up_estimators() -> float:
+    """Run the EKF briefly on a simulated CCD and PSD hover, so that its compiled kernels
+    are loaded (or, on a fresh checkout, compiled: seconds) before the first record
+    arrives instead of stalling it (~0.1 s with the cache: the node's p99 latency).
+    Returns the seconds it took."""
+    t0 = time.perf_counter()
+    for sensor in ("ccd", "psd"):
+        sc = simulate(preset("hover", sensor, 0.5), 0)
+        EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records)
+    return time.perf_counter() - t0
+
+
 def run_fusion_node(args) -> int:
     stop = stop_event()
+    log.info("estimator kernels ready in %.2f s", warm_up_estimators())
     with zenoh.open(config_from_args(args)) as s:
         node = FusionNode(
             s,

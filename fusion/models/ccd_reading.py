@@ -20,7 +20,7 @@ from numba import njit
 
 from sensors.lccd import Odiu
 
-from .chain import point_in_sensor, robust_noise
+from .chain import chain_row, point_in_sensor, robust_noise
 
 #: sigma of the built-in factor's second image coordinate, which the 1-D pinhole does not
 #: measure. A zero precision is exact but makes ISAM2's Cholesky report an indeterminate
@@ -108,12 +108,7 @@ def _stack_kernel(lens_a, axis, optical_axis, a_e, focal_m, rows, R, t, R_bs, t_
         f = focal_m[u]
         z[r] = a_e[u] - f * alpha / gamma
         dh = (-f / (gamma * gamma)) * (gamma * axis[u] - alpha * optical_axis[u])
-        g = R_bs @ dh
-        H[r, 0] = g[1] * p_b[2] - g[2] * p_b[1]  # g x p_b
-        H[r, 1] = g[2] * p_b[0] - g[0] * p_b[2]
-        H[r, 2] = g[0] * p_b[1] - g[1] * p_b[0]
-        H[r, 3:] = -g
-        Ha[r] = R @ g
+        chain_row(dh, R, R_bs, p_b, H[r], Ha[r])
     return z, H, Ha, front
 
 

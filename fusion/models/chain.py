@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,21 @@ def point_in_sensor(
     p_s = R_bs.T @ (p_b - t_bs)
     J_pose = R_bs.T @ _skew_minus_eye(p_b)
     return PointInSensor(p_s, J_pose, _skew_minus_eye(p_s), R_bs.T @ R.T)
+
+
+@njit(cache=True)
+def chain_row(dz_dps, R, R_bs, p_b, H_row, Ha_row) -> None:
+    """One measurement row through the chain (compiled, for the models' ``predict_stack``).
+
+    With ``g = R_bs dz/dp_s`` (the row's gradient in the body frame) writes
+    ``H_row = [g x p_b, -g]`` (``g^T [p_b]x = (g x p_b)^T``, ``g^T (-I)``) and
+    ``Ha_row = (R g)^T = g^T R^T``."""
+    g = R_bs @ dz_dps
+    H_row[0] = g[1] * p_b[2] - g[2] * p_b[1]
+    H_row[1] = g[2] * p_b[0] - g[0] * p_b[2]
+    H_row[2] = g[0] * p_b[1] - g[1] * p_b[0]
+    H_row[3:] = -g
+    Ha_row[:] = R @ g
 
 
 def robust_noise(base, robust_k: float | None):

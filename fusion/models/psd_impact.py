@@ -16,7 +16,7 @@ from numba import njit
 
 from sensors.psd import PsdCamera
 
-from .chain import point_in_sensor, robust_noise
+from .chain import chain_row, point_in_sensor, robust_noise
 
 
 @dataclass(frozen=True)
@@ -73,12 +73,7 @@ def _stack_kernel(f, cx, cy, R, t, R_bs, t_bs, X):
             dpi = np.zeros(3)
             dpi[m] = f / pz
             dpi[2] = -f * xn / pz
-            g = R_bs @ dpi
-            H[r, 0] = g[1] * p_b[2] - g[2] * p_b[1]  # g x p_b
-            H[r, 1] = g[2] * p_b[0] - g[0] * p_b[2]
-            H[r, 2] = g[0] * p_b[1] - g[1] * p_b[0]
-            H[r, 3:] = -g
-            Ha[r] = R @ g
+            chain_row(dpi, R, R_bs, p_b, H[r], Ha[r])
     return z, H, Ha, front
 
 
