@@ -7,7 +7,7 @@ Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothi
 simulated agents' records (1 kHz IMU + CCD detections) in real time and subscribes to the
 poses; latency = pose received - IMU sample published, on this process's clock.
 - latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay;
-- throughput: records/s one node fuses when fed as fast as zenoh delivers;
+- throughput: records/s one node fuses when one agent is fed at x10 (default window);
 - agents: how many real-time agents one node keeps up with (latency p99 < 100 ms and every
   pose delivered) - the node is one process, so this is one core.
 Results: benchmarks/results/transport.json.
@@ -264,12 +264,12 @@ def main(argv=None) -> int:
             f"node (no reorder window) / relay median latency: "
             f"{r0['latency_ms_median'] / rr['latency_ms_median']:.2f}x"
         )
-    res["throughput"] = run_agents(
-        b, 1, sec, ["fuse", "--reorder-ms", "0"], speed=10.0, poses=False
-    )
+    # the default 50 ms window (record time): without it, at x10 zenoh's interleaving of
+    # the imu and ccd keys makes most detections late, and their replays are the cost
+    res["throughput"] = run_agents(b, 1, sec, ["fuse"], speed=10.0, poses=False)
     th = res["throughput"]
     print(
-        f"\nthroughput, one agent fed at x10 (no pose subscriber): "
+        f"\nthroughput, one agent fed at x10 (default 50 ms window, no pose subscriber): "
         f"{th['records_per_s_fused']:.0f} records/s fused; lag at the end "
         f"{th['lag_s_max']:.2f} s (publisher reached x{10 * th['publisher_realtime']:.1f})"
     )
@@ -293,7 +293,7 @@ def main(argv=None) -> int:
         f"two node processes keep up with {res['machine_agents_kept_up']} agent(s) "
         "(this process publishes them all, on the same 2 cores)"
     )
-    counts3 = (8, 12) if args.quick else (16, 20, 24, 28)
+    counts3 = (8, 12) if args.quick else (16, 20, 24, 28, 32)
     res["machine_batched"] = [
         run_agents(b, n, sec, ["fuse"], poses=False, shards=2, imu_batch=10) for n in counts3
     ]
