@@ -7,7 +7,7 @@ Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothi
 simulated agents' records (1 kHz IMU + CCD detections) in real time and subscribes to the
 poses; latency = pose received - IMU sample published, on this process's clock.
 - latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay;
-- throughput: records/s one node fuses when one agent is fed at x10 (default window);
+- throughput: one agent fed at x10 (window 500 ms of record time = 50 ms of wall time);
 - agents: how many real-time agents one node keeps up with (latency p99 < 100 ms and every
   pose delivered) - the node is one process, so this is one core.
 Results: benchmarks/results/transport.json.
@@ -191,6 +191,7 @@ def run_agents(
         "records_per_s_fused": float(
             sum(v.get("records", 0) for v in snap.values()) / (wall + 1.2)
         ),
+        "replays": int(sum(v.get("replays") or 0 for v in snap.values())),
         "node_internal_latency_ms_median": next(
             (v.get("latency_ms_median") for v in snap.values()), None
         ),
@@ -264,14 +265,18 @@ def main(argv=None) -> int:
             f"node (no reorder window) / relay median latency: "
             f"{r0['latency_ms_median'] / rr['latency_ms_median']:.2f}x"
         )
-    # the default 50 ms window (record time): without it, at x10 zenoh's interleaving of
-    # the imu and ccd keys makes most detections late, and their replays are the cost
-    res["throughput"] = run_agents(b, 1, sec, ["fuse"], speed=10.0, poses=False)
+    # the window is record time: at x10 the default 50 ms is 5 ms of wall time, less than
+    # zenoh's skew between the imu and ccd keys, and the detections' replays (not the
+    # fusion) become the cost - the node falls behind. 500 ms = the default's 50 ms wall.
+    res["throughput"] = run_agents(
+        b, 1, sec, ["fuse", "--reorder-ms", "500"], speed=10.0, poses=False
+    )
     th = res["throughput"]
     print(
-        f"\nthroughput, one agent fed at x10 (default 50 ms window, no pose subscriber): "
-        f"{th['records_per_s_fused']:.0f} records/s fused; lag at the end "
-        f"{th['lag_s_max']:.2f} s (publisher reached x{10 * th['publisher_realtime']:.1f})"
+        f"\nthroughput, one agent fed at x10 (500 ms window, no pose subscriber): "
+        f"{th['records_per_s_fused']:.0f} records/s fused over the run + 1.2 s; received "
+        f"{th['received_fraction_min']:.2f}, lag at the end {th['lag_s_max']:.2f} s, "
+        f"{th['replays']} replays (publisher reached x{10 * th['publisher_realtime']:.1f})"
     )
     res["ceiling"] = ce = node_ceiling(sec)
     print(
