@@ -19,7 +19,7 @@ observation two rows per emitter, predicted for all at once by the models' compi
 its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected and counted
 per sensor and anchor); the rows that pass make one Joseph-form update
 (:func:`fusion.update.joseph_update`: filterpy's ``kalman.update`` algebra at rank k,
-compiled - the same numbers, tested, at a tenth of the cost). For this linearisation that
+compiled - the same numbers, tested, at an eighth of the cost). For this linearisation that
 is the result of sequential scalar updates, and a surveyed anchor's error correlates the
 rows as it should. The error state is injected into the nominal state (``Pose3.retract``)
 and reset.
@@ -407,13 +407,12 @@ class EkfEstimator:
             return psd_impact.predict_stack(cam, R, t, self._R_bs, self._t_bs, X)
 
         z_hat, H6, H_anchor, usable = model(*self._pose_rt())
-        Rm = np.zeros((2 * n, 2 * n))
+        Rm = self._anchor_cov(H_anchor)
         for j in range(n):
-            Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] = obs.covariances_m2[j]
+            Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] += obs.covariances_m2[j]
             if not usable[j]:
                 self.counters.behind_sensor += 1
                 self._status(keys[j], False, np.nan, np.inf, obs.t_s)
-        Rm = Rm + self._anchor_cov(H_anchor)
         z = obs.impacts_m.ravel()
         self._mask = self._fuse(z, z_hat, H6, Rm, usable, keys, 2, obs.t_s, model)
 

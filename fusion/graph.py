@@ -322,7 +322,8 @@ class FixedLagEstimator:
     smoother is rounded down to a multiple of it, so states leave in bunches once a step
     instead of one per update. GTSAM's smoother re-eliminates the whole window whenever it
     marginalises (it orders the leaving keys first), which made that ~half of the cost per
-    state; with 0.1 s steps at 200 states/s the fixed-lag runs 1.3x faster, same estimates.
+    state; with 0.1 s steps at 200 states/s it runs 2.2x faster than one state per update,
+    same estimates (``benchmarks/fusion_speed.py``).
 
     ``trajectory()`` gives each state's estimate as it leaves the window (taken just before
     the update that marginalises it: smoothed over the full lag; states still in the window
