@@ -47,6 +47,18 @@ def test_every_record_round_trips_exactly():
     assert codec.decode(codec.encode_json(codec.STATUS, doc)) == doc
 
 
+def test_pose_head_and_tail_make_the_pose_body():
+    """The node packs the covariance once per epoch and only the state per IMU sample."""
+    cov = np.diag(np.arange(1, 7) * 1e-6)
+    cov[1, 4] = cov[4, 1] = -2e-7
+    p, q, v = (0.5, -1.0, 2.0), (0.9, 0.1, -0.3, np.sqrt(1 - 0.91)), (0.1, 0.2, -0.3)
+    body = codec.pose_head(7.5, *p, *q, *v) + codec.pose_tail(cov, 1)
+    assert body == codec.pose_body(7.5, p, q, v, codec.cov_triu(cov), 1)
+    back = codec.decode(codec.header(codec.POSE) + body)
+    assert back.t_s == 7.5 and back.flags == 1 and np.array_equal(back.cov, cov)
+    assert np.array_equal(back.q_wxyz, q) and np.array_equal(back.v_m_s, v)
+
+
 GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
 
 
@@ -60,6 +72,8 @@ GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
         (GOOD[:-1], "imu: body is 55 bytes, expected 56"),
         (GOOD + b"\0", "imu: body is 57 bytes"),
         (GOOD[:4] + struct.pack("<d3d3d", 1.0, np.nan, 0, 0, 0, 0, 9.81), "imu: non-finite"),
+        (GOOD[:4] + struct.pack("<d3d3d", np.nan, 0, 0, 0, 0, 0, 9.81), "imu: non-finite"),
+        (GOOD[:4] + struct.pack("<d3d3d", 1.0, 0, 0, 0, 0, 0, np.inf), "imu: non-finite"),
         (codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan])))[:-4], "ccd: body is"),
         (
             GOOD[:2]
