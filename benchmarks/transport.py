@@ -1,12 +1,13 @@
 """Transport: end-to-end latency, throughput and agents per node, on loopback.
 
-    python benchmarks/transport.py [--seconds 6] [--quick]
+    python benchmarks/transport.py [--seconds 6] [--rounds 5] [--quick]
 
 Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothing relay
 (``lumenpose relay``: subscribe, republish) as the baseline. This process publishes
 simulated agents' records (1 kHz IMU + CCD detections) in real time and subscribes to the
 poses; latency = pose received - IMU sample published, on this process's clock.
-- latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay;
+- latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay,
+  the relay and the window-0 node in alternation over ``--rounds`` rounds (ratio per round);
 - throughput: one agent fed at x10 (window 500 ms of record time = 50 ms of wall time);
 - agents: how many real-time agents one node keeps up with (latency p99 < 100 ms and every
   pose delivered) - the node is one process, so this is one core.
@@ -200,6 +201,33 @@ def run_agents(
     }
 
 
+def latency_rounds(b: Bench, rounds: int, seconds: float) -> dict:
+    """The relay and the node (no reorder window) in alternation, ``rounds`` times: on a
+    shared machine the relay's own median moves by +-20 % from run to run, so the ratio is
+    taken per round (a relay run and the node run right after it) and its median reported,
+    as well as each one's median over the rounds."""
+    out = []
+    for _ in range(rounds):
+        rnd = {}
+        for name, node_args in (("relay", ["relay"]), ("node", ["fuse", "--reorder-ms", "0"])):
+            r = run_agents(b, 1, seconds, node_args)
+            rnd[name] = {
+                "latency_ms_median": r["latency_ms_median"],
+                "latency_ms_p99": r["latency_ms_p99"],
+                "in_node_ms_median": r["node_internal_latency_ms_median"],
+            }
+        rnd["ratio"] = rnd["node"]["latency_ms_median"] / rnd["relay"]["latency_ms_median"]
+        out.append(rnd)
+    med = {k: float(np.median([r[k]["latency_ms_median"] for r in out])) for k in ("relay", "node")}
+    return {
+        "rounds": out,
+        "ratios": [r["ratio"] for r in out],
+        "ratio_median": float(np.median([r["ratio"] for r in out])),
+        "relay_ms_median": med["relay"],
+        "node_ms_median": med["node"],
+    }
+
+
 def node_ceiling(seconds: float) -> dict:
     """The node's own work without the network: a FusionNode in this process fed from its
     queue (one CCD flight), poses put on a session nobody listens to. Records/s, and the
@@ -246,25 +274,32 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--rounds", type=int, default=5, help="relay / node latency rounds")
     args = ap.parse_args(argv)
     sec = 3.0 if args.quick else args.seconds
     b = Bench()
     res = {}
-    res["relay"] = run_agents(b, 1, sec, ["relay"])
-    res["node_reorder0"] = run_agents(b, 1, sec, ["fuse", "--reorder-ms", "0"])
+    res["latency_rounds"] = latency_rounds(b, 1 if args.quick else args.rounds, sec)
     res["node_default"] = run_agents(b, 1, sec, ["fuse"])
     print("End-to-end latency, IMU sample published -> pose received (1 agent, 1 kHz IMU)")
     rows = [
-        [k, v["latency_ms_median"], v["latency_ms_p99"], v["node_internal_latency_ms_median"]]
-        for k, v in res.items()
+        [f"round {i}: {k}", v["latency_ms_median"], v["latency_ms_p99"], v["in_node_ms_median"]]
+        for i, rnd in enumerate(res["latency_rounds"]["rounds"])
+        for k, v in rnd.items()
+        if k != "ratio"
     ]
-    print(fmt_table(["node", "median ms", "p99 ms", "in-node median ms"], rows))
-    r0, rr = res["node_reorder0"], res["relay"]
-    if r0["latency_ms_median"] and rr["latency_ms_median"]:
-        print(
-            f"node (no reorder window) / relay median latency: "
-            f"{r0['latency_ms_median'] / rr['latency_ms_median']:.2f}x"
-        )
+    nd = res["node_default"]
+    rows.append(
+        ["node, 50 ms window", nd["latency_ms_median"], nd["latency_ms_p99"],
+         nd["node_internal_latency_ms_median"]]
+    )  # fmt: skip
+    print(fmt_table(["run", "median ms", "p99 ms", "in-node median ms"], rows))
+    lr = res["latency_rounds"]
+    print(
+        f"node (no reorder window) / relay median latency, per round: "
+        f"{', '.join(f'{r:.2f}' for r in lr['ratios'])}; median {lr['ratio_median']:.2f}x "
+        f"(node median {lr['node_ms_median']:.3f} ms, relay {lr['relay_ms_median']:.3f} ms)"
+    )
     # the window is record time: at x10 the default 50 ms is 5 ms of wall time, less than
     # zenoh's skew between the imu and ccd keys, and the detections' replays (not the
     # fusion) become the cost - the node falls behind. 500 ms = the default's 50 ms wall.

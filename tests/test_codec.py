@@ -169,3 +169,28 @@ def test_imu_batcher_keeps_wire_order_and_batch_sizes():
     flat = [s for m in out for s in (m.samples if isinstance(m, codec.ImuBatch) else (m,))]
     assert [r.t_s for r in flat] == [r.t_s for r in recs]  # nothing overtaken, nothing lost
     assert [m for r in recs for m in codec.ImuBatcher(1).add(r)] == recs
+
+
+def test_node_pose_head_equals_gtsam_getters():
+    """The node's compiled head (one ``NavState.matrix()``) against gtsam's own getters and
+    ``Rot3.toQuaternion()``, in every branch of the matrix-to-quaternion conversion."""
+    import gtsam
+
+    from transport.nodes import _nav_head
+
+    rng = np.random.default_rng(3)
+    rots = [gtsam.Rot3(), gtsam.Rot3.Rx(np.pi), gtsam.Rot3.Ry(np.pi - 1e-9)]
+    rots += [gtsam.Rot3.Rz(np.pi - 1e-3), gtsam.Rot3.Expmap([2.0, -2.0, 1.0])]
+    rots += [gtsam.Rot3.Expmap(rng.normal(size=3) * rng.uniform(0, 3)) for _ in range(500)]
+    out, branches = np.empty(11), set()
+    for R in rots:
+        nav = gtsam.NavState(R, rng.normal(size=3), rng.normal(size=3))
+        _nav_head(2.5, nav.matrix(), out)
+        q = R.toQuaternion()
+        want = [2.5, *nav.position(), q.w(), q.x(), q.y(), q.z(), *nav.velocity()]
+        np.testing.assert_allclose(out, want, rtol=0, atol=4e-16)
+        M = R.matrix()
+        branches.add(-1 if np.trace(M) > 0 else int(np.argmax(np.diag(M))))
+    assert branches == {-1, 0, 1, 2}
+    body = out.tobytes() + codec.pose_tail(np.eye(6))
+    assert codec.decode(codec.header(codec.POSE) + body).q_wxyz.tolist() == want[4:8]

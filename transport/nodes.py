@@ -7,6 +7,7 @@ zenoh callback: callbacks put payloads on a queue that the node's main loop drai
 
 from __future__ import annotations
 
+import gc
 import heapq
 import json
 import logging
@@ -20,6 +21,7 @@ from dataclasses import replace
 
 import numpy as np
 import zenoh
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from fusion.config import FusionConfig
@@ -67,6 +69,40 @@ def agent_publishers(
 
 _ZERO6 = np.zeros((6, 6))
 _POSE_HDR = codec.header(codec.POSE)
+_LITTLE_ENDIAN = sys.byteorder == "little"  # the wire is; a native array's bytes then are
+
+
+@njit(cache=True)
+def _nav_head(t_s: float, M: np.ndarray, out: np.ndarray) -> None:
+    """The POSE head ``t, p, q_wxyz, v`` (11 floats) of a NavState's 5x5 matrix
+    ``[[R, p, v], [0, 1, 0], [0, 0, 1]]`` (gtsam ``NavState.matrix()``), in ``out``. The
+    quaternion is Eigen's conversion from a rotation matrix, branch for branch, so that it
+    equals gtsam's ``Rot3.toQuaternion()`` (tested); one call instead of six getters."""
+    out[0] = t_s
+    out[1], out[2], out[3] = M[0, 3], M[1, 3], M[2, 3]
+    out[8], out[9], out[10] = M[0, 4], M[1, 4], M[2, 4]
+    tr = M[0, 0] + M[1, 1] + M[2, 2]
+    if tr > 0.0:
+        r = np.sqrt(tr + 1.0)
+        out[4] = 0.5 * r
+        r = 0.5 / r
+        out[5] = (M[2, 1] - M[1, 2]) * r
+        out[6] = (M[0, 2] - M[2, 0]) * r
+        out[7] = (M[1, 0] - M[0, 1]) * r
+        return
+    i = 0
+    if M[1, 1] > M[0, 0]:
+        i = 1
+    if M[2, 2] > M[i, i]:
+        i = 2
+    j = (i + 1) % 3
+    k = (j + 1) % 3
+    r = np.sqrt(M[i, i] - M[j, j] - M[k, k] + 1.0)
+    out[5 + i] = 0.5 * r
+    r = 0.5 / r
+    out[4] = (M[k, j] - M[j, k]) * r
+    out[5 + j] = (M[j, i] + M[i, j]) * r
+    out[5 + k] = (M[k, i] + M[i, k]) * r
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
@@ -180,6 +216,7 @@ class FusionNode:
         self._map_asked: dict[str, float] = {}
         self._out: list = []  # (agent, POSE body, t_rx) made while handling one message
         self._tail: dict[str, tuple] = {}  # agent -> (P, its packed POSE tail)
+        self._head = np.empty(11)  # the POSE head being packed (little-endian float64)
         self._rate_base: dict[str, tuple] = {}  # agent -> (time, counts) of the last status
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
@@ -248,17 +285,16 @@ class FusionNode:
 
     def _pose_body(self, agent: str, t_s: float, ekf: EkfEstimator) -> bytes:
         """The POSE body of the newest state. Its covariance (the epoch's, shared by every
-        IMU sample until the next epoch) is packed once per epoch; per sample only time,
-        position, attitude and velocity are (plain floats: 1.5x cheaper than the arrays)."""
-        nav = ekf.predict_now()
-        p = nav.position().tolist()
-        x, y, z, w = nav.attitude().toQuaternion().coeffs().tolist()  # Eigen order: xyzw
-        v = nav.velocity().tolist()
+        IMU sample until the next epoch) is packed once per epoch; per sample only the head
+        (time, position, attitude, velocity), from the NavState's matrix in one compiled
+        call: 1.9 us against 3.8 us for the getters and ``struct.pack``."""
+        _nav_head(t_s, ekf.predict_now().matrix(), self._head)
         P = ekf.P
         cached = self._tail.get(agent)
         if cached is None or cached[0] is not P:
             cached = self._tail[agent] = (P, codec.pose_tail(P[:6, :6]))
-        return codec.pose_head(t_s, p[0], p[1], p[2], w, x, y, z, v[0], v[1], v[2]) + cached[1]
+        head = self._head if _LITTLE_ENDIAN else self._head.astype("<f8")
+        return head.tobytes() + cached[1]
 
     def _publish_poses(self, batch: bool) -> None:
         """The poses made while handling one message: one POSEBATCH per agent if that
@@ -325,36 +361,42 @@ class FusionNode:
 
     def _fuse(self, agent: str, msg, t_rx) -> None:
         self.counts[agent] += 1
-        sm = self.smoothers.get(agent)
-        est = sm if sm is not None else self.ekfs[agent]
-        n_before = len(sm.online) if sm is not None else 0
+        sm = self.smoothers.get(agent) if self.smoothers else None
+        if sm is None:
+            ekf = self.ekfs[agent]
+            try:
+                ekf.process(msg)
+            except LumenposeError as exc:
+                self._refused_record(agent, exc)
+                return
+            if (
+                type(msg) is ImuSample
+                and ekf.initialized
+                and msg.t_s > self._last_pose_t.get(agent, -np.inf)
+            ):
+                # a late sample was re-fused inside the EKF; predict_now() is the newest
+                # state, so a pose is published only for samples newer than the last one
+                self._last_pose_t[agent] = msg.t_s
+                self._out.append((agent, self._pose_body(agent, msg.t_s, ekf), t_rx))
+            return
+        n_before = len(sm.online)
         try:
-            est.process(msg)
+            sm.process(msg)
         except LumenposeError as exc:
-            self.errors[agent] += 1
-            log.info("agent %s: record refused: %s", agent, exc)
+            self._refused_record(agent, exc)
             return
-        if sm is not None:  # the smoother: the newest state's estimate, on pose/smoothed
-            for k in range(n_before, len(sm.online)):
-                o = sm.online
-                self._pub(agent, "pose/smoothed", codec.POSE).put(
-                    codec.encode(
-                        codec.PoseMsg(
-                            o.t_s[k], o.p_m[k], _quat_wxyz(o.R[k]), np.zeros(3), _ZERO6, 1
-                        )
-                    )
+        # the smoother: the newest state's estimate, on pose/smoothed
+        o = sm.online
+        for k in range(n_before, len(o)):
+            self._pub(agent, "pose/smoothed", codec.POSE).put(
+                codec.encode(
+                    codec.PoseMsg(o.t_s[k], o.p_m[k], _quat_wxyz(o.R[k]), np.zeros(3), _ZERO6, 1)
                 )
-            return
-        ekf = self.ekfs[agent]
-        if (
-            isinstance(msg, ImuSample)
-            and ekf.initialized
-            and msg.t_s > self._last_pose_t.get(agent, -np.inf)
-        ):
-            # a late sample was re-fused inside the EKF; predict_now() is the newest state,
-            # so a pose is published only for samples newer than the last one published
-            self._last_pose_t[agent] = msg.t_s
-            self._out.append((agent, self._pose_body(agent, msg.t_s, ekf), t_rx))
+            )
+
+    def _refused_record(self, agent: str, exc: LumenposeError) -> None:
+        self.errors[agent] += 1
+        log.info("agent %s: record refused: %s", agent, exc)
 
     def publish_status(self) -> None:
         lat = np.array(self.latency) * 1e3
@@ -407,12 +449,17 @@ def warm_up_estimators() -> float:
     for sensor in ("ccd", "psd"):
         sc = simulate(preset("hover", sensor, 0.5), 0)
         EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records)
+    _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
     return time.perf_counter() - t0
 
 
 def run_fusion_node(args) -> int:
     stop = stop_event()
     log.info("estimator kernels ready in %.2f s", warm_up_estimators())
+    # what is alive now (gtsam, numba, scipy: ~160 000 objects) lives as long as the node:
+    # frozen, the collector's full passes skip it (one took 45 ms, a latency spike)
+    gc.collect()
+    gc.freeze()
     with zenoh.open(config_from_args(args)) as s:
         node = FusionNode(
             s,
