@@ -401,6 +401,12 @@ class FixedLagEstimator:
             return
         if not self.ekf.initialized:
             return
+        if getattr(self, "_last", None) is None:
+            # no IMU sample yet (detections ran ahead of the IMU, or it has not started):
+            # a state now would hang on an IMU factor of zero length, an indeterminate
+            # system. The EKF went on; the graph starts from it at the first epoch after
+            # the first sample.
+            return
         if self._smoother is None or self.ekf.counters.resets > self._ekf_resets:
             self._reset_from_ekf()
             return
@@ -494,13 +500,13 @@ class FixedLagEstimator:
         self._harvest(stamps[X(k)])
         try:
             self._smoother.update(graph, values, stamps)
+            self._record_online(k, t)  # solves the window: may raise as well
         except RuntimeError as exc:
             self.resets += 1
             self.last_error = str(exc)
             self._reset_from_ekf()
             return
         self._bias_i = self.ekf.bias
-        self._record_online(k, t)
 
     def _harvest(self, stamp: float) -> None:
         """Before an update that moves the window, keep the estimates of the states it will

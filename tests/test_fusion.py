@@ -14,7 +14,7 @@ from fusion.results import read_tum
 from fusion.startup import InitialState
 from sensors import faults
 from sensors.errors import InputError
-from sensors.records import CcdDetection
+from sensors.records import CcdDetection, ImuSample
 from sensors.scenario import PsdSchedule, preset, simulate
 
 
@@ -246,6 +246,18 @@ def test_fixed_lag_window_in_steps_keeps_every_state_smoothed_over_the_full_lag(
     d = np.linalg.norm(stepped.positions - per_state.positions, axis=1)
     d_ekf = np.linalg.norm(stepped.positions - tr.positions, axis=1)
     assert np.median(d) < 5e-6 and np.median(d) < 0.05 * np.median(d_ekf)
+
+
+def test_fixed_lag_starts_its_graph_at_the_first_imu_sample(hover_ccd):
+    """Detections before any IMU sample: the EKF starts from them, the graph waits (a state
+    then would hang on a zero-length IMU factor: GTSAM's indeterminate system)."""
+    sc, cfg, _ = hover_ccd
+    recs = [r for r in sc.records if not (isinstance(r, ImuSample) and r.t_s < 0.5)]
+    fl = FixedLagEstimator(cfg, record_online=True)
+    tl = fl.run(recs)
+    assert fl.resets == 0 and fl.ekf.trajectory().t_s[0] < 0.5
+    assert fl.online.t_s[0] >= 0.5 and tl.t_s[0] >= 0.5
+    assert ate(tl, sc.truth_at, 1.0).pos_rmse_m < 1e-3
 
 
 def test_fixed_lag_refuses_records_behind_its_reorder_window(hover_ccd):
