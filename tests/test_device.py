@@ -286,3 +286,6 @@ def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path
     with pytest.raises(SystemExit):
         main(["publish-device"])  # no --source anywhere
     assert "needs --source" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fuse", "--nice", "-5"])  # a process can lower its own priority, not raise it
+    assert "--nice: 0 or more" in capsys.readouterr().err

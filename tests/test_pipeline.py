@@ -320,7 +320,9 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     )
     net.listening()
     fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
-    smooth = net.spawn("fuse", "--estimator", "fixed_lag", *net.flags(), "--max-s", "40")
+    smooth = net.spawn(
+        "fuse", "--estimator", "fixed_lag", "--nice", "10", *net.flags(), "--max-s", "40"
+    )  # as the demo runs it: below the live EKF
     got = {"pose": [], "pose/smoothed": []}
     with net.session() as s:
         for k in got:
@@ -330,6 +332,9 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
             )
         wait_done(pub, 40)
         time.sleep(2.0)
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, smooth.pid) == min(19, base + 10)
+    assert os.getpriority(os.PRIO_PROCESS, fuse.pid) == base
     for p in (fuse, smooth):
         p.send_signal(signal.SIGTERM)
         wait_done(p, 10)
@@ -419,3 +424,39 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     # poses agree to the EKF's own precision, not bit for bit
     d = [np.linalg.norm(p.p_m - t_single[round(p.t_s, 6)].p_m) for p in common]
     assert np.median(d) < 1e-4
+
+
+def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
+    """Records of one key 150 ms of record time behind the other's (a starved process
+    reads its keys in bursts): with the EKF's 50 ms window the smoother refuses the late
+    IMU samples, with the fixed-lag default (300 ms) it refuses none and loses no state."""
+    from sensors.records import ImuSample
+    from sensors.scenario import preset, simulate
+    from transport.anchors import map_doc
+    from transport.nodes import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
+
+    sc = simulate(preset("walk", "ccd", 3.0), seed=2)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+
+    def arrival(r):  # IMU samples arrive behind the detections of 150 ms later
+        return r.t_s + (0.15 if isinstance(r, ImuSample) else 0.0)
+
+    refused, states = {}, {}
+    for window_ms in (EKF_REORDER_MS, FIXED_LAG_REORDER_MS):
+        prefix = "w" + os.urandom(4).hex()
+        with zenoh.open(make_config("peer", multicast=False)) as s:
+            node = FusionNode(s, prefix, reorder_s=window_ms * 1e-3, estimator="fixed_lag")
+            node.q.put((f"{prefix}/a/anchors", doc, None))
+            for r in sorted(sc.records, key=arrival):
+                kind = "imu" if isinstance(r, ImuSample) else "ccd"
+                node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+            while node.step(0.0):
+                pass
+            node.flush()
+            refused[window_ms] = node.errors["a"]
+            sm = node.smoothers["a"]
+            states[window_ms] = (len(sm.online), sm.ekf.counters.resets)
+    assert refused[EKF_REORDER_MS] > 100  # ~150 IMU samples a detection overtook
+    assert refused[FIXED_LAG_REORDER_MS] == 0
+    n, resets = states[FIXED_LAG_REORDER_MS]
+    assert resets == 0 and n > 0.9 * sum(not isinstance(r, ImuSample) for r in sc.records)

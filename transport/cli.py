@@ -15,6 +15,15 @@ import time
 from .session import add_session_args, config_from_args, stop_event
 
 
+def _increment(text: str) -> int:
+    """A niceness increment: 0 or more (an unprivileged process can only lower its own
+    priority)."""
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"0 or more (priority can only be lowered), got {n}")
+    return n
+
+
 def _load_toml(path: str, cmd: str) -> dict:
     """Flag defaults from a TOML file: top-level keys, then a table named after the command
     (``[publish-device]``) over them. Keys are flag names, ``-`` or ``_`` alike."""
@@ -71,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--reorder-ms",
         type=float,
-        default=50.0,
-        help="records wait this long (record time) to be fused in time order",
+        default=None,
+        help="records wait this long (record time) to be fused in time order; default "
+        "50 for the EKF, 300 for the fixed-lag smoother (which refuses what comes later)",
     )
     p.add_argument(
         "--estimator",
@@ -80,6 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="ekf",
         help="fixed_lag: the 1 s fixed-lag smoother, publishing on pose/smoothed "
         "(run it as its own process beside the EKF node)",
+    )
+    p.add_argument(
+        "--nice",
+        type=_increment,
+        default=0,
+        help="lower this process's CPU priority by N (os.nice): with few cores, run the "
+        "smoother below the live EKF (the demo uses 10)",
     )
 
     p = sub.add_parser("router", help="a zenoh router for several machines")

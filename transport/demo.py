@@ -69,7 +69,9 @@ def run_demo(args) -> int:
     flags = _session_flags(args)
     procs = [_spawn(["record", str(log_path), *flags]), _spawn(["fuse", *flags])]
     if getattr(args, "fixed_lag", False):  # the smoother as its own process (~half a core)
-        procs.append(_spawn(["fuse", "--estimator", "fixed_lag", *flags]))
+        # below the live EKF: on 2 cores at the same priority it took the EKF's CPU, whose
+        # records then came late (live EKF 0.59 mm against 0.18 mm without the smoother)
+        procs.append(_spawn(["fuse", "--estimator", "fixed_lag", "--nice", "10", *flags]))
     q: queue.SimpleQueue = queue.SimpleQueue()
     try:
         with zenoh.open(config_from_args(args)) as s:

@@ -169,6 +169,15 @@ def run_simulated_publisher(args) -> int:
 
 
 # -- fusion node -----------------------------------------------------------------------------
+# The node's reorder window (record time), per estimator. The EKF re-fuses a later record
+# at its own time, so its window only sets how often that happens. The fixed-lag smoother
+# refuses a record older than what it has applied: on 2 cores, at a lower priority, its
+# input arrives in bursts (a demo run refused 58 records and its EKF front end reset 6
+# times with 50 ms); it publishes a 1 s lag anyway.
+EKF_REORDER_MS = 50.0
+FIXED_LAG_REORDER_MS = 300.0
+
+
 class FusionNode:
     """One estimator per agent, fed from a queue. ``estimator="ekf"``: pose at IMU rate on
     ``<agent>/pose``; ``"fixed_lag"``: the fixed-lag smoother (run as its own process, GTSAM
@@ -385,6 +394,10 @@ class FusionNode:
         except LumenposeError as exc:
             self._refused_record(agent, exc)
             return
+        except RuntimeError as exc:  # GTSAM's: the smoother restarts from its EKF
+            self.errors[agent] += 1
+            log.warning("agent %s: smoother failed on a record: %s", agent, exc)
+            return
         # the smoother: the newest state's estimate, on pose/smoothed
         o = sm.online
         for k in range(n_before, len(o)):
@@ -455,6 +468,12 @@ def warm_up_estimators() -> float:
 
 def run_fusion_node(args) -> int:
     stop = stop_event()
+    if getattr(args, "nice", 0):  # >= 0: the parser's type
+        os.nice(args.nice)
+    estimator = getattr(args, "estimator", "ekf")
+    reorder_ms = args.reorder_ms
+    if reorder_ms is None:  # see --reorder-ms
+        reorder_ms = FIXED_LAG_REORDER_MS if estimator == "fixed_lag" else EKF_REORDER_MS
     log.info("estimator kernels ready in %.2f s", warm_up_estimators())
     # what is alive now (gtsam, numba, scipy: ~160 000 objects) lives as long as the node:
     # frozen, the collector's full passes skip it (one took 45 ms, a latency spike)
@@ -465,8 +484,8 @@ def run_fusion_node(args) -> int:
             s,
             args.prefix,
             args.agent,
-            reorder_s=args.reorder_ms * 1e-3,
-            estimator=getattr(args, "estimator", "ekf"),
+            reorder_s=reorder_ms * 1e-3,
+            estimator=estimator,
         )
         next_status = time.monotonic() + 1.0
         deadline = time.monotonic() + args.max_s if args.max_s else None
