@@ -147,7 +147,14 @@ def run_agents(
             for a in agents
             for k in ("imu", "ccd")
         }
-        time.sleep(2.5)
+        # start when every node subscribes (after its imports and warm-up: 2-3 s, more on a
+        # busy machine; a fixed 2.5 s wait once queued the first records: p99 240 ms)
+        t_ready = time.monotonic() + 30.0
+        while not all(p.matching_status.matching for (a, k), p in pubs.items() if k == "imu"):
+            if time.monotonic() > t_ready:
+                raise RuntimeError("the node processes did not subscribe within 30 s")
+            time.sleep(0.05)
+        time.sleep(0.3)
         n_imu, n_rec, t_last = 0, 0, 0.0
         batcher = codec.ImuBatcher(imu_batch)  # as lumenpose simulate --imu-batch
 
