@@ -9,8 +9,10 @@ poses; latency = pose received - IMU sample published, on this process's clock.
 - latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay,
   the relay and the window-0 node in alternation over ``--rounds`` rounds (ratio per round);
 - throughput: one agent fed at x10 (window 500 ms of record time = 50 ms of wall time);
-- agents: how many real-time agents one node keeps up with (latency p99 < 100 ms and every
-  pose delivered) - the node is one process, so this is one core.
+- agents: how many real-time agents one node process (one core) keeps up with, and two node
+  processes (the 2-core machine, this publisher included), with and without IMU batches;
+  kept up = every record received and the newest fused record < 0.25 s behind at the end;
+- node work alone: a FusionNode in this process fed from its queue (no network).
 Results: benchmarks/results/transport.json.
 """
 
