@@ -22,9 +22,14 @@ import sys
 from pathlib import Path
 
 # run as a script, this file's folder comes first on sys.path and "transport" would be this
-# file: put the folder last so that the transport package is found
+# file: put the folder last and the repository first, so that the transport package is
+# found (an editable install's finder comes after sys.path: `make bench` found this file)
 _HERE = str(Path(__file__).resolve().parent)
-sys.path = [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE] + [_HERE]
+sys.path = (
+    [str(Path(_HERE).parent)]
+    + [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE]
+    + [_HERE]
+)
 
 import argparse
 import os

@@ -104,3 +104,27 @@ def test_device_stream_example_fuses_what_the_front_ends_make(script, tmp_path, 
     assert "0 CRC errors, 0 refused" in text and out.stat().st_size > 100_000
     rmse_mm = float(text.split("EKF on the device's records: ")[1].split(" mm")[0])
     assert rmse_mm < 5.0
+
+
+def test_transport_benchmark_runs_as_make_bench_runs_it(tmp_path):
+    """``python benchmarks/transport.py`` as a script, from another folder and without
+    PYTHONPATH: its own name must not shadow the transport package (with an editable
+    install it did, and ``make bench`` failed on its last step). The benchmark itself
+    spawns processes for minutes: it runs here as far as its argument parser."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "transport.py"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run(
+        [sys.executable, str(path), "--help"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "--rounds" in out.stdout
