@@ -194,7 +194,7 @@ class FusionNode:
         prefix: str,
         agent: str = "*",
         map_timeout_s: float = 2.0,
-        reorder_s: float = 0.05,
+        reorder_s: float | None = None,
         estimator: str = "ekf",
     ):
         self.s, self.prefix, self.agent = session, prefix, agent
@@ -206,6 +206,10 @@ class FusionNode:
         # in batches: records wait ``reorder_s`` (record time) in a heap per agent, so they
         # reach the EKF in time order and every published pose includes every record before
         # it; later ones still go in (the EKF re-fuses them at their own time).
+        if reorder_s is None:  # the estimator's default (above)
+            reorder_s = 1e-3 * (
+                FIXED_LAG_REORDER_MS if estimator == "fixed_lag" else EKF_REORDER_MS
+            )
         self.reorder_s = reorder_s
         self._heaps: dict[str, list] = defaultdict(list)
         self._newest: dict[str, float] = {}
@@ -470,10 +474,6 @@ def run_fusion_node(args) -> int:
     stop = stop_event()
     if getattr(args, "nice", 0):  # >= 0: the parser's type
         os.nice(args.nice)
-    estimator = getattr(args, "estimator", "ekf")
-    reorder_ms = args.reorder_ms
-    if reorder_ms is None:  # see --reorder-ms
-        reorder_ms = FIXED_LAG_REORDER_MS if estimator == "fixed_lag" else EKF_REORDER_MS
     log.info("estimator kernels ready in %.2f s", warm_up_estimators())
     # what is alive now (gtsam, numba, scipy: ~160 000 objects) lives as long as the node:
     # frozen, the collector's full passes skip it (one took 45 ms, a latency spike)
@@ -484,8 +484,8 @@ def run_fusion_node(args) -> int:
             s,
             args.prefix,
             args.agent,
-            reorder_s=reorder_ms * 1e-3,
-            estimator=estimator,
+            reorder_s=None if args.reorder_ms is None else args.reorder_ms * 1e-3,
+            estimator=getattr(args, "estimator", "ekf"),
         )
         next_status = time.monotonic() + 1.0
         deadline = time.monotonic() + args.max_s if args.max_s else None
