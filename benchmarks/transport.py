@@ -339,6 +339,14 @@ def main(argv=None) -> int:
         res["agents"], "Agents in real time on one node (one process, one core)"
     )
     print(f"one node keeps up with {res['agents_kept_up']} agent(s) (goal >= 20)")
+    counts1b = (4, 8) if args.quick else (12, 16, 20)
+    res["agents_batched"] = [
+        run_agents(b, n, sec, ["fuse"], poses=False, imu_batch=10) for n in counts1b
+    ]
+    res["agents_batched_kept_up"] = _agents_table(
+        res["agents_batched"], "The same with IMU in batches of 10 (IMUBATCH / POSEBATCH)"
+    )
+    print(f"one node, IMU batched: {res['agents_batched_kept_up']} agent(s)")
     counts2 = (4, 8) if args.quick else (8, 12, 16, 20)
     res["machine"] = [run_agents(b, n, sec, ["fuse"], poses=False, shards=2) for n in counts2]
     res["machine_agents_kept_up"] = _agents_table(
