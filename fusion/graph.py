@@ -354,6 +354,7 @@ class FixedLagEstimator:
         self._k = -1
         self._times: dict[int, float] = {}
         self._smoother = None
+        self._last: ImuSample | None = None  # the newest IMU sample applied
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
@@ -401,7 +402,7 @@ class FixedLagEstimator:
             return
         if not self.ekf.initialized:
             return
-        if getattr(self, "_last", None) is None:
+        if self._last is None:
             # no IMU sample yet (detections ran ahead of the IMU, or it has not started):
             # a state now would hang on an IMU factor of zero length, an indeterminate
             # system. The EKF went on; the graph starts from it at the first epoch after
@@ -455,7 +456,7 @@ class FixedLagEstimator:
         self._anchor_keys: dict[int, tuple[int, float]] = {}
         self._generation = getattr(self, "_generation", 0) + 1
         self._smoother.update(graph, values, stamps)
-        self._imu = _EpochImu(self.F, t, getattr(self, "_last", None))
+        self._imu = _EpochImu(self.F, t, self._last)
         self._bias_i = init.bias
         self._record_online(k, t)
 

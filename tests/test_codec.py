@@ -52,9 +52,10 @@ def test_pose_head_and_tail_make_the_pose_body():
     cov = np.diag(np.arange(1, 7) * 1e-6)
     cov[1, 4] = cov[4, 1] = -2e-7
     p, q, v = (0.5, -1.0, 2.0), (0.9, 0.1, -0.3, np.sqrt(1 - 0.91)), (0.1, 0.2, -0.3)
-    body = codec.pose_head(7.5, *p, *q, *v) + codec.pose_tail(cov, 1)
-    assert body == codec.pose_body(7.5, p, q, v, codec.cov_triu(cov), 1)
-    back = codec.decode(codec.header(codec.POSE) + body)
+    body = np.array([7.5, *p, *q, *v]).tobytes() + codec.pose_tail(cov, 1)  # as the node
+    msg = codec.PoseMsg(7.5, np.array(p), np.array(q), np.array(v), cov, 1)
+    assert codec.pose_payload([body]) == codec.encode(msg)
+    back = codec.decode(codec.pose_payload([body]))
     assert back.t_s == 7.5 and back.flags == 1 and np.array_equal(back.cov, cov)
     assert np.array_equal(back.q_wxyz, q) and np.array_equal(back.v_m_s, v)
 
@@ -193,4 +194,4 @@ def test_node_pose_head_equals_gtsam_getters():
         branches.add(-1 if np.trace(M) > 0 else int(np.argmax(np.diag(M))))
     assert branches == {-1, 0, 1, 2}
     body = out.tobytes() + codec.pose_tail(np.eye(6))
-    assert codec.decode(codec.header(codec.POSE) + body).q_wxyz.tolist() == want[4:8]
+    assert codec.decode(codec.pose_payload([body])).q_wxyz.tolist() == want[4:8]

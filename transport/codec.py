@@ -139,11 +139,6 @@ def _hdr(t: int) -> bytes:
     return _HDR.pack(MAGIC, VERSION, t)
 
 
-def header(msg_type: int) -> bytes:
-    """The 4-byte header of a message of this type."""
-    return _hdr(msg_type)
-
-
 _IMU_HDR = _hdr(IMU)
 
 
@@ -184,29 +179,16 @@ def encode(msg) -> bytes:
 
 
 def _pose_body(msg: PoseMsg) -> bytes:
-    return pose_body(msg.t_s, msg.p_m, msg.q_wxyz, msg.v_m_s, cov_triu(msg.cov), msg.flags)
-
-
-def cov_triu(cov) -> tuple:
-    """The 21 upper-triangle entries of a 6x6 pose covariance, in wire order."""
-    return tuple(np.asarray(cov)[_IU].tolist())
-
-
-def pose_body(t_s: float, p, q_wxyz, v, triu: tuple, flags: int = 0) -> bytes:
-    """A POSE body without building a :class:`PoseMsg`."""
-    return _POSE.pack(t_s, *p, *q_wxyz, *v, *triu, flags)
+    """Head (t, p, q, v: 11 little-endian f8) + :func:`pose_tail`."""
+    head = _POSE_HEAD.pack(msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s)
+    return head + pose_tail(msg.cov, msg.flags)
 
 
 def pose_tail(cov, flags: int = 0) -> bytes:
-    """The end of a POSE body (covariance, flags): the node packs it once per epoch and
-    appends it to every IMU-rate :func:`pose_head`."""
-    return _POSE_TAIL.pack(*cov_triu(cov), flags)
-
-
-def pose_head(t_s: float, px, py, pz, qw, qx, qy, qz, vx, vy, vz) -> bytes:
-    """The start of a POSE body (time, position, quaternion, velocity), from plain floats;
-    ``pose_head(...) + pose_tail(...)`` equals :func:`pose_body`."""
-    return _POSE_HEAD.pack(t_s, px, py, pz, qw, qx, qy, qz, vx, vy, vz)
+    """The end of a POSE body: the upper triangle of the 6x6 pose covariance (21 f8,
+    row-major) and the flags. The node packs it once per epoch and puts it after every
+    IMU-rate head."""
+    return _POSE_TAIL.pack(*np.asarray(cov)[_IU].tolist(), flags)
 
 
 def pose_payload(bodies: list[bytes]) -> bytes:
@@ -270,23 +252,25 @@ def peek_type(payload: bytes) -> int:
     return t
 
 
+def _imu(b: bytes) -> ImuSample:
+    """A whole IMU message (header included, size checked) -> its sample."""
+    v = _IMU_MSG.unpack(b)
+    if not all(map(isfinite, v[3:])):
+        raise DecodeError("imu: non-finite value")
+    return ImuSample.trusted(v[3], np.array(v[4:7]), np.array(v[7:10]))
+
+
 def decode(payload) -> object:
     """The record/message in ``payload`` (bytes-like), or :class:`DecodeError`."""
     b = bytes(payload)
     if len(b) == _IMU_MSG.size and b[:4] == _IMU_HDR:  # the common case, 2.5x cheaper
-        v = _IMU_MSG.unpack(b)
-        if not all(map(isfinite, v[3:])):
-            raise DecodeError("imu: non-finite value")
-        return ImuSample.trusted(v[3], np.array(v[4:7]), np.array(v[7:10]))
+        return _imu(b)
     t = peek_type(b)
     body = memoryview(b)[_HDR.size :]
     try:
-        if t == IMU:
+        if t == IMU:  # a well-sized one took the fast path above
             _size("imu", len(body), _IMU.size)
-            a = np.frombuffer(body, "<f8", 7)
-            if not np.isfinite(a).all():
-                raise DecodeError("imu: non-finite value")
-            return ImuSample.trusted(float(a[0]), a[1:4].copy(), a[4:7].copy())
+            return _imu(b)
         if t == CCD:
             if len(body) < _CCD.size:
                 raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")

@@ -68,7 +68,6 @@ def agent_publishers(
 
 
 _ZERO6 = np.zeros((6, 6))
-_POSE_HDR = codec.header(codec.POSE)
 _LITTLE_ENDIAN = sys.byteorder == "little"  # the wire is; a native array's bytes then are
 
 
@@ -229,7 +228,7 @@ class FusionNode:
         self._map_asked: dict[str, float] = {}
         self._out: list = []  # (agent, POSE body, t_rx) made while handling one message
         self._tail: dict[str, tuple] = {}  # agent -> (P, its packed POSE tail)
-        self._head = np.empty(11)  # the POSE head being packed (little-endian float64)
+        self._head = np.empty(11)  # the POSE head being packed (native float64)
         self._rate_base: dict[str, tuple] = {}  # agent -> (time, counts) of the last status
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
@@ -315,18 +314,15 @@ class FusionNode:
         if not self._out:  # most optical records make no pose
             return
         out, self._out = self._out, []
-        if not batch:
-            for agent, body, t_rx in out:
-                self._pub(agent, "pose", codec.POSE).put(_POSE_HDR + body)
-                if t_rx is not None:
-                    self.latency.append(time.monotonic() - t_rx)
-            return
-        by_agent: dict[str, list] = defaultdict(list)
+        by_agent: dict[str, list] | None = defaultdict(list) if batch else None
         for agent, body, t_rx in out:
-            by_agent[agent].append(body)
+            if by_agent is None:
+                self._pub(agent, "pose", codec.POSE).put(codec.pose_payload([body]))
+            else:
+                by_agent[agent].append(body)
             if t_rx is not None:
                 self.latency.append(time.monotonic() - t_rx)
-        for agent, bodies in by_agent.items():
+        for agent, bodies in (by_agent or {}).items():
             self._pub(agent, "pose", codec.POSE).put(codec.pose_payload(bodies))
 
     def _push(self, agent: str, msg, t_rx) -> None:
