@@ -47,7 +47,7 @@ from sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import update
 from .config import FusionConfig
-from .imu import epoch_transition, preintegration_params
+from .imu import LazyPreintegration, epoch_transition, preintegration_params
 from .models import ccd_reading, psd_impact
 from .results import EstimatedTrajectory
 from .startup import InitialState, SnapshotInitializer
@@ -208,7 +208,13 @@ class EkfEstimator:
 
     def predict_now(self) -> gtsam.NavState:
         """The state at the newest IMU time (epoch state + preintegrated IMU)."""
-        return self._pim.predict(self._nav, self._bias)
+        return self._pim.pim.predict(self._nav, self._bias)
+
+    def predict_now_matrix(self) -> np.ndarray:
+        """``predict_now().matrix()`` (5x5, ``[[R, p, v], [0, 1, 0], [0, 0, 1]]``) from the
+        compiled mirror of the PIM's mean, without a GTSAM call: the node's pose at IMU
+        rate. A buffer, overwritten by the next call."""
+        return self._pim.predict_matrix()
 
     # -- start-up ------------------------------------------------------------------------
     def _bootstrap(self, record) -> None:
@@ -225,7 +231,7 @@ class EkfEstimator:
     def _start(self, init: InitialState) -> None:
         self._nav, self._bias = init.nav, init.bias
         self._P = np.array(init.P, dtype=float)
-        self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self._bias)
+        self._pim = LazyPreintegration(self.params, self._nav, self._bias)
         self._t_epoch = self._t_imu = self._t_last = init.t_s
         self._last_imu = (np.zeros(3), np.zeros(3))
         self._gap_s = 0.0
@@ -279,7 +285,7 @@ class EkfEstimator:
         else:
             self.counters.psd += not self._replaying
             self._update_psd(record)
-        self._pim.resetIntegrationAndSetBias(self._bias)  # empty PIM, bias after the updates
+        self._pim.reset(self._nav, self._bias)  # empty PIM, state and bias after the updates
         self._t_last = max(self._t_last, record.t_s)
         if self._diverged and not self._replaying:
             self._restart()
@@ -303,7 +309,7 @@ class EkfEstimator:
             return
         if s.t_s > self._t_imu_real + self.config.imu_gap_s:
             self._note_gap(self._t_imu, s.t_s)
-        self._pim.integrateMeasurement(s.accel_m_s2, s.gyro_rad_s, dt)
+        self._pim.integrate(s.accel_m_s2, s.gyro_rad_s, dt)
         self._t_imu_real = s.t_s
         self._in_gap = False
         self._t_imu = s.t_s
@@ -311,29 +317,29 @@ class EkfEstimator:
             self._t_last = s.t_s
         self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
         if self.imu_rate is not None and not self._replaying:
-            self.imu_rate.append((s.t_s, self._pim.predict(self._nav, self._bias)))
+            self.imu_rate.append((s.t_s, self._pim.pim.predict(self._nav, self._bias)))
 
     def _propagate_to(self, t_s: float) -> None:
         dt = t_s - self._t_imu
         if dt > 0:  # zero-order hold of the newest IMU sample up to the epoch
             self._note_gap(self._t_imu, t_s)
-            self._pim.integrateMeasurement(self._last_imu[0], self._last_imu[1], dt)
+            self._pim.integrate(self._last_imu[0], self._last_imu[1], dt)
             self._t_imu = t_s
-        if self._pim.deltaTij() <= 0:
+        if self._pim.delta_t_s <= 0:
             return
-        nav_j, F, Q = epoch_transition(self._pim, self._nav, self._bias)
+        nav_j, F, Q = epoch_transition(self._pim.pim, self._nav, self._bias)
         if self._gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the
             # biases do not act on that part of the prediction, and optical updates must not
             # explain the hold's error as a bias (they would, through Phi's bias columns)
-            held = min(1.0, self._gap_s / self._pim.deltaTij())
+            held = min(1.0, self._gap_s / self._pim.delta_t_s)
             F[0:9, 9:15] *= 1.0 - held
             Q = Q + self._gap_noise(self._gap_s)
             self._gap_s = 0.0
         _, self._P = kalman.predict(_ZERO15, self._P, F, Q)  # filterpy: F P F^T + Q
         self._nav = nav_j
         self._t_epoch = t_s
-        self._pim.resetIntegrationAndSetBias(self._bias)
+        self._pim.reset(self._nav, self._bias)
 
     def _note_gap(self, t0: float, t1: float) -> None:
         """Accumulate the part of [t0, t1] lying more than ``imu_gap_s`` after the last
@@ -561,7 +567,7 @@ class EkfEstimator:
         # rejects seen before the late record arrived were decided on a state without it:
         # the replay decides again, and only its decisions can declare divergence
         self._consecutive_rejects, self._diverged = cp.consecutive_rejects, False
-        self._pim.resetIntegrationAndSetBias(self._bias)
+        self._pim.reset(self._nav, self._bias)
         self.traj.truncate_after(cp.t_s)
         self._seq += 1
         if isinstance(record, CcdDetection):

@@ -114,3 +114,145 @@ def factor_transition(
     Aj = np.hstack([A[:, 9:18], A[:, 24:30]])
     Aj_inv = np.linalg.inv(Aj)
     return nav_j, -Aj_inv @ Ai, Aj_inv @ Aj_inv.T
+
+
+# -- the PIM fed lazily, its mean mirrored at IMU rate ----------------------------------------
+class LazyPreintegration:
+    """GTSAM's ``PreintegratedCombinedMeasurements`` fed in bulk, with a compiled mirror of
+    its mean for the state at IMU rate.
+
+    Per IMU sample the EKF only queues the sample and advances the mirror: GTSAM's
+    ``TangentPreintegration`` mean ``[theta, p, v]`` (the update of Forster et al. 2017,
+    eq. 38, on the tangent space as GTSAM 4.3 does it; tested equal to the PIM), in
+    :func:`_tangent_step`. The state at the newest IMU time then costs one compiled call
+    (:meth:`predict_matrix`) and no GTSAM call. The PIM itself (mean, covariance, bias
+    Jacobians) integrates the queued samples, in the same order and so to the same
+    numbers, when something asks for it (:attr:`pim`: an epoch, a replay). On a live
+    node after a 1 ms sleep each GTSAM call costs ~10x its hot time in cache misses; a
+    batch at the epoch runs hot."""
+
+    _FLUSH_AT = 256  # queued samples: a long optical blackout stays bounded
+
+    def __init__(self, params, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias):
+        self._pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        self._queue: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self._mean = np.zeros(10)  # theta (3), p (3), v (3), delta t (s)
+        self._gravity = np.asarray(params.n_gravity, float)
+        self._M = np.empty((5, 5))  # the prediction, as NavState.matrix()
+        self.reset(nav, bias)
+
+    def reset(self, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias) -> None:
+        """Empty, from the epoch state ``nav`` with bias ``bias`` (the PIM's bias hat)."""
+        self._pim.resetIntegrationAndSetBias(bias)
+        self._queue.clear()
+        self._mean[:] = 0.0
+        self._bias = bias.vector()  # [acc, gyro]
+        self._nav = nav.matrix()
+
+    def integrate(self, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray, dt_s: float) -> None:
+        self._queue.append((accel_m_s2, gyro_rad_s, dt_s))
+        _tangent_step(self._mean, accel_m_s2, gyro_rad_s, dt_s, self._bias)
+        if len(self._queue) >= self._FLUSH_AT:
+            self._flush()
+
+    @property
+    def pim(self):
+        """The GTSAM PIM with every sample integrated."""
+        self._flush()
+        return self._pim
+
+    @property
+    def delta_t_s(self) -> float:
+        return self._mean[9]
+
+    def predict_matrix(self) -> np.ndarray:
+        """``pim.predict(nav, bias).matrix()`` of the reset's ``nav`` and ``bias``, from the
+        mirror (a 5x5 buffer, overwritten by the next call)."""
+        _tangent_predict(self._mean, self._nav, self._gravity, self._M)
+        return self._M
+
+    def _flush(self) -> None:
+        integrate = self._pim.integrateMeasurement
+        for a, w, dt in self._queue:
+            integrate(a, w, dt)
+        self._queue.clear()
+
+
+@njit(cache=True)
+def _exp_so3(x, y, z, R):
+    """Rodrigues: ``R = Exp([x, y, z])`` (3x3, in place)."""
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:  # series to theta^4: below 1e-16 relative
+        s = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        c = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        t = np.sqrt(t2)
+        s = np.sin(t) / t
+        c = (1.0 - np.cos(t)) / t2
+    R[0, 0] = 1.0 - c * (y * y + z * z)
+    R[0, 1] = c * x * y - s * z
+    R[0, 2] = c * x * z + s * y
+    R[1, 0] = c * x * y + s * z
+    R[1, 1] = 1.0 - c * (x * x + z * z)
+    R[1, 2] = c * y * z - s * x
+    R[2, 0] = c * x * z - s * y
+    R[2, 1] = c * y * z + s * x
+    R[2, 2] = 1.0 - c * (x * x + y * y)
+
+
+@njit(cache=True)
+def _tangent_step(m, acc, gyro, dt, bias):
+    """One sample into the preintegrated mean ``m = [theta, p, v, dt_ij]`` (GTSAM's
+    ``TangentPreintegration::UpdatePreintegrated``): with ``a, w`` bias-corrected,
+    ``R = Exp(theta)``,
+
+        theta += Jr(theta)^-1 w dt,   p += v dt + R a dt^2 / 2,   v += R a dt,
+
+    ``Jr^-1 = I + W/2 + (1/t^2 - (1 + cos t) / (2 t sin t)) W^2``, ``W = [theta]x``."""
+    R = np.empty((3, 3))
+    tx, ty, tz = m[0], m[1], m[2]
+    _exp_so3(tx, ty, tz, R)
+    a0, a1, a2 = acc[0] - bias[0], acc[1] - bias[1], acc[2] - bias[2]
+    w0, w1, w2 = (gyro[0] - bias[3]) * dt, (gyro[1] - bias[4]) * dt, (gyro[2] - bias[5]) * dt
+    h = 0.5 * dt * dt
+    for i in range(3):
+        an = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
+        m[3 + i] += m[6 + i] * dt + an * h
+        m[6 + i] += an * dt
+    t2 = tx * tx + ty * ty + tz * tz
+    if t2 < 1e-6:  # series to theta^4
+        d = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+    else:
+        t = np.sqrt(t2)
+        d = 1.0 / t2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t))
+    # W w and W (W w) with W = [theta]x
+    c0, c1, c2 = ty * w2 - tz * w1, tz * w0 - tx * w2, tx * w1 - ty * w0
+    e0, e1, e2 = ty * c2 - tz * c1, tz * c0 - tx * c2, tx * c1 - ty * c0
+    m[0] = tx + w0 + 0.5 * c0 + d * e0
+    m[1] = ty + w1 + 0.5 * c1 + d * e1
+    m[2] = tz + w2 + 0.5 * c2 + d * e2
+    m[9] += dt
+
+
+@njit(cache=True)
+def _tangent_predict(m, N, g, out):
+    """``NavState.matrix()`` of GTSAM's ``predict`` from the epoch state ``N`` (its matrix)
+    with zero bias increment: ``R_j = R_i Exp(theta)``, ``p_j = p_i + R_i p + v_i T + g T^2
+    / 2``, ``v_j = v_i + R_i v + g T`` (``T = dt_ij``)."""
+    E = np.empty((3, 3))
+    _exp_so3(m[0], m[1], m[2], E)
+    T = m[9]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = N[i, 0] * E[0, j] + N[i, 1] * E[1, j] + N[i, 2] * E[2, j]
+        out[i, 3] = (
+            N[i, 3]
+            + N[i, 0] * m[3]
+            + N[i, 1] * m[4]
+            + N[i, 2] * m[5]
+            + N[i, 4] * T
+            + 0.5 * g[i] * T * T
+        )
+        out[i, 4] = N[i, 4] + N[i, 0] * m[6] + N[i, 1] * m[7] + N[i, 2] * m[8] + g[i] * T
+    out[3:5, :] = 0.0
+    out[3, 3] = out[4, 4] = 1.0

@@ -81,6 +81,31 @@ def test_out_of_order_records_give_the_same_trajectory_as_in_order(flight_ccd):
     assert np.abs(tr2.positions - tr.positions).max() < 1e-9
 
 
+def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_ccd):
+    """``predict_now_matrix`` (the node's pose at IMU rate, from the compiled mirror of the
+    PIM's mean) equals GTSAM's ``predict_now()`` after records out of order (replays from a
+    checkpoint, optical and IMU) and across an IMU gap (zero-order hold); asking for it
+    changes nothing."""
+    sc, cfg, _ = flight_ccd
+    recs = faults.delay(sc.records, 0.2, 0.03, np.random.default_rng(2), after_s=0.5)
+    recs = faults.imu_gap(recs, 3.0, 0.3)
+    for k in range(1000, len(recs) - 1, 97):  # and IMU samples a sample late
+        if type(recs[k]) is ImuSample and type(recs[k + 1]) is ImuSample:
+            recs[k], recs[k + 1] = recs[k + 1], recs[k]
+    ekf, quiet = EkfEstimator(cfg), EkfEstimator(cfg)
+    worst, n = 0.0, 0
+    for k, r in enumerate(recs):
+        ekf.process(r)
+        quiet.process(r)
+        if ekf.initialized and k % 7 < 2:  # between checks the PIM's queue fills
+            worst = max(worst, np.abs(ekf.predict_now_matrix() - ekf.predict_now().matrix()).max())
+            n += 1
+    assert n > 800 and worst < 1e-9
+    assert ekf.counters.replays > 10 and ekf.counters.imu_gaps == 1
+    assert np.array_equal(ekf.trajectory().positions, quiet.trajectory().positions)
+    assert np.array_equal(ekf.P, quiet.P)
+
+
 def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):
     sc, cfg, _ = flight_ccd
     ekf = EkfEstimator(cfg)

@@ -298,9 +298,9 @@ class FusionNode:
     def _pose_body(self, agent: str, t_s: float, ekf: EkfEstimator) -> bytes:
         """The POSE body of the newest state. Its covariance (the epoch's, shared by every
         IMU sample until the next epoch) is packed once per epoch; per sample only the head
-        (time, position, attitude, velocity), from the NavState's matrix in one compiled
-        call: 1.9 us against 3.8 us for the getters and ``struct.pack``."""
-        _nav_head(t_s, ekf.predict_now().matrix(), self._head)
+        (time, position, attitude, velocity), from the EKF's state matrix at IMU rate (its
+        compiled mirror of the PIM: no GTSAM call) in one compiled call."""
+        _nav_head(t_s, ekf.predict_now_matrix(), self._head)
         P = ekf.P
         cached = self._tail.get(agent)
         if cached is None or cached[0] is not P:
@@ -461,7 +461,9 @@ def warm_up_estimators() -> float:
     t0 = time.perf_counter()
     for sensor in ("ccd", "psd"):
         sc = simulate(preset("hover", sensor, 0.5), 0)
-        EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records)
+        ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+        ekf.run(sc.records)
+        ekf.predict_now_matrix()  # the pose at IMU rate's kernel
     _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
     return time.perf_counter() - t0
 
