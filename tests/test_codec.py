@@ -19,6 +19,9 @@ def test_every_record_round_trips_exactly():
     assert back.t_s == imu.t_s and np.array_equal(back.gyro_rad_s, imu.gyro_rad_s)
     assert np.array_equal(back.accel_m_s2, imu.accel_m_s2)
     assert len(codec.encode(imu)) == 4 + 56
+    assert back.gyro_rad_s.dtype == np.float64 and back.gyro_rad_s.shape == (3,)
+    with pytest.raises(ValueError, match="read-only"):  # views of the payload, as records
+        back.accel_m_s2[0] = 0.0
     ccd = CcdDetection(2.5, 17, np.array([0.071, np.nan, -0.08, np.nan]), 1e-6)
     back = _round(ccd)
     assert back.anchor_id == 17 and back.sigma_m == 1e-6

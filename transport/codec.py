@@ -140,6 +140,7 @@ def _hdr(t: int) -> bytes:
 
 
 _IMU_HDR = _hdr(IMU)
+_POSE_HDR = _hdr(POSE)
 
 
 def encode(msg) -> bytes:
@@ -194,7 +195,7 @@ def pose_tail(cov, flags: int = 0) -> bytes:
 def pose_payload(bodies: list[bytes]) -> bytes:
     """One POSE message for one body, else one POSEBATCH."""
     if len(bodies) == 1:
-        return _hdr(POSE) + bodies[0]
+        return _POSE_HDR + bodies[0]
     return b"".join([_hdr(POSEBATCH), _COUNT.pack(_batch_size("posebatch", len(bodies)))] + bodies)
 
 
@@ -252,12 +253,16 @@ def peek_type(payload: bytes) -> int:
     return t
 
 
+_view = np.frombuffer
+
+
 def _imu(b: bytes) -> ImuSample:
-    """A whole IMU message (header included, size checked) -> its sample."""
+    """A whole IMU message (header included, size checked) -> its sample, whose vectors are
+    read-only views of ``b`` (half the cost of new arrays on the node's cold path)."""
     v = _IMU_MSG.unpack(b)
     if not all(map(isfinite, v[3:])):
         raise DecodeError("imu: non-finite value")
-    return ImuSample.trusted(v[3], np.array(v[4:7]), np.array(v[7:10]))
+    return ImuSample.trusted(v[3], _view(b, "<f8", 3, 12), _view(b, "<f8", 3, 36))
 
 
 def decode(payload) -> object:

@@ -461,9 +461,11 @@ def warm_up_estimators() -> float:
     t0 = time.perf_counter()
     for sensor in ("ccd", "psd"):
         sc = simulate(preset("hover", sensor, 0.5), 0)
-        ekf = EkfEstimator(FusionConfig.from_scenario(sc))
-        ekf.run(sc.records)
-        ekf.predict_now_matrix()  # the pose at IMU rate's kernel
+        decoded = [codec.decode(codec.encode(r)) for r in sc.records]  # read-only IMU views
+        for records in (sc.records, decoded):
+            ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+            ekf.run(records)
+            ekf.predict_now_matrix()  # the pose at IMU rate's kernel
     _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
     return time.perf_counter() - t0
 
@@ -490,8 +492,8 @@ def run_fusion_node(args) -> int:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             node.step()
             budget = time.monotonic() + 0.05  # status stays on time under a backlog
-            while time.monotonic() < budget and node.step(0.0):
-                pass
+            while not node.q.empty() and time.monotonic() < budget:  # no queue.Empty raised
+                node.step(0.0)
             if time.monotonic() >= next_status:
                 node.publish_status()
                 next_status += 1.0
