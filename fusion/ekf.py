@@ -47,7 +47,7 @@ from sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import update
 from .config import FusionConfig
-from .imu import LazyPreintegration, epoch_transition, preintegration_params
+from .imu import Preintegration, epoch_transition, preintegration_params
 from .models import ccd_reading, psd_impact
 from .results import EstimatedTrajectory
 from .startup import InitialState, SnapshotInitializer
@@ -111,15 +111,21 @@ def _buffered(record, seq: int) -> tuple[float, int, int, object]:
 
 
 class EkfEstimator:
-    """Real-time estimator. ``process(record)`` in any order; ``trajectory()`` at epochs."""
+    """Real-time estimator. ``process(record)`` in any order; ``trajectory()`` at epochs.
+
+    ``mirror_imu=True`` (a live node asking for :meth:`predict_now_matrix` after every IMU
+    sample): the PIM is fed lazily and its mean mirrored in compiled code, so that state
+    costs no GTSAM call (:class:`fusion.imu.Preintegration`); same numbers either way."""
 
     def __init__(
         self,
         config: FusionConfig,
         initial: InitialState | None = None,
         record_imu_rate: bool = False,
+        mirror_imu: bool = False,
     ):
         self.config = config
+        self.mirror_imu = mirror_imu
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self._P = np.zeros((15, 15))  # error-state covariance; replaced, never mutated
         self.counters = EkfCounters()
@@ -211,9 +217,9 @@ class EkfEstimator:
         return self._pim.pim.predict(self._nav, self._bias)
 
     def predict_now_matrix(self) -> np.ndarray:
-        """``predict_now().matrix()`` (5x5, ``[[R, p, v], [0, 1, 0], [0, 0, 1]]``) from the
-        compiled mirror of the PIM's mean, without a GTSAM call: the node's pose at IMU
-        rate. A buffer, overwritten by the next call."""
+        """``predict_now().matrix()`` (5x5, ``[[R, p, v], [0, 1, 0], [0, 0, 1]]``): the
+        node's pose at IMU rate. With ``mirror_imu``, from the compiled mirror of the PIM's
+        mean without a GTSAM call, into a buffer that the next call overwrites."""
         return self._pim.predict_matrix()
 
     # -- start-up ------------------------------------------------------------------------
@@ -231,7 +237,7 @@ class EkfEstimator:
     def _start(self, init: InitialState) -> None:
         self._nav, self._bias = init.nav, init.bias
         self._P = np.array(init.P, dtype=float)
-        self._pim = LazyPreintegration(self.params, self._nav, self._bias)
+        self._pim = Preintegration(self.params, self._nav, self._bias, self.mirror_imu)
         self._t_epoch = self._t_imu = self._t_last = init.t_s
         self._last_imu = (np.zeros(3), np.zeros(3))
         self._gap_s = 0.0

@@ -116,25 +116,31 @@ def factor_transition(
     return nav_j, -Aj_inv @ Ai, Aj_inv @ Aj_inv.T
 
 
-# -- the PIM fed lazily, its mean mirrored at IMU rate ----------------------------------------
-class LazyPreintegration:
-    """GTSAM's ``PreintegratedCombinedMeasurements`` fed in bulk, with a compiled mirror of
-    its mean for the state at IMU rate.
+# -- the EKF's PIM, optionally fed lazily with its mean mirrored at IMU rate ------------------
+class Preintegration:
+    """GTSAM's ``PreintegratedCombinedMeasurements`` from an epoch state (``reset``), with
+    the state at the newest IMU time as a matrix (:meth:`predict_matrix`).
 
-    Per IMU sample the EKF only queues the sample and advances the mirror: GTSAM's
-    ``TangentPreintegration`` mean ``[theta, p, v]`` (the update of Forster et al. 2017,
-    eq. 38, on the tangent space as GTSAM 4.3 does it; tested equal to the PIM), in
-    :func:`_tangent_step`. The state at the newest IMU time then costs one compiled call
-    (:meth:`predict_matrix`) and no GTSAM call. The PIM itself (mean, covariance, bias
-    Jacobians) integrates the queued samples, in the same order and so to the same
-    numbers, when something asks for it (:attr:`pim`: an epoch, a replay). On a live
-    node after a 1 ms sleep each GTSAM call costs ~10x its hot time in cache misses; a
-    batch at the epoch runs hot."""
+    ``mirror=False``: samples go straight into the PIM and ``predict_matrix`` is GTSAM's
+    ``predict``. ``mirror=True`` (a live node, which wants that state after every sample):
+    per sample only a queue append and a compiled mirror of the PIM's mean - GTSAM's
+    ``TangentPreintegration`` update of ``[theta, p, v]`` (Forster et al. 2017, eq. 38,
+    on the tangent space as GTSAM 4.3 does it; tested equal), :func:`_tangent_step` - so
+    the state costs no GTSAM call. The PIM (mean, covariance, bias Jacobians) integrates
+    the queue, in the same order and so to the same numbers, when something asks for it
+    (:attr:`pim`: an epoch, a replay). Live, after a 1 ms sleep each GTSAM call costs ~10x
+    its hot time in cache misses; the queue at the epoch runs hot. Offline the mirror is
+    only extra work (~10 % of the EKF's time), hence the option."""
 
     _FLUSH_AT = 256  # queued samples: a long optical blackout stays bounded
 
-    def __init__(self, params, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias):
+    def __init__(
+        self, params, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias, mirror: bool = False
+    ):
         self._pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        self.mirror = mirror
+        if not mirror:  # the PIM's own method: nothing in between
+            self.integrate = self._pim.integrateMeasurement
         self._queue: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._mean = np.zeros(10)  # theta (3), p (3), v (3), delta t (s)
         self._gravity = np.asarray(params.n_gravity, float)
@@ -144,31 +150,37 @@ class LazyPreintegration:
     def reset(self, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias) -> None:
         """Empty, from the epoch state ``nav`` with bias ``bias`` (the PIM's bias hat)."""
         self._pim.resetIntegrationAndSetBias(bias)
-        self._queue.clear()
-        self._mean[:] = 0.0
-        self._bias = bias.vector()  # [acc, gyro]
-        self._nav = nav.matrix()
+        self._nav, self._bias = nav, bias
+        if self.mirror:
+            self._queue.clear()
+            self._mean[:] = 0.0
+            self._bias_v = bias.vector()  # [acc, gyro]
+            self._nav_M = nav.matrix()
 
     def integrate(self, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray, dt_s: float) -> None:
+        """One IMU sample (``mirror=False``: this is ``pim.integrateMeasurement``)."""
         self._queue.append((accel_m_s2, gyro_rad_s, dt_s))
-        _tangent_step(self._mean, accel_m_s2, gyro_rad_s, dt_s, self._bias)
+        _tangent_step(self._mean, accel_m_s2, gyro_rad_s, dt_s, self._bias_v)
         if len(self._queue) >= self._FLUSH_AT:
             self._flush()
 
     @property
     def pim(self):
         """The GTSAM PIM with every sample integrated."""
-        self._flush()
+        if self._queue:
+            self._flush()
         return self._pim
 
     @property
     def delta_t_s(self) -> float:
-        return self._mean[9]
+        return self._mean[9] if self.mirror else self._pim.deltaTij()
 
     def predict_matrix(self) -> np.ndarray:
-        """``pim.predict(nav, bias).matrix()`` of the reset's ``nav`` and ``bias``, from the
-        mirror (a 5x5 buffer, overwritten by the next call)."""
-        _tangent_predict(self._mean, self._nav, self._gravity, self._M)
+        """``pim.predict(nav, bias).matrix()`` for the reset's ``nav`` and ``bias``; with
+        the mirror, computed by it into a 5x5 buffer that the next call overwrites."""
+        if not self.mirror:
+            return self._pim.predict(self._nav, self._bias).matrix()
+        _tangent_predict(self._mean, self._nav_M, self._gravity, self._M)
         return self._M
 
     def _flush(self) -> None:

@@ -82,17 +82,17 @@ def test_out_of_order_records_give_the_same_trajectory_as_in_order(flight_ccd):
 
 
 def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_ccd):
-    """``predict_now_matrix`` (the node's pose at IMU rate, from the compiled mirror of the
-    PIM's mean) equals GTSAM's ``predict_now()`` after records out of order (replays from a
-    checkpoint, optical and IMU) and across an IMU gap (zero-order hold); asking for it
-    changes nothing."""
+    """With ``mirror_imu``, ``predict_now_matrix`` (the node's pose at IMU rate, from the
+    compiled mirror of the PIM's mean) equals GTSAM's ``predict_now()`` after records out
+    of order (replays from a checkpoint, optical and IMU) and across an IMU gap (zero-order
+    hold); the lazily fed PIM gives the EKF without the mirror to the last bit."""
     sc, cfg, _ = flight_ccd
     recs = faults.delay(sc.records, 0.2, 0.03, np.random.default_rng(2), after_s=0.5)
     recs = faults.imu_gap(recs, 3.0, 0.3)
     for k in range(1000, len(recs) - 1, 97):  # and IMU samples a sample late
         if type(recs[k]) is ImuSample and type(recs[k + 1]) is ImuSample:
             recs[k], recs[k + 1] = recs[k + 1], recs[k]
-    ekf, quiet = EkfEstimator(cfg), EkfEstimator(cfg)
+    ekf, quiet = EkfEstimator(cfg, mirror_imu=True), EkfEstimator(cfg)
     worst, n = 0.0, 0
     for k, r in enumerate(recs):
         ekf.process(r)
@@ -104,6 +104,7 @@ def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_
     assert ekf.counters.replays > 10 and ekf.counters.imu_gaps == 1
     assert np.array_equal(ekf.trajectory().positions, quiet.trajectory().positions)
     assert np.array_equal(ekf.P, quiet.P)
+    assert np.abs(ekf.predict_now_matrix() - quiet.predict_now_matrix()).max() < 1e-12
 
 
 def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):

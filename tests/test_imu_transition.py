@@ -6,7 +6,7 @@ import pytest
 from gtsam.symbol_shorthand import B, V, X
 
 from fusion.imu import (
-    LazyPreintegration,
+    Preintegration,
     epoch_transition,
     factor_transition,
     preintegration_params,
@@ -116,7 +116,7 @@ def test_lazy_preintegration_mirrors_gtsams_prediction_at_every_sample(rate):
     nav = gtsam.NavState(
         gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
     )
-    lazy = LazyPreintegration(params, nav, bias)
+    lazy = Preintegration(params, nav, bias, mirror=True)
     eager = gtsam.PreintegratedCombinedMeasurements(params, bias)
     assert np.abs(lazy.predict_matrix() - nav.matrix()).max() < 1e-15  # empty: the state
     worst = 0.0
@@ -139,9 +139,9 @@ def test_lazy_preintegration_gives_gtsam_the_same_samples_in_the_same_order():
     nav1 = gtsam.NavState(
         gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
     )
-    lazy = LazyPreintegration(params, nav0, b0)
+    lazy = Preintegration(params, nav0, b0, mirror=True)
     eager = gtsam.PreintegratedCombinedMeasurements(params, b0)
-    for n, (nav, bias) in ((LazyPreintegration._FLUSH_AT + 37, (nav0, b0)), (90, (nav1, b1))):
+    for n, (nav, bias) in ((Preintegration._FLUSH_AT + 37, (nav0, b0)), (90, (nav1, b1))):
         if nav is nav1:
             lazy.reset(nav1, b1)
             eager.resetIntegrationAndSetBias(b1)

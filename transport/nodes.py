@@ -355,7 +355,7 @@ class FusionNode:
             )
             self.ekfs[agent] = self.smoothers[agent].ekf
         else:
-            self.ekfs[agent] = EkfEstimator(cfg)
+            self.ekfs[agent] = EkfEstimator(cfg, mirror_imu=True)  # a pose per IMU sample
         # the first status's rates run from here (records that waited for the map included)
         self._rate_base[agent] = (time.monotonic(), (0, 0, 0))
         log.info(
@@ -463,7 +463,7 @@ def warm_up_estimators() -> float:
         sc = simulate(preset("hover", sensor, 0.5), 0)
         decoded = [codec.decode(codec.encode(r)) for r in sc.records]  # read-only IMU views
         for records in (sc.records, decoded):
-            ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+            ekf = EkfEstimator(FusionConfig.from_scenario(sc), mirror_imu=True)
             ekf.run(records)
             ekf.predict_now_matrix()  # the pose at IMU rate's kernel
     _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
