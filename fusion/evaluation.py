@@ -14,9 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
 from sensors.frames import so3_log, transform_to
@@ -120,17 +118,17 @@ def cramer_rao(
 ) -> EstimatedTrajectory:
     """CRB trajectory: the truth at ``times`` with the batch graph's marginal pose
     covariances linearised at the truth (Gaussian factors, prior ``P0`` on epoch 0)."""
-    from .graph import build_batch_graph  # late import: graph imports evaluation users
+    from .graph import build_batch_graph, state_marginals  # late: graph imports its users
 
     cfg = replace(config, robust_k=None)
     recs = sorted(records, key=lambda r: (r.t_s, 0 if type(r).__name__ == "ImuSample" else 1))
     tt = truth_trajectory(times, truth, P0)
     graph, values, used = build_batch_graph(cfg, recs, tt, gated=False)
-    marg = gtsam.Marginals(graph, values)
+    covs = state_marginals(graph, values, len(used))
     out = EstimatedTrajectory()
     for k, t in enumerate(used):
         cov = np.zeros((15, 15))
-        cov[:6, :6] = marg.marginalCovariance(X(k))
+        cov[:6, :6] = covs[k][:6, :6]  # the pose block of the joint marginal
         out.append(t, tt.R[k], tt.p_m[k], tt.v_m_s[k], tt.bias[k], cov)
     return out
 
