@@ -7,8 +7,9 @@ Measured in one run, so compare ratios (the machine is shared):
   beside filterpy's plain ``ExtendedKalmanFilter.update`` (dim_x = 15, dim_z = 1); the
   compiled Joseph update beside filterpy's ``kalman.update`` on the same rows;
 - real-time factor on a ``--duration`` flight (1 kHz IMU + detections): EKF, fixed-lag, batch;
-- batch wall time against log length, fixed-lag against the lag and against moving its
-  window one state at a time;
+- batch wall time against log length, with every state's covariance by the chain sweep
+  beside GTSAM's ``Marginals``; fixed-lag against the lag and against moving its window
+  one state at a time;
 - the CCD-reading factor: built-in ``GenericProjectionFactorCal3_S2`` against the Python
   ``CustomFactor`` on the same model, inside the same LM batch (same result, time ratio).
 Results: benchmarks/results/fusion_speed.json.
@@ -23,6 +24,7 @@ import gtsam
 import numpy as np
 from filterpy import kalman
 from filterpy.kalman import ExtendedKalmanFilter
+from gtsam.symbol_shorthand import B, V, X
 
 try:
     from benchmarks._common import fmt_table, write_results
@@ -35,6 +37,7 @@ from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
 from fusion.graph import BatchEstimator, FixedLagEstimator, build_batch_graph
 from fusion.imu import epoch_transition, factor_transition, preintegration_params
+from fusion.marginals import chain_marginals
 from sensors.records import CcdDetection, ImuSample
 from sensors.scenario import preset, simulate
 
@@ -184,18 +187,40 @@ def realtime(sc, duration: float) -> dict:
     return out
 
 
+def _gtsam_marginals(graph, values, n: int) -> np.ndarray:
+    """Every state's joint marginal from GTSAM's ``Marginals``, one query per state."""
+    m = gtsam.Marginals(graph, values)
+    return np.array(
+        [
+            m.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
+            for k in range(n)
+        ]
+    )
+
+
 def batch_scaling(sensor: str, lengths) -> list[dict]:
+    """LM wall time, then every state's covariance: the chain sweep beside GTSAM's
+    ``Marginals`` (one joint query per state), and their largest difference relative to
+    ``sqrt(P_ii P_jj)``."""
     rows = []
     for L_s in lengths:
         sc = simulate(preset("flight", sensor, L_s), 3)
         b = BatchEstimator(FusionConfig.from_scenario(sc), covariances=False)
-        _, el = _clock(b.run, sc.records)
+        tr, el = _clock(b.run, sc.records)
+        n = len(tr.t_s)
+        chain, el_chain = _clock(chain_marginals, b.graph, b.result, n)
+        ref, el_gtsam = _clock(_gtsam_marginals, b.graph, b.result, n)
+        d = np.sqrt(np.einsum("kii->ki", ref))
+        rel = np.abs(chain - ref) / (d[:, :, None] * d[:, None, :])
         rows.append(
             {
                 "log_s": L_s,
-                "states": len(b._ekf_initial),
+                "states": n,
                 "wall_s": el,
                 "lm_iterations": b.iterations,
+                "cov_chain_s": el_chain,
+                "cov_gtsam_marginals_s": el_gtsam,
+                "cov_max_rel_diff": float(rel.max()),
             }
         )
     return rows
@@ -322,12 +347,32 @@ def main(argv=None) -> int:
     )
     lengths = (2.0, 4.0, 8.0) if args.quick else (10.0, 20.0, 40.0, 60.0)
     bs = {"ccd": batch_scaling("ccd", lengths), "psd": batch_scaling("psd", lengths)}
-    print("\nBatch cost against log length (flight)")
+    print("\nBatch cost against log length (flight); every state's covariance after it")
     print(
         fmt_table(
-            ["sensor", "log s", "states", "wall s", "LM iters"],
             [
-                [s, r["log_s"], r["states"], r["wall_s"], r["lm_iterations"]]
+                "sensor",
+                "log s",
+                "states",
+                "LM wall s",
+                "LM iters",
+                "cov: chain s",
+                "GTSAM Marginals s",
+                "ratio",
+                "max rel diff",
+            ],
+            [
+                [
+                    s,
+                    r["log_s"],
+                    r["states"],
+                    r["wall_s"],
+                    r["lm_iterations"],
+                    r["cov_chain_s"],
+                    r["cov_gtsam_marginals_s"],
+                    r["cov_gtsam_marginals_s"] / r["cov_chain_s"],
+                    r["cov_max_rel_diff"],
+                ]
                 for s, rows in bs.items()
                 for r in rows
             ],

@@ -247,7 +247,8 @@ class BatchEstimator:
 
 def state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
     """``(n, 15, 15)`` joint marginal covariances of ``[X(k), V(k), B(k)]``: in one sweep
-    along the chain (:func:`fusion.marginals.chain_marginals`, 8x faster on a 60 s flight),
+    along the chain (:func:`fusion.marginals.chain_marginals`, 2-7x faster than one query
+    per state),
     or from GTSAM's ``Marginals`` for a graph that is no chain."""
     try:
         return chain_marginals(graph, values, n)

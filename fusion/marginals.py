@@ -4,9 +4,9 @@ The batch graph is a chain with a border: states ``[X(k), V(k), B(k)]`` (15 dims
 only to their neighbours (``CombinedImuFactor``), and the anchors ``L(i)`` (3 dims each)
 to the states that saw them. Ordered state by state with the anchors last, the
 information matrix is an arrow: ``H = [[T, C], [C^T, A]]`` with ``T`` block tridiagonal.
-GTSAM's ``Marginals`` answers one query at a time on its Bayes tree (10.6 s for the 11 000
-states of a 60 s CCD flight); here the whole diagonal comes out of one forward and one
-backward sweep.
+GTSAM's ``Marginals`` answers one query at a time on its Bayes tree (5.9 s for the 11 500
+states of a 60 s CCD flight, ``benchmarks/fusion_speed.py``); here the whole diagonal comes
+out of one forward and one backward sweep (2.4 s, 1.5 s warm; 4-7x faster up to 20 s).
 
 - Block Cholesky of ``T = L L^T`` (``L`` block lower bidiagonal), forward: ``L_k L_k^T =
   M_k``, ``G_k = L_k^-1 T_k,k+1``, ``M_k+1 = T_k+1,k+1 - G_k^T G_k``.
@@ -51,7 +51,7 @@ def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_s
     A = sparse.csr_matrix((S[2, keep], (rows, cols)), shape=(int(rows.max()) + 1, dim))
     H = (A.T @ A).tocoo()
     D, Bk, C, Aa = _blocks(H.row, H.col, H.data, n_states, n_anchor_dims)
-    return _sweeps(D, Bk, C, Aa)
+    return _sweeps(D, Bk, C.indptr, C.indices, C.data, Aa)
 
 
 def _columns(keys, n_states: int) -> tuple[np.ndarray, int]:
@@ -77,11 +77,10 @@ def _columns(keys, n_states: int) -> tuple[np.ndarray, int]:
 
 def _blocks(i, j, v, n: int, na: int):
     """Scatter ``H``'s entries into the diagonal blocks, the super-diagonal blocks, the
-    state-anchor border and the anchor block."""
+    state-anchor border (sparse: a state sees few anchors) and the anchor block."""
     base = n * _NS
     D = np.zeros((n, _NS, _NS))
     Bk = np.zeros((max(n - 1, 0), _NS, _NS))
-    C = np.zeros((n, _NS, na))
     Aa = np.zeros((na, na))
     si, sj = i // _NS, j // _NS
     st_i, st_j = i < base, j < base
@@ -93,23 +92,28 @@ def _blocks(i, j, v, n: int, na: int):
     m = both & (sj == si + 1)
     np.add.at(Bk, (si[m], i[m] % _NS, j[m] % _NS), v[m])
     m = st_i & ~st_j
-    np.add.at(C, (si[m], i[m] % _NS, j[m] - base), v[m])
+    C = sparse.csr_matrix((v[m], (i[m], j[m] - base)), shape=(base, na))  # sums duplicates
     m = ~st_i & ~st_j
     np.add.at(Aa, (i[m] - base, j[m] - base), v[m])
     return D, Bk, C, Aa
 
 
 @njit(cache=True)
-def _sweeps(D, Bk, C, Aa):
-    n, na = D.shape[0], C.shape[2]
+def _sweeps(D, Bk, c_ptr, c_idx, c_val, Aa):
+    """The sweeps (module docstring); the border ``C`` as CSR rows ``(c_ptr, c_idx,
+    c_val)``, state by state; ``Z`` is the one ``(n, 15, anchor dims)`` array kept."""
+    n, na = D.shape[0], Aa.shape[0]
     Linv = np.empty_like(D)  # L_k^-1
     G = np.empty_like(Bk)
-    Z = np.empty_like(C)
+    Z = np.empty((n, _NS, na))
     S = Aa.copy()
     M = D[0].copy()
     for k in range(n):  # forward: block Cholesky, Z = L^-1 C, S = A - Z^T Z
         Linv[k] = np.linalg.inv(np.linalg.cholesky(M))
-        rhs = C[k].copy()
+        rhs = np.zeros((_NS, na))  # C_k
+        for r in range(_NS):
+            for p in range(c_ptr[k * _NS + r], c_ptr[k * _NS + r + 1]):
+                rhs[r, c_idx[p]] += c_val[p]
         if k > 0:
             rhs -= np.ascontiguousarray(G[k - 1].T) @ Z[k - 1]
         Z[k] = Linv[k] @ rhs
