@@ -78,8 +78,14 @@ class _Factors:
             ),
         ]
 
-    def imu(self, k: int, pim) -> gtsam.CombinedImuFactor:
-        return gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
+    def imu(self, k: int, pim):
+        """``CombinedImuFactor`` with the PIM's full covariance. GTSAM's constructor takes
+        a "smart" Gaussian, which turns Diagonal when every off-diagonal entry is below
+        1e-9 (absolute), as over a few ms of IMU: the theta-p-v correlations were lost
+        (DESIGN.md pitfall). Measured on an 8 s CCD flight: same RMSE and CRB to 0.1 %."""
+        f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
+        full = gtsam.noiseModel.Gaussian.Covariance(pim.residualCovariance(), False)
+        return f.cloneWithNewNoiseModel(full)
 
     def optical(self, record, pose_key: int, anchor_key, accepted=None) -> list:
         """Factors of one optical record; ``anchor_key(anchor_id) -> key``; ``accepted``:

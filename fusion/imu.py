@@ -51,9 +51,10 @@ def epoch_transition(
     ``residualCovariance`` (the preintegration covariance in the factor's residual
     coordinates, order ``[theta, p, v, b_acc, b_gyro]``) with the velocity block taken to
     the world frame. The same ``(Phi, Q)`` as linearising GTSAM's ``CombinedImuFactor``
-    (:func:`factor_transition`, tested) at a fifth of the cost - except that the factor's
-    noise model loses every covariance entry when all are below 1e-9 (GTSAM's "smart"
-    diagonal test, absolute), as they are over a few ms; ``Q`` keeps them.
+    (:func:`factor_transition`, tested) at a fifth of the cost - except that the built-in
+    factor's noise model loses every off-diagonal entry when all are below 1e-9 (GTSAM's
+    "smart" diagonal test, absolute), as they are over a few ms; ``Q`` keeps them, and so
+    do the smoothers' IMU factors (``fusion.graph._Factors.imu``).
     """
     H1 = np.empty((9, 9), order="F")  # column-major: GTSAM writes into the buffers
     H2 = np.empty((9, 6), order="F")

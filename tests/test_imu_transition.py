@@ -80,6 +80,34 @@ def test_gtsam_factor_noise_collapses_to_its_diagonal_at_short_epochs():
     assert isinstance(f.noiseModel(), gtsam.noiseModel.Diagonal)
 
 
+def test_the_smoothers_imu_factor_keeps_the_full_covariance_at_short_epochs():
+    """Where GTSAM's own factor turns Diagonal (above), the smoothers' factor carries the
+    PIM's full residual covariance, and its error is the built-in factor's."""
+    from fusion.config import FusionConfig
+    from fusion.graph import _Factors
+    from sensors.scenario import preset, simulate
+
+    pim, nav, bias = _pim(4, 2.0)
+    cfg = FusionConfig.from_scenario(simulate(preset("hover", "ccd", 0.3), 0))
+    f = _Factors(cfg, False).imu(1, pim)
+    assert not isinstance(f.noiseModel(), gtsam.noiseModel.Diagonal)
+    C = np.array(pim.residualCovariance())
+    assert np.abs(f.noiseModel().covariance() - C).max() < 1e-12 * np.abs(C).max()
+    built_in = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), pim)
+    vals = gtsam.Values()
+    nav_j = pim.predict(nav, bias)
+    off = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([1e-4, 0, 0])), np.array([1e-5, 0, 0]))
+    for key, v in ((X(0), nav.pose()), (X(1), nav_j.pose().compose(off))):
+        vals.insert(key, v)
+    vals.insert(V(0), nav.velocity())
+    vals.insert(V(1), nav_j.velocity())
+    vals.insert(B(0), bias)
+    vals.insert(B(1), bias)
+    assert np.allclose(f.unwhitenedError(vals), built_in.unwhitenedError(vals), rtol=0, atol=1e-15)
+    e, e0 = f.error(vals), built_in.error(vals)
+    assert 1e-7 < abs(e - e0) / e0 < 1e-3  # the same residual, weighted with the correlations
+
+
 def test_transition_propagates_like_monte_carlo_of_the_preintegration():
     """The error-state Phi maps initial errors to the predicted state: a perturbed start
     predicted through the same PIM lands where Phi says (first order)."""
