@@ -150,7 +150,7 @@ class EkfEstimator:
         if config.ccd_sensor is not None:
             self._units = ccd_reading.UnitStack.of(config.ccd_sensor.units)
             self._all_units = np.arange(config.ccd_sensor.n_units)
-        self._pre_init_imu: ImuSample | None = None  # newest sample before the start
+        self._pre_init_imu: deque[ImuSample] = deque()  # samples seen before the start
         self.initialized = False
         self._t_last = -np.inf
         self._last_optical = False
@@ -224,15 +224,27 @@ class EkfEstimator:
 
     # -- start-up ------------------------------------------------------------------------
     def _bootstrap(self, record) -> None:
+        pre = self._pre_init_imu
         if isinstance(record, ImuSample):
-            self._pre_init_imu = record  # only the newest sample matters for the ZOH
+            pre.append(record)
+            while pre[0].t_s < record.t_s - self.config.history_s:
+                pre.popleft()
             return
         init = self._init.add(record)
-        if init is not None:
-            self._start(init)
-            if self._pre_init_imu is not None:
-                s = self._pre_init_imu
-                self._last_imu = (s.accel_m_s2, s.gyro_rad_s)
+        if init is None:
+            return
+        self._start(init)
+        samples = sorted(pre, key=lambda s: s.t_s)
+        pre.clear()
+        before = [s for s in samples if s.t_s <= init.t_s]
+        if before:  # the newest sample before the start: held into the first epoch
+            self._last_imu = (before[-1].accel_m_s2, before[-1].gyro_rad_s)
+        for s in samples[len(before) :]:
+            # newer than the records that started the filter, which came late: they are
+            # part of the flight after the start (dropping them once left the filter a
+            # ZOH behind, and with every optical record late it never caught up)
+            self._integrate_imu(s)
+            self._remember(s)
 
     def _start(self, init: InitialState) -> None:
         self._nav, self._bias = init.nav, init.bias
@@ -306,6 +318,7 @@ class EkfEstimator:
         self._init = SnapshotInitializer(self.config, restart=True)
         self._checkpoints.clear()
         self._buffer.clear()
+        self._pre_init_imu.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
         dt = s.t_s - self._t_imu
@@ -596,3 +609,5 @@ class EkfEstimator:
                 self._apply(b[3])
         finally:
             self._replaying = False
+        if self._diverged:  # the replay's own decisions: restart as an in-order run would
+            self._restart()

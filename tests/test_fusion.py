@@ -107,6 +107,35 @@ def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_
     assert np.abs(ekf.predict_now_matrix() - quiet.predict_now_matrix()).max() < 1e-12
 
 
+@pytest.mark.parametrize("late_s", [0.01, 0.05, 0.15])
+def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, late_s):
+    """Every detection arrives behind the IMU samples of the next ``late_s`` (a camera
+    pipeline slower than the IMU's): each one is fused by a replay, and the result is the
+    in-order run exactly. Before the start, IMU samples newer than the records that
+    started the filter were dropped: 6 mm off at 10 ms, metres at 30 ms and more."""
+    sc, cfg, tr = flight_ccd
+    late = sorted(sc.records, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
+    ekf = EkfEstimator(cfg)
+    tl = ekf.run(late)
+    assert ekf.counters.replays > 0.95 * sum(type(r) is CcdDetection for r in sc.records)
+    assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
+
+
+def test_a_divergence_found_in_a_replay_restarts_the_filter():
+    """The PSD filter diverges across a 0.5 s IMU gap at 200 deg/s and restarts (in time
+    order: 2 resets, 2 mm after 7 s). With every optical record 50 ms late the divergence
+    is found inside replays, where restarting is deferred: the replay now restarts when it
+    ends (before: no reset, 12.6 m off for good). It recovers less well than in time order
+    (51 mm after 7 s: the records of the replay are not re-fed to the new start)."""
+    sc = simulate(preset("flight", "psd", 10.0), seed=8)
+    gap = faults.imu_gap(sc.records, 5.0, 0.5)
+    late = sorted(gap, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else 0.05))
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    tr = ekf.run(late)
+    assert ekf.counters.resets >= 1 and ekf.counters.replays > 500
+    assert ate(tr, sc.truth_at, 7.0).pos_rmse_m < 0.2
+
+
 def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):
     sc, cfg, _ = flight_ccd
     ekf = EkfEstimator(cfg)
