@@ -212,6 +212,13 @@ class EkfEstimator:
     def P(self) -> np.ndarray:
         return self._P
 
+    @property
+    def t_now_s(self) -> float:
+        """The time of :meth:`predict_now`: the newest IMU sample's, or the newest epoch's
+        if an optical record came after it (a late IMU sample fused by a replay leaves the
+        state there, not at its own time)."""
+        return self._t_imu
+
     def predict_now(self) -> gtsam.NavState:
         """The state at the newest IMU time (epoch state + preintegrated IMU)."""
         return self._pim.pim.predict(self._nav, self._bias)

@@ -460,3 +460,42 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     assert refused[FIXED_LAG_REORDER_MS] == 0
     n, resets = states[FIXED_LAG_REORDER_MS]
     assert resets == 0 and n > 0.9 * sum(not isinstance(r, ImuSample) for r in sc.records)
+
+
+def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
+    """IMU samples 150 ms of record time behind the detections (a burst): each is re-fused
+    by a replay that leaves the state at the newest detection's epoch. The pose is stamped
+    with that time, not the sample's (which put the poses 187 mm off the truth), and is
+    published only when it moves on."""
+    import struct
+
+    from sensors.records import ImuSample
+    from sensors.scenario import preset, simulate
+    from transport.anchors import map_doc
+    from transport.nodes import FusionNode
+
+    sc = simulate(preset("flight", "ccd", 4.0), seed=2)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    prefix = "e" + os.urandom(4).hex()
+    with zenoh.open(make_config("peer", multicast=False)) as s:
+        node = FusionNode(s, prefix, reorder_s=0.05)
+        node.q.put((f"{prefix}/a/anchors", doc, None))
+        late = sorted(sc.records, key=lambda r: r.t_s + (0.15 if type(r) is ImuSample else 0.0))
+        stamps, publish = [], node._publish_poses
+
+        def publish_and_keep(batch: bool) -> None:  # t, p of every POSE body it publishes
+            stamps.extend(struct.unpack_from("<4d", b) for _, b, _ in node._out)
+            publish(batch)
+
+        node._publish_poses = publish_and_keep
+        for r in late:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+        while node.step(0.0):
+            pass
+        node.flush()
+    poses = np.array([p for p in stamps if p[0] > 2.0])
+    assert node.ekfs["a"].counters.replays > 1000 and len(poses) > 100
+    assert np.all(np.diff(poses[:, 0]) > 0)
+    err = [np.linalg.norm(p[1:4] - sc.truth_at(p[0])[1]) for p in poses]
+    assert np.sqrt(np.mean(np.square(err))) < 0.01

@@ -378,15 +378,15 @@ class FusionNode:
             except LumenposeError as exc:
                 self._refused_record(agent, exc)
                 return
-            if (
-                type(msg) is ImuSample
-                and ekf.initialized
-                and msg.t_s > self._last_pose_t.get(agent, -np.inf)
-            ):
-                # a late sample was re-fused inside the EKF; predict_now() is the newest
-                # state, so a pose is published only for samples newer than the last one
-                self._last_pose_t[agent] = msg.t_s
-                self._out.append((agent, self._pose_body(agent, msg.t_s, ekf), t_rx))
+            if type(msg) is ImuSample and ekf.initialized:
+                # the pose is the EKF's newest state, stamped with its own time: after a
+                # late sample (re-fused by a replay) that is a newer epoch's, not the
+                # sample's (stamped with the sample's, a 150 ms burst put poses 187 mm off);
+                # a pose is published only when that time moves on
+                t_now = ekf.t_now_s
+                if t_now > self._last_pose_t.get(agent, -np.inf):
+                    self._last_pose_t[agent] = t_now
+                    self._out.append((agent, self._pose_body(agent, t_now, ekf), t_rx))
             return
         n_before = len(sm.online)
         try:
