@@ -395,7 +395,9 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
             s.declare_subscriber(
                 f"{prefix}/a/pose", lambda m, g=got: g.append(m.payload.to_bytes())
             )
-            node = FusionNode(s, prefix, reorder_s=0.0)
+            # a window over a batch's span (10 ms): the detections published between a
+            # batch's samples are fused in time order, so every sample gets its pose
+            node = FusionNode(s, prefix, reorder_s=0.02)
             node.q.put((f"{prefix}/a/anchors", doc, None))
             batch = []
             for r in sc.records:
@@ -420,10 +422,9 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     t_single = {round(p.t_s, 6): p for p in single}
     common = [p for p in batch if round(p.t_s, 6) in t_single]
     assert len(common) > 0.9 * len(single)
-    # a batch's samples are fused before the detections that arrive after it: the
-    # poses agree to the EKF's own precision, not bit for bit
+    # in time order either way: the same EKF, the same poses
     d = [np.linalg.norm(p.p_m - t_single[round(p.t_s, 6)].p_m) for p in common]
-    assert np.median(d) < 1e-4
+    assert max(d) < 1e-12
 
 
 def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
