@@ -202,7 +202,9 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         "8",
         *net.flags(listen=True),
     )
-    time.sleep(3.0)  # the publisher is well under way
+    # the publisher is well under way: >= 1 s of record time even if its imports took 2.5 s
+    # (at 3 s a fast node once joined at 0.75 s and its first pose, 0.95 s, failed this)
+    time.sleep(4.0)
     got = []
     fuse = net.spawn("fuse", *net.flags(), "--max-s", "20")
     with net.session() as s:
