@@ -24,7 +24,6 @@ import gtsam
 import numpy as np
 from filterpy import kalman
 from filterpy.kalman import ExtendedKalmanFilter
-from gtsam.symbol_shorthand import B, V, X
 
 try:
     from benchmarks._common import fmt_table, write_results
@@ -35,7 +34,12 @@ from fusion import update
 from fusion.config import FusionConfig
 from fusion.ekf import EkfEstimator
 from fusion.evaluation import ate
-from fusion.graph import BatchEstimator, FixedLagEstimator, build_batch_graph
+from fusion.graph import (
+    BatchEstimator,
+    FixedLagEstimator,
+    build_batch_graph,
+    gtsam_state_marginals,
+)
 from fusion.imu import epoch_transition, factor_transition, preintegration_params
 from fusion.marginals import chain_marginals
 from sensors.records import CcdDetection, ImuSample
@@ -187,17 +191,6 @@ def realtime(sc, duration: float) -> dict:
     return out
 
 
-def _gtsam_marginals(graph, values, n: int) -> np.ndarray:
-    """Every state's joint marginal from GTSAM's ``Marginals``, one query per state."""
-    m = gtsam.Marginals(graph, values)
-    return np.array(
-        [
-            m.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
-            for k in range(n)
-        ]
-    )
-
-
 def batch_scaling(sensor: str, lengths) -> list[dict]:
     """LM wall time, then every state's covariance: the chain sweep beside GTSAM's
     ``Marginals`` (one joint query per state), and their largest difference relative to
@@ -209,7 +202,7 @@ def batch_scaling(sensor: str, lengths) -> list[dict]:
         tr, el = _clock(b.run, sc.records)
         n = len(tr.t_s)
         chain, el_chain = _clock(chain_marginals, b.graph, b.result, n)
-        ref, el_gtsam = _clock(_gtsam_marginals, b.graph, b.result, n)
+        ref, el_gtsam = _clock(gtsam_state_marginals, b.graph, b.result, range(n))
         d = np.sqrt(np.einsum("kii->ki", ref))
         rel = np.abs(chain - ref) / (d[:, :, None] * d[:, None, :])
         rows.append(

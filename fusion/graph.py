@@ -254,18 +254,19 @@ class BatchEstimator:
 def state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
     """``(n, 15, 15)`` joint marginal covariances of ``[X(k), V(k), B(k)]``: in one sweep
     along the chain (:func:`fusion.marginals.chain_marginals`, 2-7x faster than one query
-    per state),
-    or from GTSAM's ``Marginals`` for a graph that is no chain."""
+    per state), or from GTSAM's ``Marginals`` for a graph that is no chain."""
     try:
         return chain_marginals(graph, values, n)
     except NotAChainError:
-        marg = gtsam.Marginals(graph, values)
-        return np.array(
-            [
-                marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
-                for k in range(n)
-            ]
-        )
+        return gtsam_state_marginals(graph, values, range(n))
+
+
+def gtsam_state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ks):
+    """The joint marginals of ``[X(k), V(k), B(k)]`` for each ``k`` in ``ks`` from GTSAM's
+    ``Marginals``, one query per state: the general way, and the sweep's reference."""
+    marg = gtsam.Marginals(graph, values)
+    keys = (gtsam.KeyVector([X(k), V(k), B(k)]) for k in ks)
+    return np.array([marg.jointMarginalCovariance(kv).fullMatrix() for kv in keys])
 
 
 def build_batch_graph(

@@ -3,17 +3,12 @@
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import X
 
 from fusion.config import FusionConfig
-from fusion.graph import BatchEstimator, state_marginals
+from fusion.graph import BatchEstimator, gtsam_state_marginals, state_marginals
 from fusion.marginals import NotAChainError, chain_marginals
 from sensors.scenario import preset, simulate
-
-
-def _gtsam_joint(graph, values, ks):
-    m = gtsam.Marginals(graph, values)
-    return [m.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix() for k in ks]
 
 
 def _rel(a, ref):
@@ -39,7 +34,8 @@ def test_chain_marginals_equal_gtsams_for_every_state_cross_terms_included(smoot
     assert cov.shape == (n, 15, 15) and n > 100
     ks = list(range(0, n, 7)) + [n - 1]
     worst = max(
-        _rel(cov[k], ref) for k, ref in zip(ks, _gtsam_joint(b.graph, b.result, ks), strict=True)
+        _rel(cov[k], ref)
+        for k, ref in zip(ks, gtsam_state_marginals(b.graph, b.result, ks), strict=True)
     )
     assert worst < 1e-7
     assert np.all(np.linalg.eigvalsh(cov) > 0)
@@ -53,7 +49,7 @@ def test_a_graph_that_is_no_chain_is_refused_and_gtsam_answers_instead(smoothed)
     with pytest.raises(NotAChainError, match="not neighbours"):
         chain_marginals(g, b.result, n)
     cov = state_marginals(g, b.result, n)  # GTSAM's Marginals, every state
-    ref = _gtsam_joint(g, b.result, [0, 2, n - 1])
+    ref = gtsam_state_marginals(g, b.result, [0, 2, n - 1])
     assert all(_rel(cov[k], r) < 1e-12 for k, r in zip([0, 2, n - 1], ref, strict=True))
     plain = state_marginals(b.graph, b.result, n)
     assert _rel(cov[1], plain[1]) > 1e-6  # the closure did change the marginals
