@@ -97,7 +97,7 @@ class _Checkpoint:
     bias: gtsam.imuBias.ConstantBias
     P: np.ndarray
     t_imu: float
-    last_imu: tuple[np.ndarray, np.ndarray]
+    last_imu: tuple  # (accel, gyro) arrays, or process_imu_values's 7 floats
     n_epochs: int
     t_imu_real: float
     in_gap: bool
@@ -177,6 +177,38 @@ class EkfEstimator:
             return
         self._apply(record)
         self._remember(record)
+
+    def process_imu_values(self, v: tuple) -> None:
+        """Fuse one IMU sample given as the wire's floats ``v = (t_s, gyro_rad_s (3),
+        accel_m_s2 (3))``: :meth:`process` of that :class:`ImuSample`, same numbers, same
+        errors. With ``mirror_imu``, an in-order sample (the live node's common case) takes
+        one compiled call and no arrays: the mean, the queue row and the pose at IMU rate
+        (:meth:`predict_now_matrix`) at once."""
+        if len(v) != 7:
+            raise InputError(f"IMU sample as values needs 7 floats (t, gyro, accel), got {len(v)}")
+        t = v[0]
+        if (
+            self.mirror_imu
+            and self.initialized
+            and self.imu_rate is None
+            and t > self._t_last  # in order
+            and t > self._t_imu  # dt > 0
+            and t <= self._t_imu_real + self.config.imu_gap_s  # no gap to note
+        ):
+            if not self._pim.integrate_values(v, t - self._t_imu):
+                raise InputError(f"IMU sample at t={t} has non-finite values")
+            self.counters.imu += 1
+            self._t_imu_real = self._t_imu = self._t_last = t
+            self._in_gap = False
+            self._last_imu = v  # the held sample, as floats (_held_imu)
+            self._last_optical = False
+            self._seq += 1
+            self._buffer.append((t, 0, self._seq, v))  # _remember, kept as floats
+            horizon = t - self.config.history_s - 0.1
+            while self._buffer[0][0] < horizon:
+                self._buffer.popleft()
+            return
+        self.process(ImuSample.of_values(v))
 
     def _is_late(self, record) -> bool:
         """Older than the newest record, or an IMU sample at the time of an optical record
@@ -349,7 +381,7 @@ class EkfEstimator:
         dt = t_s - self._t_imu
         if dt > 0:  # zero-order hold of the newest IMU sample up to the epoch
             self._note_gap(self._t_imu, t_s)
-            self._pim.integrate(self._last_imu[0], self._last_imu[1], dt)
+            self._pim.integrate(*self._held_imu(), dt)
             self._t_imu = t_s
         if self._pim.delta_t_s <= 0:
             return
@@ -366,6 +398,13 @@ class EkfEstimator:
         self._nav = nav_j
         self._t_epoch = t_s
         self._pim.reset(self._nav, self._bias)
+
+    def _held_imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The newest IMU sample's ``(accel, gyro)`` (held to an epoch after it)."""
+        held = self._last_imu
+        if len(held) == 7:  # process_imu_values's floats
+            return np.array(held[4:7]), np.array(held[1:4])
+        return held
 
     def _note_gap(self, t0: float, t1: float) -> None:
         """Accumulate the part of [t0, t1] lying more than ``imu_gap_s`` after the last
@@ -613,7 +652,8 @@ class EkfEstimator:
         self.counters.replays += 1
         try:
             for b in items:
-                self._apply(b[3])
+                r = b[3]
+                self._apply(ImuSample.of_values(r) if type(r) is tuple else r)
         finally:
             self._replaying = False
         if self._diverged:  # the replay's own decisions: restart as an in-order run would

@@ -142,10 +142,12 @@ class Preintegration:
         self.mirror = mirror
         if not mirror:  # the PIM's own method: nothing in between
             self.integrate = self._pim.integrateMeasurement
-        self._queue: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self._queue = np.empty((self._FLUSH_AT, 7))  # rows [accel, gyro, dt], in order
+        self._n = 0  # queued rows
         self._mean = np.zeros(10)  # theta (3), p (3), v (3), delta t (s)
         self._gravity = np.asarray(params.n_gravity, float)
         self._M = np.empty((5, 5))  # the prediction, as NavState.matrix()
+        self._M_fresh = False  # _M is the prediction for the current mean
         self.reset(nav, bias)
 
     def reset(self, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias) -> None:
@@ -153,22 +155,41 @@ class Preintegration:
         self._pim.resetIntegrationAndSetBias(bias)
         self._nav, self._bias = nav, bias
         if self.mirror:
-            self._queue.clear()
+            self._n = 0
+            self._M_fresh = False
             self._mean[:] = 0.0
             self._bias_v = bias.vector()  # [acc, gyro]
             self._nav_M = nav.matrix()
 
     def integrate(self, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray, dt_s: float) -> None:
         """One IMU sample (``mirror=False``: this is ``pim.integrateMeasurement``)."""
-        self._queue.append((accel_m_s2, gyro_rad_s, dt_s))
-        _tangent_step(self._mean, accel_m_s2, gyro_rad_s, dt_s, self._bias_v)
-        if len(self._queue) >= self._FLUSH_AT:
+        _queue_step(self._mean, self._queue, self._n, accel_m_s2, gyro_rad_s, dt_s, self._bias_v)
+        self._M_fresh = False
+        self._n += 1
+        if self._n == self._FLUSH_AT:
             self._flush()
+
+    def integrate_values(self, v: tuple, dt_s: float) -> bool:
+        """One IMU sample as the wire's floats ``v = (t_s, gyro (3), accel (3))`` (mirror
+        only), and the prediction after it (:meth:`predict_matrix`), in one compiled call:
+        the live node's path. False (nothing done) if a value is not finite."""
+        if not self.mirror:
+            raise ValueError("integrate_values needs the mirror (mirror=True)")
+        if not _queue_step_values(
+            self._mean, self._queue, self._n, *v, dt_s, self._bias_v, self._nav_M,
+            self._gravity, self._M,
+        ):  # fmt: skip
+            return False
+        self._M_fresh = True
+        self._n += 1
+        if self._n == self._FLUSH_AT:
+            self._flush()
+        return True
 
     @property
     def pim(self):
         """The GTSAM PIM with every sample integrated."""
-        if self._queue:
+        if self._n:
             self._flush()
         return self._pim
 
@@ -181,14 +202,16 @@ class Preintegration:
         the mirror, computed by it into a 5x5 buffer that the next call overwrites."""
         if not self.mirror:
             return self._pim.predict(self._nav, self._bias).matrix()
-        _tangent_predict(self._mean, self._nav_M, self._gravity, self._M)
+        if not self._M_fresh:
+            _tangent_predict(self._mean, self._nav_M, self._gravity, self._M)
+            self._M_fresh = True
         return self._M
 
     def _flush(self) -> None:
         integrate = self._pim.integrateMeasurement
-        for a, w, dt in self._queue:
-            integrate(a, w, dt)
-        self._queue.clear()
+        for row in self._queue[: self._n]:
+            integrate(row[0:3], row[3:6], row[6])
+        self._n = 0
 
 
 @njit(cache=True)
@@ -214,10 +237,10 @@ def _exp_so3(x, y, z, R):
 
 
 @njit(cache=True)
-def _tangent_step(m, acc, gyro, dt, bias):
-    """One sample into the preintegrated mean ``m = [theta, p, v, dt_ij]`` (GTSAM's
-    ``TangentPreintegration::UpdatePreintegrated``): with ``a, w`` bias-corrected,
-    ``R = Exp(theta)``,
+def _tangent_step(m, ax, ay, az, gx, gy, gz, dt, bias):
+    """One sample (accelerometer ``a``, gyro ``g``) into the preintegrated mean ``m =
+    [theta, p, v, dt_ij]`` (GTSAM's ``TangentPreintegration::UpdatePreintegrated``): with
+    ``a, w`` bias-corrected, ``R = Exp(theta)``,
 
         theta += Jr(theta)^-1 w dt,   p += v dt + R a dt^2 / 2,   v += R a dt,
 
@@ -225,8 +248,8 @@ def _tangent_step(m, acc, gyro, dt, bias):
     R = np.empty((3, 3))
     tx, ty, tz = m[0], m[1], m[2]
     _exp_so3(tx, ty, tz, R)
-    a0, a1, a2 = acc[0] - bias[0], acc[1] - bias[1], acc[2] - bias[2]
-    w0, w1, w2 = (gyro[0] - bias[3]) * dt, (gyro[1] - bias[4]) * dt, (gyro[2] - bias[5]) * dt
+    a0, a1, a2 = ax - bias[0], ay - bias[1], az - bias[2]
+    w0, w1, w2 = (gx - bias[3]) * dt, (gy - bias[4]) * dt, (gz - bias[5]) * dt
     h = 0.5 * dt * dt
     for i in range(3):
         an = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
@@ -269,3 +292,27 @@ def _tangent_predict(m, N, g, out):
         out[i, 4] = N[i, 4] + N[i, 0] * m[6] + N[i, 1] * m[7] + N[i, 2] * m[8] + g[i] * T
     out[3:5, :] = 0.0
     out[3, 3] = out[4, 4] = 1.0
+
+
+@njit(cache=True)
+def _queue_step(m, q, n, acc, gyro, dt, bias):
+    """Row ``n`` of the queue ``[accel, gyro, dt]`` and the mean's step (arrays in)."""
+    q[n, 0], q[n, 1], q[n, 2] = acc[0], acc[1], acc[2]
+    q[n, 3], q[n, 4], q[n, 5] = gyro[0], gyro[1], gyro[2]
+    q[n, 6] = dt
+    _tangent_step(m, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], dt, bias)
+
+
+@njit(cache=True)
+def _queue_step_values(m, q, n, t, gx, gy, gz, ax, ay, az, dt, bias, N, g, out):
+    """:func:`_queue_step` from the wire's floats, then :func:`_tangent_predict` into
+    ``out``; False (nothing written) if a value is not finite."""
+    for x in (t, gx, gy, gz, ax, ay, az):
+        if not np.isfinite(x):
+            return False
+    q[n, 0], q[n, 1], q[n, 2] = ax, ay, az
+    q[n, 3], q[n, 4], q[n, 5] = gx, gy, gz
+    q[n, 6] = dt
+    _tangent_step(m, ax, ay, az, gx, gy, gz, dt, bias)
+    _tangent_predict(m, N, g, out)
+    return True

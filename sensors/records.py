@@ -50,6 +50,13 @@ class ImuSample:
         object.__setattr__(self, "accel_m_s2", a)
 
     @classmethod
+    def of_values(cls, v) -> ImuSample:
+        """From the wire's floats ``(t_s, gyro (3), accel (3))``, checked."""
+        if len(v) != 7:
+            raise InputError(f"IMU sample as values needs 7 floats (t, gyro, accel), got {len(v)}")
+        return cls(v[0], np.array(v[1:4], dtype=float), np.array(v[4:7], dtype=float))
+
+    @classmethod
     def trusted(cls, t_s: float, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> ImuSample:
         """Without the checks, for a decoder that has already made them (finite float64
         arrays of shape (3,), finite float time): 5x cheaper on the node's hot path."""

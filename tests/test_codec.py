@@ -135,6 +135,38 @@ def test_fuzzed_payloads_never_crash_the_decoder():
     assert n_ok < 3000  # most mutations are refused, none raised anything else
 
 
+def test_imu_values_are_the_decoded_samples_floats_or_nothing():
+    """The node's path at IMU rate: a well-formed IMU message's 7 floats, exactly the
+    decoded sample's; a non-finite value refused as ``decode`` refuses it; any other
+    payload (other types, batches, wrong size or version, fuzzed) None, for ``decode``."""
+    s = ImuSample(1.25, np.array([0.1, -0.2, 0.3]), np.array([0.01, 9.81, -0.5]))
+    v = codec.imu_values(codec.encode(s))
+    assert v == (1.25, 0.1, -0.2, 0.3, 0.01, 9.81, -0.5)
+    bad = codec.encode(s)[:-8] + struct.pack("<d", np.nan)
+    for f in (codec.imu_values, codec.decode):
+        with pytest.raises(codec.DecodeError, match="imu: non-finite"):
+            f(bad)
+    others = [
+        codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan, 0.08, 0.07]))),
+        codec.encode(codec.ImuBatch([s, s])),
+        codec.encode(s)[:-1],
+        codec.encode(s)[:2] + bytes([2]) + codec.encode(s)[3:],  # version 2
+    ]
+    assert all(codec.imu_values(b) is None for b in others)
+    rng = np.random.default_rng(1)
+    good = codec.encode(s)
+    for _ in range(2000):
+        b = bytearray(good)
+        b[rng.integers(len(b))] = rng.integers(256)
+        try:
+            v = codec.imu_values(bytes(b))
+        except codec.DecodeError:
+            continue
+        if v is not None:  # then decode gives that sample
+            r = codec.decode(bytes(b))
+            assert v == (r.t_s, *r.gyro_rad_s.tolist(), *r.accel_m_s2.tolist())
+
+
 def test_batches_round_trip_and_refuse_what_a_batch_cannot_be():
     s = [
         ImuSample(0.001 * k, np.array([0.1, 0.2, k]), np.array([0, 0, 9.81])) for k in range(1, 11)

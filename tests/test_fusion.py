@@ -93,18 +93,55 @@ def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_
         if type(recs[k]) is ImuSample and type(recs[k + 1]) is ImuSample:
             recs[k], recs[k + 1] = recs[k + 1], recs[k]
     ekf, quiet = EkfEstimator(cfg, mirror_imu=True), EkfEstimator(cfg)
+    fast = EkfEstimator(cfg, mirror_imu=True)  # fed as the node feeds it: IMU as floats
     worst, n = 0.0, 0
     for k, r in enumerate(recs):
         ekf.process(r)
         quiet.process(r)
+        _feed_as_node(fast, r)
         if ekf.initialized and k % 7 < 2:  # between checks the PIM's queue fills
             worst = max(worst, np.abs(ekf.predict_now_matrix() - ekf.predict_now().matrix()).max())
+            assert np.array_equal(fast.predict_now_matrix(), ekf.predict_now_matrix())
             n += 1
     assert n > 800 and worst < 1e-9
     assert ekf.counters.replays > 10 and ekf.counters.imu_gaps == 1
     assert np.array_equal(ekf.trajectory().positions, quiet.trajectory().positions)
     assert np.array_equal(ekf.P, quiet.P)
     assert np.abs(ekf.predict_now_matrix() - quiet.predict_now_matrix()).max() < 1e-12
+    # the values path: the same filter to the last bit, replays and gap included
+    assert np.array_equal(fast.trajectory().positions, quiet.trajectory().positions)
+    assert np.array_equal(fast.P, quiet.P) and fast.counters == ekf.counters
+
+
+def _feed_as_node(ekf: EkfEstimator, r) -> None:
+    """As the fusion node: an IMU sample as the wire's 7 floats, other records as they are."""
+    if type(r) is ImuSample:
+        ekf.process_imu_values((r.t_s, *r.gyro_rad_s.tolist(), *r.accel_m_s2.tolist()))
+    else:
+        ekf.process(r)
+
+
+def test_imu_values_refused_as_their_records_would_be(hover_ccd):
+    """``process_imu_values``: a wrong count, a NaN or a late sample raise what
+    ``process`` raises for the record, counted alike; the filter goes on unchanged."""
+    sc, cfg, tr = hover_ccd
+    ekf = EkfEstimator(cfg, mirror_imu=True)
+    recs = [r for r in sc.records if r.t_s < 2.0]
+    for r in recs:
+        _feed_as_node(ekf, r)
+    t = ekf.t_now_s
+    with pytest.raises(InputError, match="7 floats"):
+        ekf.process_imu_values((t + 1e-3, 0.0, 0.0))
+    with pytest.raises(InputError, match="non-finite"):
+        ekf.process_imu_values((t + 1e-3, 0.0, np.nan, 0.0, 0.0, 0.0, 9.8))
+    late = next(r for r in recs if type(r) is ImuSample and r.t_s > 1.0)
+    with pytest.raises(LateRecordError):  # before the oldest checkpoint (history 0.5 s)
+        ekf.process_imu_values((late.t_s, *late.gyro_rad_s, *late.accel_m_s2))
+    assert ekf.counters.late_refused == 1 and ekf.t_now_s == t
+    for r in sc.records:
+        if r.t_s >= 2.0:
+            _feed_as_node(ekf, r)
+    assert np.array_equal(ekf.trajectory().positions, tr.positions)
 
 
 @pytest.mark.parametrize("late_s", [0.01, 0.05, 0.15])
@@ -134,6 +171,11 @@ def test_a_divergence_found_in_a_replay_restarts_the_filter():
     tr = ekf.run(late)
     assert ekf.counters.resets >= 1 and ekf.counters.replays > 500
     assert ate(tr, sc.truth_at, 7.0).pos_rmse_m < 0.2
+    fast = EkfEstimator(FusionConfig.from_scenario(sc), mirror_imu=True)
+    for r in late:  # as the node feeds it: restarts and bootstraps on the values path
+        _feed_as_node(fast, r)
+    assert fast.counters == ekf.counters
+    assert np.array_equal(fast.trajectory().positions, tr.positions)
 
 
 def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):

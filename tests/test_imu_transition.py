@@ -183,3 +183,31 @@ def test_lazy_preintegration_gives_gtsam_the_same_samples_in_the_same_order():
         assert np.array_equal(pim.deltaVij(), eager.deltaVij())
         assert np.array_equal(pim.biasHatVector(), bias.vector())
         assert np.abs(lazy.predict_matrix() - pim.predict(nav, bias).matrix()).max() < 1e-12
+
+
+def test_lazy_preintegration_takes_the_wires_floats_to_the_same_bits():
+    """``integrate_values`` (the node's path: floats in, prediction out, one call) gives
+    the mean, the prediction and, through the queue, the PIM of ``integrate``, bit for
+    bit, across the flush; a NaN is refused with nothing written; no mirror, no values."""
+    rng = np.random.default_rng(13)
+    params = preintegration_params(NOISY)
+    bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
+    nav = gtsam.NavState(
+        gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
+    )
+    arrays = Preintegration(params, nav, bias, mirror=True)
+    values = Preintegration(params, nav, bias, mirror=True)
+    for k, (a, w, dt) in enumerate(
+        _samples(rng, Preintegration._FLUSH_AT + 40, 3.0, bias.gyroscope())
+    ):
+        arrays.integrate(a, w, dt)
+        assert values.integrate_values((0.1 * k, *w.tolist(), *a.tolist()), dt)
+        assert np.array_equal(values.predict_matrix(), arrays.predict_matrix())
+    before = values.predict_matrix().copy()
+    assert not values.integrate_values((1.0, 0.0, np.nan, 0.0, 0.0, 0.0, 9.8), 1e-3)
+    assert np.array_equal(values.predict_matrix(), before)
+    assert values.delta_t_s == arrays.delta_t_s
+    assert np.array_equal(values.pim.preintMeasCov(), arrays.pim.preintMeasCov())
+    assert np.array_equal(values.pim.deltaPij(), arrays.pim.deltaPij())
+    with pytest.raises(ValueError, match="mirror"):
+        Preintegration(params, nav, bias).integrate_values((0.0,) * 7, 1e-3)

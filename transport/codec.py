@@ -61,6 +61,7 @@ _POSE = struct.Struct("<d3d4d3d21dB")
 _POSE_HEAD = struct.Struct("<d3d4d3d")  # t, p, q, v: what changes at IMU rate
 _POSE_TAIL = struct.Struct("<21dB")  # cov, flags: what changes once per epoch
 _IMU_MSG = struct.Struct("<2sBB7d")  # a whole IMU message, header included
+_IMU_VALUES = struct.Struct("<7d")  # its body: t, gyro, accel
 _RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
 _COUNT = struct.Struct("<H")
@@ -263,6 +264,19 @@ def _imu(b: bytes) -> ImuSample:
     if not all(map(isfinite, v[3:])):
         raise DecodeError("imu: non-finite value")
     return ImuSample.trusted(v[3], _view(b, "<f8", 3, 12), _view(b, "<f8", 3, 36))
+
+
+def imu_values(payload: bytes) -> tuple[float, ...] | None:
+    """A whole, well-formed IMU message's floats ``(t_s, gyro (3), accel (3))``, for
+    :meth:`fusion.ekf.EkfEstimator.process_imu_values` (no record, no arrays: the node's
+    path at IMU rate); :class:`DecodeError` if one is not finite; None for any other
+    payload (:func:`decode` it: the record, or the precise error)."""
+    if len(payload) != _IMU_MSG.size or payload[:4] != _IMU_HDR:
+        return None
+    v = _IMU_VALUES.unpack_from(payload, _HDR.size)
+    if not all(map(isfinite, v)):
+        raise DecodeError("imu: non-finite value")
+    return v
 
 
 def decode(payload) -> object:

@@ -268,7 +268,11 @@ class FusionNode:
         if self.received is not None:
             self.received.append((k, payload))
         try:
-            msg = codec.decode(payload)
+            # an IMU message as its 7 floats (no record, no arrays: the path at IMU rate);
+            # anything else as its record or message
+            msg = codec.imu_values(payload) if kind == "imu" else None
+            if msg is None:
+                msg = codec.decode(payload)
         except codec.DecodeError as exc:
             self.refused[agent] += 1
             log.warning("refused payload on %s: %s", k, exc)
@@ -326,15 +330,19 @@ class FusionNode:
             self._pub(agent, "pose", codec.POSE).put(codec.pose_payload(bodies))
 
     def _push(self, agent: str, msg, t_rx) -> None:
+        """``msg``: a record, or an IMU sample as its floats (:func:`codec.imu_values`)."""
         h = self._heaps[agent]
+        imu = type(msg) is tuple
+        t_s = msg[0] if imu else msg.t_s
         newest = self._newest.get(agent, -np.inf)
-        if msg.t_s > newest:
-            self._newest[agent] = newest = msg.t_s
-        if not h and msg.t_s <= newest - self.reorder_s:
+        if t_s > newest:
+            self._newest[agent] = newest = t_s
+        if not h and t_s <= newest - self.reorder_s:
             self._fuse(agent, msg, t_rx)  # nothing waits and it is due: no heap round trip
             return
         self._seq += 1
-        heapq.heappush(h, (msg.t_s, 0 if isinstance(msg, ImuSample) else 1, self._seq, msg, t_rx))
+        imu = imu or isinstance(msg, ImuSample)
+        heapq.heappush(h, (t_s, 0 if imu else 1, self._seq, msg, t_rx))
         while h and h[0][0] <= newest - self.reorder_s:
             _, _, _, m, tr = heapq.heappop(h)
             self._fuse(agent, m, tr)
@@ -373,12 +381,16 @@ class FusionNode:
         sm = self.smoothers.get(agent) if self.smoothers else None
         if sm is None:
             ekf = self.ekfs[agent]
+            imu = type(msg) is tuple  # an IMU sample's floats
             try:
-                ekf.process(msg)
+                if imu:
+                    ekf.process_imu_values(msg)
+                else:
+                    ekf.process(msg)
             except LumenposeError as exc:
                 self._refused_record(agent, exc)
                 return
-            if type(msg) is ImuSample and ekf.initialized:
+            if (imu or type(msg) is ImuSample) and ekf.initialized:
                 # the pose is the EKF's newest state, stamped with its own time: after a
                 # late sample (re-fused by a replay) that is a newer epoch's, not the
                 # sample's (stamped with the sample's, a 150 ms burst put poses 187 mm off);
@@ -390,7 +402,7 @@ class FusionNode:
             return
         n_before = len(sm.online)
         try:
-            sm.process(msg)
+            sm.process(ImuSample.of_values(msg) if type(msg) is tuple else msg)
         except LumenposeError as exc:
             self._refused_record(agent, exc)
             return
@@ -461,11 +473,16 @@ def warm_up_estimators() -> float:
     t0 = time.perf_counter()
     for sensor in ("ccd", "psd"):
         sc = simulate(preset("hover", sensor, 0.5), 0)
+        cfg = FusionConfig.from_scenario(sc)
         decoded = [codec.decode(codec.encode(r)) for r in sc.records]  # read-only IMU views
         for records in (sc.records, decoded):
-            ekf = EkfEstimator(FusionConfig.from_scenario(sc), mirror_imu=True)
+            ekf = EkfEstimator(cfg, mirror_imu=True)
             ekf.run(records)
             ekf.predict_now_matrix()  # the pose at IMU rate's kernel
+        ekf = EkfEstimator(cfg, mirror_imu=True)  # as the node: IMU messages as floats
+        for r in sc.records:
+            v = codec.imu_values(codec.encode(r))
+            ekf.process(r) if v is None else ekf.process_imu_values(v)
     _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
     return time.perf_counter() - t0
 
