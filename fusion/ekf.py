@@ -24,10 +24,14 @@ is the result of sequential scalar updates, and a surveyed anchor's error correl
 rows as it should. The error state is injected into the nominal state (``Pose3.retract``)
 and reset.
 
-Late and out-of-order records. Processed records and a checkpoint per epoch are kept for
-``history_s``; a record older than the newest one rolls the filter back to the last
-checkpoint before it and re-fuses everything after it in time order. Older than the
-horizon: :class:`LateRecordError` (counted).
+Late and out-of-order records. A checkpoint per epoch is kept for ``history_s`` (and the
+newest one before that), the records back to the oldest checkpoint (at most 10 x
+``history_s``: an optical blackout); a record older than the newest one rolls the filter
+back to the last checkpoint before it and re-fuses everything after it in time order,
+restarting where time order would (divergence, or a prior too wide) with the rest of the
+replay starting the new filter. The result is the in-order run's, to the last bit (tested
+with every optical record 10-150 ms late). Older than the oldest checkpoint, or needing
+records no longer kept: :class:`LateRecordError` (counted).
 """
 
 from __future__ import annotations
@@ -53,6 +57,9 @@ from .results import EstimatedTrajectory
 from .startup import InitialState, SnapshotInitializer
 
 _ZERO15 = np.zeros(15)
+
+
+_KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
 
 
 class LateRecordError(LumenposeError, ValueError):
@@ -143,6 +150,8 @@ class EkfEstimator:
         self._R_bs = np.asarray(config.body_R_sensor, float)
         self._t_bs = np.asarray(config.body_t_sensor_m, float)
         self._buffer: deque[tuple[float, int, int, object]] = deque()
+        self._buffer_from = -np.inf  # every record after this time is in the buffer
+        self._keep_s = config.history_s + 0.1  # records kept at least this long
         self._checkpoints: deque[_Checkpoint] = deque()
         self._seq = 0
         self._replaying = False
@@ -204,9 +213,8 @@ class EkfEstimator:
             self._last_optical = False
             self._seq += 1
             self._buffer.append((t, 0, self._seq, v))  # _remember, kept as floats
-            horizon = t - self.config.history_s - 0.1
-            while self._buffer[0][0] < horizon:
-                self._buffer.popleft()
+            if self._buffer[0][0] < t - self._keep_s:
+                self._prune_buffer()
             return
         self.process(ImuSample.of_values(v))
 
@@ -330,7 +338,7 @@ class EkfEstimator:
             return
         self._last_optical = True
         self._propagate_to(record.t_s)
-        if not self._replaying and self._pos_sigma_m() > self.config.lost_sigma_m:
+        if self._pos_sigma_m() > self.config.lost_sigma_m:
             # a long blackout (no IMU, no optical): the prior is too wide for any
             # linearised update to be trusted - start again from a snapshot
             self._restart()
@@ -344,7 +352,7 @@ class EkfEstimator:
             self._update_psd(record)
         self._pim.reset(self._nav, self._bias)  # empty PIM, state and bias after the updates
         self._t_last = max(self._t_last, record.t_s)
-        if self._diverged and not self._replaying:
+        if self._diverged:  # in a replay too: the rest of it starts the new filter
             self._restart()
             return
         self._record_epoch()
@@ -357,6 +365,7 @@ class EkfEstimator:
         self._init = SnapshotInitializer(self.config, restart=True)
         self._checkpoints.clear()
         self._buffer.clear()
+        self._buffer_from = -np.inf  # every record after this time is in the buffer
         self._pre_init_imu.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
@@ -601,9 +610,24 @@ class EkfEstimator:
     def _remember(self, record) -> None:
         self._seq += 1
         self._buffer.append(_buffered(record, self._seq))
-        horizon = self._t_last - self.config.history_s - 0.1
-        while self._buffer[0][0] < horizon:
-            self._buffer.popleft()
+        if self._buffer[0][0] < self._t_last - self._keep_s:
+            self._prune_buffer()
+
+    def _prune_buffer(self) -> None:
+        """Drop the records no replay can need: a replay starts at the newest checkpoint
+        before the late record and re-fuses everything after it, and the oldest checkpoint
+        kept is the newest one before the horizon - after an optical blackout longer than
+        ``history_s`` that is the one before the blackout (dropping by the horizon alone,
+        such a replay once ran on a zero-order hold: 121 mm off). Kept at most
+        ``_KEEP_MAX_HISTORIES`` histories; a replay needing more is refused (:meth:`_late`)."""
+        t = self._t_last
+        horizon = t - self._keep_s
+        cp0 = self._checkpoints[0].t_s
+        if cp0 < horizon:
+            horizon = max(cp0, t - _KEEP_MAX_HISTORIES * self.config.history_s)
+        buf = self._buffer
+        while buf[0][0] < horizon:
+            self._buffer_from = buf.popleft()[0]
 
     def _late(self, record) -> None:
         cps = self._checkpoints
@@ -624,6 +648,12 @@ class EkfEstimator:
                 f"record at t={record.t_s:.6f} s precedes the oldest checkpoint ({times[0]:.6f} s)"
             )
         cp = cps[k]
+        if cp.t_s < self._buffer_from:  # the records after it are no longer all kept
+            self.counters.late_refused += 1
+            raise LateRecordError(
+                f"record at t={record.t_s:.6f} s needs a replay from {cp.t_s:.6f} s (the "
+                f"checkpoint before it), older than the records kept ({self._buffer_from:.6f} s)"
+            )
         while len(cps) > k + 1:
             cps.pop()
         self._nav, self._bias, self._P = cp.nav, cp.bias, cp.P
@@ -635,26 +665,30 @@ class EkfEstimator:
         self._pim.reset(self._nav, self._bias)
         self.traj.truncate_after(cp.t_s)
         self._seq += 1
-        if isinstance(record, CcdDetection):
-            self.counters.ccd += 1
-        elif isinstance(record, PsdObservation):
-            self.counters.psd += 1
-        else:
-            self.counters.imu += 1
+        late_seq = self._seq
         # the buffer is in fusion (= time) order: what follows the checkpoint is its tail
-        items = [_buffered(record, self._seq)]
+        items = [_buffered(record, late_seq)]
         while self._buffer and self._buffer[-1][0] > cp.t_s:
             items.append(self._buffer.pop())
         items.sort()
         self._buffer.extend(items)
         self._t_last = cp.t_s
-        self._replaying = True
+        replaying = self._replaying
         self.counters.replays += 1
         try:
             for b in items:
-                r = b[3]
-                self._apply(ImuSample.of_values(r) if type(r) is tuple else r)
+                r = ImuSample.of_values(b[3]) if type(b[3]) is tuple else b[3]
+                # the others were counted when they arrived (records, readings, rejects);
+                # the late record is counted here, as it is fused, as in time order
+                self._replaying = replaying or b[2] != late_seq
+                if self.initialized:
+                    self._apply(r)
+                    continue
+                # the replay's own decisions restarted the filter (divergence, or lost):
+                # as in time order, the records after that one start the new filter
+                try:
+                    self.process(r)
+                except LumenposeError:
+                    pass  # accepted when it arrived; a start-up refusal is no news
         finally:
-            self._replaying = False
-        if self._diverged:  # the replay's own decisions: restart as an in-order run would
-            self._restart()
+            self._replaying = replaying

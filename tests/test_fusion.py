@@ -158,24 +158,86 @@ def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, lat
     assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
 
 
-def test_a_divergence_found_in_a_replay_restarts_the_filter():
-    """The PSD filter diverges across a 0.5 s IMU gap at 200 deg/s and restarts (in time
-    order: 2 resets, 2 mm after 7 s). With every optical record 50 ms late the divergence
-    is found inside replays, where restarting is deferred: the replay now restarts when it
-    ends (before: no reset, 12.6 m off for good). It recovers less well than in time order
-    (51 mm after 7 s: the records of the replay are not re-fed to the new start)."""
+@pytest.mark.parametrize("late_s", [0.05, 0.15])
+def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
+    """Across a 0.5 s IMU gap at 200 deg/s the PSD filter's prior grows past
+    ``lost_sigma_m`` and it restarts twice, in time order, to 2.1 mm after 7 s. With every
+    optical record late those restarts are found inside replays: the filter restarts at
+    the same record and the rest of the replay starts the new one, as in time order; and
+    a replay across the flight's 0.6 s without optical records (longer than
+    ``history_s``) has its IMU samples. The result is the in-order run exactly. Before:
+    restarts skipped in replays, and such a replay on a zero-order hold (the samples
+    were dropped with the horizon): 51 mm after 7 s at 50 ms late, 262 mm at 150 ms."""
     sc = simulate(preset("flight", "psd", 10.0), seed=8)
     gap = faults.imu_gap(sc.records, 5.0, 0.5)
-    late = sorted(gap, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else 0.05))
-    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
-    tr = ekf.run(late)
-    assert ekf.counters.resets >= 1 and ekf.counters.replays > 500
-    assert ate(tr, sc.truth_at, 7.0).pos_rmse_m < 0.2
-    fast = EkfEstimator(FusionConfig.from_scenario(sc), mirror_imu=True)
+    cfg = FusionConfig.from_scenario(sc)
+    ref = EkfEstimator(cfg)
+    tr = ref.run(gap)
+    assert ref.counters.resets == 2 and ate(tr, sc.truth_at, 7.0).pos_rmse_m < 3e-3
+    t_opt = np.array([r.t_s for r in gap if type(r) is not ImuSample])
+    assert np.diff(t_opt[t_opt > 7.0]).max() > cfg.history_s  # the blackout
+    late = sorted(gap, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
+    ekf = EkfEstimator(cfg)
+    tl = ekf.run(late)
+    assert ekf.counters.replays > 700
+    assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
+    for c in ("resets", "psd", "readings_fused", "gate_rejects", "late_refused"):
+        assert getattr(ekf.counters, c) == getattr(ref.counters, c), c  # the late one counted
+    fast = EkfEstimator(cfg, mirror_imu=True)
     for r in late:  # as the node feeds it: restarts and bootstraps on the values path
         _feed_as_node(fast, r)
     assert fast.counters == ekf.counters
     assert np.array_equal(fast.trajectory().positions, tr.positions)
+
+
+@pytest.mark.parametrize("late_s", [0.05, 0.15])
+def test_gate_rejects_found_in_replays_restart_the_filter_as_in_time_order(flight_ccd, late_s):
+    """0.3 s of 2 mm multipath on every CCD reading: in time order the gate rejects them,
+    the filter declares divergence (``reset_after_rejects``) and restarts, 8 times in all.
+    With every detection late that is decided inside replays; restarted there, with the
+    rest of the replay starting the new filter, the result is the in-order run exactly.
+    Before: one restart, deferred to the replay's end, and 56 m (50 ms) or 264 m (150 ms)
+    off after 4.5 s."""
+    sc, cfg, _ = flight_ccd
+    win = [r for r in sc.records if 3.0 <= r.t_s < 3.3]
+    bad, _ = faults.outliers(win, 1.0, np.random.default_rng(3), sc.layout.ids, 2e-3)
+    recs = [r for r in sc.records if r.t_s < 3.0] + bad + [r for r in sc.records if r.t_s >= 3.3]
+    ref = EkfEstimator(cfg)
+    tr = ref.run(recs)
+    assert ref.counters.resets == 8 and ref.counters.gate_rejects > cfg.reset_after_rejects
+    late = sorted(recs, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
+    ekf = EkfEstimator(cfg)
+    tl = ekf.run(late)
+    assert ekf.counters.resets == 8 and ekf.counters.replays > 500
+    assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
+
+
+def test_a_replay_needing_records_no_longer_kept_is_refused():
+    """Records are kept back to the oldest checkpoint, at most 10 x ``history_s``: after an
+    optical blackout longer than that, a late record whose replay would start before the
+    blackout is refused (counted) instead of fused on a zero-order hold; the next in-order
+    detections are fused as usual."""
+    sc = simulate(preset("hover", "ccd", 4.0), seed=5)
+    dark = [r for r in sc.records if type(r) is ImuSample or not 1.5 < r.t_s < 2.7]
+    first = next(r for r in dark if type(r) is not ImuSample and r.t_s >= 2.7)
+    before = [r for r in dark if r.t_s < first.t_s + 0.02 and r is not first]
+    after = [r for r in dark if r.t_s >= first.t_s + 0.02]
+    # history 0.2 s: the 1.2 s blackout's records are kept (at most 2 s): exact, as in order
+    cfg = replace(FusionConfig.from_scenario(sc), history_s=0.2)
+    ekf = EkfEstimator(cfg)
+    ekf.run(before)
+    ekf.process(first)
+    ekf.run(after)
+    assert ekf.counters.replays == 1 and ekf.counters.resets == 0  # not lost: dead reckoning
+    assert np.array_equal(ekf.trajectory().positions, EkfEstimator(cfg).run(dark).positions)
+    # history 0.1 s: kept at most 1 s, less than the blackout: refused
+    ekf = EkfEstimator(replace(cfg, history_s=0.1))
+    ekf.run(before)
+    with pytest.raises(LateRecordError, match="older than the records kept"):
+        ekf.process(first)
+    assert ekf.counters.late_refused == 1 and ekf.counters.replays == 0
+    ekf.run(after)
+    assert ate(ekf.trajectory(), sc.truth_at, 3.0).pos_rmse_m < 1e-3
 
 
 def test_records_older_than_the_horizon_are_refused_and_counted(flight_ccd):
