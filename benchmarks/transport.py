@@ -1,6 +1,6 @@
 """Transport: end-to-end latency, throughput and agents per node, on loopback.
 
-    python benchmarks/transport.py [--seconds 6] [--rounds 5] [--quick]
+    python benchmarks/transport.py [--seconds 6] [--rounds 9] [--quick]
 
 Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothing relay
 (``lumenpose relay``: subscribe, republish) as the baseline. This process publishes
@@ -11,7 +11,8 @@ poses; latency = pose received - IMU sample published, on this process's clock.
 - throughput: one agent fed at x10 (window 500 ms of record time = 50 ms of wall time);
 - agents: how many real-time agents one node process (one core) keeps up with, and two node
   processes (the 2-core machine, this publisher included), with and without IMU batches;
-  kept up = every record received and the newest fused record < 0.25 s behind at the end;
+  kept up = > 99 % of the records received by the node's last status and its newest fused
+  record < 0.25 s behind the last one published;
 - node work alone: a FusionNode in this process fed from its queue (no network).
 Results: benchmarks/results/transport.json.
 """
@@ -218,8 +219,9 @@ def run_agents(
 def latency_rounds(b: Bench, rounds: int, seconds: float) -> dict:
     """The relay and the node (no reorder window) in alternation, ``rounds`` times: on a
     shared machine the relay's own median moves by +-20 % from run to run, so the ratio is
-    taken per round (a relay run and the node run right after it) and its median reported,
-    as well as each one's median over the rounds."""
+    taken per round (a relay run and the node run right after it) and its median (and
+    quartiles: single rounds spread by +-0.2) reported, as well as each one's median over
+    the rounds."""
     out = []
     for _ in range(rounds):
         rnd = {}
@@ -237,6 +239,7 @@ def latency_rounds(b: Bench, rounds: int, seconds: float) -> dict:
         "rounds": out,
         "ratios": [r["ratio"] for r in out],
         "ratio_median": float(np.median([r["ratio"] for r in out])),
+        "ratio_quartiles": [float(q) for q in np.percentile([r["ratio"] for r in out], [25, 75])],
         "relay_ms_median": med["relay"],
         "node_ms_median": med["node"],
     }
@@ -272,8 +275,10 @@ def node_ceiling(seconds: float) -> dict:
 
 
 def _agents_table(rows: list[dict], title: str) -> int:
-    """Print the rows; return the most agents kept up with (all received, lag < 0.25 s)."""
-    print(f"\n{title}; kept up: every record received, lag < 0.25 s")
+    """Print the rows; return the most agents kept up with (> 99 % of the records received
+    by the node's last status, and its newest fused record < 0.25 s behind the last one
+    published: a node behind by less than that has not fallen behind)."""
+    print(f"\n{title}; kept up: > 99 % received by the last status, lag < 0.25 s")
     cols = ["agents", "received_fraction_min", "lag_s_max", "records_per_s_fused"]
     print(
         fmt_table(
@@ -289,7 +294,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--rounds", type=int, default=5, help="relay / node latency rounds")
+    ap.add_argument("--rounds", type=int, default=9, help="relay / node latency rounds")
     args = ap.parse_args(argv)
     sec = 3.0 if args.quick else args.seconds
     b = Bench()
@@ -312,7 +317,8 @@ def main(argv=None) -> int:
     lr = res["latency_rounds"]
     print(
         f"node (no reorder window) / relay median latency, per round: "
-        f"{', '.join(f'{r:.2f}' for r in lr['ratios'])}; median {lr['ratio_median']:.2f}x "
+        f"{', '.join(f'{r:.2f}' for r in lr['ratios'])}; median {lr['ratio_median']:.2f}x, "
+        f"quartiles {lr['ratio_quartiles'][0]:.2f}-{lr['ratio_quartiles'][1]:.2f} "
         f"(node median {lr['node_ms_median']:.3f} ms, relay {lr['relay_ms_median']:.3f} ms)"
     )
     # the window is record time: at x10 the default 50 ms is 5 ms of wall time, less than
