@@ -134,16 +134,22 @@ def _samples(rng, n: int, rate_rad_s: float, bias_gyro):
         yield a, w, 1e-3 * (1.0 + 0.2 * rng.random())
 
 
-@pytest.mark.parametrize("rate", [0.0, 1e-9, 1e-4, 0.5, 5.0, 30.0])
-def test_lazy_preintegration_mirrors_gtsams_prediction_at_every_sample(rate):
-    """The compiled mirror (tangent-space update, then the prediction) against GTSAM's PIM
-    fed eagerly: every sample, from rest (series branches) to 30 rad/s."""
-    rng = np.random.default_rng(11)
+def _random_start(rng):
+    """PIM parameters, a random bias and a random state to integrate from."""
     params = preintegration_params(NOISY)
     bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
     nav = gtsam.NavState(
         gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
     )
+    return params, bias, nav
+
+
+@pytest.mark.parametrize("rate", [0.0, 1e-9, 1e-4, 0.5, 5.0, 30.0])
+def test_lazy_preintegration_mirrors_gtsams_prediction_at_every_sample(rate):
+    """The compiled mirror (tangent-space update, then the prediction) against GTSAM's PIM
+    fed eagerly: every sample, from rest (series branches) to 30 rad/s."""
+    rng = np.random.default_rng(11)
+    params, bias, nav = _random_start(rng)
     lazy = Preintegration(params, nav, bias, mirror=True)
     eager = gtsam.PreintegratedCombinedMeasurements(params, bias)
     assert np.abs(lazy.predict_matrix() - nav.matrix()).max() < 1e-15  # empty: the state
@@ -190,11 +196,7 @@ def test_lazy_preintegration_takes_the_wires_floats_to_the_same_bits():
     the mean, the prediction and, through the queue, the PIM of ``integrate``, bit for
     bit, across the flush; a NaN is refused with nothing written; no mirror, no values."""
     rng = np.random.default_rng(13)
-    params = preintegration_params(NOISY)
-    bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
-    nav = gtsam.NavState(
-        gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
-    )
+    params, bias, nav = _random_start(rng)
     arrays = Preintegration(params, nav, bias, mirror=True)
     values = Preintegration(params, nav, bias, mirror=True)
     for k, (a, w, dt) in enumerate(
