@@ -37,10 +37,14 @@ class NotAChainError(ValueError):
     """A factor joins states that are not neighbours: ask GTSAM's Marginals instead."""
 
 
-def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_states: int):
+def chain_marginals(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_states: int, seg: int = 0
+):
     """``(n_states, 15, 15)`` marginal covariances of ``[X(k), V(k), B(k)]`` (the order of
     ``Marginals.jointMarginalCovariance([X(k), V(k), B(k)])``) of ``graph`` at ``values``.
-    Raises :class:`NotAChainError` if the graph is not a chain of states plus anchors."""
+    Raises :class:`NotAChainError` if the graph is not a chain of states plus anchors.
+    ``seg``: states per segment of the anchor term's checkpoints (0: ``sqrt(n_states)``;
+    the result does not depend on it)."""
     lin = graph.linearize(values)
     col_to, n_anchor_dims = _columns(lin.keys(), n_states)
     S = lin.sparseJacobian_()  # [row, col, value], 1-based; the last column is b
@@ -51,7 +55,8 @@ def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_s
     A = sparse.csr_matrix((S[2, keep], (rows, cols)), shape=(int(rows.max()) + 1, dim))
     H = (A.T @ A).tocoo()
     D, Bk, C, Aa = _blocks(H.row, H.col, H.data, n_states, n_anchor_dims)
-    return _sweeps(D, Bk, C.indptr, C.indices, C.data, Aa)
+    seg = seg if seg > 0 else max(1, int(np.sqrt(n_states)))
+    return _sweeps(D, Bk, C.indptr, C.indices, C.data, Aa, seg)
 
 
 def _columns(keys, n_states: int) -> tuple[np.ndarray, int]:
@@ -99,25 +104,38 @@ def _blocks(i, j, v, n: int, na: int):
 
 
 @njit(cache=True)
-def _sweeps(D, Bk, c_ptr, c_idx, c_val, Aa):
+def _z_step(k, Linv, G, c_ptr, c_idx, c_val, Z_prev, na):
+    """``Z_k = L_k^-1 (C_k - G_k-1^T Z_k-1)``, ``C_k`` from its CSR rows."""
+    rhs = np.zeros((_NS, na))
+    for r in range(_NS):
+        for p in range(c_ptr[k * _NS + r], c_ptr[k * _NS + r + 1]):
+            rhs[r, c_idx[p]] += c_val[p]
+    if k > 0:
+        rhs -= np.ascontiguousarray(G[k - 1].T) @ Z_prev
+    return Linv[k] @ rhs
+
+
+@njit(cache=True)
+def _sweeps(D, Bk, c_ptr, c_idx, c_val, Aa, seg):
     """The sweeps (module docstring); the border ``C`` as CSR rows ``(c_ptr, c_idx,
-    c_val)``, state by state; ``Z`` is the one ``(n, 15, anchor dims)`` array kept."""
+    c_val)``, state by state. ``Z`` (15 x anchor dims per state: 148 MB for a 60 s CCD
+    flight) is kept only at every ``seg``-th state; the backward sweep recomputes each
+    segment's from there, by the same operations (the same bits), for one more forward
+    pass of ``Z``: O(n / seg + seg) memory instead of O(n)."""
     n, na = D.shape[0], Aa.shape[0]
     Linv = np.empty_like(D)  # L_k^-1
     G = np.empty_like(Bk)
-    Z = np.empty((n, _NS, na))
+    n_seg = (n + seg - 1) // seg
+    Zc = np.empty((n_seg, _NS, na))  # Z at each segment's first state
+    Zk = np.zeros((_NS, na))
     S = Aa.copy()
     M = D[0].copy()
     for k in range(n):  # forward: block Cholesky, Z = L^-1 C, S = A - Z^T Z
         Linv[k] = np.linalg.inv(np.linalg.cholesky(M))
-        rhs = np.zeros((_NS, na))  # C_k
-        for r in range(_NS):
-            for p in range(c_ptr[k * _NS + r], c_ptr[k * _NS + r + 1]):
-                rhs[r, c_idx[p]] += c_val[p]
-        if k > 0:
-            rhs -= np.ascontiguousarray(G[k - 1].T) @ Z[k - 1]
-        Z[k] = Linv[k] @ rhs
-        S -= np.ascontiguousarray(Z[k].T) @ Z[k]
+        Zk = _z_step(k, Linv, G, c_ptr, c_idx, c_val, Zk, na)
+        if k % seg == 0:
+            Zc[k // seg] = Zk
+        S -= np.ascontiguousarray(Zk.T) @ Zk
         if k + 1 < n:
             G[k] = Linv[k] @ Bk[k]
             M = D[k + 1] - np.ascontiguousarray(G[k].T) @ G[k]
@@ -127,15 +145,22 @@ def _sweeps(D, Bk, c_ptr, c_idx, c_val, Aa):
     out = np.empty_like(D)
     P = np.zeros((_NS, _NS))  # [T^-1]_k+1,k+1
     W = np.zeros((_NS, na))  # W_k+1
-    for k in range(n - 1, -1, -1):  # backward
-        LinvT = np.ascontiguousarray(Linv[k].T)
-        if k == n - 1:
-            P = LinvT @ Linv[k]
-            W = LinvT @ Z[k]
-        else:
-            K = LinvT @ G[k]
-            P = LinvT @ Linv[k] + K @ P @ np.ascontiguousarray(K.T)
-            W = LinvT @ (Z[k] - G[k] @ W)
-        Sk = P + W @ sigma_L @ np.ascontiguousarray(W.T)
-        out[k] = 0.5 * (Sk + Sk.T)
+    Zs = np.empty((min(seg, n), _NS, na))  # one segment's Z
+    for s in range(n_seg - 1, -1, -1):  # backward, segment by segment
+        k0 = s * seg
+        k1 = min(n, k0 + seg)
+        Zs[0] = Zc[s]
+        for k in range(k0 + 1, k1):
+            Zs[k - k0] = _z_step(k, Linv, G, c_ptr, c_idx, c_val, Zs[k - k0 - 1], na)
+        for k in range(k1 - 1, k0 - 1, -1):
+            LinvT = np.ascontiguousarray(Linv[k].T)
+            if k == n - 1:
+                P = LinvT @ Linv[k]
+                W = LinvT @ Zs[k - k0]
+            else:
+                K = LinvT @ G[k]
+                P = LinvT @ Linv[k] + K @ P @ np.ascontiguousarray(K.T)
+                W = LinvT @ (Zs[k - k0] - G[k] @ W)
+            Sk = P + W @ sigma_L @ np.ascontiguousarray(W.T)
+            out[k] = 0.5 * (Sk + Sk.T)
     return out

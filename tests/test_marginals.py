@@ -41,6 +41,17 @@ def test_chain_marginals_equal_gtsams_for_every_state_cross_terms_included(smoot
     assert np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_the_anchor_terms_checkpoints_change_no_bit(smoothed):
+    """``Z`` kept at every ``seg``-th state and recomputed segment by segment (O(sqrt n)
+    memory): the same result to the last bit for every segment length, uneven last
+    segment included; one state per segment is the plain sweep."""
+    b, n = smoothed
+    ref = chain_marginals(b.graph, b.result, n, seg=1)
+    for seg in (2, 7, int(np.sqrt(n)), n - 1, n, 10 * n):
+        assert np.array_equal(chain_marginals(b.graph, b.result, n, seg=seg), ref), seg
+    assert np.array_equal(chain_marginals(b.graph, b.result, n), ref)
+
+
 def test_a_graph_that_is_no_chain_is_refused_and_gtsam_answers_instead(smoothed):
     b, n = smoothed
     g = gtsam.NonlinearFactorGraph(b.graph)  # a loop closure: state 0 to state 2
