@@ -25,11 +25,13 @@ from .results import EstimatedTrajectory
 TruthFn = Callable[[float], tuple]  # t -> (R, p, v, gyro_bias, accel_bias)
 
 
-def pose_errors(traj: EstimatedTrajectory, truth: TruthFn, t_min_s: float = -np.inf):
-    """``(t (N,), e (N, 6), cov (N, 6, 6))`` for epochs at or after ``t_min_s``."""
+def pose_errors(
+    traj: EstimatedTrajectory, truth: TruthFn, t_min_s: float = -np.inf, t_max_s: float = np.inf
+):
+    """``(t (N,), e (N, 6), cov (N, 6, 6))`` for epochs in ``[t_min_s, t_max_s]``."""
     ts, es, cs = [], [], []
     for t, R, p, c in zip(traj.t_s, traj.R, traj.p_m, traj.cov, strict=True):
-        if t < t_min_s:
+        if t < t_min_s or t > t_max_s:
             continue
         Rt, pt = truth(t)[:2]
         es.append(np.concatenate([so3_log(Rt.T @ R), Rt.T @ (p - pt)]))
@@ -49,9 +51,12 @@ class Accuracy:
     nees_n: int
 
 
-def ate(traj: EstimatedTrajectory, truth: TruthFn, t_min_s: float = -np.inf) -> Accuracy:
-    """Absolute trajectory error (RMSE of position and attitude) and the mean pose NEES."""
-    _, e, c = pose_errors(traj, truth, t_min_s)
+def ate(
+    traj: EstimatedTrajectory, truth: TruthFn, t_min_s: float = -np.inf, t_max_s: float = np.inf
+) -> Accuracy:
+    """Absolute trajectory error (RMSE of position and attitude) and the mean pose NEES,
+    over the epochs in ``[t_min_s, t_max_s]`` (``t_max_s``: where the truth ends)."""
+    _, e, c = pose_errors(traj, truth, t_min_s, t_max_s)
     if len(e) == 0:
         return Accuracy(0, np.nan, np.nan, np.nan, np.nan, np.nan, 0)
     pos = np.linalg.norm(e[:, 3:], axis=1)

@@ -502,3 +502,22 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     assert np.all(np.diff(poses[:, 0]) > 0)
     err = [np.linalg.norm(p[1:4] - sc.truth_at(p[0])[1]) for p in poses]
     assert np.sqrt(np.mean(np.square(err))) < 0.01
+
+
+def test_poses_after_the_last_truth_sample_are_not_scored_against_a_held_truth():
+    """The live node's last poses come after the logged truth ends. ``truth_fn`` holds its
+    last sample there, so the demo and ``smooth`` score only up to it (``t_max_s``): a
+    perfect estimate at 1 m/s is 0 off, not up to 49 mm."""
+    from fusion.results import EstimatedTrajectory
+
+    def msg(t):
+        return codec.PoseMsg(t, np.array([t, 0.0, 0.0]), np.array([1.0, 0, 0, 0]),
+                             np.array([1.0, 0, 0]), np.zeros((6, 6)))  # fmt: skip
+
+    tf, t_truth = truth_fn([msg(0.01 * k) for k in range(101)])  # 0 to 1 s
+    est = EstimatedTrajectory()
+    for t in np.arange(0.0, 1.05, 0.001):  # on the truth, 50 ms past its end
+        est.append(t, np.eye(3), [t, 0.0, 0.0], [1.0, 0, 0], np.zeros(6), np.eye(15))
+    held = ate(est, tf)
+    assert abs(held.pos_max_m - 0.049) < 1e-9  # the last estimate, at 1.049 s
+    assert ate(est, tf, t_max_s=t_truth[-1]).pos_max_m < 1e-9

@@ -173,17 +173,17 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
         if agent not in rep["agents"] or not a["truth"]:
             continue
         e = rep["agents"][agent]
-        tf, _ = truth_fn(a["truth"])
-        t0 = a["truth"][0].t_s + 3.0
-        snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, t0)
+        tf, t_truth = truth_fn(a["truth"])
+        span = (t_truth[0] + 3.0, t_truth[-1])  # after the 3 s ramp, while there is truth
+        snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, *span)
         live = poses_to_traj(a["pose"])
         live.to_tum(out / f"demo_{agent}_live_ekf.tum")
-        la = ate(live, tf, t0)
+        la = ate(live, tf, *span)
         fl = None
         if a["smoothed"]:
             sm = poses_to_traj(a["smoothed"])
             sm.to_tum(out / f"demo_{agent}_live_fixed_lag.tum")
-            fl = ate(sm, tf, t0)
+            fl = ate(sm, tf, *span)
         batch = _cell_dict(e.get("batch"))
         print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {batch}")
         ok &= bool(np.isfinite(la.pos_rmse_m))

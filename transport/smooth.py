@@ -58,8 +58,12 @@ def records_from_log(path, prefix: str = "lumenpose"):
 
 
 def truth_fn(truth_msgs):
-    """Ground truth at any time from the logged truth samples: cubic Hermite interpolation
-    of position (from p and v at both ends), slerp of attitude."""
+    """Ground truth between the logged truth samples: cubic Hermite interpolation of
+    position (from p and v at both ends), slerp of attitude; ``(f, t)`` with ``t`` the
+    samples' times. Outside ``[t[0], t[-1]]`` ``f`` holds the end sample: evaluate there
+    only (``ate(..., t_max_s=t[-1])``: the live node's last poses come after the last
+    truth sample; against the held one, 9 of them were 8.7 mm RMS off in a demo run, and
+    the live EKF's RMSE 0.243 mm instead of 0.184)."""
     from scipy.spatial.transform import Slerp
 
     t = np.array([m.t_s for m in truth_msgs])
@@ -120,9 +124,9 @@ def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> d
             "tum": str(tum),
         }
         if a["truth"]:
-            tf, _ = truth_fn(a["truth"])
-            t_min = a["truth"][0].t_s + 3.0  # after the scenarios' 3 s ramp from rest
-            acc = ate(traj, tf, t_min)
+            tf, t_truth = truth_fn(a["truth"])
+            t_min = t_truth[0] + 3.0  # after the scenarios' 3 s ramp from rest
+            acc = ate(traj, tf, t_min, t_truth[-1])
             entry["batch"] = {
                 "pos_rmse_mm": acc.pos_rmse_m * 1e3,
                 "att_rmse_deg": float(np.rad2deg(acc.att_rmse_rad)),
@@ -155,8 +159,9 @@ def _plot(traj: EstimatedTrajectory, truth_msgs, path: Path, agent: str) -> Path
     if truth_msgs:
         T = np.array([m.p_m for m in truth_msgs])
         ax[0].plot(T[:, 0], T[:, 1], "k--", lw=0.7, label="truth")
-        tf, _ = truth_fn(truth_msgs)
+        tf, t_truth = truth_fn(truth_msgs)
         err = np.array([p - tf(ti)[1] for ti, p in zip(t, P, strict=True)]) * 1e3
+        err[(t < t_truth[0]) | (t > t_truth[-1])] = np.nan  # no truth there: no error
         sig = (
             np.sqrt(
                 np.array(
