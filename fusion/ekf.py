@@ -673,7 +673,7 @@ class EkfEstimator:
         items.sort()
         self._buffer.extend(items)
         self._t_last = cp.t_s
-        replaying = self._replaying
+        replaying, restarted = self._replaying, False
         self.counters.replays += 1
         try:
             for b in items:
@@ -681,11 +681,13 @@ class EkfEstimator:
                 # the others were counted when they arrived (records, readings, rejects);
                 # the late record is counted here, as it is fused, as in time order
                 self._replaying = replaying or b[2] != late_seq
-                if self.initialized:
-                    self._apply(r)
+                restarted = restarted or not self.initialized
+                if not restarted:
+                    self._apply(r)  # already in the buffer
                     continue
                 # the replay's own decisions restarted the filter (divergence, or lost):
-                # as in time order, the records after that one start the new filter
+                # as in time order, the records after that one start the new filter and
+                # go into its (emptied) buffer
                 try:
                     self.process(r)
                 except LumenposeError:
