@@ -111,10 +111,15 @@ class _Checkpoint:
     consecutive_rejects: int
 
 
+def _kind(record) -> int:
+    """History order at equal times: IMU (0) before an optical record (1)."""
+    return 0 if type(record) is ImuSample else 1
+
+
 def _buffered(record, seq: int) -> tuple[float, int, int, object]:
     """History entry ``(t_s, kind, seq, record)``: sorts by time, IMU (kind 0) before an
     optical record at the same time, then arrival (``seq`` is unique: records never compare)."""
-    return (record.t_s, 0 if type(record) is ImuSample else 1, seq, record)
+    return (record.t_s, _kind(record), seq, record)
 
 
 class EkfEstimator:
@@ -193,11 +198,10 @@ class EkfEstimator:
         errors. With ``mirror_imu``, an in-order sample (the live node's common case) takes
         one compiled call and no arrays: the mean, the queue row and the pose at IMU rate
         (:meth:`predict_now_matrix`) at once."""
-        if len(v) != 7:
-            raise InputError(f"IMU sample as values needs 7 floats (t, gyro, accel), got {len(v)}")
-        t = v[0]
+        t = v[0] if len(v) == 7 else None  # else ImuSample.of_values refuses it, below
         if (
-            self.mirror_imu
+            t is not None
+            and self.mirror_imu
             and self.initialized
             and self.imu_rate is None
             and t > self._t_last  # in order
@@ -211,10 +215,7 @@ class EkfEstimator:
             self._in_gap = False
             self._last_imu = v  # the held sample, as floats (_held_imu)
             self._last_optical = False
-            self._seq += 1
-            self._buffer.append((t, 0, self._seq, v))  # _remember, kept as floats
-            if self._buffer[0][0] < t - self._keep_s:
-                self._prune_buffer()
+            self._keep(t, 0, v)  # kept as floats: a replay makes the record
             return
         self.process(ImuSample.of_values(v))
 
@@ -608,8 +609,12 @@ class EkfEstimator:
             self._checkpoints.popleft()
 
     def _remember(self, record) -> None:
+        self._keep(record.t_s, _kind(record), record)
+
+    def _keep(self, t_s: float, kind: int, item) -> None:
+        """Into the history: ``(t_s, kind, seq, item)`` (:func:`_buffered`), then prune."""
         self._seq += 1
-        self._buffer.append(_buffered(record, self._seq))
+        self._buffer.append((t_s, kind, self._seq, item))
         if self._buffer[0][0] < self._t_last - self._keep_s:
             self._prune_buffer()
 

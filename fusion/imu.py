@@ -295,24 +295,27 @@ def _tangent_predict(m, N, g, out):
 
 
 @njit(cache=True)
-def _queue_step(m, q, n, acc, gyro, dt, bias):
-    """Row ``n`` of the queue ``[accel, gyro, dt]`` and the mean's step (arrays in)."""
-    q[n, 0], q[n, 1], q[n, 2] = acc[0], acc[1], acc[2]
-    q[n, 3], q[n, 4], q[n, 5] = gyro[0], gyro[1], gyro[2]
-    q[n, 6] = dt
-    _tangent_step(m, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], dt, bias)
-
-
-@njit(cache=True)
-def _queue_step_values(m, q, n, t, gx, gy, gz, ax, ay, az, dt, bias, N, g, out):
-    """:func:`_queue_step` from the wire's floats, then :func:`_tangent_predict` into
-    ``out``; False (nothing written) if a value is not finite."""
-    for x in (t, gx, gy, gz, ax, ay, az):
-        if not np.isfinite(x):
-            return False
+def _queue_row_step(m, q, n, ax, ay, az, gx, gy, gz, dt, bias):
+    """Row ``n`` of the queue ``[accel, gyro, dt]``, then the mean's step."""
     q[n, 0], q[n, 1], q[n, 2] = ax, ay, az
     q[n, 3], q[n, 4], q[n, 5] = gx, gy, gz
     q[n, 6] = dt
     _tangent_step(m, ax, ay, az, gx, gy, gz, dt, bias)
+
+
+@njit(cache=True)
+def _queue_step(m, q, n, acc, gyro, dt, bias):
+    """:func:`_queue_row_step` from arrays."""
+    _queue_row_step(m, q, n, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], dt, bias)
+
+
+@njit(cache=True)
+def _queue_step_values(m, q, n, t, gx, gy, gz, ax, ay, az, dt, bias, N, g, out):
+    """:func:`_queue_row_step` from the wire's floats, then :func:`_tangent_predict` into
+    ``out``; False (nothing written) if a value is not finite."""
+    for x in (t, gx, gy, gz, ax, ay, az):
+        if not np.isfinite(x):
+            return False
+    _queue_row_step(m, q, n, ax, ay, az, gx, gy, gz, dt, bias)
     _tangent_predict(m, N, g, out)
     return True

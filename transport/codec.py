@@ -257,15 +257,6 @@ def peek_type(payload: bytes) -> int:
 _view = np.frombuffer
 
 
-def _imu(b: bytes) -> ImuSample:
-    """A whole IMU message (header included, size checked) -> its sample, whose vectors are
-    read-only views of ``b`` (half the cost of new arrays on the node's cold path)."""
-    v = _IMU_MSG.unpack(b)
-    if not all(map(isfinite, v[3:])):
-        raise DecodeError("imu: non-finite value")
-    return ImuSample.trusted(v[3], _view(b, "<f8", 3, 12), _view(b, "<f8", 3, 36))
-
-
 def imu_values(payload: bytes) -> tuple[float, ...] | None:
     """A whole, well-formed IMU message's floats ``(t_s, gyro (3), accel (3))``, for
     :meth:`fusion.ekf.EkfEstimator.process_imu_values` (no record, no arrays: the node's
@@ -279,17 +270,24 @@ def imu_values(payload: bytes) -> tuple[float, ...] | None:
     return v
 
 
+def _imu_sample(b: bytes, t_s: float) -> ImuSample:
+    """The sample of a whole IMU message whose floats :func:`imu_values` checked, its
+    vectors read-only views of ``b`` (half the cost of new arrays on a node's cold path)."""
+    return ImuSample.trusted(t_s, _view(b, "<f8", 3, 12), _view(b, "<f8", 3, 36))
+
+
 def decode(payload) -> object:
     """The record/message in ``payload`` (bytes-like), or :class:`DecodeError`."""
     b = bytes(payload)
-    if len(b) == _IMU_MSG.size and b[:4] == _IMU_HDR:  # the common case, 2.5x cheaper
-        return _imu(b)
+    v = imu_values(b)  # the common case, 2.5x cheaper
+    if v is not None:
+        return _imu_sample(b, v[0])
     t = peek_type(b)
     body = memoryview(b)[_HDR.size :]
     try:
         if t == IMU:  # a well-sized one took the fast path above
             _size("imu", len(body), _IMU.size)
-            return _imu(b)
+            return _imu_sample(b, imu_values(b)[0])
         if t == CCD:
             if len(body) < _CCD.size:
                 raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")

@@ -482,7 +482,10 @@ def warm_up_estimators() -> float:
         ekf = EkfEstimator(cfg, mirror_imu=True)  # as the node: IMU messages as floats
         for r in sc.records:
             v = codec.imu_values(codec.encode(r))
-            ekf.process(r) if v is None else ekf.process_imu_values(v)
+            if v is None:
+                ekf.process(r)
+            else:
+                ekf.process_imu_values(v)
     _nav_head(0.0, np.eye(5), np.empty(11))  # the node's own kernel
     return time.perf_counter() - t0
 
