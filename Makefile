@@ -4,14 +4,14 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: test demo bench lint clean
+.PHONY: test demo bench lint wheel-check clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	# compile the EKF's numba kernels once into their cache (~10 s), not in the first node
-	$(BIN)/python -c "from transport.nodes import warm_up_estimators as w; w()"
+	$(BIN)/python -c "from lumenpose.transport.nodes import warm_up_estimators as w; w()"
 	touch $(STAMP)
 
 test: $(STAMP)
@@ -27,6 +27,20 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/ccd_centroid.py
 	$(BIN)/python benchmarks/psd_precision.py
 	$(BIN)/python benchmarks/transport.py
+
+# the wheel as a user gets it: built, installed into a fresh venv outside the checkout, run
+# from an empty folder (CI runs this after make test)
+wheel-check: $(STAMP)
+	rm -rf build/wheel && $(BIN)/python -m pip wheel --quiet --no-deps -w build/wheel .
+	tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
+	$(PY) -m venv "$$tmp/venv" && \
+	"$$tmp/venv/bin/python" -m pip install --quiet build/wheel/lumenpose-*.whl && \
+	cd "$$tmp" && \
+	"$$tmp/venv/bin/lumenpose" --version && \
+	"$$tmp/venv/bin/lumenpose" reproduce ccd > ccd.txt && grep -q "Table 5" ccd.txt && \
+	"$$tmp/venv/bin/lumenpose" reproduce psd --trials 3 > psd.txt && grep -q "Table 5" psd.txt && \
+	"$$tmp/venv/bin/lumenpose" demo --duration 5 --out demo && test -s demo/demo.mcap && \
+	echo "wheel-check: the installed wheel runs from $$tmp"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

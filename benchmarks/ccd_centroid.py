@@ -4,8 +4,9 @@
 
 For each spot brightness (SNR) and line-spread width: bias and sigma of the reading error
 of the centroid, parabolic and Gaussian (log-parabola) estimators, beside the CRB of the
-spot position (Poisson + read noise). The default exposure (``sensors.ccd_line.Exposure``)
-is marked. Throughput: lines/s of :func:`sensors.ccd_line.detect_spots` on 3648-pixel lines.
+spot position (Poisson + read noise). The default exposure
+(``lumenpose.sensors.ccd_line.Exposure``) is marked. Throughput: lines/s of
+:func:`lumenpose.sensors.ccd_line.detect_spots` on 3648-pixel lines.
 Results: benchmarks/results/ccd_centroid.json.
 """
 
@@ -21,7 +22,13 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
 
-from sensors.ccd_line import Exposure, LineSensorSpec, detect_spots, simulate_lines, spot_crb_m
+from lumenpose.sensors.ccd_line import (
+    Exposure,
+    LineSensorSpec,
+    detect_spots,
+    simulate_lines,
+    spot_crb_m,
+)
 
 METHODS = ("centroid", "parabola", "gaussian")
 

@@ -28,10 +28,10 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
 
-from fusion.baselines import dead_reckoning, sequential_snapshot
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import (
+from lumenpose.fusion.baselines import dead_reckoning, sequential_snapshot
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import (
     ate,
     bound_rms,
     cramer_rao,
@@ -39,10 +39,10 @@ from fusion.evaluation import (
     nees_band,
     pose_errors,
 )
-from fusion.graph import BatchEstimator, FixedLagEstimator
-from fusion.startup import InitialState
-from sensors import faults
-from sensors.scenario import PsdSchedule, preset, simulate
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
+from lumenpose.fusion.startup import InitialState
+from lumenpose.sensors import faults
+from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 T_MIN = 4.0
 

@@ -30,20 +30,20 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
 
-from fusion import update
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate
-from fusion.graph import (
+from lumenpose.fusion import update
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.graph import (
     BatchEstimator,
     FixedLagEstimator,
     build_batch_graph,
     gtsam_state_marginals,
 )
-from fusion.imu import epoch_transition, factor_transition, preintegration_params
-from fusion.marginals import chain_marginals
-from sensors.records import CcdDetection, ImuSample
-from sensors.scenario import preset, simulate
+from lumenpose.fusion.imu import epoch_transition, factor_transition, preintegration_params
+from lumenpose.fusion.marginals import chain_marginals
+from lumenpose.sensors.records import CcdDetection, ImuSample
+from lumenpose.sensors.scenario import preset, simulate
 
 
 def _clock(fn, *args, **kw):
@@ -137,7 +137,7 @@ def filterpy_plain_update(n: int = 20000) -> float:
 
 
 def update_costs(n: int = 20000, k: int = 2) -> dict:
-    """The filter's compiled rank-k Joseph update (``fusion.update.joseph_update``) beside
+    """The filter's compiled rank-k Joseph update (``lumenpose.fusion.update.joseph_update``) beside
     filterpy's functional ``kalman.update`` on the same inputs (k pose-only rows)."""
     rng = np.random.default_rng(0)
     A = rng.normal(size=(15, 15))

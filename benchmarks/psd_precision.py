@@ -24,8 +24,13 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
 
-from sensors.psd_signal import Demodulator, PsdNoise, received_amplitude_v, simulate_anodes
-from sensors.scenario import PSD_REFERENCE_DISTANCE_M
+from lumenpose.sensors.psd_signal import (
+    Demodulator,
+    PsdNoise,
+    received_amplitude_v,
+    simulate_anodes,
+)
+from lumenpose.sensors.scenario import PSD_REFERENCE_DISTANCE_M
 
 FREQS = (6000.0, 8000.0, 10000.0, 14000.0)
 H_MM, F_MM = 2478.0, 7.08

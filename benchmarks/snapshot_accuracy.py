@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.snapshot import (
+from lumenpose.fusion.snapshot import (
     ccd_fisher,
     ccd_ml_pose,
     pnp,
@@ -30,12 +30,12 @@ from fusion.snapshot import (
     rodrigues_transform,
     svd_transform,
 )
-from sensors.frames import so3_log, transform_to
-from sensors.layouts import ccd_paper_anchors, psd_paper_emitters
-from sensors.lccd import LinearCcdSensor
-from sensors.paper_tables import ccd_pose_set
-from sensors.psd import PsdCamera
-from sensors.scenes import psd_paper_positions
+from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.layouts import ccd_paper_anchors, psd_paper_emitters
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.paper_tables import ccd_pose_set
+from lumenpose.sensors.psd import PsdCamera
+from lumenpose.sensors.scenes import psd_paper_positions
 
 SIGMAS_UM = (0.1, 0.3, 1.0, 3.0, 10.0)
 QUANT_M = 1e-5

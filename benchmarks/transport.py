@@ -19,24 +19,12 @@ Results: benchmarks/results/transport.json.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-# run as a script, this file's folder comes first on sys.path and "transport" would be this
-# file: put the folder last and the repository first, so that the transport package is
-# found (an editable install's finder comes after sys.path: `make bench` found this file)
-_HERE = str(Path(__file__).resolve().parent)
-sys.path = (
-    [str(Path(_HERE).parent)]
-    + [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE]
-    + [_HERE]
-)
-
 import argparse
 import os
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -49,11 +37,11 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results  # noqa: I001
 
-from sensors.records import ImuSample
-from sensors.scenario import preset, simulate
-from transport import codec
-from transport.anchors import map_doc
-from transport.session import make_config
+from lumenpose.sensors.records import ImuSample
+from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.transport import codec
+from lumenpose.transport.anchors import map_doc
+from lumenpose.transport.session import make_config
 
 
 def _port() -> int:
@@ -73,7 +61,7 @@ class Bench:
             [
                 sys.executable,
                 "-m",
-                "transport.cli",
+                "lumenpose.transport.cli",
                 *args,
                 "--prefix",
                 self.prefix,
@@ -249,7 +237,7 @@ def node_ceiling(seconds: float) -> dict:
     """The node's own work without the network: a FusionNode in this process fed from its
     queue (one CCD flight), poses put on a session nobody listens to. Records/s, and the
     agents (1 kHz IMU + detections) that would make one core busy."""
-    from transport.nodes import FusionNode, warm_up_estimators
+    from lumenpose.transport.nodes import FusionNode, warm_up_estimators
 
     warm_up_estimators()  # as the node process does before it subscribes (kernels loaded)
     sc = simulate(preset("flight", "ccd", seconds), 1)

@@ -16,13 +16,13 @@ import argparse
 
 import numpy as np
 
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate
-from sensors.records import ImuSample
-from sensors.scenario import preset, simulate
-from transport import codec
-from transport.device import (
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.sensors.records import ImuSample
+from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.transport import codec
+from lumenpose.transport.device import (
     CcdFrontEnd,
     DevicePipeline,
     PsdFrontEnd,

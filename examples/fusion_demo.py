@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.baselines import sequential_snapshot
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate
-from fusion.graph import BatchEstimator, FixedLagEstimator
-from sensors.scenario import preset, simulate
+from lumenpose.fusion.baselines import sequential_snapshot
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
+from lumenpose.sensors.scenario import preset, simulate
 
 
 def main(argv=None) -> int:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from .config import FusionConfig
 from .errors import DegenerateGeometryError

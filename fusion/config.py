@@ -9,10 +9,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from sensors.imu import ImuSpec
-from sensors.layouts import Layout
-from sensors.lccd import LinearCcdSensor
-from sensors.psd import PsdCamera
+from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.layouts import Layout
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.psd import PsdCamera
 
 
 @dataclass
@@ -56,7 +56,7 @@ class FusionConfig:
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:
-        """The configuration matching a simulated :class:`sensors.scenario.Scenario`."""
+        """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`."""
         c = scenario.config
         return cls(
             layout=scenario.layout,

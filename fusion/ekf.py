@@ -9,7 +9,7 @@ the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marg
 
 Propagation. IMU samples go into a ``PreintegratedCombinedMeasurements`` (C++, ~2 us each).
 At an optical epoch the nominal state is ``pim.predict`` and ``P <- Phi P Phi^T + Q`` with
-``(Phi, Q)`` from :func:`fusion.imu.epoch_transition`: GTSAM's own prediction Jacobians,
+``(Phi, Q)`` from :func:`lumenpose.fusion.imu.epoch_transition`: GTSAM's own prediction Jacobians,
 equal to the linearised ``CombinedImuFactor`` the smoothers use (tested), so the filter and
 the graphs share one IMU model; filterpy's ``kalman.predict`` does the covariance algebra.
 
@@ -18,7 +18,7 @@ observation two rows per emitter, predicted for all at once by the models' compi
 ``predict_stack``. Each unit (emitter) passes its own chi-square gate first (NIS against
 its marginal innovation covariance > chi2(dof, ``gate_probability``): rejected and counted
 per sensor and anchor); the rows that pass make one Joseph-form update
-(:func:`fusion.update.joseph_update`: filterpy's ``kalman.update`` algebra at rank k,
+(:func:`lumenpose.fusion.update.joseph_update`: filterpy's ``kalman.update`` algebra at rank k,
 compiled - the same numbers, tested, at an eighth of the cost). For this linearisation that
 is the result of sequential scalar updates, and a surveyed anchor's error correlates the
 rows as it should. The error state is injected into the nominal state (``Pose3.retract``)
@@ -46,8 +46,8 @@ import numpy as np
 from filterpy import kalman
 from scipy.stats import chi2
 
-from sensors.errors import InputError, LumenposeError
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.errors import InputError, LumenposeError
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import update
 from .config import FusionConfig
@@ -127,7 +127,7 @@ class EkfEstimator:
 
     ``mirror_imu=True`` (a live node asking for :meth:`predict_now_matrix` after every IMU
     sample): the PIM is fed lazily and its mean mirrored in compiled code, so that state
-    costs no GTSAM call (:class:`fusion.imu.Preintegration`); same numbers either way."""
+    costs no GTSAM call (:class:`lumenpose.fusion.imu.Preintegration`); same numbers either way."""
 
     def __init__(
         self,
@@ -499,7 +499,7 @@ class EkfEstimator:
 
     def _fuse(self, z, h, H6, Rm, usable, keys, dof: int, t_s: float, model) -> np.ndarray:
         """Gate each block of ``dof`` rows (NIS against its own marginal ``S``), then one
-        Joseph update with the blocks that pass (:mod:`fusion.update`; the rows are
+        Joseph update with the blocks that pass (:mod:`lumenpose.fusion.update`; the rows are
         ``[H6, 0]``: optical readings measure the pose alone). Returns the accepted blocks.
 
         ``model(R, t) -> (h, H6, H_anchor, front)`` re-predicts the rows at another pose:

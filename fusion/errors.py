@@ -1,8 +1,8 @@
-"""Exceptions of the estimation layer (all subclasses of ``sensors.errors.LumenposeError``)."""
+"""Exceptions of the estimation layer (each a ``lumenpose.sensors.errors.LumenposeError``)."""
 
 from __future__ import annotations
 
-from sensors.errors import InputError, LumenposeError
+from lumenpose.sensors.errors import InputError, LumenposeError
 
 
 class DegenerateGeometryError(LumenposeError, ValueError):

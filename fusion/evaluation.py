@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-from sensors.frames import so3_log, transform_to
+from lumenpose.sensors.frames import so3_log, transform_to
 
 from .config import FusionConfig
 from .results import EstimatedTrajectory
@@ -158,9 +158,9 @@ def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> Estimat
     Cramer-Rao bound (Gaussian case; Tichavsky, Muravchik & Nehorai 1998) of any estimator
     that uses only past records. :func:`cramer_rao` (the batch graph) is the smoothing
     bound, which a filter cannot reach: the EKF's RMSE is judged against this one."""
-    from sensors.imu import ImuSpec
-    from sensors.records import CcdDetection, ImuSample, PsdObservation
-    from sensors.scenario import sensor_pose, simulate
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+    from lumenpose.sensors.scenario import sensor_pose, simulate
 
     from .ekf import EkfEstimator
     from .imu import bias_prior_sigmas

@@ -8,10 +8,10 @@ keeps a 1 s window at 40-200 states (measured in ``benchmarks/fusion_speed.py``)
 Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are 15-30x slower):
 each CCD reading is a ``GenericProjectionFactorCal3_S2`` of its 1-D pinhole with the second
 image coordinate unweighted, each PSD impact point the same factor with the PSD's
-intrinsics (``fusion.models``; exactness is tested). Anchors are ``Point3`` variables pinned
-by tight ``PriorFactorPoint3`` (sigma ``max(anchor_sigma_m, 1e-7)``); in the fixed-lag
-smoother an anchor key is re-stamped whenever observed and replaced by a fresh key (a new
-"generation") after half a lag unseen, so no factor ever lands on a marginalised key.
+intrinsics (``lumenpose.fusion.models``; exactness is tested). Anchors are ``Point3``
+variables pinned by tight ``PriorFactorPoint3`` (sigma ``max(anchor_sigma_m, 1e-7)``); in the
+fixed-lag smoother an anchor key is re-stamped whenever observed and replaced by a fresh key
+(a new "generation") after half a lag unseen, so no factor ever lands on a marginalised key.
 Optical factors carry a Huber kernel (``robust_k``) against outliers.
 """
 
@@ -26,7 +26,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from .config import FusionConfig
 from .ekf import EkfEstimator, LateRecordError
@@ -253,7 +253,7 @@ class BatchEstimator:
 
 def state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
     """``(n, 15, 15)`` joint marginal covariances of ``[X(k), V(k), B(k)]``: in one sweep
-    along the chain (:func:`fusion.marginals.chain_marginals`, 2-7x faster than one query
+    along the chain (:func:`lumenpose.fusion.marginals.chain_marginals`, 2-7x faster than one query
     per state), or from GTSAM's ``Marginals`` for a graph that is no chain."""
     try:
         return chain_marginals(graph, values, n)
@@ -339,7 +339,7 @@ class FixedLagEstimator:
     of each new state, and the state to restart from if the smoother fails (an
     "Indeterminant linear system" poisons it; counted in ``resets``). Records wait
     ``reorder_s`` in a heap so that slightly out-of-order ones are inserted in time order;
-    older ones raise :class:`~fusion.ekf.LateRecordError`.
+    older ones raise :class:`~lumenpose.fusion.ekf.LateRecordError`.
 
     The window moves in steps of ``config.lag_step_s``: every timestamp handed to the
     smoother is rounded down to a multiple of it, so states leave in bunches once a step

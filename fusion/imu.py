@@ -1,4 +1,4 @@
-"""IMU preintegration set-up (GTSAM) from a :class:`sensors.imu.ImuSpec`.
+"""IMU preintegration set-up (GTSAM) from a :class:`lumenpose.sensors.imu.ImuSpec`.
 
 GTSAM's covariances are continuous-time densities squared: gyroscope (rad/s)^2/Hz,
 accelerometer (m/s^2)^2/Hz, bias random walks per second. ``MakeSharedU(9.81)``: z-up
@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 from numba import njit
 
-from sensors.imu import GRAVITY_M_S2, ImuSpec
+from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
 
 _FLOOR = 1e-12  # a perfect IMU still needs a positive-definite factor
 
@@ -54,7 +54,7 @@ def epoch_transition(
     (:func:`factor_transition`, tested) at a fifth of the cost - except that the built-in
     factor's noise model loses every off-diagonal entry when all are below 1e-9 (GTSAM's
     "smart" diagonal test, absolute), as they are over a few ms; ``Q`` keeps them, and so
-    do the smoothers' IMU factors (``fusion.graph._Factors.imu``).
+    do the smoothers' IMU factors (``lumenpose.fusion.graph._Factors.imu``).
     """
     H1 = np.empty((9, 9), order="F")  # column-major: GTSAM writes into the buffers
     H2 = np.empty((9, 6), order="F")

@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sensors.frames import so3_exp
+from lumenpose.sensors.frames import so3_exp
 
 
 def numerical_jacobian(f: Callable[[np.ndarray], np.ndarray], x, h: float = 1e-6) -> np.ndarray:

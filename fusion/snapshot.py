@@ -2,7 +2,8 @@
 
 All solvers return ``(R, t)`` with ``X_world = R x_sensor + t`` (seed 000 Eq. 8, the same
 as ``gtsam.Pose3``), SI units. Degenerate input raises
-:class:`~fusion.errors.DegenerateGeometryError` or :class:`~sensors.errors.InputError`.
+:class:`~lumenpose.fusion.errors.DegenerateGeometryError` or
+:class:`~lumenpose.sensors.errors.InputError`.
 
 CCD sensor (seed 000):
 - :func:`rodrigues_transform` - the paper's Rodrigues (Cayley) transform, Eqs. 9-19, 25.
@@ -20,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sensors._check import as_points, as_rotation, finite_scalar
-from sensors.errors import InputError
-from sensors.frames import rot_z, skew, so3_exp, transform_to
-from sensors.lccd import LinearCcdSensor
-from sensors.psd import PsdCamera
+from lumenpose.sensors._check import as_points, as_rotation, finite_scalar
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import rot_z, skew, so3_exp, transform_to
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.psd import PsdCamera
 
 from .errors import DegenerateGeometryError, NotConvergedError
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from sensors.frames import transform_to
-from sensors.records import CcdDetection, PsdObservation
+from lumenpose.sensors.frames import transform_to
+from lumenpose.sensors.records import CcdDetection, PsdObservation
 
 from .config import FusionConfig
 from .errors import DegenerateGeometryError

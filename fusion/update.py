@@ -1,6 +1,6 @@
 """The EKF's measurement update on pose-only rows, compiled with numba.
 
-Every optical model here (``fusion.models``) measures the pose alone: its rows of ``H``
+Every optical model here (``lumenpose.fusion.models``) measures the pose alone: its rows of ``H``
 are ``[H6, 0]`` with ``H6 = d z / d[omega, v]`` of the body pose, the velocity and bias
 columns zero. With ``A = P H^T = P[:, :6] H6^T`` (15 x k) the update is
 

@@ -1,4 +1,4 @@
-"""Argument checks that raise :class:`~sensors.errors.InputError` with the offending name."""
+"""Argument checks raising :class:`~lumenpose.sensors.errors.InputError` that name the argument."""
 
 from __future__ import annotations
 

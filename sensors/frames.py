@@ -17,6 +17,8 @@ That ``R`` is the paper's ``world_R_sensor`` (checked against its Tables 2, 4 an
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ._check import as_rotation
@@ -30,32 +32,64 @@ def skew(w) -> np.ndarray:
 
 
 def so3_exp(w) -> np.ndarray:
-    """Rodrigues' formula ``Exp(w)`` for a rotation vector ``w`` (rad)."""
+    """``Exp(w)``: the rotation matrix of the rotation vector ``w`` (rad), Rodrigues'
+    formula ``I + sin(t)/t K + (1 - cos t)/t^2 K^2`` with ``K = [w]x``, ``t = |w|``."""
     w = np.asarray(w, dtype=float)
     th2 = float(w @ w)
     K = skew(w)
-    if th2 < 1e-16:
+    if th2 < 1e-16:  # second order: below 1e-24 relative
         return np.eye(3) + K + 0.5 * K @ K
     th = np.sqrt(th2)
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th2) * K @ K
 
 
 def so3_log(R) -> np.ndarray:
-    """Rotation vector ``w`` (rad) with ``Exp(w) = R``; exact near 0 and near pi."""
-    R = np.asarray(R, dtype=float)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    th = float(np.arctan2(0.5 * np.linalg.norm(v), 0.5 * (np.trace(R) - 1.0)))
-    if th < 1e-6:
-        return 0.5 * v
-    if np.pi - th < 1e-4:
-        # near pi: axis from the symmetric part, sign from v
-        B = 0.5 * (R + np.eye(3))
-        k = int(np.argmax(np.diag(B)))
-        axis = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
-        if axis @ v < 0:
-            axis = -axis
-        return th * axis / np.linalg.norm(axis)
-    return th / (2.0 * np.sin(th)) * v
+    """``Log(R)``: the rotation vector ``w`` (rad, ``|w| <= pi``) with ``Exp(w) = R``.
+
+    Through the unit quaternion (:func:`quat_wxyz`, ``q_w >= 0``): ``theta = 2 atan2(|q_v|,
+    q_w)``, ``w = theta q_v / |q_v|`` - exact near 0 and, on any axis, near pi (where the
+    trace-and-antisymmetric-part formula loses the axis)."""
+    qw, qx, qy, qz = quat_wxyz(R).tolist()
+    n = math.sqrt(qx * qx + qy * qy + qz * qz)
+    f = 2.0 / qw if n < 1e-8 else 2.0 * math.atan2(n, qw) / n  # 2/q_w: theta/n to O(n^2)
+    return np.array([f * qx, f * qy, f * qz])
+
+
+def quat_wxyz(R) -> np.ndarray:
+    """The unit quaternion ``[w, x, y, z]`` (``w >= 0``) of a rotation matrix: Shepperd's
+    method, which takes the largest of ``|w|, |x|, |y|, |z|`` from the diagonal and the
+    others from the off-diagonal sums, so it is exact for every rotation. The one
+    matrix-to-quaternion conversion (wire, TUM files, the log)."""
+    M = np.asarray(R, dtype=float).tolist()
+    diag = (M[0][0] + M[1][1] + M[2][2], M[0][0], M[1][1], M[2][2])
+    k = max(range(4), key=diag.__getitem__)
+    if k == 0:
+        r = math.sqrt(1.0 + diag[0])
+        s = 0.5 / r
+        q = [0.5 * r, (M[2][1] - M[1][2]) * s, (M[0][2] - M[2][0]) * s, (M[1][0] - M[0][1]) * s]
+    else:
+        i = k - 1
+        j, m = (i + 1) % 3, (i + 2) % 3
+        r = math.sqrt(1.0 + M[i][i] - M[j][j] - M[m][m])
+        s = 0.5 / r
+        q = [(M[m][j] - M[j][m]) * s, 0.0, 0.0, 0.0]
+        q[1 + i] = 0.5 * r
+        q[1 + j] = (M[j][i] + M[i][j]) * s
+        q[1 + m] = (M[m][i] + M[i][m]) * s
+    n = math.copysign(math.sqrt(sum(c * c for c in q)), q[0])  # unit, w >= 0
+    return np.array([c / n for c in q])
+
+
+def quat_wxyz_to_matrix(q) -> np.ndarray:
+    """The rotation matrix of a quaternion ``[w, x, y, z]`` (normalised first)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rotation_angle(R_a, R_b) -> float:

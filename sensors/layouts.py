@@ -12,7 +12,7 @@ JSON: ``{"anchors": [{"id": 1, "x": 3.557, "y": 5.533, "z": 2.275, "freq_hz": 60
 TOML: ``[[anchors]]`` tables with the same keys.
 
 A malformed file (missing column, non-numeric or non-finite value, duplicate id) raises
-:class:`~sensors.errors.LayoutError` whose message names the line (CSV) or entry.
+:class:`~lumenpose.sensors.errors.LayoutError` whose message names the line (CSV) or entry.
 """
 
 from __future__ import annotations

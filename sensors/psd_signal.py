@@ -4,7 +4,7 @@ Simulation (:func:`simulate_anodes`): four anode voltages ``[X1, X2, Y1, Y2]`` s
 ``fs_hz`` (50 kS/s) with a 20-bit ADC over +-``full_scale_v``. Emitter ``k`` is intensity
 modulated at ``f_k`` (6, 8, 10, 14 kHz); its photocurrent amplitude is ``a_k`` (set by the
 caller from 1/d^2 and Lambertian emission, :func:`received_amplitude_v`) and splits over the
-anodes by the tetra-lateral model (``sensors.psd.anode_split``), optionally with a
+anodes by the tetra-lateral model (``lumenpose.sensors.psd.anode_split``), optionally with a
 pin-cushion edge non-linearity. Each anode has its own transimpedance gain error; the
 recording adds white noise, 1/f noise, an ambient DC level and 100 Hz mains flicker.
 
@@ -265,7 +265,7 @@ def simulate_receiver(
     amplitude_at_1m_v: float = 0.5,
 ):
     """Anode samples of a static receiver at a world pose: each emitter's impact point
-    through the lens model (pinhole + distortion, ``sensors.psd.PsdCamera``) and its
+    through the lens model (pinhole + distortion, ``lumenpose.sensors.psd.PsdCamera``) and its
     amplitude from the distance (1/d^2), the Lambertian emission angle (emitters face
     down, -z) and the incidence angle on the receiver. Emitters outside the usable PSD
     disc are left out. Returns ``(samples (N, 4), gains (4,), seen (K,) bool,

@@ -5,8 +5,8 @@ The simulator never imports the estimator. A scenario's ``records`` are sorted b
 
 LED schedules (one place for both sensors):
 - CCD: anchors flash **one at a time** in slots of ``slot_s`` (order configurable); a slot
-  yields a :class:`~sensors.records.CcdDetection` only if its anchor is read by at least one
-  unit (up to four readings, NaN elsewhere), taken at the slot's middle.
+  yields a :class:`~lumenpose.sensors.records.CcdDetection` only if its anchor is read by at
+  least one unit (up to four readings, NaN elsewhere), taken at the slot's middle.
 - PSD: per FDMA window of ``window_s``, all emitters in view at once (``mode="fdma"``) or
   one emitter per window in turn (``mode="sequential"``). Impact noise is ``sigma_10ms_m``
   at 10 ms and the reference distance, scaled by sqrt(10 ms / window) and by

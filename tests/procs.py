@@ -13,7 +13,7 @@ import uuid
 import pytest
 import zenoh
 
-from transport.session import make_config
+from lumenpose.transport.session import make_config
 
 
 def free_port() -> int:
@@ -54,7 +54,7 @@ class Net:
         # output to files, never to an unread pipe (a full pipe blocks the child)
         err = tempfile.TemporaryFile()
         p = subprocess.Popen(
-            [sys.executable, "-m", "transport.cli", *args],
+            [sys.executable, "-m", "lumenpose.transport.cli", *args],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=err,

@@ -5,8 +5,8 @@ import struct
 import numpy as np
 import pytest
 
-from sensors.records import CcdDetection, ImuSample, PsdObservation
-from transport import codec
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.transport import codec
 
 
 def _round(msg):
@@ -212,7 +212,7 @@ def test_node_pose_head_equals_gtsam_getters():
     ``Rot3.toQuaternion()``, in every branch of the matrix-to-quaternion conversion."""
     import gtsam
 
-    from transport.nodes import _nav_head
+    from lumenpose.transport.nodes import _nav_head
 
     rng = np.random.default_rng(3)
     rots = [gtsam.Rot3(), gtsam.Rot3.Rx(np.pi), gtsam.Rot3.Ry(np.pi - 1e-9)]

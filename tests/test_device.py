@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 from procs import wait_done
 
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate
-from sensors.errors import InputError
-from sensors.records import CcdDetection, ImuSample
-from sensors.scenario import preset, simulate
-from transport import codec
-from transport.device import (
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.records import CcdDetection, ImuSample
+from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.transport import codec
+from lumenpose.transport.device import (
     CcdFrontEnd,
     DevicePipeline,
     FrameReader,
@@ -239,7 +239,7 @@ def test_publish_device_over_loopback_udp_with_a_corrupted_datagram(net, ccd_wal
 
 
 def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monkeypatch):
-    from transport.cli import main
+    from lumenpose.transport.cli import main
 
     path = tmp_path / "psd.lpf"
     args = ["--sensor", "psd", "--scenario", "hover", "--duration", "1", "--seed", "3"]
@@ -265,7 +265,7 @@ def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monke
 
 
 def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path, capsys):
-    from transport.cli import main
+    from lumenpose.transport.cli import main
 
     toml = tmp_path / "lumenpose.toml"
     toml.write_text(

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from sensors.paper_tables import PSD_TABLE5_MM
+from lumenpose.sensors.paper_tables import PSD_TABLE5_MM
 
 
 def test_reproduce_ccd_paper_matches_tables(script, tmp_path, capsys):
@@ -39,9 +39,9 @@ def test_reproduce_psd_paper_runs_and_pnp_error_is_the_papers_order(script, tmp_
 def test_snapshot_benchmark_small_run_ml_is_efficient_and_rodrigues_is_not(script):
     mod = script("benchmarks/snapshot_accuracy.py")
     rng = np.random.default_rng(7)
-    from sensors.layouts import ccd_paper_anchors
-    from sensors.lccd import LinearCcdSensor
-    from sensors.paper_tables import ccd_pose_set
+    from lumenpose.sensors.layouts import ccd_paper_anchors
+    from lumenpose.sensors.lccd import LinearCcdSensor
+    from lumenpose.sensors.paper_tables import ccd_pose_set
 
     res = mod.ccd_point(
         LinearCcdSensor.paper(), False, *ccd_pose_set(6), ccd_paper_anchors(), 1e-6, 60, rng
@@ -87,7 +87,7 @@ def test_raw_signal_benchmarks_small(script):
     assert rows[(7_000, "centroid")]["default"]
     pp = script("benchmarks/psd_precision.py")
     rng = np.random.default_rng(0)
-    from sensors.psd_signal import PsdNoise
+    from lumenpose.sensors.psd_signal import PsdNoise
 
     rows = {r["window_ms"]: r for r in pp.vs_integration((10, 100), 3.0, rng, PsdNoise())}
     assert rows[10]["a_mean_mm"] == pytest.approx(5.9, rel=0.2)  # tuned to the paper
@@ -108,9 +108,9 @@ def test_device_stream_example_fuses_what_the_front_ends_make(script, tmp_path, 
 
 def test_transport_benchmark_runs_as_make_bench_runs_it(tmp_path):
     """``python benchmarks/transport.py`` as a script, from another folder and without
-    PYTHONPATH: its own name must not shadow the transport package (with an editable
-    install it did, and ``make bench`` failed on its last step). The benchmark itself
-    spawns processes for minutes: it runs here as far as its argument parser."""
+    PYTHONPATH, as ``make bench`` runs it: it finds the installed package and its own
+    ``_common``. The benchmark itself spawns processes for minutes: it runs here as far
+    as its argument parser."""
     import os
     import subprocess
     import sys

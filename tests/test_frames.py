@@ -1,15 +1,15 @@
 import numpy as np
 import pytest
 
-from sensors.errors import InputError
-from sensors.frames import (
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import (
     matrix_to_paper_euler,
     paper_euler_to_matrix,
     rotation_angle,
     so3_exp,
     so3_log,
 )
-from sensors.paper_tables import CCD_POSES_SET
+from lumenpose.sensors.paper_tables import CCD_POSES_SET
 
 
 def paper_rx(a):  # seed 000 Eq. 4, verbatim
@@ -76,3 +76,19 @@ def test_so3_exp_log_round_trip_near_zero_and_near_pi():
         assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
         assert np.allclose(so3_exp(so3_log(R)), R, atol=1e-9)
     assert rotation_angle(np.eye(3), so3_exp([0, 0, 0.3])) == pytest.approx(0.3)
+
+
+def test_so3_log_recovers_the_rotation_vector_near_pi_on_any_axis():
+    """Within 1e-4 rad of pi, off the coordinate axes: the old log (the symmetric part
+    0.5 (R + I) unsymmetrised) was off by ~1.4 (pi - theta), up to 1.4e-4 rad."""
+    import gtsam
+
+    rng = np.random.default_rng(3)
+    for gap in (1e-3, 1e-4, 1e-6, 1e-9):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            w = (np.pi - gap) * axis
+            R = so3_exp(w)
+            assert np.abs(so3_log(R) - w).max() < 1e-8
+            assert np.abs(so3_log(R) - gtsam.Rot3.Logmap(gtsam.Rot3(R))).max() < 1e-8

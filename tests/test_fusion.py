@@ -5,17 +5,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fusion.baselines import dead_reckoning, sequential_snapshot
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator, LateRecordError, UnknownAnchorError
-from fusion.evaluation import ate, bound_rms, cramer_rao, filtering_bound, nees_band, rpe
-from fusion.graph import BatchEstimator, FixedLagEstimator
-from fusion.results import read_tum
-from fusion.startup import InitialState
-from sensors import faults
-from sensors.errors import InputError
-from sensors.records import CcdDetection, ImuSample
-from sensors.scenario import PsdSchedule, preset, simulate
+from lumenpose.fusion.baselines import dead_reckoning, sequential_snapshot
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator, LateRecordError, UnknownAnchorError
+from lumenpose.fusion.evaluation import ate, bound_rms, cramer_rao, filtering_bound, nees_band, rpe
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
+from lumenpose.fusion.results import read_tum
+from lumenpose.fusion.startup import InitialState
+from lumenpose.sensors import faults
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.records import CcdDetection, ImuSample
+from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +63,8 @@ def test_one_emitter_at_a_time_still_gives_full_6dof_on_a_fast_flight():
 
 
 def _truth_init(sc, t0, sig=(1e-3, 1e-3, 1e-3, 5e-3, 5e-3, 5e-3, 0.05, 0.05, 0.05)):
-    from fusion.imu import bias_prior_sigmas
-    from fusion.startup import initial_state_from_truth
+    from lumenpose.fusion.imu import bias_prior_sigmas
+    from lumenpose.fusion.startup import initial_state_from_truth
 
     R, p, v, *_ = sc.truth_at(t0)
     return initial_state_from_truth(t0, R, p, v, [*sig, *bias_prior_sigmas(sc.config.imu)])
@@ -442,7 +442,7 @@ def test_baselines_snapshot_is_far_worse_than_fusion_when_moving(flight_ccd):
 
 def test_evaluation_of_the_truth_is_zero_and_tum_round_trips(tmp_path, hover_ccd):
     sc, _, tr = hover_ccd
-    from fusion.evaluation import truth_trajectory
+    from lumenpose.fusion.evaluation import truth_trajectory
 
     tt = truth_trajectory(tr.t_s, sc.truth_at, np.eye(15))
     assert ate(tt, sc.truth_at).pos_rmse_m == 0.0

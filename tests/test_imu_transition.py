@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import B, V, X
 
-from fusion.imu import (
+from lumenpose.fusion.imu import (
     Preintegration,
     epoch_transition,
     factor_transition,
     preintegration_params,
 )
-from sensors.imu import ImuSpec
+from lumenpose.sensors.imu import ImuSpec
 
 #: an IMU noisy enough that every preintegration covariance entry clears GTSAM's 1e-9
 #: "is it diagonal" test, so the factor's noise model is the full covariance
@@ -83,9 +83,9 @@ def test_gtsam_factor_noise_collapses_to_its_diagonal_at_short_epochs():
 def test_the_smoothers_imu_factor_keeps_the_full_covariance_at_short_epochs():
     """Where GTSAM's own factor turns Diagonal (above), the smoothers' factor carries the
     PIM's full residual covariance, and its error is the built-in factor's."""
-    from fusion.config import FusionConfig
-    from fusion.graph import _Factors
-    from sensors.scenario import preset, simulate
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.graph import _Factors
+    from lumenpose.sensors.scenario import preset, simulate
 
     pim, nav, bias = _pim(4, 2.0)
     cfg = FusionConfig.from_scenario(simulate(preset("hover", "ccd", 0.3), 0))

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from sensors.errors import LayoutError
-from sensors.layouts import (
+from lumenpose.sensors.errors import LayoutError
+from lumenpose.sensors.layouts import (
     Layout,
     ccd_paper_anchors,
     ccd_paper_layout,

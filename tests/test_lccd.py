@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from fusion.numerical import numerical_jacobian
-from sensors.errors import GeometryError, InputError
-from sensors.frames import transform_to
-from sensors.layouts import ccd_paper_anchors
-from sensors.lccd import LinearCcdSensor, Odiu
-from sensors.paper_tables import CCD_TABLE3_MM, CCD_TABLE4_MM, CCD_TABLE5, ccd_pose_set
+from lumenpose.fusion.numerical import numerical_jacobian
+from lumenpose.sensors.errors import GeometryError, InputError
+from lumenpose.sensors.frames import transform_to
+from lumenpose.sensors.layouts import ccd_paper_anchors
+from lumenpose.sensors.lccd import LinearCcdSensor, Odiu
+from lumenpose.sensors.paper_tables import CCD_TABLE3_MM, CCD_TABLE4_MM, CCD_TABLE5, ccd_pose_set
 
 SENSOR = LinearCcdSensor.paper()
 ANCHORS = ccd_paper_anchors()

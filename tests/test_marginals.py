@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from fusion.config import FusionConfig
-from fusion.graph import BatchEstimator, gtsam_state_marginals, state_marginals
-from fusion.marginals import NotAChainError, chain_marginals
-from sensors.scenario import preset, simulate
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.graph import BatchEstimator, gtsam_state_marginals, state_marginals
+from lumenpose.fusion.marginals import NotAChainError, chain_marginals
+from lumenpose.sensors.scenario import preset, simulate
 
 
 def _rel(a, ref):

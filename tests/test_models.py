@@ -2,12 +2,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from fusion.models import ccd_reading, psd_impact
-from fusion.models.chain import point_in_sensor
-from fusion.numerical import numerical_jacobian, numerical_pose_jacobian
-from sensors.frames import so3_exp
-from sensors.lccd import LinearCcdSensor
-from sensors.psd import PsdCamera
+from lumenpose.fusion.models import ccd_reading, psd_impact
+from lumenpose.fusion.models.chain import point_in_sensor
+from lumenpose.fusion.numerical import numerical_jacobian, numerical_pose_jacobian
+from lumenpose.sensors.frames import so3_exp
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.psd import PsdCamera
 
 CCD = LinearCcdSensor.paper()
 CAM = PsdCamera(cx_m=1e-4, cy_m=-5e-5)

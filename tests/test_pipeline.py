@@ -13,13 +13,13 @@ import numpy as np
 import zenoh
 from procs import wait_done
 
-from fusion.ekf import EkfEstimator
-from fusion.evaluation import ate
-from transport import codec
-from transport.anchors import config_from_doc
-from transport.logs import read_log
-from transport.session import make_config
-from transport.smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.transport import codec
+from lumenpose.transport.anchors import config_from_doc
+from lumenpose.transport.logs import read_log
+from lumenpose.transport.session import make_config
+from lumenpose.transport.smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
 
 
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
@@ -72,9 +72,9 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     assert e["batch"]["pos_rmse_mm"] < 3.0 and (tmp_path / "out").exists()
     assert os.path.exists(e["png"]) and os.path.exists(e["tum"])
     # smoothing the log == smoothing the simulator's records directly
-    from fusion.graph import BatchEstimator
-    from fusion.results import read_tum
-    from sensors.scenario import preset, simulate
+    from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.fusion.results import read_tum
+    from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("walk", "psd", 6.0), 1)
     direct = BatchEstimator(config_from_doc(a["anchors"]), covariances=False).run(sc.records)
@@ -123,8 +123,8 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
 def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     fuse = net.spawn("-v", "fuse", *net.flags(listen=True), "--max-s", "30")
     net.listening()
-    from sensors.scenario import preset, simulate
-    from transport.anchors import map_doc
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
 
     sc = simulate(preset("hover", "psd", 2.0), 3)
     bad = [
@@ -227,7 +227,7 @@ def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
         p = s.declare_publisher(
             f"{net.prefix}/a4/imu", congestion_control=zenoh.CongestionControl.BLOCK
         )
-        from sensors.records import ImuSample
+        from lumenpose.sensors.records import ImuSample
 
         for i in range(3000):
             p.put(codec.encode(ImuSample(i * 1e-3, np.zeros(3), np.array([0, 0, 9.81]))))
@@ -298,7 +298,7 @@ def test_publisher_killed_and_restarted_mid_run(net):
     wait_done(fuse, 10)
     after = [m for m in got if m.t_s > t_crash + 2.5]
     assert len(after) > 2000  # the node kept going and fused the restarted stream
-    from sensors.scenario import preset, simulate
+    from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("hover", "ccd", 9.0), 1)
     err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after]
@@ -340,7 +340,7 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     for p in (fuse, smooth):
         p.send_signal(signal.SIGTERM)
         wait_done(p, 10)
-    from sensors.scenario import preset, simulate
+    from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("walk", "psd", 8.0), 1)
 
@@ -356,11 +356,11 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
 
 
 def test_node_asks_for_a_missing_map_without_blocking_its_loop():
-    from sensors.imu import ImuSpec
-    from sensors.layouts import ccd_paper_layout
-    from sensors.records import ImuSample
-    from transport.anchors import map_doc
-    from transport.nodes import FusionNode
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import ccd_paper_layout
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.nodes import FusionNode
 
     prefix = "m" + os.urandom(4).hex()
     imu = codec.encode(ImuSample(0.001, np.zeros(3), np.array([0.0, 0.0, 9.81])))
@@ -382,10 +382,10 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
 
 
 def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses():
-    from sensors.records import ImuSample
-    from sensors.scenario import preset, simulate
-    from transport.anchors import map_doc
-    from transport.nodes import FusionNode
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.nodes import FusionNode
 
     sc = simulate(preset("hover", "ccd", 1.0), seed=3)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
@@ -433,10 +433,10 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     """Records of one key 150 ms of record time behind the other's (a starved process
     reads its keys in bursts): with the EKF's 50 ms window the smoother refuses the late
     IMU samples, with the fixed-lag default (300 ms) it refuses none and loses no state."""
-    from sensors.records import ImuSample
-    from sensors.scenario import preset, simulate
-    from transport.anchors import map_doc
-    from transport.nodes import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.nodes import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
 
     sc = simulate(preset("walk", "ccd", 3.0), seed=2)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
@@ -472,10 +472,10 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     published only when it moves on."""
     import struct
 
-    from sensors.records import ImuSample
-    from sensors.scenario import preset, simulate
-    from transport.anchors import map_doc
-    from transport.nodes import FusionNode
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.nodes import FusionNode
 
     sc = simulate(preset("flight", "ccd", 4.0), seed=2)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
@@ -508,7 +508,7 @@ def test_poses_after_the_last_truth_sample_are_not_scored_against_a_held_truth()
     """The live node's last poses come after the logged truth ends. ``truth_fn`` holds its
     last sample there, so the demo and ``smooth`` score only up to it (``t_max_s``): a
     perfect estimate at 1 m/s is 0 off, not up to 49 mm."""
-    from fusion.results import EstimatedTrajectory
+    from lumenpose.fusion.results import EstimatedTrajectory
 
     def msg(t):
         return codec.PoseMsg(t, np.array([t, 0.0, 0.0]), np.array([1.0, 0, 0, 0]),

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from fusion.numerical import numerical_jacobian
-from sensors.errors import GeometryError, InputError
-from sensors.psd import (
+from lumenpose.fusion.numerical import numerical_jacobian
+from lumenpose.sensors.errors import GeometryError, InputError
+from lumenpose.sensors.psd import (
     PsdCamera,
     anode_split,
     impact_from_anodes,

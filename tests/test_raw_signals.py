@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sensors.ccd_line import (
+from lumenpose.sensors.ccd_line import (
     NO_SPOT,
     OK,
     SATURATED,
@@ -15,9 +15,9 @@ from sensors.ccd_line import (
     simulate_lines,
     spot_crb_m,
 )
-from sensors.errors import InputError
-from sensors.psd import anode_split
-from sensors.psd_signal import (
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.psd import anode_split
+from lumenpose.sensors.psd_signal import (
     AdcSpec,
     Demodulator,
     FrequencyCollisionError,
@@ -149,10 +149,10 @@ def test_colliding_or_off_grid_frequencies_are_refused():
 
 
 def test_receiver_simulation_through_the_lens_recovers_the_impact_points():
-    from sensors.frames import rot_z
-    from sensors.layouts import psd_paper_emitters
-    from sensors.psd import PsdCamera
-    from sensors.psd_signal import simulate_receiver
+    from lumenpose.sensors.frames import rot_z
+    from lumenpose.sensors.layouts import psd_paper_emitters
+    from lumenpose.sensors.psd import PsdCamera
+    from lumenpose.sensors.psd_signal import simulate_receiver
 
     cam = PsdCamera(k1=-0.05)
     E = psd_paper_emitters()

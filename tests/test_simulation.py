@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from sensors.frames import so3_log
-from sensors.imu import G_WORLD, ImuSpec, synthesize_imu
-from sensors.records import CcdDetection, ImuSample, PsdObservation
-from sensors.scenario import preset, simulate
-from sensors.trajectory import SplineTrajectory, aggressive_flight, figure_eight, hover
+from lumenpose.sensors.frames import so3_log
+from lumenpose.sensors.imu import G_WORLD, ImuSpec, synthesize_imu
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.sensors.trajectory import SplineTrajectory, aggressive_flight, figure_eight, hover
 
 TRAJS = {
     "hover": hover((2.5, 2.5, 1.0), 10.0),
@@ -109,7 +109,7 @@ def test_psd_sequential_schedule_sees_one_emitter_per_window():
 
 
 def test_records_refuse_bad_values():
-    from sensors.errors import InputError
+    from lumenpose.sensors.errors import InputError
 
     with pytest.raises(InputError, match="non-finite"):
         ImuSample(0.0, [0, np.nan, 0], [0, 0, 9.81])

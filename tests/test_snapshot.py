@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from fusion.errors import DegenerateGeometryError
-from fusion.numerical import numerical_pose_jacobian
-from fusion.snapshot import (
+from lumenpose.fusion.errors import DegenerateGeometryError
+from lumenpose.fusion.numerical import numerical_pose_jacobian
+from lumenpose.fusion.snapshot import (
     cayley,
     ccd_fisher,
     ccd_ml_pose,
@@ -16,8 +16,8 @@ from fusion.snapshot import (
     rodrigues_transform,
     svd_transform,
 )
-from sensors.errors import InputError
-from sensors.frames import (
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import (
     matrix_to_paper_euler,
     rot_x,
     rot_y,
@@ -26,10 +26,15 @@ from sensors.frames import (
     so3_exp,
     transform_to,
 )
-from sensors.layouts import ccd_paper_anchors, psd_paper_emitters
-from sensors.lccd import LinearCcdSensor
-from sensors.paper_tables import CCD_POSES_SET, CCD_TABLE7_MM, CCD_TABLE8_DEG, ccd_pose_set
-from sensors.psd import PsdCamera
+from lumenpose.sensors.layouts import ccd_paper_anchors, psd_paper_emitters
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.paper_tables import (
+    CCD_POSES_SET,
+    CCD_TABLE7_MM,
+    CCD_TABLE8_DEG,
+    ccd_pose_set,
+)
+from lumenpose.sensors.psd import PsdCamera
 
 SENSOR = LinearCcdSensor.paper()
 ANCHORS = ccd_paper_anchors()

@@ -1,10 +1,10 @@
-"""The EKF's compiled update (fusion.update) against filterpy's dense Joseph form."""
+"""The EKF's compiled update (lumenpose.fusion.update) against filterpy's dense Joseph form."""
 
 import numpy as np
 import pytest
 from filterpy import kalman
 
-from fusion import update
+from lumenpose.fusion import update
 
 RNG = np.random.default_rng(5)
 

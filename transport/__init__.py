@@ -1,8 +1,8 @@
 """lumenpose transport over zenoh: wire codec, topics, processes, logs, the ``lumenpose`` CLI.
 
-- :mod:`transport.codec`: the versioned binary wire format (schema in its docstring).
-- :mod:`transport.topics`: key expressions; :mod:`transport.session`: zenoh configuration.
-- :mod:`transport.nodes`: simulated publisher, fusion node, recorder, replay.
-- :mod:`transport.logs`: MCAP writing/reading; :mod:`transport.smooth`: offline smoothing.
-- :mod:`transport.demo`: ``lumenpose demo``; :mod:`transport.cli`: the command line.
+- ``codec``: the versioned binary wire format (schema in its docstring).
+- ``topics``: key expressions; ``session``: zenoh configuration.
+- ``nodes``: simulated publisher, fusion node, recorder, replay.
+- ``logs``: MCAP writing/reading; ``smooth``: offline smoothing.
+- ``demo``: ``lumenpose demo``; ``cli``: the command line.
 """

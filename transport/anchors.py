@@ -6,11 +6,11 @@ from dataclasses import asdict
 
 import numpy as np
 
-from fusion.config import FusionConfig
-from sensors.imu import ImuSpec
-from sensors.layouts import Layout
-from sensors.lccd import LinearCcdSensor
-from sensors.psd import PsdCamera
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.layouts import Layout
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.psd import PsdCamera
 
 from .codec import DecodeError
 

@@ -12,6 +12,7 @@ import logging
 import sys
 import time
 
+from .. import __version__
 from .session import add_session_args, config_from_args, stop_event
 
 
@@ -55,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="lumenpose", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML file with defaults for the flags")
     ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--version", action="version", version=f"lumenpose {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
     ap.set_defaults(_commands=sub.choices)  # for --config: defaults go on the command's parser
 
@@ -124,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="the papers' tables (CCD and PSD)")
     p.add_argument("paper", choices=("ccd", "psd"))
-    p.add_argument("--json")
+    p.add_argument("--json", help="also write the tables to this JSON file")
+    p.add_argument("--trials", type=int, help="Monte-Carlo draws (psd; default 100)")
 
     p = sub.add_parser("relay", help="benchmark baseline: republish <agent>/imu as <agent>/pose")
     add_session_args(p)
@@ -198,17 +201,15 @@ def main(argv=None) -> int:
         print(json.dumps(rep, indent=1))
         return 0
     if args.cmd == "reproduce":
-        import runpy
-        from pathlib import Path
+        from importlib import import_module
 
-        script = (
-            Path(__file__).resolve().parents[1]
-            / "examples"
-            / ("reproduce_ccd_paper.py" if args.paper == "ccd" else "reproduce_psd_paper.py")
-        )
-        sys.argv = [str(script)] + (["--json", args.json] if args.json else [])
-        runpy.run_path(str(script), run_name="__main__")
-        return 0
+        paper = import_module(f"lumenpose.fusion.reproduce.{args.paper}_paper")
+        argv = ["--json", args.json] if args.json else []
+        if args.trials is not None:
+            if args.paper != "psd":
+                ap.error("--trials is for 'reproduce psd'")
+            argv += ["--trials", str(args.trials)]
+        return paper.main(argv)
     if args.cmd == "demo":
         from .demo import run_demo
 

@@ -34,8 +34,8 @@ from math import isfinite
 
 import numpy as np
 
-from sensors.errors import LumenposeError
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.errors import LumenposeError
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 MAGIC = b"LP"
 VERSION = 1
@@ -259,7 +259,7 @@ _view = np.frombuffer
 
 def imu_values(payload: bytes) -> tuple[float, ...] | None:
     """A whole, well-formed IMU message's floats ``(t_s, gyro (3), accel (3))``, for
-    :meth:`fusion.ekf.EkfEstimator.process_imu_values` (no record, no arrays: the node's
+    :meth:`lumenpose.fusion.ekf.EkfEstimator.process_imu_values` (no record, no arrays: the node's
     path at IMU rate); :class:`DecodeError` if one is not finite; None for any other
     payload (:func:`decode` it: the record, or the precise error)."""
     if len(payload) != _IMU_MSG.size or payload[:4] != _IMU_HDR:

@@ -21,15 +21,16 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from fusion.baselines import sequential_snapshot
-from fusion.evaluation import ate
+from lumenpose.fusion.baselines import sequential_snapshot
+from lumenpose.fusion.evaluation import ate
 
 from . import codec
 from .anchors import config_from_doc
-from .session import config_from_args
+from .session import config_from_args, wait_for_nodes
 from .smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
 
 AGENTS = (("ccd1", "ccd", "fdma"), ("psd1", "psd", "sequential"))
+NODES_READY_TIMEOUT_S = 300.0
 
 
 def _session_flags(args) -> list[str]:
@@ -43,7 +44,7 @@ def _session_flags(args) -> list[str]:
 
 def _spawn(cmd: list[str]) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "transport.cli", *cmd],
+        [sys.executable, "-m", "lumenpose.transport.cli", *cmd],
         stdin=subprocess.DEVNULL,
         start_new_session=True,
     )
@@ -81,7 +82,16 @@ def run_demo(args) -> int:
             s.declare_subscriber(
                 f"{args.prefix}/*/status", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
             )
-            time.sleep(1.5)
+            # the agents fly once the recorder and the fusion nodes take records (a node's
+            # first start after an install compiles its kernels: tens of seconds)
+            roles = {"record": 1, "fuse": 2 if getattr(args, "fixed_lag", False) else 1}
+            if not wait_for_nodes(s, args.prefix, roles, NODES_READY_TIMEOUT_S):
+                print(
+                    f"lumenpose demo: the recorder and fusion nodes were not ready after "
+                    f"{NODES_READY_TIMEOUT_S:g} s",
+                    file=sys.stderr,
+                )
+                return 1
             pubs = [
                 _spawn(
                     [

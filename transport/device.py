@@ -13,8 +13,8 @@ per unit (type 6: same ``t`` and anchor id, ``unit`` 0..3, the line indexed from
 CCD's inner end); per PSD integration window one RAWPSD block of anode samples (type 7).
 
 The publisher resynchronises on the sync word after garbage, a bad CRC or an impossible
-length (all counted), runs the raw-signal front-ends (``sensors.ccd_line.detect_spots``,
-``sensors.psd_signal.Demodulator``) and publishes IMU samples, CCD detections and PSD
+length (all counted), runs the raw-signal front-ends (``lumenpose.sensors.ccd_line.detect_spots``,
+``lumenpose.sensors.psd_signal.Demodulator``) and publishes IMU samples, CCD detections and PSD
 observations on the agent's keys, as the simulated publisher does (plus ``raw/ccd`` and
 ``raw/psd`` with ``--publish-raw``), serves the anchor map, and publishes its counters as
 JSON on ``<agent>/device/status`` once a second.
@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sensors.ccd_line import (
+from lumenpose.sensors.ccd_line import (
     OK,
     STATUS_NAMES,
     Exposure,
@@ -42,13 +42,13 @@ from sensors.ccd_line import (
     simulate_lines,
     spot_electrons,
 )
-from sensors.errors import InputError
-from sensors.frames import transform_to
-from sensors.layouts import Layout
-from sensors.lccd import LinearCcdSensor
-from sensors.psd import PsdCamera
-from sensors.psd_signal import Demodulator, simulate_receiver
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import transform_to
+from lumenpose.sensors.layouts import Layout
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.psd import PsdCamera
+from lumenpose.sensors.psd_signal import Demodulator, simulate_receiver
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import codec
 
@@ -245,7 +245,7 @@ def simulated_frames(
     of that exposure (spots at the exact readings of the true pose, photon statistics from
     ``exposure`` and the 1/d^2 law), or the anode samples of that PSD window (the emitters
     in view through the lens model; sent when the window ends)."""
-    from sensors.scenario import sensor_pose
+    from lumenpose.sensors.scenario import sensor_pose
 
     rng = np.random.default_rng(seed)
     exposure = exposure or Exposure()
@@ -396,8 +396,8 @@ def run_device_publisher(args) -> int:
 
     import zenoh
 
-    from sensors.imu import ImuSpec
-    from sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
 
     from .anchors import map_doc
     from .nodes import agent_publishers

@@ -24,17 +24,17 @@ import zenoh
 from numba import njit
 from scipy.spatial.transform import Rotation
 
-from fusion.config import FusionConfig
-from fusion.ekf import EkfEstimator
-from fusion.graph import FixedLagEstimator
-from sensors.errors import LumenposeError
-from sensors.records import CcdDetection, ImuSample, PsdObservation
-from sensors.scenario import PsdSchedule, preset, simulate
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.graph import FixedLagEstimator
+from lumenpose.sensors.errors import LumenposeError
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
 from .anchors import config_from_doc, map_doc
 from .progress import progress
-from .session import config_from_args, octet, stop_event
+from .session import announce_ready, config_from_args, octet, stop_event
 from .topics import agent_of, key
 
 log = logging.getLogger("lumenpose")
@@ -507,6 +507,7 @@ def run_fusion_node(args) -> int:
             reorder_s=None if args.reorder_ms is None else args.reorder_ms * 1e-3,
             estimator=getattr(args, "estimator", "ekf"),
         )
+        token = announce_ready(s, args.prefix, "fuse")  # noqa: F841 - alive while we run
         next_status = time.monotonic() + 1.0
         deadline = time.monotonic() + args.max_s if args.max_s else None
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
@@ -536,6 +537,7 @@ def run_recorder(args) -> int:
             f"{args.prefix}/**",
             lambda smp: q.put((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns())),
         )
+        token = announce_ready(s, args.prefix, "record")  # noqa: F841 - alive while we run
         deadline = time.monotonic() + args.max_s if args.max_s else None
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             try:

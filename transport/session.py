@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import threading
+from collections import Counter
 
 import zenoh
+
+from .topics import node_key
 
 
 def add_session_args(ap: argparse.ArgumentParser) -> None:
@@ -59,3 +63,34 @@ def stop_event() -> threading.Event:
 
 def octet(schema: str) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(schema)
+
+
+def announce_ready(session, prefix: str, role: str):
+    """Declare this process's liveliness token (:func:`topics.node_key`): it is ready.
+    Keep the returned token alive as long as the node runs."""
+    return session.liveliness().declare_token(node_key(prefix, role, os.getpid()))
+
+
+def wait_for_nodes(session, prefix: str, roles: dict[str, int], timeout_s: float) -> bool:
+    """Block until ``roles[r]`` nodes of each role ``r`` have announced themselves ready
+    (:func:`announce_ready`), or ``timeout_s`` passed; True if they all did."""
+    alive: set[str] = set()
+    lock, ready = threading.Lock(), threading.Event()
+
+    def on_token(sample) -> None:  # zenoh thread
+        k = str(sample.key_expr)
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(k)
+            else:
+                alive.discard(k)
+            n = Counter(a.split("/")[-2] for a in alive)
+            if all(n[r] >= want for r, want in roles.items()):
+                ready.set()
+
+    tokens = node_key(prefix, "*", "*")
+    sub = session.liveliness().declare_subscriber(tokens, on_token, history=True)
+    try:
+        return ready.wait(timeout_s)
+    finally:
+        sub.undeclare()

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusion.evaluation import ate
-from fusion.graph import BatchEstimator
-from fusion.results import EstimatedTrajectory
-from sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.graph import BatchEstimator
+from lumenpose.fusion.results import EstimatedTrajectory
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import codec
 from .anchors import config_from_doc

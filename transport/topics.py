@@ -7,6 +7,8 @@
     <prefix>/<agent>/truth                                 ground truth (simulated agents only)
     <prefix>/<agent>/anchors                               anchor map (queryable)
     <prefix>/<agent>/device/status                         device publisher counters (JSON, 1 Hz)
+    <prefix>/_node/<role>/<pid>                            liveliness token of a running node
+                                                           (``fuse``, ``record``), once ready
 
 The default prefix is ``lumenpose``; tests use a unique prefix each, so that runs on one
 machine (zenoh scouts peers by multicast on loopback) never see each other's topics.
@@ -29,3 +31,8 @@ def agent_of(prefix: str, key_expr: str) -> tuple[str, str]:
     rest = str(key_expr)[len(prefix) + 1 :]
     agent, _, kind = rest.partition("/")
     return agent, kind
+
+
+def node_key(prefix: str, role: str, ident: int | str) -> str:
+    """The liveliness token a node declares once it is ready to take records."""
+    return f"{prefix}/_node/{role}/{ident}"

@@ -1,8 +1,8 @@
 """CCD reading model: one unit ``u`` of the linear-CCD sensor reading one anchor ``X``.
 
-    z = h_u(p_s),   p_s = R_bs^T (R^T (X - t) - t_bs)             (fusion.models.chain)
+    z = h_u(p_s),   p_s = R_bs^T (R^T (X - t) - t_bs)             (lumenpose.fusion.models.chain)
 
-with ``h_u`` the ODIU's plane-crossing reading (``sensors.lccd``; paper geometry
+with ``h_u`` the ODIU's plane-crossing reading (``lumenpose.sensors.lccd``; paper geometry
 ``u1 = 75 - 50 (p_x - 75)/(p_z - 50)`` mm). The Jacobian rows are ``dh/dp_s`` times the
 chain's Jacobians. The same prediction feeds the EKF's scalar update and the GTSAM factor:
 a CCD unit is a 1-D pinhole (camera at the lens axis, optical axis along the unit's
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sensors.lccd import Odiu
+from lumenpose.sensors.lccd import Odiu
 
 from .chain import chain_row, point_in_sensor, robust_noise
 

@@ -1,6 +1,6 @@
 """PSD impact-point model: emitter ``X`` seen by the PSD camera on the body.
 
-    z = pi(p_s) = (f p_x / p_z + c_x, f p_y / p_z + c_y),   p_s from fusion.models.chain
+    z = pi(p_s) = (f p_x / p_z + c_x, f p_y / p_z + c_y),   p_s from lumenpose.fusion.models.chain
 
 (seed 001 Eq. 3; undistorted impact points). Jacobians are ``d pi / d p_s`` times the chain's.
 The GTSAM equivalent is the built-in ``GenericProjectionFactorCal3_S2`` with
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sensors.psd import PsdCamera
+from lumenpose.sensors.psd import PsdCamera
 
 from .chain import chain_row, point_in_sensor, robust_noise
 
