@@ -4,18 +4,25 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: test demo bench lint wheel-check clean
+.PHONY: test test-unit test-integration demo bench lint wheel-check clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	# compile the EKF's numba kernels once into their cache (~10 s), not in the first node
-	$(BIN)/python -c "from lumenpose.transport.nodes import warm_up_estimators as w; w()"
+	$(BIN)/python -c "from lumenpose.transport.fusion_node import warm_up_estimators as w; w()"
 	touch $(STAMP)
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q
+# unit tests: in-process (sensors, estimators, codec); integration: zenoh sessions, processes,
+# MCAP files, the examples and benchmarks run small
+test: test-unit test-integration
+
+test-unit: $(STAMP)
+	$(BIN)/python -m pytest -q tests/unit
+
+test-integration: $(STAMP)
+	$(BIN)/python -m pytest -q tests/integration
 
 demo: $(STAMP)
 	$(BIN)/lumenpose demo --out out
@@ -42,9 +49,16 @@ wheel-check: $(STAMP)
 	"$$tmp/venv/bin/lumenpose" demo --duration 5 --out demo && test -s demo/demo.mcap && \
 	echo "wheel-check: the installed wheel runs from $$tmp"
 
+# mypy reads the package by its installed names from a tree of links (it does not follow
+# the editable install's import hook)
+TYPECHECK := build/typecheck/lumenpose
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	mkdir -p $(TYPECHECK) && ln -sfn $(CURDIR)/lumenpose/__init__.py $(TYPECHECK)/__init__.py
+	for d in sensors fusion transport; do ln -sfn $(CURDIR)/$$d $(TYPECHECK)/$$d; done
+	MYPYPATH=build/typecheck $(BIN)/mypy -p lumenpose.sensors -p lumenpose.fusion
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

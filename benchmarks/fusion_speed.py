@@ -42,7 +42,7 @@ from lumenpose.fusion.graph import (
 )
 from lumenpose.fusion.imu import epoch_transition, factor_transition, preintegration_params
 from lumenpose.fusion.marginals import chain_marginals
-from lumenpose.sensors.records import CcdDetection, ImuSample
+from lumenpose.sensors.records import ImuSample, time_order
 from lumenpose.sensors.scenario import preset, simulate
 
 
@@ -80,13 +80,10 @@ def ekf_operations(sc, n_imu: int = 20000) -> dict:
                 ekf2._integrate_imu(recs[i])
             i += 1
         t0 = time.perf_counter()
-        ekf2._propagate_to(r.t_s)
+        ekf2._predict(r.t_s)
         t1 = time.perf_counter()
         before = ekf2.counters.readings_fused + ekf2.counters.gate_rejects
-        if isinstance(r, CcdDetection):
-            ekf2._update_ccd(r)
-        else:
-            ekf2._update_psd(r)
+        ekf2._update(ekf2._models[type(r)], r)
         t2 = time.perf_counter()
         t_prop += t1 - t0
         t_upd += t2 - t1
@@ -241,7 +238,7 @@ def custom_vs_builtin(duration: float = 10.0) -> dict:
     cfg = FusionConfig.from_scenario(sc, robust_k=None)
     ekf = EkfEstimator(cfg)
     tr = ekf.run(sc.records)
-    recs = sorted(sc.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
+    recs = sorted(sc.records, key=time_order)
     g_builtin, values, _ = build_batch_graph(cfg, recs, tr)
     g_custom, _, _ = build_batch_graph(cfg, recs, tr, custom_ccd=True)
     n_ccd = sum(

@@ -237,7 +237,7 @@ def node_ceiling(seconds: float) -> dict:
     """The node's own work without the network: a FusionNode in this process fed from its
     queue (one CCD flight), poses put on a session nobody listens to. Records/s, and the
     agents (1 kHz IMU + detections) that would make one core busy."""
-    from lumenpose.transport.nodes import FusionNode, warm_up_estimators
+    from lumenpose.transport.fusion_node import FusionNode, warm_up_estimators
 
     warm_up_estimators()  # as the node process does before it subscribes (kernels loaded)
     sc = simulate(preset("flight", "ccd", seconds), 1)

@@ -43,11 +43,11 @@ def sequential_snapshot(
                 ids = sorted(fresh)
                 Xw = np.array([config.layout.position(a) for a in ids])
                 U = np.array([fresh[a][1] for a in ids])
-                Rs, ts = ccd_two_stage(config.ccd_sensor, Xw, U, method)
+                Rs, ts = ccd_two_stage(config.require_ccd(), Xw, U, method)
             elif isinstance(r, PsdObservation) and len(fresh) >= 4:
                 ids = sorted(fresh)
                 Xw = np.array([config.layout.position(a) for a in ids])
-                Rs, ts = pnp(Xw, np.array([fresh[a][1] for a in ids]), config.psd_camera)
+                Rs, ts = pnp(Xw, np.array([fresh[a][1] for a in ids]), config.require_psd())
             else:
                 continue
         except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError):

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
@@ -67,6 +68,18 @@ class FusionConfig:
             body_t_sensor_m=c.body_t_sensor_m,
             **overrides,
         )
+
+    def require_ccd(self) -> LinearCcdSensor:
+        """The CCD sensor, or :class:`InputError` if this configuration has none."""
+        if self.ccd_sensor is None:
+            raise InputError("a CCD detection, but no ccd_sensor is configured")
+        return self.ccd_sensor
+
+    def require_psd(self) -> PsdCamera:
+        """The PSD camera, or :class:`InputError` if this configuration has none."""
+        if self.psd_camera is None:
+            raise InputError("a PSD observation, but no psd_camera is configured")
+        return self.psd_camera
 
     def describe(self) -> str:
         skip = {"layout", "ccd_sensor", "psd_camera"}

@@ -13,4 +13,19 @@ class NotConvergedError(LumenposeError, RuntimeError):
     """An iterative solver did not converge; the message says how far it got."""
 
 
-__all__ = ["DegenerateGeometryError", "InputError", "LumenposeError", "NotConvergedError"]
+class LateRecordError(LumenposeError, ValueError):
+    """A record older than the estimator's history horizon (or its applied window)."""
+
+
+class UnknownAnchorError(LumenposeError, KeyError):
+    """A record names an anchor/emitter id that is not in the layout."""
+
+
+__all__ = [
+    "DegenerateGeometryError",
+    "InputError",
+    "LateRecordError",
+    "LumenposeError",
+    "NotConvergedError",
+    "UnknownAnchorError",
+]

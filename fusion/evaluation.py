@@ -18,6 +18,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.records import Record, time_order
 
 from .config import FusionConfig
 from .results import EstimatedTrajectory
@@ -126,7 +127,7 @@ def cramer_rao(
     from .graph import build_batch_graph, state_marginals  # late: graph imports its users
 
     cfg = replace(config, robust_k=None)
-    recs = sorted(records, key=lambda r: (r.t_s, 0 if type(r).__name__ == "ImuSample" else 1))
+    recs = sorted(records, key=time_order)
     tt = truth_trajectory(times, truth, P0)
     graph, values, used = build_batch_graph(cfg, recs, tt, gated=False)
     covs = state_marginals(graph, values, len(used))
@@ -168,19 +169,21 @@ def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> Estimat
 
     sc = simulate(replace(scenario_config, imu=ImuSpec.ideal()), seed)
     lay = sc.layout
-    exact = []
+    exact: list[Record] = []
     for r in sc.records:
         if isinstance(r, ImuSample):
             exact.append(r)
             continue
         R, p = sensor_pose(scenario_config, r.t_s)
         if isinstance(r, CcdDetection):
+            assert sc.ccd_sensor is not None  # the scenario made CCD detections
             s, _ = sc.ccd_sensor.project(transform_to(R, p, lay.position(r.anchor_id)[None]))
             exact.append(
                 CcdDetection(r.t_s, r.anchor_id, np.where(r.valid, s[0], np.nan), r.sigma_m)
             )
         elif isinstance(r, PsdObservation):
             E = np.array([lay.position(int(i)) for i in r.emitter_ids])
+            assert sc.psd_camera is not None  # the scenario made PSD observations
             m = sc.psd_camera.project(transform_to(R, p, E))
             exact.append(PsdObservation(r.t_s, r.emitter_ids, m, r.covariances_m2))
     t0 = next(r.t_s for r in exact if not isinstance(r, ImuSample))

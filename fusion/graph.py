@@ -3,9 +3,9 @@
 State placement: **a state per optical record** (CCD detection or PSD window), joined by
 ``CombinedImuFactor`` (IMU preintegration, bias random walk). Every record is then fused at
 its own time exactly, with no interpolation model; the records come at 40-200 Hz, which
-keeps a 1 s window at 40-200 states (measured in ``benchmarks/fusion_speed.py``).
+keeps a 1 s window at 40-200 states.
 
-Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are 15-30x slower):
+Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are far slower):
 each CCD reading is a ``GenericProjectionFactorCal3_S2`` of its 1-D pinhole with the second
 image coordinate unweighted, each PSD impact point the same factor with the PSD's
 intrinsics (``lumenpose.fusion.models``; exactness is tested). Anchors are ``Point3``
@@ -17,22 +17,23 @@ Optical factors carry a Huber kernel (``robust_k``) against outliers.
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import math
-from dataclasses import replace
+from typing import Any
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
 
 from .config import FusionConfig
-from .ekf import EkfEstimator, LateRecordError
-from .imu import preintegration_params
+from .ekf import EkfEstimator
+from .errors import LateRecordError
+from .imu import gap_covariance, gap_part_s, preintegration_params
 from .marginals import NotAChainError, chain_marginals
-from .models import ccd_reading, psd_impact
+from .models import models_for
+from .models.ccd_reading import CcdReadingModel
+from .ordering import ReorderWindow
 from .results import EstimatedTrajectory
 from .startup import InitialState
 
@@ -42,26 +43,11 @@ class _Factors:
 
     def __init__(self, config: FusionConfig, custom_ccd: bool = False):
         self.config = config
-        self.custom_ccd = custom_ccd
         self.params = preintegration_params(config.imu, config.integration_sigma)
-        # across an IMU gap the held sample is integrated with the EKF's gap noise as the
-        # white-noise densities (the same sigma^2 g, sigma^2 g^3 / 3 the EKF adds)
-        gap = replace(
-            config.imu,
-            gyro_noise_rad_s_rthz=config.gap_gyro_sigma_rad_s,
-            accel_noise_m_s2_rthz=config.gap_accel_sigma_m_s2,
-        )
-        self.gap_params = preintegration_params(gap, config.integration_sigma)
-        self.bPs = gtsam.Pose3(
-            gtsam.Rot3(np.asarray(config.body_R_sensor, float)),
-            np.asarray(config.body_t_sensor_m, float),
-        )
+        self.models = models_for(config)
+        if custom_ccd and CcdDetection in self.models:  # Python CustomFactors (benchmarks)
+            self.models[CcdDetection] = CcdReadingModel(config, custom_factors=True)
         s = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
-        self._cams = (
-            [ccd_reading.unit_camera(u) for u in config.ccd_sensor.units]
-            if config.ccd_sensor is not None
-            else []
-        )
         self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, s)
 
     def priors(self, init: InitialState, k: int = 0) -> list:
@@ -78,65 +64,23 @@ class _Factors:
             ),
         ]
 
-    def imu(self, k: int, pim):
-        """``CombinedImuFactor`` with the PIM's full covariance. GTSAM's constructor takes
-        a "smart" Gaussian, which turns Diagonal when every off-diagonal entry is below
-        1e-9 (absolute), as over a few ms of IMU: the theta-p-v correlations were lost
-        (DESIGN.md pitfall). Measured on an 8 s CCD flight: same RMSE and CRB to 0.1 %."""
+    def imu(self, k: int, pim, gap_s: float = 0.0):
+        """``CombinedImuFactor`` with the PIM's full covariance, plus the IMU gap's noise
+        for ``gap_s`` seconds of held sample (:func:`~lumenpose.fusion.imu.gap_covariance`,
+        as the EKF adds it). GTSAM's constructor takes a "smart" Gaussian, which turns
+        Diagonal when every off-diagonal entry is below 1e-9 (absolute), as over a few ms of
+        IMU: the theta-p-v correlations were lost (DESIGN.md pitfall); this keeps them."""
+        c = self.config
         f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
-        full = gtsam.noiseModel.Gaussian.Covariance(pim.residualCovariance(), False)
-        return f.cloneWithNewNoiseModel(full)
+        cov = pim.residualCovariance()
+        if gap_s > 0:
+            cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
+        return f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(cov, False))
 
     def optical(self, record, pose_key: int, anchor_key, accepted=None) -> list:
-        """Factors of one optical record; ``anchor_key(anchor_id) -> key``; ``accepted``:
-        the readings that passed the EKF's gate (None: all)."""
-        c = self.config
-        out = []
-        if isinstance(record, CcdDetection):
-            use = record.valid if accepted is None else record.valid & accepted
-            if not use.any():
-                return out
-            lk = anchor_key(record.anchor_id)
-            for u in np.flatnonzero(use):
-                if self.custom_ccd:  # the Python CustomFactor on the same model (benchmarks)
-                    out.append(
-                        ccd_reading.custom_factor(
-                            c.ccd_sensor.units[u],
-                            float(record.readings_m[u]),
-                            record.sigma_m,
-                            pose_key,
-                            lk,
-                            np.asarray(c.body_R_sensor, float),
-                            np.asarray(c.body_t_sensor_m, float),
-                            c.robust_k,
-                        )
-                    )
-                    continue
-                out.append(
-                    ccd_reading.builtin_factor(
-                        c.ccd_sensor.units[u],
-                        float(record.readings_m[u]),
-                        record.sigma_m,
-                        pose_key,
-                        lk,
-                        self.bPs,
-                        c.robust_k,
-                        camera=self._cams[u],
-                    )
-                )
-        elif isinstance(record, PsdObservation):
-            use = np.ones(len(record.emitter_ids), bool) if accepted is None else accepted
-            for eid, m, cov, ok in zip(
-                record.emitter_ids, record.impacts_m, record.covariances_m2, use, strict=True
-            ):
-                if not ok:
-                    continue
-                out.append(
-                    psd_impact.builtin_factor(
-                        c.psd_camera, m, cov, pose_key, anchor_key(int(eid)), self.bPs, c.robust_k
-                    )
-                )
-        return out
+        """Factors of one optical record, by its model; ``anchor_key(anchor_id) -> key``;
+        ``accepted``: the readings that passed the EKF's gate (None: all)."""
+        return self.models[type(record)].factors(record, pose_key, anchor_key, accepted)
 
     def anchor_prior(self, key: int, anchor_id: int):
         return gtsam.PriorFactorPoint3(
@@ -145,40 +89,38 @@ class _Factors:
 
 
 class _EpochImu:
-    """The IMU samples of one epoch -> its PIM. The newest sample is held up to the epoch;
-    an epoch reaching more than ``imu_gap_s`` past the last real sample is integrated with
-    the gap noise (``_Factors.gap_params``), as the EKF does, or the factor would claim
-    the hold is an IMU measurement."""
+    """The IMU samples of one epoch -> its PIM and the IMU gap in it. The newest sample is
+    held up to the epoch; the part of the epoch more than ``imu_gap_s`` after the last real
+    sample is a gap (:func:`~lumenpose.fusion.imu.gap_part_s`, as the EKF counts it), whose
+    noise goes into the factor, or it would claim the hold is an IMU measurement."""
 
     def __init__(self, F: _Factors, t_s: float, last: ImuSample | None = None):
         self.F, self.t, self.last = F, t_s, last
         self.t_real = last.t_s if last is not None else t_s
         self.samples: list[tuple] = []
+        self.gap_s = 0.0
+
+    def _hold_to(self, t_s: float) -> None:
+        self.gap_s += gap_part_s(self.t, t_s, self.t_real, self.F.config.imu_gap_s)
 
     def add(self, r: ImuSample) -> None:
         if r.t_s > self.t:
+            self._hold_to(r.t_s)
             self.samples.append((r.accel_m_s2, r.gyro_rad_s, r.t_s - self.t))
             self.t = r.t_s
         self.last, self.t_real = r, max(self.t_real, r.t_s)
 
     def pim_to(self, t_s: float, bias):
+        """The epoch's PIM up to ``t_s`` and its gap seconds; the next epoch starts empty."""
         if t_s > self.t and self.last is not None:
+            self._hold_to(t_s)
             self.samples.append((self.last.accel_m_s2, self.last.gyro_rad_s, t_s - self.t))
             self.t = t_s
-        gap = t_s - self.t_real > self.F.config.imu_gap_s
-        pim = gtsam.PreintegratedCombinedMeasurements(
-            self.F.gap_params if gap else self.F.params, bias
-        )
+        pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, bias)
         for a, g, dt in self.samples:
             pim.integrateMeasurement(a, g, dt)
-        self.samples = []
-        return pim
-
-
-def _ids(record) -> list[int]:
-    if isinstance(record, CcdDetection):
-        return [record.anchor_id]
-    return [int(i) for i in record.emitter_ids]
+        self.samples, gap_s, self.gap_s = [], self.gap_s, 0.0
+        return pim, gap_s
 
 
 def _append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:
@@ -222,7 +164,7 @@ class BatchEstimator:
         stage = stage or (lambda _name: None)
         if records is not None:
             self.records.extend(records)
-        recs = sorted(self.records, key=lambda r: (r.t_s, 0 if isinstance(r, ImuSample) else 1))
+        recs = sorted(self.records, key=time_order)
         stage("ekf")
         ekf = EkfEstimator(self.config, self.initial)
         for r in recs:
@@ -253,8 +195,8 @@ class BatchEstimator:
 
 def state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
     """``(n, 15, 15)`` joint marginal covariances of ``[X(k), V(k), B(k)]``: in one sweep
-    along the chain (:func:`lumenpose.fusion.marginals.chain_marginals`, 2-7x faster than one query
-    per state), or from GTSAM's ``Marginals`` for a graph that is no chain."""
+    along the chain (:func:`lumenpose.fusion.marginals.chain_marginals`), or from GTSAM's
+    ``Marginals`` for a graph that is no chain."""
     try:
         return chain_marginals(graph, values, n)
     except NotAChainError:
@@ -325,7 +267,7 @@ def build_batch_graph(
             continue  # an optical record the EKF did not make an epoch of
         bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
         k += 1
-        graph.add(F.imu(k, imu.pim_to(r.t_s, bias)))
+        graph.add(F.imu(k, *imu.pim_to(r.t_s, bias)))
         acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
         for f in F.optical(r, X(k), key, acc):
             graph.add(f)
@@ -338,15 +280,15 @@ class FixedLagEstimator:
     An EKF runs alongside on the same records: it supplies the start-up, the initial guess
     of each new state, and the state to restart from if the smoother fails (an
     "Indeterminant linear system" poisons it; counted in ``resets``). Records wait
-    ``reorder_s`` in a heap so that slightly out-of-order ones are inserted in time order;
-    older ones raise :class:`~lumenpose.fusion.ekf.LateRecordError`.
+    ``reorder_s`` (a :class:`~lumenpose.fusion.ordering.ReorderWindow`) so that slightly
+    out-of-order ones are inserted in time order; older ones raise
+    :class:`~lumenpose.fusion.errors.LateRecordError`.
 
     The window moves in steps of ``config.lag_step_s``: every timestamp handed to the
     smoother is rounded down to a multiple of it, so states leave in bunches once a step
-    instead of one per update. GTSAM's smoother re-eliminates the whole window whenever it
-    marginalises (it orders the leaving keys first), which made that ~half of the cost per
-    state; with 0.1 s steps at 200 states/s it runs 2.2x faster than one state per update,
-    same estimates (``benchmarks/fusion_speed.py``).
+    instead of one per update: GTSAM's smoother re-eliminates the whole window whenever it
+    marginalises (it orders the leaving keys first). Same estimates; the speed-up is in
+    ``benchmarks/fusion_speed.py``.
 
     ``trajectory()`` gives each state's estimate as it leaves the window (taken just before
     the update that marginalises it: smoothed over the full lag; states still in the window
@@ -369,14 +311,13 @@ class FixedLagEstimator:
         self.ekf = EkfEstimator(config, initial)
         self.online = EstimatedTrajectory()
         self._smoothed: dict[int, tuple] = {}
-        self._heap: list = []
-        self._counter = itertools.count()
+        self._window = ReorderWindow(config.reorder_s)
         self._t_applied = -np.inf
         self.resets = 0
         self.late_refused = 0
         self._k = -1
         self._times: dict[int, float] = {}
-        self._smoother = None
+        self._smoother: Any = None  # a gtsam.IncrementalFixedLagSmoother once started
         self._last: ImuSample | None = None  # the newest IMU sample applied
 
     # -- public --------------------------------------------------------------------------
@@ -387,17 +328,12 @@ class FixedLagEstimator:
                 f"record at t={record.t_s:.6f} s arrived after the smoother "
                 f"passed t={self._t_applied:.6f} s"
             )
-        heapq.heappush(
-            self._heap,
-            (record.t_s, 0 if isinstance(record, ImuSample) else 1, next(self._counter), record),
-        )
-        newest = max(record.t_s, self._heap[0][0])
-        while self._heap and self._heap[0][0] <= newest - self.config.reorder_s:
-            self._apply(heapq.heappop(self._heap)[3])
+        for r, _ in self._window.push(record):
+            self._apply(r)
 
     def flush(self) -> None:
-        while self._heap:
-            self._apply(heapq.heappop(self._heap)[3])
+        for r, _ in self._window.flush():
+            self._apply(r)
 
     def run(self, records) -> EstimatedTrajectory:
         for r in records:
@@ -485,11 +421,13 @@ class FixedLagEstimator:
 
     def _anchor_key(self, aid: int, t: float, graph, values, stamps) -> int:
         if self.config.anchor_sigma_m > 0:  # surveyed anchors: one shared key per anchor
-            key, seen = self._anchor_keys.get(aid, (None, -np.inf))
-            new = key is None or t - seen > 0.5 * self.config.lag_s
-            if new:
+            prev = self._anchor_keys.get(aid)
+            new = prev is None or t - prev[1] > 0.5 * self.config.lag_s
+            if prev is None or new:
                 self._generation += 1
                 key = L(self._generation * 1000 + aid)
+            else:
+                key = prev[0]
         else:  # known anchors: a leaf key per observation keeps the graph a chain
             self._generation += 1
             key, new = L(self._generation * 1000 + aid), True
@@ -510,7 +448,7 @@ class FixedLagEstimator:
         k, t = self._k, r.t_s
         self._times[k] = t
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        graph.add(self.F.imu(k, self._imu.pim_to(t, self._bias_i)))
+        graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i)))
         nav = self.ekf.nav
         values.insert(X(k), nav.pose())
         values.insert(V(k), nav.velocity())

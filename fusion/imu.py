@@ -34,6 +34,25 @@ def bias_prior_sigmas(spec: ImuSpec) -> np.ndarray:
     )
 
 
+def gap_part_s(t0_s: float, t1_s: float, t_real_s: float, imu_gap_s: float) -> float:
+    """The part of ``[t0, t1]`` integrated on a held sample more than ``imu_gap_s`` after
+    the last real IMU sample ``t_real``: an IMU gap, where the hold is no measurement."""
+    return max(0.0, t1_s - max(t0_s, t_real_s + imu_gap_s))
+
+
+def gap_covariance(gap_s: float, gyro_sigma_rad_s: float, accel_sigma_m_s2: float) -> np.ndarray:
+    """The process noise of ``gap_s`` seconds of an IMU gap, in the preintegration's order
+    ``[theta, p, v, b_acc, b_gyro]`` (15x15): a random rotation rate and a random
+    acceleration of the given sigmas, ``sigma_g^2 g I``, ``sigma_a^2 g^3 / 3 I``,
+    ``sigma_a^2 g I``. Isotropic, so the same in the body and the world frame: the EKF adds
+    it to ``Q``, the smoothers to the IMU factor's covariance - one gap model."""
+    Q = np.zeros((15, 15))
+    Q[0:3, 0:3] = gyro_sigma_rad_s**2 * gap_s * np.eye(3)
+    Q[3:6, 3:6] = accel_sigma_m_s2**2 * gap_s**3 / 3.0 * np.eye(3)
+    Q[6:9, 6:9] = accel_sigma_m_s2**2 * gap_s * np.eye(3)
+    return Q
+
+
 def epoch_transition(
     pim, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias
 ) -> tuple[gtsam.NavState, np.ndarray, np.ndarray]:
@@ -51,7 +70,7 @@ def epoch_transition(
     ``residualCovariance`` (the preintegration covariance in the factor's residual
     coordinates, order ``[theta, p, v, b_acc, b_gyro]``) with the velocity block taken to
     the world frame. The same ``(Phi, Q)`` as linearising GTSAM's ``CombinedImuFactor``
-    (:func:`factor_transition`, tested) at a fifth of the cost - except that the built-in
+    (:func:`factor_transition`, tested) without building a factor - except that the built-in
     factor's noise model loses every off-diagonal entry when all are below 1e-9 (GTSAM's
     "smart" diagonal test, absolute), as they are over a few ms; ``Q`` keeps them, and so
     do the smoothers' IMU factors (``lumenpose.fusion.graph._Factors.imu``).
@@ -98,7 +117,7 @@ def factor_transition(
 ) -> tuple[gtsam.NavState, np.ndarray, np.ndarray]:
     """Reference for :func:`epoch_transition`: ``CombinedImuFactor`` linearised at the
     prediction. With whitened ``A_i dx_i + A_j dx_j = n``: ``Phi = -A_j^-1 A_i``,
-    ``Q = A_j^-1 A_j^-T``. Exact but ~120 us (building ``Values`` dominates)."""
+    ``Q = A_j^-1 A_j^-T``. Exact, and slow (it builds ``Values`` and a factor)."""
     from gtsam.symbol_shorthand import B, V, X
 
     nav_j = pim.predict(nav, bias)
@@ -115,207 +134,3 @@ def factor_transition(
     Aj = np.hstack([A[:, 9:18], A[:, 24:30]])
     Aj_inv = np.linalg.inv(Aj)
     return nav_j, -Aj_inv @ Ai, Aj_inv @ Aj_inv.T
-
-
-# -- the EKF's PIM, optionally fed lazily with its mean mirrored at IMU rate ------------------
-class Preintegration:
-    """GTSAM's ``PreintegratedCombinedMeasurements`` from an epoch state (``reset``), with
-    the state at the newest IMU time as a matrix (:meth:`predict_matrix`).
-
-    ``mirror=False``: samples go straight into the PIM and ``predict_matrix`` is GTSAM's
-    ``predict``. ``mirror=True`` (a live node, which wants that state after every sample):
-    per sample only a queue append and a compiled mirror of the PIM's mean - GTSAM's
-    ``TangentPreintegration`` update of ``[theta, p, v]`` (Forster et al. 2017, eq. 38,
-    on the tangent space as GTSAM 4.3 does it; tested equal), :func:`_tangent_step` - so
-    the state costs no GTSAM call. The PIM (mean, covariance, bias Jacobians) integrates
-    the queue, in the same order and so to the same numbers, when something asks for it
-    (:attr:`pim`: an epoch, a replay). Live, after a 1 ms sleep each GTSAM call costs ~10x
-    its hot time in cache misses; the queue at the epoch runs hot. Offline the mirror is
-    only extra work (~10 % of the EKF's time), hence the option."""
-
-    _FLUSH_AT = 256  # queued samples: a long optical blackout stays bounded
-
-    def __init__(
-        self, params, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias, mirror: bool = False
-    ):
-        self._pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
-        self.mirror = mirror
-        if not mirror:  # the PIM's own method: nothing in between
-            self.integrate = self._pim.integrateMeasurement
-        self._queue = np.empty((self._FLUSH_AT, 7))  # rows [accel, gyro, dt], in order
-        self._n = 0  # queued rows
-        self._mean = np.zeros(10)  # theta (3), p (3), v (3), delta t (s)
-        self._gravity = np.asarray(params.n_gravity, float)
-        self._M = np.empty((5, 5))  # the prediction, as NavState.matrix()
-        self._M_fresh = False  # _M is the prediction for the current mean
-        self.reset(nav, bias)
-
-    def reset(self, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias) -> None:
-        """Empty, from the epoch state ``nav`` with bias ``bias`` (the PIM's bias hat)."""
-        self._pim.resetIntegrationAndSetBias(bias)
-        self._nav, self._bias = nav, bias
-        if self.mirror:
-            self._n = 0
-            self._M_fresh = False
-            self._mean[:] = 0.0
-            self._bias_v = bias.vector()  # [acc, gyro]
-            self._nav_M = nav.matrix()
-
-    def integrate(self, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray, dt_s: float) -> None:
-        """One IMU sample (``mirror=False``: this is ``pim.integrateMeasurement``)."""
-        _queue_step(self._mean, self._queue, self._n, accel_m_s2, gyro_rad_s, dt_s, self._bias_v)
-        self._M_fresh = False
-        self._n += 1
-        if self._n == self._FLUSH_AT:
-            self._flush()
-
-    def integrate_values(self, v: tuple, dt_s: float) -> bool:
-        """One IMU sample as the wire's floats ``v = (t_s, gyro (3), accel (3))`` (mirror
-        only), and the prediction after it (:meth:`predict_matrix`), in one compiled call:
-        the live node's path. False (nothing done) if a value is not finite."""
-        if not self.mirror:
-            raise ValueError("integrate_values needs the mirror (mirror=True)")
-        if not _queue_step_values(
-            self._mean, self._queue, self._n, *v, dt_s, self._bias_v, self._nav_M,
-            self._gravity, self._M,
-        ):  # fmt: skip
-            return False
-        self._M_fresh = True
-        self._n += 1
-        if self._n == self._FLUSH_AT:
-            self._flush()
-        return True
-
-    @property
-    def pim(self):
-        """The GTSAM PIM with every sample integrated."""
-        if self._n:
-            self._flush()
-        return self._pim
-
-    @property
-    def delta_t_s(self) -> float:
-        return self._mean[9] if self.mirror else self._pim.deltaTij()
-
-    def predict_matrix(self) -> np.ndarray:
-        """``pim.predict(nav, bias).matrix()`` for the reset's ``nav`` and ``bias``; with
-        the mirror, computed by it into a 5x5 buffer that the next call overwrites."""
-        if not self.mirror:
-            return self._pim.predict(self._nav, self._bias).matrix()
-        if not self._M_fresh:
-            _tangent_predict(self._mean, self._nav_M, self._gravity, self._M)
-            self._M_fresh = True
-        return self._M
-
-    def _flush(self) -> None:
-        integrate = self._pim.integrateMeasurement
-        for row in self._queue[: self._n]:
-            integrate(row[0:3], row[3:6], row[6])
-        self._n = 0
-
-
-@njit(cache=True)
-def _exp_so3(x, y, z, R):
-    """Rodrigues: ``R = Exp([x, y, z])`` (3x3, in place)."""
-    t2 = x * x + y * y + z * z
-    if t2 < 1e-8:  # series to theta^4: below 1e-16 relative
-        s = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-        c = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
-    else:
-        t = np.sqrt(t2)
-        s = np.sin(t) / t
-        c = (1.0 - np.cos(t)) / t2
-    R[0, 0] = 1.0 - c * (y * y + z * z)
-    R[0, 1] = c * x * y - s * z
-    R[0, 2] = c * x * z + s * y
-    R[1, 0] = c * x * y + s * z
-    R[1, 1] = 1.0 - c * (x * x + z * z)
-    R[1, 2] = c * y * z - s * x
-    R[2, 0] = c * x * z - s * y
-    R[2, 1] = c * y * z + s * x
-    R[2, 2] = 1.0 - c * (x * x + y * y)
-
-
-@njit(cache=True)
-def _tangent_step(m, ax, ay, az, gx, gy, gz, dt, bias):
-    """One sample (accelerometer ``a``, gyro ``g``) into the preintegrated mean ``m =
-    [theta, p, v, dt_ij]`` (GTSAM's ``TangentPreintegration::UpdatePreintegrated``): with
-    ``a, w`` bias-corrected, ``R = Exp(theta)``,
-
-        theta += Jr(theta)^-1 w dt,   p += v dt + R a dt^2 / 2,   v += R a dt,
-
-    ``Jr^-1 = I + W/2 + (1/t^2 - (1 + cos t) / (2 t sin t)) W^2``, ``W = [theta]x``."""
-    R = np.empty((3, 3))
-    tx, ty, tz = m[0], m[1], m[2]
-    _exp_so3(tx, ty, tz, R)
-    a0, a1, a2 = ax - bias[0], ay - bias[1], az - bias[2]
-    w0, w1, w2 = (gx - bias[3]) * dt, (gy - bias[4]) * dt, (gz - bias[5]) * dt
-    h = 0.5 * dt * dt
-    for i in range(3):
-        an = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
-        m[3 + i] += m[6 + i] * dt + an * h
-        m[6 + i] += an * dt
-    t2 = tx * tx + ty * ty + tz * tz
-    if t2 < 1e-6:  # series to theta^4
-        d = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
-    else:
-        t = np.sqrt(t2)
-        d = 1.0 / t2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t))
-    # W w and W (W w) with W = [theta]x
-    c0, c1, c2 = ty * w2 - tz * w1, tz * w0 - tx * w2, tx * w1 - ty * w0
-    e0, e1, e2 = ty * c2 - tz * c1, tz * c0 - tx * c2, tx * c1 - ty * c0
-    m[0] = tx + w0 + 0.5 * c0 + d * e0
-    m[1] = ty + w1 + 0.5 * c1 + d * e1
-    m[2] = tz + w2 + 0.5 * c2 + d * e2
-    m[9] += dt
-
-
-@njit(cache=True)
-def _tangent_predict(m, N, g, out):
-    """``NavState.matrix()`` of GTSAM's ``predict`` from the epoch state ``N`` (its matrix)
-    with zero bias increment: ``R_j = R_i Exp(theta)``, ``p_j = p_i + R_i p + v_i T + g T^2
-    / 2``, ``v_j = v_i + R_i v + g T`` (``T = dt_ij``)."""
-    E = np.empty((3, 3))
-    _exp_so3(m[0], m[1], m[2], E)
-    T = m[9]
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = N[i, 0] * E[0, j] + N[i, 1] * E[1, j] + N[i, 2] * E[2, j]
-        out[i, 3] = (
-            N[i, 3]
-            + N[i, 0] * m[3]
-            + N[i, 1] * m[4]
-            + N[i, 2] * m[5]
-            + N[i, 4] * T
-            + 0.5 * g[i] * T * T
-        )
-        out[i, 4] = N[i, 4] + N[i, 0] * m[6] + N[i, 1] * m[7] + N[i, 2] * m[8] + g[i] * T
-    out[3:5, :] = 0.0
-    out[3, 3] = out[4, 4] = 1.0
-
-
-@njit(cache=True)
-def _queue_row_step(m, q, n, ax, ay, az, gx, gy, gz, dt, bias):
-    """Row ``n`` of the queue ``[accel, gyro, dt]``, then the mean's step."""
-    q[n, 0], q[n, 1], q[n, 2] = ax, ay, az
-    q[n, 3], q[n, 4], q[n, 5] = gx, gy, gz
-    q[n, 6] = dt
-    _tangent_step(m, ax, ay, az, gx, gy, gz, dt, bias)
-
-
-@njit(cache=True)
-def _queue_step(m, q, n, acc, gyro, dt, bias):
-    """:func:`_queue_row_step` from arrays."""
-    _queue_row_step(m, q, n, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], dt, bias)
-
-
-@njit(cache=True)
-def _queue_step_values(m, q, n, t, gx, gy, gz, ax, ay, az, dt, bias, N, g, out):
-    """:func:`_queue_row_step` from the wire's floats, then :func:`_tangent_predict` into
-    ``out``; False (nothing written) if a value is not finite."""
-    for x in (t, gx, gy, gz, ax, ay, az):
-        if not np.isfinite(x):
-            return False
-    _queue_row_step(m, q, n, ax, ay, az, gx, gy, gz, dt, bias)
-    _tangent_predict(m, N, g, out)
-    return True

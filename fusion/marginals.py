@@ -4,9 +4,9 @@ The batch graph is a chain with a border: states ``[X(k), V(k), B(k)]`` (15 dims
 only to their neighbours (``CombinedImuFactor``), and the anchors ``L(i)`` (3 dims each)
 to the states that saw them. Ordered state by state with the anchors last, the
 information matrix is an arrow: ``H = [[T, C], [C^T, A]]`` with ``T`` block tridiagonal.
-GTSAM's ``Marginals`` answers one query at a time on its Bayes tree (5.9 s for the 11 500
-states of a 60 s CCD flight, ``benchmarks/fusion_speed.py``); here the whole diagonal comes
-out of one forward and one backward sweep (2.4 s, 1.5 s warm; 4-7x faster up to 20 s).
+GTSAM's ``Marginals`` answers one query at a time on its Bayes tree; here the whole diagonal
+comes out of one forward and one backward sweep (the two timed side by side in
+``benchmarks/fusion_speed.py``).
 
 - Block Cholesky of ``T = L L^T`` (``L`` block lower bidiagonal), forward: ``L_k L_k^T =
   M_k``, ``G_k = L_k^-1 T_k,k+1``, ``M_k+1 = T_k+1,k+1 - G_k^T G_k``.

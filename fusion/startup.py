@@ -104,7 +104,7 @@ class SnapshotInitializer:
         residual exceeds ``OUTLIER_SIGMA`` times the residuals' robust scale (MAD, at least
         1: motion in the window inflates every residual) is dropped and the pose solved
         again."""
-        sensor = self.config.ccd_sensor
+        sensor = self.config.require_ccd()
         keep = np.ones(len(X), dtype=bool)
         for _ in range(max_rounds):
             sol = ccd_ml_pose(sensor, X[keep], U[keep], sig[keep])

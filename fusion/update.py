@@ -12,8 +12,7 @@ columns zero. With ``A = P H^T = P[:, :6] H6^T`` (15 x k) the update is
 
 - filterpy's ``kalman.update`` algebra (DESIGN.md: Joseph form) at rank k instead of
   through dense 15 x 15 products, and compiled: the same numbers to 1e-10 (tested against
-  filterpy), 2.2 us against filterpy's 17.4 us for two rows, which is the difference between
-  the filter running 30x and 50x real time (``benchmarks/fusion_speed.py``).
+  filterpy); what that is worth is in ``benchmarks/fusion_speed.py``.
 - ``K S K^T`` is computed as written, not folded into ``A K^T``: the Joseph form's
   point is to stay symmetric positive semi-definite when ``K`` is not exactly optimal.
 - The result is symmetrised exactly (upper triangle mirrored).

@@ -39,7 +39,8 @@ def outliers(
     frequencies confused), half a multipath offset (CCD: ``multipath_m`` on every reading;
     PSD: a quarter of it on each impact coordinate).
     Returns ``(records, corrupted indices)``."""
-    out, bad = [], []
+    out: list = []
+    bad: list[int] = []
     ids = np.asarray(anchor_ids)
     for r in records:
         if not isinstance(r, ImuSample) and rng.uniform() < fraction:

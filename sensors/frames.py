@@ -60,24 +60,26 @@ def quat_wxyz(R) -> np.ndarray:
     method, which takes the largest of ``|w|, |x|, |y|, |z|`` from the diagonal and the
     others from the off-diagonal sums, so it is exact for every rotation. The one
     matrix-to-quaternion conversion (wire, TUM files, the log)."""
-    M = np.asarray(R, dtype=float).tolist()
-    diag = (M[0][0] + M[1][1] + M[2][2], M[0][0], M[1][1], M[2][2])
-    k = max(range(4), key=diag.__getitem__)
-    if k == 0:
-        r = math.sqrt(1.0 + diag[0])
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, dtype=float).tolist()
+    tr = a + e + i
+    if tr >= a and tr >= e and tr >= i:  # |w| largest
+        r = math.sqrt(1.0 + tr)
         s = 0.5 / r
-        q = [0.5 * r, (M[2][1] - M[1][2]) * s, (M[0][2] - M[2][0]) * s, (M[1][0] - M[0][1]) * s]
-    else:
-        i = k - 1
-        j, m = (i + 1) % 3, (i + 2) % 3
-        r = math.sqrt(1.0 + M[i][i] - M[j][j] - M[m][m])
+        q = (0.5 * r, (h - f) * s, (c - g) * s, (d - b) * s)
+    elif a >= e and a >= i:  # |x|
+        r = math.sqrt(1.0 + a - e - i)
         s = 0.5 / r
-        q = [(M[m][j] - M[j][m]) * s, 0.0, 0.0, 0.0]
-        q[1 + i] = 0.5 * r
-        q[1 + j] = (M[j][i] + M[i][j]) * s
-        q[1 + m] = (M[m][i] + M[i][m]) * s
-    n = math.copysign(math.sqrt(sum(c * c for c in q)), q[0])  # unit, w >= 0
-    return np.array([c / n for c in q])
+        q = ((h - f) * s, 0.5 * r, (b + d) * s, (c + g) * s)
+    elif e >= i:  # |y|
+        r = math.sqrt(1.0 - a + e - i)
+        s = 0.5 / r
+        q = ((c - g) * s, (b + d) * s, 0.5 * r, (f + h) * s)
+    else:  # |z|
+        r = math.sqrt(1.0 - a - e + i)
+        s = 0.5 / r
+        q = ((d - b) * s, (c + g) * s, (f + h) * s, 0.5 * r)
+    n = math.copysign(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), q[0])
+    return np.array((q[0] / n, q[1] / n, q[2] / n, q[3] / n))  # unit, w >= 0
 
 
 def quat_wxyz_to_matrix(q) -> np.ndarray:

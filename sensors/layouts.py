@@ -31,7 +31,7 @@ from .errors import LayoutError
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    tomllib = None
+    tomllib = None  # type: ignore[assignment]
 
 _MM = 1e-3
 
@@ -83,6 +83,10 @@ class Layout:
             raise KeyError(f"unknown anchor id {anchor_id}")
         return self.positions_m[k[0]].copy()
 
+    def positions_by_id(self) -> dict[int, np.ndarray]:
+        """``{anchor id: world position (m)}`` (the arrays are rows of ``positions_m``)."""
+        return {int(i): p for i, p in zip(self.ids, self.positions_m, strict=True)}
+
     def entries(self) -> list[dict]:
         """One dict per anchor: ``id, x, y, z`` (m) and ``freq_hz`` where known."""
         out = []
@@ -131,7 +135,10 @@ def psd_paper_layout() -> Layout:
 
 # -- files -------------------------------------------------------------------------------------
 def _parse_rows(rows: list[tuple[str, dict]]) -> Layout:
-    ids, pos, fr, seen = [], [], [], {}
+    ids: list[int] = []
+    pos: list[list[float]] = []
+    fr: list[float] = []
+    seen: dict[int, str] = {}
     for where, row in rows:
         try:
             missing = [k for k in ("id", "x", "y", "z") if k not in row or row[k] in ("", None)]

@@ -39,6 +39,18 @@ from .errors import GeometryError, InputError
 _MM = 1e-3
 
 
+def odiu_reading(alpha, gamma, a_e, f):
+    """The reading ``s = a.e - f alpha / gamma`` of a point at ``p - a = alpha e + beta d +
+    gamma o`` (the 1-D pinhole; paper unit 1: ``u1 = 75 - 50 (p_x - 75)/(p_z - 50)`` mm).
+    Plain arithmetic: numpy broadcasts it, the filter's compiled kernel compiles it."""
+    return a_e - f * alpha / gamma
+
+
+def odiu_gradient(alpha, gamma, e, o, f):
+    """``d s / d p = -f (gamma e - alpha o) / gamma^2`` of :func:`odiu_reading`."""
+    return (-f / (gamma * gamma)) * (gamma * e - alpha * o)
+
+
 @dataclass(frozen=True)
 class Odiu:
     """One CCD + cylindrical lens, all in the sensor frame (metres).
@@ -61,6 +73,7 @@ class Odiu:
     optical_axis: np.ndarray = field(init=False, repr=False)
     focal_length_m: float = field(init=False)
     range_m: tuple[float, float] = field(init=False)
+    _a_e: float = field(init=False, repr=False)  # lens_a . axis
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -116,7 +129,7 @@ class Odiu:
         alpha = q @ self.axis
         gamma = q @ self.optical_axis
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = self.lens_a @ self.axis - self.focal_length_m * alpha / gamma
+            s = odiu_reading(alpha, gamma, self._a_e, self.focal_length_m)
         return np.where(np.abs(gamma) > 1e-300, s, np.nan)
 
     def in_front(self, p: np.ndarray) -> np.ndarray:
@@ -136,25 +149,11 @@ class Odiu:
         return lo + (np.floor((s - lo) / q) + 0.5) * q
 
     def reading_jacobian(self, p: np.ndarray) -> np.ndarray:
-        """d reading / d p (N, 3): ``-f (e gamma - o alpha) / gamma^2``."""
+        """d reading / d p (N, 3): ``-f (gamma e - alpha o) / gamma^2``."""
         q = p - self.lens_a
-        alpha = q @ self.axis
-        gamma = q @ self.optical_axis
-        return (-self.focal_length_m / gamma**2)[:, None] * (
-            np.outer(gamma, self.axis) - np.outer(alpha, self.optical_axis)
-        )
-
-    def reading_and_jacobian_1(self, p: np.ndarray) -> tuple[float, np.ndarray, bool]:
-        """Fast path for one point (3,): ``(reading, d reading / d p (3,), in_front)``."""
-        q = p - self.lens_a
-        alpha = float(q @ self.axis)
-        gamma = float(q @ self.optical_axis)
-        if abs(gamma) < 1e-300:
-            return float("nan"), np.zeros(3), False
-        f = self.focal_length_m
-        s = self._a_e - f * alpha / gamma
-        J = (-f / (gamma * gamma)) * (gamma * self.axis - alpha * self.optical_axis)
-        return s, J, gamma > 1e-9
+        alpha = (q @ self.axis)[:, None]
+        gamma = (q @ self.optical_axis)[:, None]
+        return odiu_gradient(alpha, gamma, self.axis, self.optical_axis, self.focal_length_m)
 
     def plane(self, s: float) -> tuple[np.ndarray, float]:
         """The plane ``n.x = offset`` (unit ``n``) that contains every point with reading ``s``."""
@@ -172,7 +171,8 @@ def _paper_units() -> tuple[Odiu, ...]:
         ([-60, 0, 0], [-90, 0, 0], [-75, -30, 50], [-75, 30, 50]),
         ([0, -60, 0], [0, -90, 0], [30, -75, 50], [-30, -75, 50]),
     ]
-    return tuple(Odiu(*(np.array(v, dtype=float) * _MM for v in row)) for row in t1)
+    m = [[np.array(v, dtype=float) * _MM for v in row] for row in t1]
+    return tuple(Odiu(ccd_in, ccd_out, a, b) for ccd_in, ccd_out, a, b in m)
 
 
 @dataclass(frozen=True)

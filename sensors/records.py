@@ -13,6 +13,7 @@ monotonic clock per agent), never the time it was sent. Arrays are numpy, SI uni
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,9 +28,12 @@ def _vec(x, n: int, name: str) -> np.ndarray:
     return a
 
 
+_set = object.__setattr__  # the frozen records' constructors set their checked fields
+
+
 def _time(t) -> float:
     t = float(t)
-    if not np.isfinite(t):
+    if not math.isfinite(t):
         raise InputError(f"t_s must be finite, got {t!r}")
     return t
 
@@ -41,30 +45,14 @@ class ImuSample:
     accel_m_s2: np.ndarray  # (3,) specific force, body frame
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "t_s", _time(self.t_s))
+        t = _time(self.t_s)
         g = _vec(self.gyro_rad_s, 3, "gyro_rad_s")
         a = _vec(self.accel_m_s2, 3, "accel_m_s2")
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
-            raise InputError(f"IMU sample at t={self.t_s} has non-finite values")
-        object.__setattr__(self, "gyro_rad_s", g)
-        object.__setattr__(self, "accel_m_s2", a)
-
-    @classmethod
-    def of_values(cls, v) -> ImuSample:
-        """From the wire's floats ``(t_s, gyro (3), accel (3))``, checked."""
-        if len(v) != 7:
-            raise InputError(f"IMU sample as values needs 7 floats (t, gyro, accel), got {len(v)}")
-        return cls(v[0], np.array(v[1:4], dtype=float), np.array(v[4:7], dtype=float))
-
-    @classmethod
-    def trusted(cls, t_s: float, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> ImuSample:
-        """Without the checks, for a decoder that has already made them (finite float64
-        arrays of shape (3,), finite float time): 5x cheaper on the node's hot path."""
-        obj = object.__new__(cls)
-        object.__setattr__(obj, "t_s", t_s)
-        object.__setattr__(obj, "gyro_rad_s", gyro_rad_s)
-        object.__setattr__(obj, "accel_m_s2", accel_m_s2)
-        return obj
+        if not (np.isfinite(g).all() and np.isfinite(a).all()):
+            raise InputError(f"IMU sample at t={t} has non-finite values")
+        _set(self, "t_s", t)
+        _set(self, "gyro_rad_s", g)
+        _set(self, "accel_m_s2", a)
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,3 +107,9 @@ class PsdObservation:
 
 
 Record = ImuSample | CcdDetection | PsdObservation
+
+
+def time_order(record) -> tuple[float, int]:
+    """The one order of records: by time, and at equal times an IMU sample (0) before an
+    optical record (1) - the sample belongs to the interval that ends at that time."""
+    return (record.t_s, 0 if type(record) is ImuSample else 1)

@@ -24,7 +24,7 @@ from .imu import ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
 from .lccd import LinearCcdSensor
 from .psd import PsdCamera
-from .records import CcdDetection, ImuSample, PsdObservation, Record
+from .records import CcdDetection, ImuSample, PsdObservation, Record, time_order
 from .trajectory import Trajectory, aggressive_flight, figure_eight, hover
 
 PSD_REFERENCE_DISTANCE_M = 2.478
@@ -148,14 +148,16 @@ def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
     if config.sensor == "ccd":
         layout = config.layout or ccd_paper_layout()
         sensor, camera = LinearCcdSensor.paper(), None
-        optical = ccd_detections(config, sensor, layout, rng)
+        optical: list[CcdDetection] | list[PsdObservation] = ccd_detections(
+            config, sensor, layout, rng
+        )
     elif config.sensor == "psd":
         layout = config.layout or psd_paper_layout()
         sensor, camera = None, PsdCamera.paper()
         optical = psd_observations(config, camera, layout, rng)
     else:
         raise ValueError(f"sensor must be 'ccd' or 'psd', got {config.sensor!r}")
-    records: list[Record] = sorted([*imu.samples, *optical], key=lambda r: r.t_s)
+    records: list[Record] = sorted([*imu.samples, *optical], key=time_order)
     return Scenario(config, records, imu, layout, sensor, camera)
 
 

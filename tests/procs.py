@@ -13,7 +13,23 @@ import uuid
 import pytest
 import zenoh
 
-from lumenpose.transport.session import make_config
+from lumenpose.transport.session import make_config, wait_for_nodes
+
+#: how long a test waits for a condition: generous, since a busy machine starts a process
+#: (imports, compiled kernels loaded) in seconds, not the usual fraction of one
+DEADLINE_S = 120.0
+
+
+def wait_until(cond, what: str, timeout_s: float = DEADLINE_S, poll_s: float = 0.05):
+    """Poll ``cond()`` until it returns something true (returned), or fail saying ``what``."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() > t_end:
+            pytest.fail(f"{what}: not after {timeout_s:g} s")
+        time.sleep(poll_s)
 
 
 def free_port() -> int:
@@ -22,15 +38,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_port(port: int, timeout_s: float = 20.0) -> None:
-    """Wait until a spawned process listens (its imports take a second or two)."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
+def wait_port(port: int, timeout_s: float = DEADLINE_S) -> None:
+    """Wait until a spawned process listens (its imports take a second or more)."""
+
+    def listens() -> bool:
         with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    pytest.fail(f"nothing listens on port {port} after {timeout_s} s")
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    wait_until(listens, f"something listening on port {port}", timeout_s, 0.1)
 
 
 class Net:
@@ -66,6 +81,12 @@ class Net:
 
     def session(self):
         return zenoh.open(make_config("peer", connect=[self.hub], multicast=False))
+
+    def wait_ready(self, session, roles: dict[str, int], timeout_s: float = DEADLINE_S):
+        """Until the spawned nodes of ``roles`` (e.g. ``{"fuse": 1}``) have announced that
+        they take records (their liveliness tokens)."""
+        if not wait_for_nodes(session, self.prefix, roles, timeout_s):
+            pytest.fail(f"nodes {roles} not ready after {timeout_s:g} s")
 
     def close(self):
         for p in self.procs:

@@ -170,18 +170,27 @@ def main(argv=None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    from . import nodes
 
     if args.cmd == "simulate":
-        return nodes.run_simulated_publisher(args)
+        from .publisher import run_simulated_publisher
+
+        return run_simulated_publisher(args)
     if args.cmd == "fuse":
-        return nodes.run_fusion_node(args)
+        from .fusion_node import run_fusion_node
+
+        return run_fusion_node(args)
     if args.cmd == "record":
-        return nodes.run_recorder(args)
+        from .recorder import run_recorder
+
+        return run_recorder(args)
     if args.cmd == "replay":
-        return nodes.run_replay(args)
+        from .recorder import run_replay
+
+        return run_replay(args)
     if args.cmd == "relay":
-        return nodes.run_relay(args)
+        from .relay import run_relay
+
+        return run_relay(args)
     if args.cmd == "router":
         import zenoh
 
@@ -224,8 +233,9 @@ def main(argv=None) -> int:
     if args.cmd == "device-frames":
         from .device import simulated_frames
         from .progress import progress
+        from .publisher import scenario_from_args
 
-        sc = nodes.scenario_from_args(args)
+        sc = scenario_from_args(args)
         frames = progress(simulated_frames(sc, args.seed), desc="device-frames", unit="frame")
         with open(args.out, "wb") as f:
             n = sum(f.write(frame) > 0 for _, frame in frames)

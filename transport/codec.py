@@ -58,14 +58,11 @@ _CCD = struct.Struct("<dIdB")
 _PSD_HEAD = struct.Struct("<dB")
 _PSD_ITEM = struct.Struct("<Iddddd")
 _POSE = struct.Struct("<d3d4d3d21dB")
-_POSE_HEAD = struct.Struct("<d3d4d3d")  # t, p, q, v: what changes at IMU rate
-_POSE_TAIL = struct.Struct("<21dB")  # cov, flags: what changes once per epoch
-_IMU_MSG = struct.Struct("<2sBB7d")  # a whole IMU message, header included
-_IMU_VALUES = struct.Struct("<7d")  # its body: t, gyro, accel
 _RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
 _COUNT = struct.Struct("<H")
 _IU = np.triu_indices(6)
+_IU_FLAT = np.ravel_multi_index(_IU, (6, 6))  # the upper triangle, row-major
 
 
 class DecodeError(LumenposeError, ValueError):
@@ -140,14 +137,13 @@ def _hdr(t: int) -> bytes:
     return _HDR.pack(MAGIC, VERSION, t)
 
 
-_IMU_HDR = _hdr(IMU)
-_POSE_HDR = _hdr(POSE)
+_IMU_HDR, _POSE_HDR = _hdr(IMU), _hdr(POSE)
 
 
 def encode(msg) -> bytes:
     """Bytes of one record/message (see the module docstring for the layout)."""
     if isinstance(msg, ImuSample):
-        return _hdr(IMU) + _IMU.pack(msg.t_s, *msg.gyro_rad_s, *msg.accel_m_s2)
+        return _IMU_HDR + _IMU.pack(msg.t_s, *msg.gyro_rad_s.tolist(), *msg.accel_m_s2.tolist())
     if isinstance(msg, CcdDetection):
         r = msg.readings_m
         return (
@@ -161,7 +157,7 @@ def encode(msg) -> bytes:
             out.append(_PSD_ITEM.pack(int(i), m[0], m[1], c[0, 0], c[0, 1], c[1, 1]))
         return b"".join(out)
     if isinstance(msg, PoseMsg):
-        return _hdr(POSE) + _pose_body(msg)
+        return _POSE_HDR + _pose_body(msg)
     if isinstance(msg, ImuBatch):
         n = _batch_size("imubatch", len(msg.samples))
         return b"".join(
@@ -181,23 +177,9 @@ def encode(msg) -> bytes:
 
 
 def _pose_body(msg: PoseMsg) -> bytes:
-    """Head (t, p, q, v: 11 little-endian f8) + :func:`pose_tail`."""
-    head = _POSE_HEAD.pack(msg.t_s, *msg.p_m, *msg.q_wxyz, *msg.v_m_s)
-    return head + pose_tail(msg.cov, msg.flags)
-
-
-def pose_tail(cov, flags: int = 0) -> bytes:
-    """The end of a POSE body: the upper triangle of the 6x6 pose covariance (21 f8,
-    row-major) and the flags. The node packs it once per epoch and puts it after every
-    IMU-rate head."""
-    return _POSE_TAIL.pack(*np.asarray(cov)[_IU].tolist(), flags)
-
-
-def pose_payload(bodies: list[bytes]) -> bytes:
-    """One POSE message for one body, else one POSEBATCH."""
-    if len(bodies) == 1:
-        return _POSE_HDR + bodies[0]
-    return b"".join([_hdr(POSEBATCH), _COUNT.pack(_batch_size("posebatch", len(bodies)))] + bodies)
+    """t, p, q_wxyz, v, the upper triangle of the 6x6 covariance (row-major), flags."""
+    head = np.concatenate([msg.p_m, msg.q_wxyz, msg.v_m_s, np.asarray(msg.cov).ravel()[_IU_FLAT]])
+    return _POSE.pack(msg.t_s, *head.tolist(), msg.flags)
 
 
 def _batch_size(name: str, n: int) -> int:
@@ -230,8 +212,8 @@ def encode_json(msg_type: int, doc: dict) -> bytes:
     return _hdr(msg_type) + json.dumps(doc, separators=(",", ":")).encode()
 
 
-def _finite(name: str, *vals) -> None:
-    if not np.all(np.isfinite(np.asarray(vals, dtype=float))):
+def _finite(name: str, *vals: float) -> None:
+    if not all(map(isfinite, vals)):
         raise DecodeError(f"{name}: non-finite value")
 
 
@@ -254,40 +236,17 @@ def peek_type(payload: bytes) -> int:
     return t
 
 
-_view = np.frombuffer
-
-
-def imu_values(payload: bytes) -> tuple[float, ...] | None:
-    """A whole, well-formed IMU message's floats ``(t_s, gyro (3), accel (3))``, for
-    :meth:`lumenpose.fusion.ekf.EkfEstimator.process_imu_values` (no record, no arrays: the node's
-    path at IMU rate); :class:`DecodeError` if one is not finite; None for any other
-    payload (:func:`decode` it: the record, or the precise error)."""
-    if len(payload) != _IMU_MSG.size or payload[:4] != _IMU_HDR:
-        return None
-    v = _IMU_VALUES.unpack_from(payload, _HDR.size)
-    if not all(map(isfinite, v)):
-        raise DecodeError("imu: non-finite value")
-    return v
-
-
-def _imu_sample(b: bytes, t_s: float) -> ImuSample:
-    """The sample of a whole IMU message whose floats :func:`imu_values` checked, its
-    vectors read-only views of ``b`` (half the cost of new arrays on a node's cold path)."""
-    return ImuSample.trusted(t_s, _view(b, "<f8", 3, 12), _view(b, "<f8", 3, 36))
-
-
 def decode(payload) -> object:
     """The record/message in ``payload`` (bytes-like), or :class:`DecodeError`."""
     b = bytes(payload)
-    v = imu_values(b)  # the common case, 2.5x cheaper
-    if v is not None:
-        return _imu_sample(b, v[0])
     t = peek_type(b)
     body = memoryview(b)[_HDR.size :]
     try:
-        if t == IMU:  # a well-sized one took the fast path above
+        if t == IMU:
             _size("imu", len(body), _IMU.size)
-            return _imu_sample(b, imu_values(b)[0])
+            v = _IMU.unpack(body)
+            _finite("imu", *v)
+            return ImuSample(v[0], np.array(v[1:4]), np.array(v[4:7]))
         if t == CCD:
             if len(body) < _CCD.size:
                 raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")
@@ -337,9 +296,7 @@ def decode(payload) -> object:
                 raise DecodeError("imubatch: non-finite value")
             if n > 1 and not np.all(np.diff(a[:, 0]) > 0):
                 raise DecodeError("imubatch: sample times are not increasing")
-            return ImuBatch(
-                tuple(ImuSample.trusted(float(r[0]), r[1:4].copy(), r[4:7].copy()) for r in a)
-            )
+            return ImuBatch(tuple(ImuSample(r[0], r[1:4], r[4:7]) for r in a))
         if t == POSEBATCH:
             n = _count("posebatch", body, _POSE.size)
             return PoseBatch(

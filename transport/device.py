@@ -400,8 +400,8 @@ def run_device_publisher(args) -> int:
     from lumenpose.sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
 
     from .anchors import map_doc
-    from .nodes import agent_publishers
-    from .session import config_from_args, stop_event
+    from .publisher import agent_publishers
+    from .session import announce_ready, config_from_args, stop_event
 
     stop = stop_event()
     if args.layout:
@@ -424,6 +424,7 @@ def run_device_publisher(args) -> int:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors, extra)
         time.sleep(args.startup_s)
         pubs["anchors"].put(anchors)
+        token = announce_ready(s, args.prefix, "device")  # noqa: F841 - reading from now on
         t_wall0 = t_rec0 = None
         next_status = time.monotonic() + 1.0
 

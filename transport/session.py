@@ -65,6 +65,19 @@ def octet(schema: str) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(schema)
 
 
+def reliable_publisher(session, key_expr: str, msg_type: int):
+    """A publisher of one lumenpose message type: reliable, and blocking rather than
+    dropping under congestion (DESIGN.md: ``DROP`` lost up to half the messages)."""
+    from .codec import encoding_schema
+
+    return session.declare_publisher(
+        key_expr,
+        encoding=octet(encoding_schema(msg_type)),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
 def announce_ready(session, prefix: str, role: str):
     """Declare this process's liveliness token (:func:`topics.node_key`): it is ready.
     Keep the returned token alive as long as the node runs."""

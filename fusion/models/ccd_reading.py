@@ -18,9 +18,15 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from lumenpose.sensors.lccd import Odiu
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.lccd import Odiu, odiu_gradient, odiu_reading
+from lumenpose.sensors.records import CcdDetection
 
+from .base import EkfRows, MeasurementModel, anchor_covariance, check_anchors
 from .chain import chain_row, point_in_sensor, robust_noise
+
+_reading = njit(cache=True)(odiu_reading)  # the sensor's own formulas, compiled
+_gradient = njit(cache=True)(odiu_gradient)
 
 #: sigma of the built-in factor's second image coordinate, which the 1-D pinhole does not
 #: measure. A zero precision is exact but makes ISAM2's Cholesky report an indeterminate
@@ -76,10 +82,10 @@ def predict_stack(
     """Fast path for the filter: readings of units ``rows`` at once (compiled).
 
     Returns ``(z (k,), H_pose (k, 6), H_anchor (k, 3), in_front (k,))``. Per unit, with
-    ``q = p_s - a``, ``alpha = q.e``, ``gamma = q.o``: ``z = a.e - f alpha / gamma`` and
-    ``dz/dp_s = -f (gamma e - alpha o) / gamma^2`` (``Odiu.reading_and_jacobian_1``). With
-    ``g = R_bs dz/dp_s``: ``H_pose = [g x p_b, -g]`` (``g^T [p_b]x = (g x p_b)^T``) and
-    ``H_anchor = g^T R^T`` - the same numbers as :func:`predict` (tested). A unit behind
+    ``q = p_s - a``, ``alpha = q.e``, ``gamma = q.o``: the sensor's
+    :func:`~lumenpose.sensors.lccd.odiu_reading` and ``odiu_gradient``, through the chain
+    (:func:`~lumenpose.fusion.models.chain.chain_row`) - the same numbers as :func:`predict`
+    (tested). A unit behind
     its lens (``gamma <= 1e-9``, or not finite) is reported ``in_front = False``: never
     fused."""
     return _stack_kernel(
@@ -105,9 +111,8 @@ def _stack_kernel(lens_a, axis, optical_axis, a_e, focal_m, rows, R, t, R_bs, t_
         front[r] = gamma > 1e-9
         if not front[r]:
             gamma = 1.0  # behind the lens: reported, never fused
-        f = focal_m[u]
-        z[r] = a_e[u] - f * alpha / gamma
-        dh = (-f / (gamma * gamma)) * (gamma * axis[u] - alpha * optical_axis[u])
+        z[r] = _reading(alpha, gamma, a_e[u], focal_m[u])
+        dh = _gradient(alpha, gamma, axis[u], optical_axis[u], focal_m[u])
         chain_row(dh, R, R_bs, p_b, H[r], Ha[r])
     return z, H, Ha, front
 
@@ -122,7 +127,7 @@ def unit_camera(unit: Odiu):
     import gtsam
 
     z_c = unit.optical_axis
-    x_c = -unit.axis
+    x_c = -np.asarray(unit.axis)  # set (not None) once the unit is built
     y_c = np.cross(z_c, x_c)
     R_sc = np.column_stack([x_c, y_c, z_c])
     f = unit.focal_length_m
@@ -179,3 +184,83 @@ def custom_factor(
         return np.array([pr.z_m - z_m])
 
     return gtsam.CustomFactor(noise, [pose_key, anchor_key], error)
+
+
+class CcdReadingModel(MeasurementModel):
+    """Everything the estimators need of a :class:`CcdDetection`: one row (and one factor)
+    per unit that read the anchor; a unit with no reading is absent."""
+
+    record_type = CcdDetection
+    kind = "ccd"
+
+    def __init__(self, config, custom_factors: bool = False):
+        super().__init__(config)
+        self.sensor = config.require_ccd()
+        self.stack = UnitStack.of(self.sensor.units)
+        self.cameras = [unit_camera(u) for u in self.sensor.units]
+        self.all_units = np.arange(self.sensor.n_units)
+        self.custom_factors = custom_factors  # Python CustomFactors (benchmarks only)
+
+    @classmethod
+    def of(cls, config, **kw) -> CcdReadingModel | None:
+        return None if config.ccd_sensor is None else cls(config, **kw)
+
+    def check(self, det: CcdDetection) -> None:
+        if det.readings_m.shape != (self.sensor.n_units,):
+            raise InputError(
+                f"CCD detection has {det.readings_m.size} readings, the sensor has "
+                f"{self.sensor.n_units} units"
+            )
+        check_anchors([det.anchor_id], self.positions)
+
+    def anchor_ids(self, det: CcdDetection) -> list[int]:
+        return [det.anchor_id]
+
+    def ekf_rows(self, det: CcdDetection, R: np.ndarray, t: np.ndarray) -> EkfRows:
+        every = bool(det.valid.all())
+        units = self.all_units if every else np.flatnonzero(det.valid)
+        X = self.positions[det.anchor_id]
+
+        def repredict(R, t):
+            z_hat, H, _, _ = predict_stack(self.stack, units, R, t, self.R_bs, self.t_bs, X)
+            return z_hat, H
+
+        z_hat, H, H_anchor, front = predict_stack(self.stack, units, R, t, self.R_bs, self.t_bs, X)
+        Rm = anchor_covariance(H_anchor, self.anchor_sigma_m)
+        Rm.flat[:: units.size + 1] += det.sigma_m**2
+        z = det.readings_m if every else det.readings_m[units]
+        key = (self.kind, det.anchor_id)
+        return EkfRows(
+            z, z_hat, H, Rm, front, [key] * units.size, 1, units, det.readings_m.size, repredict
+        )
+
+    def factors(self, det: CcdDetection, pose_key: int, anchor_key, accepted=None) -> list:
+        """A factor per reading (``accepted``: the readings to use; None: every valid
+        one); ``anchor_key(anchor_id) -> key`` of the anchor's ``Point3``."""
+        use = det.valid if accepted is None else det.valid & accepted
+        if not use.any():
+            return []
+        lk = anchor_key(det.anchor_id)
+        out = []
+        for u in np.flatnonzero(use):
+            z, unit = float(det.readings_m[u]), self.sensor.units[u]
+            if self.custom_factors:
+                out.append(
+                    custom_factor(
+                        unit, z, det.sigma_m, pose_key, lk, self.R_bs, self.t_bs, self.robust_k
+                    )
+                )
+            else:
+                out.append(
+                    builtin_factor(
+                        unit,
+                        z,
+                        det.sigma_m,
+                        pose_key,
+                        lk,
+                        self.body_P_sensor,
+                        self.robust_k,
+                        camera=self.cameras[u],
+                    )  # fmt: skip
+                )
+        return out

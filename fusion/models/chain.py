@@ -24,16 +24,17 @@ class PointInSensor:
     J_anchor: np.ndarray  # (3, 3) w.r.t. the anchor's world position
 
 
-def _skew_minus_eye(p: np.ndarray) -> np.ndarray:
-    """``[ [p]x , -I ]`` (3, 6)."""
-    x, y, z = p
-    return np.array(
-        [
-            [0.0, -z, y, -1.0, 0.0, 0.0],
-            [z, 0.0, -x, 0.0, -1.0, 0.0],
-            [-y, x, 0.0, 0.0, 0.0, -1.0],
-        ]
-    )
+@njit(cache=True)
+def skew_minus_eye(p: np.ndarray) -> np.ndarray:
+    """``d p / d[w, v] = [ [p]x , -I ]`` (3, 6) of a point ``p`` seen from a frame
+    perturbed by ``(R Exp(w), t + R v)``: the one definition (compiled, as the filter's rows
+    use it; callable from Python)."""
+    M = np.zeros((3, 6))
+    M[0, 1], M[0, 2] = -p[2], p[1]
+    M[1, 0], M[1, 2] = p[2], -p[0]
+    M[2, 0], M[2, 1] = -p[1], p[0]
+    M[0, 3] = M[1, 4] = M[2, 5] = -1.0
+    return M
 
 
 def point_in_sensor(
@@ -41,22 +42,17 @@ def point_in_sensor(
 ) -> PointInSensor:
     p_b = R.T @ (X - t)
     p_s = R_bs.T @ (p_b - t_bs)
-    J_pose = R_bs.T @ _skew_minus_eye(p_b)
-    return PointInSensor(p_s, J_pose, _skew_minus_eye(p_s), R_bs.T @ R.T)
+    J_pose = R_bs.T @ skew_minus_eye(p_b)
+    return PointInSensor(p_s, J_pose, skew_minus_eye(p_s), R_bs.T @ R.T)
 
 
 @njit(cache=True)
 def chain_row(dz_dps, R, R_bs, p_b, H_row, Ha_row) -> None:
-    """One measurement row through the chain (compiled, for the models' ``predict_stack``).
-
-    With ``g = R_bs dz/dp_s`` (the row's gradient in the body frame) writes
-    ``H_row = [g x p_b, -g]`` (``g^T [p_b]x = (g x p_b)^T``, ``g^T (-I)``) and
-    ``Ha_row = (R g)^T = g^T R^T``."""
+    """One measurement row through the chain (compiled, for the models' ``predict_stack``):
+    with ``g = R_bs dz/dp_s`` (the row's gradient in the body frame) writes
+    ``H_row = g^T [[p_b]x, -I]`` and ``Ha_row = g^T R^T``."""
     g = R_bs @ dz_dps
-    H_row[0] = g[1] * p_b[2] - g[2] * p_b[1]
-    H_row[1] = g[2] * p_b[0] - g[0] * p_b[2]
-    H_row[2] = g[0] * p_b[1] - g[1] * p_b[0]
-    H_row[3:] = -g
+    H_row[:] = g @ skew_minus_eye(p_b)
     Ha_row[:] = R @ g
 
 

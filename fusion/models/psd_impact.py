@@ -15,7 +15,9 @@ import numpy as np
 from numba import njit
 
 from lumenpose.sensors.psd import PsdCamera
+from lumenpose.sensors.records import PsdObservation
 
+from .base import EkfRows, MeasurementModel, anchor_covariance, check_anchors
 from .chain import chain_row, point_in_sensor, robust_noise
 
 
@@ -95,3 +97,62 @@ def builtin_factor(
     return gtsam.GenericProjectionFactorCal3_S2(
         gtsam.Point2(*z_m), noise, pose_key, anchor_key, K, body_P_sensor
     )
+
+
+class PsdImpactModel(MeasurementModel):
+    """Everything the estimators need of a :class:`PsdObservation`: two rows (and one
+    factor) per emitter seen."""
+
+    record_type = PsdObservation
+    kind = "psd"
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.camera = config.require_psd()
+
+    @classmethod
+    def of(cls, config) -> PsdImpactModel | None:
+        return None if config.psd_camera is None else cls(config)
+
+    def check(self, obs: PsdObservation) -> None:
+        check_anchors(obs.emitter_ids.tolist(), self.positions)
+
+    def anchor_ids(self, obs: PsdObservation) -> list[int]:
+        return [int(i) for i in obs.emitter_ids]
+
+    def ekf_rows(self, obs: PsdObservation, R: np.ndarray, t: np.ndarray) -> EkfRows:
+        ids = self.anchor_ids(obs)
+        X = np.array([self.positions[i] for i in ids]).reshape(-1, 3)
+
+        def repredict(R, t):
+            z_hat, H, _, _ = predict_stack(self.camera, R, t, self.R_bs, self.t_bs, X)
+            return z_hat, H
+
+        z_hat, H, H_anchor, front = predict_stack(self.camera, R, t, self.R_bs, self.t_bs, X)
+        Rm = anchor_covariance(H_anchor, self.anchor_sigma_m)
+        for j in range(len(ids)):
+            Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] += obs.covariances_m2[j]
+        keys = [(self.kind, i) for i in ids]
+        n = len(ids)
+        return EkfRows(
+            obs.impacts_m.ravel(), z_hat, H, Rm, front, keys, 2, np.arange(n), n, repredict
+        )
+
+    def factors(self, obs: PsdObservation, pose_key: int, anchor_key, accepted=None) -> list:
+        """A factor per emitter (``accepted``: the emitters to use; None: all)."""
+        use = np.ones(len(obs.emitter_ids), bool) if accepted is None else accepted
+        return [
+            builtin_factor(
+                self.camera,
+                m,
+                cov,
+                pose_key,
+                anchor_key(int(eid)),
+                self.body_P_sensor,
+                self.robust_k,
+            )  # fmt: skip
+            for eid, m, cov, ok in zip(
+                obs.emitter_ids, obs.impacts_m, obs.covariances_m2, use, strict=True
+            )
+            if ok
+        ]

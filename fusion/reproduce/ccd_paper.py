@@ -109,10 +109,10 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\nTable 4 - anchors in the sensor frame at P1 (mm)")
     rows4 = []
-    for a, paper in CCD_TABLE4_MM.items():
+    for a, paper4 in CCD_TABLE4_MM.items():
         ours = transform_to(R1, t1, anchors[[a - 1]])[0] * 1e3
-        rows4.append({"anchor": a, "ours_mm": ours.tolist(), "paper_mm": list(paper)})
-        print(f"  A{a:<2} ours {_f(ours)}   paper {_f(paper)}")
+        rows4.append({"anchor": a, "ours_mm": ours.tolist(), "paper_mm": list(paper4)})
+        print(f"  A{a:<2} ours {_f(ours)}   paper {_f(paper4)}")
     doc["table4"] = rows4
 
     print("\nTable 5 - anchors in view (valid on >= 3 of 4 CCDs)")
@@ -151,17 +151,18 @@ def main(argv: list[str] | None = None) -> int:
     print("\nTables 7-8 - error statistics: max / mean / std")
     print(f"  {'':6} {'paper':>24} {'ours, printed grid':>26} {'ours, exact readings':>28}")
     paper_stats = {**CCD_TABLE7_MM, **CCD_TABLE8_DEG}
-    for k in ("x", "y", "z", "pitch", "roll", "yaw"):
-        unit = "mm" if k in "xyz" else "deg"
+    for name in ("x", "y", "z", "pitch", "roll", "yaw"):
+        units = "mm" if name in "xyz" else "deg"
 
         def fmt(s):
             return " / ".join(f"{v:.4f}" if v > 1e-4 else f"{v:.0e}" for v in s)
 
         print(
-            f"  {k:6} {fmt(paper_stats[k]):>24} {fmt(st_grid[k]):>26} {fmt(st_exact[k]):>28} {unit}"
+            f"  {name:6} {fmt(paper_stats[name]):>24} {fmt(st_grid[name]):>26} "
+            f"{fmt(st_exact[name]):>28} {units}"
         )
     doc["tables7_8"] = {"paper": paper_stats, "ours_printed_grid": st_grid, "ours_exact": st_exact}
-    worst = max(st_grid[k][0] / paper_stats[k][0] for k in paper_stats)
+    worst = max(st_grid[n][0] / paper_stats[n][0] for n in paper_stats)
     print(f"  worst ratio of our max error to the paper's: {worst:.2f} (<= 1: as small or smaller)")
 
     print("\nFigure 4 - field of view")

@@ -81,69 +81,6 @@ def test_out_of_order_records_give_the_same_trajectory_as_in_order(flight_ccd):
     assert np.abs(tr2.positions - tr.positions).max() < 1e-9
 
 
-def test_state_at_imu_rate_is_gtsams_prediction_through_replays_and_gaps(flight_ccd):
-    """With ``mirror_imu``, ``predict_now_matrix`` (the node's pose at IMU rate, from the
-    compiled mirror of the PIM's mean) equals GTSAM's ``predict_now()`` after records out
-    of order (replays from a checkpoint, optical and IMU) and across an IMU gap (zero-order
-    hold); the lazily fed PIM gives the EKF without the mirror to the last bit."""
-    sc, cfg, _ = flight_ccd
-    recs = faults.delay(sc.records, 0.2, 0.03, np.random.default_rng(2), after_s=0.5)
-    recs = faults.imu_gap(recs, 3.0, 0.3)
-    for k in range(1000, len(recs) - 1, 97):  # and IMU samples a sample late
-        if type(recs[k]) is ImuSample and type(recs[k + 1]) is ImuSample:
-            recs[k], recs[k + 1] = recs[k + 1], recs[k]
-    ekf, quiet = EkfEstimator(cfg, mirror_imu=True), EkfEstimator(cfg)
-    fast = EkfEstimator(cfg, mirror_imu=True)  # fed as the node feeds it: IMU as floats
-    worst, n = 0.0, 0
-    for k, r in enumerate(recs):
-        ekf.process(r)
-        quiet.process(r)
-        _feed_as_node(fast, r)
-        if ekf.initialized and k % 7 < 2:  # between checks the PIM's queue fills
-            worst = max(worst, np.abs(ekf.predict_now_matrix() - ekf.predict_now().matrix()).max())
-            assert np.array_equal(fast.predict_now_matrix(), ekf.predict_now_matrix())
-            n += 1
-    assert n > 800 and worst < 1e-9
-    assert ekf.counters.replays > 10 and ekf.counters.imu_gaps == 1
-    assert np.array_equal(ekf.trajectory().positions, quiet.trajectory().positions)
-    assert np.array_equal(ekf.P, quiet.P)
-    assert np.abs(ekf.predict_now_matrix() - quiet.predict_now_matrix()).max() < 1e-12
-    # the values path: the same filter to the last bit, replays and gap included
-    assert np.array_equal(fast.trajectory().positions, quiet.trajectory().positions)
-    assert np.array_equal(fast.P, quiet.P) and fast.counters == ekf.counters
-
-
-def _feed_as_node(ekf: EkfEstimator, r) -> None:
-    """As the fusion node: an IMU sample as the wire's 7 floats, other records as they are."""
-    if type(r) is ImuSample:
-        ekf.process_imu_values((r.t_s, *r.gyro_rad_s.tolist(), *r.accel_m_s2.tolist()))
-    else:
-        ekf.process(r)
-
-
-def test_imu_values_refused_as_their_records_would_be(hover_ccd):
-    """``process_imu_values``: a wrong count, a NaN or a late sample raise what
-    ``process`` raises for the record, counted alike; the filter goes on unchanged."""
-    sc, cfg, tr = hover_ccd
-    ekf = EkfEstimator(cfg, mirror_imu=True)
-    recs = [r for r in sc.records if r.t_s < 2.0]
-    for r in recs:
-        _feed_as_node(ekf, r)
-    t = ekf.t_now_s
-    with pytest.raises(InputError, match="7 floats"):
-        ekf.process_imu_values((t + 1e-3, 0.0, 0.0))
-    with pytest.raises(InputError, match="non-finite"):
-        ekf.process_imu_values((t + 1e-3, 0.0, np.nan, 0.0, 0.0, 0.0, 9.8))
-    late = next(r for r in recs if type(r) is ImuSample and r.t_s > 1.0)
-    with pytest.raises(LateRecordError):  # before the oldest checkpoint (history 0.5 s)
-        ekf.process_imu_values((late.t_s, *late.gyro_rad_s, *late.accel_m_s2))
-    assert ekf.counters.late_refused == 1 and ekf.t_now_s == t
-    for r in sc.records:
-        if r.t_s >= 2.0:
-            _feed_as_node(ekf, r)
-    assert np.array_equal(ekf.trajectory().positions, tr.positions)
-
-
 @pytest.mark.parametrize("late_s", [0.01, 0.05, 0.15])
 def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, late_s):
     """Every detection arrives behind the IMU samples of the next ``late_s`` (a camera
@@ -183,11 +120,6 @@ def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
     assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
     for c in ("resets", "psd", "readings_fused", "gate_rejects", "late_refused"):
         assert getattr(ekf.counters, c) == getattr(ref.counters, c), c  # the late one counted
-    fast = EkfEstimator(cfg, mirror_imu=True)
-    for r in late:  # as the node feeds it: restarts and bootstraps on the values path
-        _feed_as_node(fast, r)
-    assert fast.counters == ekf.counters
-    assert np.array_equal(fast.trajectory().positions, tr.positions)
 
 
 @pytest.mark.parametrize("late_s", [0.05, 0.15])

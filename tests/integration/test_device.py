@@ -12,7 +12,7 @@ import tty
 
 import numpy as np
 import pytest
-from procs import wait_done
+from procs import DEADLINE_S, wait_done, wait_until
 
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
@@ -140,15 +140,15 @@ def _collect(net, agent: str):
     return s, got
 
 
-def _wait_final(got, timeout_s: float) -> dict:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        for p in got["device/status"]:
-            doc = codec.decode(p)
-            if doc.get("final"):
-                return doc
-        time.sleep(0.1)
-    pytest.fail("the device publisher sent no final status")
+def _wait_final(got) -> dict:
+    def final():
+        return next((d for d in map(codec.decode, got["device/status"]) if d.get("final")), None)
+
+    return wait_until(final, "the device publisher's final status")
+
+
+def _n_imu(frames) -> int:
+    return sum(1 for fr in frames if fr[1][11] == codec.IMU)
 
 
 def _reference(fe, frames) -> dict:
@@ -180,12 +180,12 @@ def test_publish_device_over_a_pseudo_terminal(net, psd_walk):
 
         writer = threading.Thread(target=feed, daemon=True)
         writer.start()
-        writer.join(60)
-        time.sleep(1.0)
+        writer.join(DEADLINE_S)
+        wait_until(lambda: len(got["imu"]) >= _n_imu(frames), "every IMU sample published")
         os.close(master)  # the device goes away: the publisher flushes and exits
         master = None
         assert wait_done(p, 30) == 0
-        final = _wait_final(got, 10)
+        final = _wait_final(got)
     finally:
         if master is not None:
             os.close(master)
@@ -212,7 +212,7 @@ def test_publish_device_over_loopback_udp_with_a_corrupted_datagram(net, ccd_wal
         )  # fmt: skip
         net.listening()
         s, got = _collect(net, "dev2")
-        time.sleep(2.5)  # past its start-up wait: it reads the socket from now on
+        net.wait_ready(s, {"device": 1})  # past its start-up wait: it reads the socket now
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             broken = bytearray(frames[10][1])
             broken[20] ^= 0x55
@@ -221,14 +221,10 @@ def test_publish_device_over_loopback_udp_with_a_corrupted_datagram(net, ccd_wal
                 tx.sendto(f, ("127.0.0.1", udp_port))
                 if k % 10 == 0:  # a device's pace, not a flood: bursts of ~70 kB stay
                     time.sleep(0.002)  # inside the default 208 kB socket buffer
-        t_end = time.monotonic() + 20
-        while len(got["imu"]) < sum(1 for fr in frames if fr[1][11] == codec.IMU):
-            if time.monotonic() > t_end:
-                break
-            time.sleep(0.1)
+        wait_until(lambda: len(got["imu"]) >= _n_imu(frames), "every IMU sample published")
         p.send_signal(signal.SIGINT)
         assert wait_done(p, 20) == 0
-        final = _wait_final(got, 10)
+        final = _wait_final(got)
     finally:
         if s is not None:
             s.close()
@@ -256,8 +252,8 @@ def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monke
     net.listening()
     s, got = _collect(net, "dev3")
     try:
-        assert wait_done(p, 30) == 0  # the end of the file ends the publisher
-        final = _wait_final(got, 10)
+        assert wait_done(p, DEADLINE_S) == 0  # the end of the file ends the publisher
+        final = _wait_final(got)
     finally:
         s.close()
     assert final["imu"] == 1000 and final["psd"] == 100 == len(got["psd"])

@@ -163,6 +163,3 @@ def test_pinhole_form_equals_the_plane_crossing_definition():
         for p, si in zip(pts, s, strict=True):
             n, off = u.plane(si)
             assert abs(n @ p - off) < 1e-12
-            r1, J1, front = u.reading_and_jacobian_1(p)
-            assert r1 == pytest.approx(si, abs=1e-15) and front
-            assert np.allclose(J1, u.reading_jacobian(p[None])[0], atol=1e-15)

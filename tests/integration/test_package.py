@@ -6,7 +6,7 @@ from pathlib import Path
 
 import lumenpose
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 _IMPORT_ALL = """
 import importlib, pkgutil, sys

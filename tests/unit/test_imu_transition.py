@@ -5,12 +5,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import B, V, X
 
-from lumenpose.fusion.imu import (
-    Preintegration,
-    epoch_transition,
-    factor_transition,
-    preintegration_params,
-)
+from lumenpose.fusion.imu import epoch_transition, factor_transition, preintegration_params
 from lumenpose.sensors.imu import ImuSpec
 
 #: an IMU noisy enough that every preintegration covariance entry clears GTSAM's 1e-9
@@ -124,92 +119,3 @@ def test_transition_propagates_like_monte_carlo_of_the_preintegration():
         got = np.r_[d[0:6], nav_j.attitude().matrix() @ d[6:9]]
         want = (Phi @ dx)[0:9]
         assert np.allclose(got, want, rtol=0, atol=1e-3 * np.abs(want).max())
-
-
-def _samples(rng, n: int, rate_rad_s: float, bias_gyro):
-    """IMU samples (accel, gyro, dt) turning at about ``rate_rad_s`` after bias removal."""
-    for _ in range(n):
-        a = np.array([0.0, 0.0, 9.81]) + rng.normal(0, 2.0, 3)
-        w = bias_gyro + rate_rad_s * rng.normal(size=3)
-        yield a, w, 1e-3 * (1.0 + 0.2 * rng.random())
-
-
-def _random_start(rng):
-    """PIM parameters, a random bias and a random state to integrate from."""
-    params = preintegration_params(NOISY)
-    bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
-    nav = gtsam.NavState(
-        gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
-    )
-    return params, bias, nav
-
-
-@pytest.mark.parametrize("rate", [0.0, 1e-9, 1e-4, 0.5, 5.0, 30.0])
-def test_lazy_preintegration_mirrors_gtsams_prediction_at_every_sample(rate):
-    """The compiled mirror (tangent-space update, then the prediction) against GTSAM's PIM
-    fed eagerly: every sample, from rest (series branches) to 30 rad/s."""
-    rng = np.random.default_rng(11)
-    params, bias, nav = _random_start(rng)
-    lazy = Preintegration(params, nav, bias, mirror=True)
-    eager = gtsam.PreintegratedCombinedMeasurements(params, bias)
-    assert np.abs(lazy.predict_matrix() - nav.matrix()).max() < 1e-15  # empty: the state
-    worst = 0.0
-    for a, w, dt in _samples(rng, 300, rate, bias.gyroscope()):
-        lazy.integrate(a, w, dt)
-        eager.integrateMeasurement(a, w, dt)
-        worst = max(worst, np.abs(lazy.predict_matrix() - eager.predict(nav, bias).matrix()).max())
-    assert worst < 1e-12
-    assert lazy.delta_t_s == pytest.approx(eager.deltaTij(), abs=1e-15)
-
-
-def test_lazy_preintegration_gives_gtsam_the_same_samples_in_the_same_order():
-    """The PIM fed in bulk (past the flush threshold, then after a reset to a new state and
-    bias) equals one fed sample by sample, to the last bit."""
-    rng = np.random.default_rng(12)
-    params = preintegration_params(NOISY)
-    b0 = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
-    b1 = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
-    nav0 = gtsam.NavState()
-    nav1 = gtsam.NavState(
-        gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3), rng.normal(size=3)
-    )
-    lazy = Preintegration(params, nav0, b0, mirror=True)
-    eager = gtsam.PreintegratedCombinedMeasurements(params, b0)
-    for n, (nav, bias) in ((Preintegration._FLUSH_AT + 37, (nav0, b0)), (90, (nav1, b1))):
-        if nav is nav1:
-            lazy.reset(nav1, b1)
-            eager.resetIntegrationAndSetBias(b1)
-        for a, w, dt in _samples(rng, n, 3.0, bias.gyroscope()):
-            lazy.integrate(a, w, dt)
-            eager.integrateMeasurement(a, w, dt)
-        pim = lazy.pim
-        assert np.array_equal(pim.preintMeasCov(), eager.preintMeasCov())
-        assert np.array_equal(pim.deltaRij().matrix(), eager.deltaRij().matrix())
-        assert np.array_equal(pim.deltaPij(), eager.deltaPij())
-        assert np.array_equal(pim.deltaVij(), eager.deltaVij())
-        assert np.array_equal(pim.biasHatVector(), bias.vector())
-        assert np.abs(lazy.predict_matrix() - pim.predict(nav, bias).matrix()).max() < 1e-12
-
-
-def test_lazy_preintegration_takes_the_wires_floats_to_the_same_bits():
-    """``integrate_values`` (the node's path: floats in, prediction out, one call) gives
-    the mean, the prediction and, through the queue, the PIM of ``integrate``, bit for
-    bit, across the flush; a NaN is refused with nothing written; no mirror, no values."""
-    rng = np.random.default_rng(13)
-    params, bias, nav = _random_start(rng)
-    arrays = Preintegration(params, nav, bias, mirror=True)
-    values = Preintegration(params, nav, bias, mirror=True)
-    for k, (a, w, dt) in enumerate(
-        _samples(rng, Preintegration._FLUSH_AT + 40, 3.0, bias.gyroscope())
-    ):
-        arrays.integrate(a, w, dt)
-        assert values.integrate_values((0.1 * k, *w.tolist(), *a.tolist()), dt)
-        assert np.array_equal(values.predict_matrix(), arrays.predict_matrix())
-    before = values.predict_matrix().copy()
-    assert not values.integrate_values((1.0, 0.0, np.nan, 0.0, 0.0, 0.0, 9.8), 1e-3)
-    assert np.array_equal(values.predict_matrix(), before)
-    assert values.delta_t_s == arrays.delta_t_s
-    assert np.array_equal(values.pim.preintMeasCov(), arrays.pim.preintMeasCov())
-    assert np.array_equal(values.pim.deltaPij(), arrays.pim.deltaPij())
-    with pytest.raises(ValueError, match="mirror"):
-        Preintegration(params, nav, bias).integrate_values((0.0,) * 7, 1e-3)

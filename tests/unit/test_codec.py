@@ -20,8 +20,6 @@ def test_every_record_round_trips_exactly():
     assert np.array_equal(back.accel_m_s2, imu.accel_m_s2)
     assert len(codec.encode(imu)) == 4 + 56
     assert back.gyro_rad_s.dtype == np.float64 and back.gyro_rad_s.shape == (3,)
-    with pytest.raises(ValueError, match="read-only"):  # views of the payload, as records
-        back.accel_m_s2[0] = 0.0
     ccd = CcdDetection(2.5, 17, np.array([0.071, np.nan, -0.08, np.nan]), 1e-6)
     back = _round(ccd)
     assert back.anchor_id == 17 and back.sigma_m == 1e-6
@@ -48,19 +46,6 @@ def test_every_record_round_trips_exactly():
     assert _round(blk).samples_v.shape == (500, 4)
     doc = {"agent": "a", "n": 3}
     assert codec.decode(codec.encode_json(codec.STATUS, doc)) == doc
-
-
-def test_pose_head_and_tail_make_the_pose_body():
-    """The node packs the covariance once per epoch and only the state per IMU sample."""
-    cov = np.diag(np.arange(1, 7) * 1e-6)
-    cov[1, 4] = cov[4, 1] = -2e-7
-    p, q, v = (0.5, -1.0, 2.0), (0.9, 0.1, -0.3, np.sqrt(1 - 0.91)), (0.1, 0.2, -0.3)
-    body = np.array([7.5, *p, *q, *v]).tobytes() + codec.pose_tail(cov, 1)  # as the node
-    msg = codec.PoseMsg(7.5, np.array(p), np.array(q), np.array(v), cov, 1)
-    assert codec.pose_payload([body]) == codec.encode(msg)
-    back = codec.decode(codec.pose_payload([body]))
-    assert back.t_s == 7.5 and back.flags == 1 and np.array_equal(back.cov, cov)
-    assert np.array_equal(back.q_wxyz, q) and np.array_equal(back.v_m_s, v)
 
 
 GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
@@ -135,38 +120,6 @@ def test_fuzzed_payloads_never_crash_the_decoder():
     assert n_ok < 3000  # most mutations are refused, none raised anything else
 
 
-def test_imu_values_are_the_decoded_samples_floats_or_nothing():
-    """The node's path at IMU rate: a well-formed IMU message's 7 floats, exactly the
-    decoded sample's; a non-finite value refused as ``decode`` refuses it; any other
-    payload (other types, batches, wrong size or version, fuzzed) None, for ``decode``."""
-    s = ImuSample(1.25, np.array([0.1, -0.2, 0.3]), np.array([0.01, 9.81, -0.5]))
-    v = codec.imu_values(codec.encode(s))
-    assert v == (1.25, 0.1, -0.2, 0.3, 0.01, 9.81, -0.5)
-    bad = codec.encode(s)[:-8] + struct.pack("<d", np.nan)
-    for f in (codec.imu_values, codec.decode):
-        with pytest.raises(codec.DecodeError, match="imu: non-finite"):
-            f(bad)
-    others = [
-        codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan, 0.08, 0.07]))),
-        codec.encode(codec.ImuBatch([s, s])),
-        codec.encode(s)[:-1],
-        codec.encode(s)[:2] + bytes([2]) + codec.encode(s)[3:],  # version 2
-    ]
-    assert all(codec.imu_values(b) is None for b in others)
-    rng = np.random.default_rng(1)
-    good = codec.encode(s)
-    for _ in range(2000):
-        b = bytearray(good)
-        b[rng.integers(len(b))] = rng.integers(256)
-        try:
-            v = codec.imu_values(bytes(b))
-        except codec.DecodeError:
-            continue
-        if v is not None:  # then decode gives that sample
-            r = codec.decode(bytes(b))
-            assert v == (r.t_s, *r.gyro_rad_s.tolist(), *r.accel_m_s2.tolist())
-
-
 def test_batches_round_trip_and_refuse_what_a_batch_cannot_be():
     s = [
         ImuSample(0.001 * k, np.array([0.1, 0.2, k]), np.array([0, 0, 9.81])) for k in range(1, 11)
@@ -207,26 +160,29 @@ def test_imu_batcher_keeps_wire_order_and_batch_sizes():
     assert [m for r in recs for m in codec.ImuBatcher(1).add(r)] == recs
 
 
-def test_node_pose_head_equals_gtsam_getters():
-    """The node's compiled head (one ``NavState.matrix()``) against gtsam's own getters and
-    ``Rot3.toQuaternion()``, in every branch of the matrix-to-quaternion conversion."""
+def test_node_pose_message_is_gtsams_state_in_every_quaternion_branch():
+    """The node's POSE of a ``NavState`` (:func:`fusion_node.pose_msg`) against gtsam's getters
+    and ``Rot3.toQuaternion()`` (up to the sign: the wire's quaternion has ``w >= 0``), for
+    rotations in every branch of the matrix-to-quaternion conversion, through the codec."""
     import gtsam
 
-    from lumenpose.transport.nodes import _nav_head
+    from lumenpose.transport.fusion_node import pose_msg
 
     rng = np.random.default_rng(3)
     rots = [gtsam.Rot3(), gtsam.Rot3.Rx(np.pi), gtsam.Rot3.Ry(np.pi - 1e-9)]
     rots += [gtsam.Rot3.Rz(np.pi - 1e-3), gtsam.Rot3.Expmap([2.0, -2.0, 1.0])]
-    rots += [gtsam.Rot3.Expmap(rng.normal(size=3) * rng.uniform(0, 3)) for _ in range(500)]
-    out, branches = np.empty(11), set()
+    rots += [gtsam.Rot3.Expmap(rng.normal(size=3) * rng.uniform(0, 3)) for _ in range(300)]
+    branches = set()
+    P = np.diag(np.arange(1.0, 16.0)) * 1e-6
     for R in rots:
         nav = gtsam.NavState(R, rng.normal(size=3), rng.normal(size=3))
-        _nav_head(2.5, nav.matrix(), out)
+        back = _round(pose_msg(2.5, nav, P, flags=1))
         q = R.toQuaternion()
-        want = [2.5, *nav.position(), q.w(), q.x(), q.y(), q.z(), *nav.velocity()]
-        np.testing.assert_allclose(out, want, rtol=0, atol=4e-16)
+        want = np.array([q.w(), q.x(), q.y(), q.z()]) * (1.0 if q.w() >= 0 else -1.0)
+        assert back.t_s == 2.5 and back.flags == 1 and np.array_equal(back.cov, P[:6, :6])
+        assert np.array_equal(back.p_m, nav.position())
+        assert np.array_equal(back.v_m_s, nav.velocity())
+        np.testing.assert_allclose(back.q_wxyz, want, rtol=0, atol=1e-15)
         M = R.matrix()
-        branches.add(-1 if np.trace(M) > 0 else int(np.argmax(np.diag(M))))
-    assert branches == {-1, 0, 1, 2}
-    body = out.tobytes() + codec.pose_tail(np.eye(6))
-    assert codec.decode(codec.pose_payload([body])).q_wxyz.tolist() == want[4:8]
+        branches.add(int(np.argmax([np.trace(M), *np.diag(M)])))
+    assert branches == {0, 1, 2, 3}

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import zenoh
-from procs import wait_done
+from procs import DEADLINE_S, wait_done, wait_until
 
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import ate
@@ -26,27 +26,28 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     log = tmp_path / "run.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
     net.listening()
-    fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
-    time.sleep(1.0)
-    pub = net.spawn(
-        "simulate",
-        "--agent",
-        "a1",
-        "--sensor",
-        "psd",
-        "--scenario",
-        "walk",
-        "--duration",
-        "6",
-        "--startup-s",
-        "2.0",
-        *net.flags(),
-    )
-    assert wait_done(pub, 30) == 0
-    time.sleep(1.5)
-    fuse.send_signal(signal.SIGTERM)
-    wait_done(fuse, 10)
-    time.sleep(0.5)
+    fuse = net.spawn("fuse", *net.flags(), "--max-s", "300")
+    from lumenpose.sensors.scenario import preset, simulate
+
+    n_records = len(simulate(preset("walk", "psd", 6.0), 1).records)
+    statuses = []
+    with net.session() as s:
+        s.declare_subscriber(
+            f"{net.prefix}/a1/status", lambda m: statuses.append(codec.decode(m.payload.to_bytes()))
+        )
+        net.wait_ready(s, {"fuse": 1, "record": 1})
+        pub = net.spawn(
+            "simulate", "--agent", "a1", "--sensor", "psd", "--scenario", "walk",
+            "--duration", "6", "--startup-s", "2.0", *net.flags(),
+        )  # fmt: skip
+        assert wait_done(pub, DEADLINE_S) == 0
+        wait_until(
+            lambda: statuses and statuses[-1]["received"] == n_records, "the node received all"
+        )
+        fuse.send_signal(signal.SIGTERM)
+        wait_done(fuse, 10)
+        # its last status (after the flush: every record fused) reached us, and the recorder
+        wait_until(lambda: statuses[-1]["records"] == n_records, "the node's final status")
     rec.send_signal(signal.SIGTERM)
     assert wait_done(rec, 10) == 0
     agents = records_from_log(log, net.prefix)
@@ -74,7 +75,6 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     # smoothing the log == smoothing the simulator's records directly
     from lumenpose.fusion.graph import BatchEstimator
     from lumenpose.fusion.results import read_tum
-    from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("walk", "psd", 6.0), 1)
     direct = BatchEstimator(config_from_doc(a["anchors"]), covariances=False).run(sc.records)
@@ -93,9 +93,13 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         "--prefix",
         other,
         "--max-s",
-        "40",
+        "300",
     )
     net.listening()
+    n_logged = len(read_log(log))
+    replayed = []
+    s = net.session()
+    s.declare_subscriber(f"{other}/**", lambda m: replayed.append(1))
     rp = net.spawn(
         "replay",
         str(log),
@@ -111,8 +115,9 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         "--startup-s",
         "1.0",
     )
-    assert wait_done(rp, 30) == 0
-    time.sleep(1.0)
+    assert wait_done(rp, DEADLINE_S) == 0
+    wait_until(lambda: len(replayed) >= n_logged, "every replayed message")  # as the recorder
+    s.close()
     rec2.send_signal(signal.SIGTERM)
     assert wait_done(rec2, 10) == 0
     b = records_from_log(log2, other)["a1"]
@@ -156,7 +161,7 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
                 got.append(codec.decode(m.payload.to_bytes()))
 
         s.declare_subscriber(f"{net.prefix}/**", on_status)
-        time.sleep(1.0)
+        net.wait_ready(s, {"fuse": 1})
         valid = 0
         for i, r in enumerate(sc.records):
             pubs["imu" if type(r).__name__ == "ImuSample" else "psd"].put(codec.encode(r))
@@ -167,13 +172,13 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
                     n_bad += 1
             if i % 200 == 0:
                 time.sleep(0.01)
-        t_end = time.monotonic() + 20.0  # until the node has worked through its backlog
-        while time.monotonic() < t_end:
+
+        def worked_through() -> bool:  # the node has worked through its backlog
             mine = [g for g in got if g.get("agent") == "a2"]
             done = mine and mine[-1]["received"] + mine[-1]["refused_payloads"] >= valid + n_bad
-            if done and mine[-1]["records"] >= valid - 80:
-                break
-            time.sleep(0.2)
+            return bool(done and mine[-1]["records"] >= valid - 80)
+
+        wait_until(worked_through, "the node's status counting every payload")
     fuse.send_signal(signal.SIGTERM)
     wait_done(fuse, 10)
     mine = [g for g in got if g.get("agent") == "a2"]
@@ -202,17 +207,20 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         "8",
         *net.flags(listen=True),
     )
-    # the publisher is well under way: >= 1 s of record time even if its imports took 2.5 s
-    # (at 3 s a fast node once joined at 0.75 s and its first pose, 0.95 s, failed this)
-    time.sleep(4.0)
-    got = []
-    fuse = net.spawn("fuse", *net.flags(), "--max-s", "20")
+    net.listening()
+    got, imu_t = [], []
     with net.session() as s:
+        s.declare_subscriber(
+            f"{net.prefix}/a3/imu", lambda m: imu_t.append(codec.decode(m.payload.to_bytes()).t_s)
+        )
+        # the publisher is well under way before the node starts
+        wait_until(lambda: imu_t and imu_t[-1] > 1.5, "the publisher 1.5 s into its flight")
+        fuse = net.spawn("fuse", *net.flags(), "--max-s", "300")
         s.declare_subscriber(
             f"{net.prefix}/a3/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
         )
-        wait_done(pub, 30)
-        time.sleep(1.0)
+        wait_done(pub, DEADLINE_S)
+        wait_until(lambda: got and got[-1].t_s > 7.9, "the node's poses to the flight's end")
     fuse.send_signal(signal.SIGTERM)
     wait_done(fuse, 10)
     assert len(got) > 1000
@@ -232,8 +240,15 @@ def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
         for i in range(3000):
             p.put(codec.encode(ImuSample(i * 1e-3, np.zeros(3), np.array([0, 0, 9.81]))))
             if i % 100 == 0:
-                time.sleep(0.1)
-        time.sleep(1.5)
+                time.sleep(0.1)  # a sensor's pace: 3 s for the 3000 samples
+
+        def flushed() -> bool:  # by the recorder's once-a-second flush, read as it writes
+            try:
+                return len(read_log(log)) >= 2000
+            except Exception:  # not even a header yet
+                return False
+
+        wait_until(flushed, "the recorder's flush of 2000 messages", poll_s=0.2)
     os.killpg(rec.pid, signal.SIGKILL)
     rec.wait(5)
     msgs = read_log(log)
@@ -252,18 +267,23 @@ def test_router_mode_with_two_clients(net):
         zenoh.open(make_config("client", connect=[net.hub], multicast=False)) as b,
     ):
         b.declare_subscriber(f"{net.prefix}/x/imu", lambda m: got.append(m.payload.to_bytes()))
-        time.sleep(0.5)
         pub = a.declare_publisher(f"{net.prefix}/x/imu")
+
+        def through() -> bool:  # a probe through the router: the routes are up
+            pub.put(b"probe")
+            return bool(got)
+
+        wait_until(through, "a message through the router", poll_s=0.1)
         for i in range(50):
             pub.put(bytes([i]))
-        time.sleep(0.5)
-    assert len(got) == 50
+        wait_until(lambda: got[-1] == bytes([49]), "the 50 messages")
+    assert [g for g in got if g != b"probe"] == [bytes([i]) for i in range(50)]
     router.send_signal(signal.SIGTERM)
     assert wait_done(router, 10) == 0
 
 
 def test_publisher_killed_and_restarted_mid_run(net):
-    fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "40")
+    fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "300")
     net.listening()
     got = []
     with net.session() as s:
@@ -282,18 +302,16 @@ def test_publisher_killed_and_restarted_mid_run(net):
             "9",
             *net.flags(),
         )
+        net.wait_ready(s, {"fuse": 1})
         pub = net.spawn(*args)
-        t_end = time.monotonic() + 20.0  # a loaded machine starts processes slowly
-        while len(got) < 1500 and time.monotonic() < t_end:
-            time.sleep(0.1)
-        assert len(got) >= 1500, f"only {len(got)} poses before the crash"
+        wait_until(lambda: len(got) >= 1500, "1500 poses before the crash")
         os.killpg(pub.pid, signal.SIGKILL)  # crash
         pub.wait(5)
         t_crash = max(m.t_s for m in got)
-        time.sleep(1.0)
+        time.sleep(1.0)  # the scenario: a second of silence before the device is back
         pub2 = net.spawn(*args, "--start-s", str(round(t_crash + 1.5, 3)))
-        assert wait_done(pub2, 30) == 0
-        time.sleep(1.0)
+        assert wait_done(pub2, DEADLINE_S) == 0
+        wait_until(lambda: got[-1].t_s > 8.9, "the node's poses to the flight's end")
     fuse.send_signal(signal.SIGTERM)
     wait_done(fuse, 10)
     after = [m for m in got if m.t_s > t_crash + 2.5]
@@ -306,24 +324,10 @@ def test_publisher_killed_and_restarted_mid_run(net):
 
 
 def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
-    pub = net.spawn(
-        "simulate",
-        "--agent",
-        "a6",
-        "--sensor",
-        "psd",
-        "--scenario",
-        "walk",
-        "--duration",
-        "8",
-        "--startup-s",
-        "3.0",
-        *net.flags(listen=True),
-    )
+    fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "300")
     net.listening()
-    fuse = net.spawn("fuse", *net.flags(), "--max-s", "40")
     smooth = net.spawn(
-        "fuse", "--estimator", "fixed_lag", "--nice", "10", *net.flags(), "--max-s", "40"
+        "fuse", "--estimator", "fixed_lag", "--nice", "10", *net.flags(), "--max-s", "300"
     )  # as the demo runs it: below the live EKF
     got = {"pose": [], "pose/smoothed": []}
     with net.session() as s:
@@ -332,8 +336,17 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
                 f"{net.prefix}/a6/{k}",
                 lambda m, k=k: got[k].append(codec.decode(m.payload.to_bytes())),
             )
-        wait_done(pub, 40)
-        time.sleep(2.0)
+        net.wait_ready(s, {"fuse": 2})
+        pub = net.spawn(
+            "simulate", "--agent", "a6", "--sensor", "psd", "--scenario", "walk",
+            "--duration", "8", *net.flags(),
+        )  # fmt: skip
+        wait_done(pub, DEADLINE_S)
+        wait_until(lambda: got["pose"] and got["pose"][-1].t_s > 7.9, "the EKF's poses to the end")
+        wait_until(
+            lambda: got["pose/smoothed"] and got["pose/smoothed"][-1].t_s > 6.5,
+            "the smoother's poses to its lag before the end",
+        )
     base = os.getpriority(os.PRIO_PROCESS, 0)
     assert os.getpriority(os.PRIO_PROCESS, smooth.pid) == min(19, base + 10)
     assert os.getpriority(os.PRIO_PROCESS, fuse.pid) == base
@@ -360,7 +373,7 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
     from lumenpose.sensors.layouts import ccd_paper_layout
     from lumenpose.sensors.records import ImuSample
     from lumenpose.transport.anchors import map_doc
-    from lumenpose.transport.nodes import FusionNode
+    from lumenpose.transport.fusion_node import FusionNode
 
     prefix = "m" + os.urandom(4).hex()
     imu = codec.encode(ImuSample(0.001, np.zeros(3), np.array([0.0, 0.0, 9.81])))
@@ -370,26 +383,27 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
         t0 = time.monotonic()
         assert node.step(0.0)
         assert time.monotonic() - t0 < 0.2  # the query is in flight, the loop goes on
-        assert "x" not in node.ekfs and len(node.pending["x"]) == 1
+        assert node.agents["x"].ekf is None and len(node.agents["x"].pending) == 1
         doc = codec.encode_json(codec.ANCHORS, map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088()))
         s.declare_queryable(f"{prefix}/x/anchors", lambda q: q.reply(f"{prefix}/x/anchors", doc))
-        node._map_asked.clear()  # as if the first query had timed out
+        node.agents["x"].map_asked_s = -np.inf  # as if the first query had timed out
         node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
         t_end = time.monotonic() + 5.0
-        while "x" not in node.ekfs and time.monotonic() < t_end:
+        while node.agents["x"].ekf is None and time.monotonic() < t_end:
             node.step(0.05)
-        assert "x" in node.ekfs and node.received_ok["x"] == 2
+        assert node.agents["x"].ekf is not None and node.agents["x"].received == 2
 
 
 def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses():
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
     from lumenpose.transport.anchors import map_doc
-    from lumenpose.transport.nodes import FusionNode
+    from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("hover", "ccd", 1.0), seed=3)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
     out = {}
+    t_last = max(r.t_s for r in sc.records if isinstance(r, ImuSample))
     for batched in (False, True):
         prefix = "b" + os.urandom(4).hex()
         got = []
@@ -414,7 +428,13 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
                 node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
             while node.step(0.0):
                 pass
-            time.sleep(0.3)
+            node.flush()
+
+            def delivered(g=got) -> bool:  # the pose of the last sample came back
+                last = codec.decode(g[-1]) if g else None
+                return last is not None and getattr(last, "poses", (last,))[-1].t_s == t_last
+
+            wait_until(delivered, "the last pose delivered")
         msgs = [codec.decode(p) for p in got]
         out[batched] = [p for m in msgs for p in getattr(m, "poses", (m,))]
         if batched:
@@ -436,7 +456,7 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
     from lumenpose.transport.anchors import map_doc
-    from lumenpose.transport.nodes import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
+    from lumenpose.transport.fusion_node import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
 
     sc = simulate(preset("walk", "ccd", 3.0), seed=2)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
@@ -456,8 +476,8 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
             while node.step(0.0):
                 pass
             node.flush()
-            refused[window_ms] = node.errors["a"]
-            sm = node.smoothers["a"]
+            refused[window_ms] = node.agents["a"].refused_records
+            sm = node.agents["a"].smoother
             states[window_ms] = (len(sm.online), sm.ekf.counters.resets)
     assert refused[EKF_REORDER_MS] > 100  # ~150 IMU samples a detection overtook
     assert refused[FIXED_LAG_REORDER_MS] == 0
@@ -470,12 +490,10 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     by a replay that leaves the state at the newest detection's epoch. The pose is stamped
     with that time, not the sample's (which put the poses 187 mm off the truth), and is
     published only when it moves on."""
-    import struct
-
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
     from lumenpose.transport.anchors import map_doc
-    from lumenpose.transport.nodes import FusionNode
+    from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("flight", "ccd", 4.0), seed=2)
     doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
@@ -486,8 +504,8 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
         late = sorted(sc.records, key=lambda r: r.t_s + (0.15 if type(r) is ImuSample else 0.0))
         stamps, publish = [], node._publish_poses
 
-        def publish_and_keep(batch: bool) -> None:  # t, p of every POSE body it publishes
-            stamps.extend(struct.unpack_from("<4d", b) for _, b, _ in node._out)
+        def publish_and_keep(batch: bool) -> None:  # t, p of every POSE it publishes
+            stamps.extend((m.t_s, *m.p_m) for _, m, _ in node._out)
             publish(batch)
 
         node._publish_poses = publish_and_keep
@@ -498,7 +516,7 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
             pass
         node.flush()
     poses = np.array([p for p in stamps if p[0] > 2.0])
-    assert node.ekfs["a"].counters.replays > 1000 and len(poses) > 100
+    assert node.agents["a"].ekf.counters.replays > 1000 and len(poses) > 100
     assert np.all(np.diff(poses[:, 0]) > 0)
     err = [np.linalg.norm(p[1:4] - sc.truth_at(p[0])[1]) for p in poses]
     assert np.sqrt(np.mean(np.square(err))) < 0.01

@@ -1,0 +1,118 @@
+"""Writes benchmarks/README.md: what each benchmark measures, and its tables, regenerated
+from benchmarks/results/*.json (the figures live there and in commit messages, not in
+docstrings, where they would rot unseen).
+
+    python benchmarks/report.py            # rewrite benchmarks/README.md
+    python benchmarks/report.py --check    # exit 1 if README.md is not what results/ give
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+
+INTRO = """# Benchmarks
+
+Each script prints its tables and writes `results/<name>.json` (`make bench` runs them all).
+This page is generated from those files by `python benchmarks/report.py`; compare figures
+as ratios within one run (the machines are shared and their speed varies by several times).
+
+| script | measures |
+|---|---|
+| `snapshot_accuracy.py` | the papers' snapshot solvers against their Cramer-Rao bounds |
+| `fusion_accuracy.py` | EKF, fixed-lag and batch on nine flights against the bounds; faults |
+| `fusion_speed.py` | real-time factors, the EKF's parts, batch marginals, custom vs built-in |
+| `ccd_centroid.py` | CCD spot detectors against the spot-position bound |
+| `psd_precision.py` | PSD I/Q precision against integration time and distance |
+| `transport.py` | the fusion node on loopback: latency against a relay, agents per node |
+"""
+
+
+def _load(name: str) -> dict | None:
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _table(head: list[str], rows: list[list]) -> str:
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+        return "-" if v is None else str(v)
+
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def fusion_accuracy(d: dict) -> str:
+    rows = []
+    for sc in d["scenarios"]:
+        by = {r["estimator"]: r for r in sc["rows"]}
+        rows.append(
+            [sc["scenario"]]
+            + [by.get(e, {}).get("pos_rmse_mm") for e in ("snapshot", "ekf", "fixed_lag", "batch")]
+            + [sc["crb_pos_mm"], sc["filter_bound_pos_mm"], by.get("ekf", {}).get("nees")]
+        )
+    head = ["scenario", "snapshot", "EKF", "fixed-lag", "batch", "smoothing CRB",
+            "filtering bound", "EKF NEES"]  # fmt: skip
+    return f"## fusion_accuracy ({d['written']})\n\nPosition RMSE (mm).\n\n" + _table(head, rows)
+
+
+def fusion_speed(d: dict) -> str:
+    rows = [
+        [sensor, est, r["realtime_factor"], r["wall_s"], r["pos_rmse_mm"]]
+        for sensor, by in d["realtime"].items()
+        for est, r in by.items()
+    ]
+    head = ["flight", "estimator", "x real time", "wall s", "position RMSE mm"]
+    return f"## fusion_speed ({d['written']}, {d['duration_s']:g} s flights)\n\n" + _table(
+        head, rows
+    )
+
+
+def transport(d: dict) -> str:
+    lr = d["latency_rounds"]
+    rows = [
+        ["node / relay median latency", lr["ratio_median"]],
+        ["node median latency, ms", lr["node_ms_median"]],
+        ["relay median latency, ms", lr["relay_ms_median"]],
+        ["node work alone, records/s", d["ceiling"]["records_per_s"]],
+        ["agents, one node", d["agents_kept_up"]],
+        ["agents, one node, IMU batched", d["agents_batched_kept_up"]],
+        ["agents, two nodes", d["machine_agents_kept_up"]],
+        ["agents, two nodes, IMU batched", d["machine_batched_agents_kept_up"]],
+    ]
+    return f"## transport ({d['written']})\n\n" + _table(["figure", "value"], rows)
+
+
+def render() -> str:
+    parts = [INTRO]
+    for name, fn in (("fusion_accuracy", fusion_accuracy), ("fusion_speed", fusion_speed),
+                     ("transport", transport)):  # fmt: skip
+        d = _load(name)
+        if d is not None:
+            parts.append(fn(d))
+    return "\n\n".join(parts) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true")
+    args = ap.parse_args(argv)
+    text, out = render(), HERE / "README.md"
+    if args.check:
+        same = out.exists() and out.read_text() == text
+        print("benchmarks/README.md is " + ("current" if same else "stale: run report.py"))
+        return 0 if same else 1
+    out.write_text(text)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

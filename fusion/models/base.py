@@ -1,0 +1,89 @@
+"""What every measurement model gives the estimators, and the one registry.
+
+A model object (one per sensor, built from the :class:`~lumenpose.fusion.config.FusionConfig`)
+owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
+
+- ``check(record)``: the record against the config (``InputError``, ``UnknownAnchorError``);
+- ``anchor_ids(record)``: the anchors it observes;
+- ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``;
+- ``factors(record, pose_key, anchor_key, accepted)``: its GTSAM factors.
+
+The EKF and the graphs look the model up by record type (:func:`models_for`) and know
+nothing else of the sensor: a new sensor is a model module, a record type and a wire type.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import UnknownAnchorError
+
+
+@dataclass(frozen=True)
+class EkfRows:
+    """The linearised measurement of one record: ``z - h = H dx_pose + n``, ``n ~ N(0, R)``.
+
+    The rows come in ``blocks`` of ``dof`` rows (a CCD unit: 1, a PSD emitter: 2), each
+    gated on its own; ``items[b]`` is block ``b``'s index among the record's ``n_items``
+    readings (the EKF's accepted mask has one entry per item)."""
+
+    z: np.ndarray  # (m,) measured
+    h: np.ndarray  # (m,) predicted
+    H: np.ndarray  # (m, 6) w.r.t. the body pose [omega, v]
+    R: np.ndarray  # (m, m) noise: reading noise + the anchor's survey error (correlated)
+    usable: np.ndarray  # (blocks,) bool: in front of the sensor, prediction finite
+    keys: list  # (blocks,) status keys, e.g. ("ccd", anchor_id)
+    dof: int
+    items: np.ndarray  # (blocks,) int
+    n_items: int
+    #: ``(R, t) -> (h, H)``: the same rows predicted at another pose (iterated update)
+    repredict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class MeasurementModel:
+    """What every model shares: the anchors' positions and survey sigma, the sensor's
+    mounting on the body (``body_T_sensor``) and the graphs' robust kernel. A subclass
+    sets ``record_type`` and ``kind`` and implements the four methods above."""
+
+    record_type: type
+    kind: str
+
+    def __init__(self, config):
+        import gtsam
+
+        self.positions = config.layout.positions_by_id()
+        self.anchor_sigma_m = config.anchor_sigma_m
+        self.R_bs = np.asarray(config.body_R_sensor, float)
+        self.t_bs = np.asarray(config.body_t_sensor_m, float)
+        self.body_P_sensor = gtsam.Pose3(gtsam.Rot3(self.R_bs), self.t_bs)
+        self.robust_k = config.robust_k
+
+
+def anchor_covariance(H_anchor: np.ndarray, sigma_m: float) -> np.ndarray:
+    """The rows' covariance from the anchor's survey error ``sigma_m`` per coordinate:
+    ``sigma^2 H_a H_a^T`` (the rows of one anchor are correlated through it)."""
+    if sigma_m == 0.0:
+        return np.zeros((len(H_anchor), len(H_anchor)))
+    return (sigma_m * sigma_m) * (H_anchor @ H_anchor.T)
+
+
+def check_anchors(ids, positions: dict) -> None:
+    for i in ids:
+        if i not in positions:
+            raise UnknownAnchorError(f"anchor id {i} is not in the layout")
+
+
+def models_for(config) -> dict:
+    """``{record type: model}`` for the sensors ``config`` has."""
+    from .ccd_reading import CcdReadingModel
+    from .psd_impact import PsdImpactModel
+
+    out = {}
+    for cls in (CcdReadingModel, PsdImpactModel):
+        model = cls.of(config)
+        if model is not None:
+            out[cls.record_type] = model
+    return out

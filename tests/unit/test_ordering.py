@@ -1,0 +1,97 @@
+"""The one time-ordering mechanism: the reorder window (node, fixed-lag smoother) and the
+EKF's replay history, tested here once."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from lumenpose.fusion.errors import LateRecordError
+from lumenpose.fusion.ordering import ReorderWindow, ReplayHistory
+from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
+
+
+def _imu(t):
+    return ImuSample(t, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+
+
+def _ccd(t):
+    return CcdDetection(t, 1, np.array([0.07, np.nan, -0.08, 0.07]))
+
+
+def test_time_order_puts_an_imu_sample_before_an_optical_record_at_the_same_time():
+    recs = [_ccd(1.0), _imu(1.0), _imu(0.999), _ccd(1.001)]
+    assert [(r.t_s, type(r).__name__) for r in sorted(recs, key=time_order)] == [
+        (0.999, "ImuSample"),
+        (1.0, "ImuSample"),
+        (1.0, "CcdDetection"),
+        (1.001, "CcdDetection"),
+    ]
+
+
+def test_reorder_window_releases_in_time_order_once_the_window_has_passed():
+    w = ReorderWindow(0.05)
+    arrivals = [_imu(0.00), _imu(0.01), _ccd(0.005), _imu(0.02), _ccd(0.02), _imu(0.06)]
+    out = [w.push(r, k) for k, r in enumerate(arrivals)]
+    assert [len(o) for o in out] == [0, 0, 0, 0, 0, 2]  # 0.06 - 0.05: 0.00 and 0.005 due
+    assert [tag for _, tag in out[-1]] == [0, 2]
+    rest = w.flush()
+    assert [(r.t_s, tag) for r, tag in rest] == [(0.01, 1), (0.02, 3), (0.02, 4), (0.06, 5)]
+    assert len(w) == 0
+    # a record older than what has left passes at once (the estimator decides)
+    late = _imu(0.001)
+    assert w.push(late, "late") == [(late, "late")]
+
+
+def test_reorder_window_of_zero_passes_records_in_arrival_order():
+    w = ReorderWindow(0.0)
+    recs = [_imu(0.02), _ccd(0.01), _imu(0.03)]
+    out = [r for x in recs for r, _ in w.push(x)]
+    assert out == recs
+    with pytest.raises(ValueError, match="window_s"):
+        ReorderWindow(-1.0)
+
+
+@dataclass
+class _Cp:
+    t_s: float
+
+
+def test_replay_history_rewinds_to_the_checkpoint_before_the_late_record():
+    h = ReplayHistory(history_s=0.5, keep_max_s=5.0)
+    recs = []
+    for k in range(1, 101):  # 10 ms epochs, an IMU sample 5 ms before each
+        imu, ccd = _imu(0.01 * k - 0.005), _ccd(0.01 * k)
+        for r in (imu, ccd):
+            h.remember(r, r.t_s)
+            recs.append(r)
+        h.checkpoint(_Cp(ccd.t_s), ccd.t_s)
+    late = _ccd(0.9553)
+    cp, again = h.rewind(late)
+    assert cp.t_s == pytest.approx(0.95)
+    want = [0.955, 0.9553, 0.96, 0.965, 0.97, 0.975, 0.98, 0.985, 0.99, 0.995, 1.0]
+    assert [r.t_s for r in again] == pytest.approx(want)
+    assert again[1] is late
+    # an IMU sample at an epoch's time belongs before that epoch
+    cp, _ = h.rewind(_imu(0.95))
+    assert cp.t_s == pytest.approx(0.94)
+    with pytest.raises(LateRecordError, match="older than the history horizon"):
+        h.rewind(_ccd(0.1))
+
+
+def test_replay_history_keeps_records_back_to_the_oldest_checkpoint_after_a_blackout():
+    """No epoch for 2 s (an optical blackout, IMU going on): the oldest checkpoint is the
+    one before the blackout, and the records after it are all kept, so a replay from it
+    has every IMU sample; past ``keep_max_s`` they go and the replay is refused."""
+    h = ReplayHistory(history_s=0.5, keep_max_s=3.0)
+    h.checkpoint(_Cp(1.0), 1.0)
+    for k in range(1, 2001):  # 2 s of 1 kHz IMU, no epoch
+        r = _imu(1.0 + 1e-3 * k)
+        h.remember(r, r.t_s)
+    cp, again = h.rewind(_ccd(1.5))
+    assert cp.t_s == 1.0 and len(again) == 2001  # every sample after it, and the late one
+    for k in range(2001, 4500):  # past keep_max_s after the checkpoint
+        r = _imu(1.0 + 1e-3 * k)
+        h.remember(r, r.t_s)
+    with pytest.raises(LateRecordError, match="older than the records kept"):
+        h.rewind(_ccd(1.5))

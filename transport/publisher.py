@@ -1,0 +1,78 @@
+"""The simulated sensor publisher (``lumenpose simulate``) and the publishers every
+sensor agent declares (the device publishers use them too)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import zenoh
+
+from lumenpose.sensors.frames import quat_wxyz
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
+
+from . import codec
+from .anchors import map_doc
+from .session import config_from_args, reliable_publisher, stop_event
+from .topics import key
+
+_KIND = {ImuSample: "imu", CcdDetection: "ccd", PsdObservation: "psd"}
+_ZERO6 = np.zeros((6, 6))
+
+
+def agent_publishers(
+    session, prefix: str, agent: str, anchors: bytes, extra: dict[str, int] | None = None
+) -> dict:
+    """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``anchors`` and the ``extra``
+    kinds with their message types), and its anchor map served as a queryable."""
+    kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "anchors": codec.ANCHORS}
+    kinds.update(extra or {})
+    pubs = {k: reliable_publisher(session, key(prefix, agent, k), t) for k, t in kinds.items()}
+    k_map = key(prefix, agent, "anchors")
+    session.declare_queryable(k_map, lambda q: q.reply(k_map, anchors))
+    return pubs
+
+
+def scenario_from_args(args):
+    kw = {"psd": PsdSchedule(mode=args.psd_mode)} if args.sensor == "psd" else {}
+    return simulate(preset(args.scenario, args.sensor, args.duration, **kw), args.seed)
+
+
+def run_simulated_publisher(args) -> int:
+    """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
+    stop = stop_event()
+    sc = scenario_from_args(args)
+    doc = map_doc(sc.layout, args.sensor, sc.config.imu)
+    anchors_payload = codec.encode_json(codec.ANCHORS, doc)
+    with zenoh.open(config_from_args(args)) as s:
+        pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})
+        time.sleep(args.startup_s)  # let subscribers discover us
+        pubs["anchors"].put(anchors_payload)
+        t0 = time.monotonic()
+        next_truth, next_map = 0.0, 1.0
+        batcher = codec.ImuBatcher(getattr(args, "imu_batch", 1))
+        for r in sc.records:
+            if stop.is_set():
+                break
+            if r.t_s < args.start_s:
+                continue
+            wait = t0 + (r.t_s - args.start_s) / args.speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            for m in batcher.add(r):
+                pubs["imu" if isinstance(m, codec.ImuBatch) else _KIND[type(m)]].put(
+                    codec.encode(m)
+                )
+            if r.t_s >= next_truth:
+                st = sc.trajectory.state(r.t_s)
+                truth = codec.PoseMsg(r.t_s, st.p_m, quat_wxyz(st.R), st.v_m_s, _ZERO6, 2)
+                pubs["truth"].put(codec.encode(truth))
+                next_truth += 0.01
+            if r.t_s >= next_map:
+                pubs["anchors"].put(anchors_payload)
+                next_map += 1.0
+        for m in batcher.flush():
+            pubs["imu"].put(codec.encode(m))
+        time.sleep(0.2)
+    return 0
