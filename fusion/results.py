@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from lumenpose.sensors.frames import quat_wxyz, quat_wxyz_to_matrix
 
 
 @dataclass
@@ -58,10 +59,9 @@ class EstimatedTrajectory:
         """TUM format, one line per epoch: ``t tx ty tz qx qy qz qw`` (evo reads it)."""
         lines = []
         for t, R, p in zip(self.t_s, self.R, self.p_m, strict=True):
-            q = Rotation.from_matrix(R).as_quat()  # x, y, z, w
+            w, x, y, z = quat_wxyz(R)
             lines.append(
-                f"{t:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
-                f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
+                f"{t:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {x:.9f} {y:.9f} {z:.9f} {w:.9f}"
             )
         text = "\n".join(lines) + "\n"
         if path is not None:
@@ -72,4 +72,5 @@ class EstimatedTrajectory:
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t (N,), p (N, 3), R (N, 3, 3))`` from a TUM file."""
     a = np.loadtxt(path, ndmin=2)
-    return a[:, 0], a[:, 1:4], Rotation.from_quat(a[:, 4:8]).as_matrix()
+    R = np.array([quat_wxyz_to_matrix(q) for q in a[:, [7, 4, 5, 6]]]).reshape(-1, 3, 3)
+    return a[:, 0], a[:, 1:4], R

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.results import EstimatedTrajectory
+from lumenpose.sensors.frames import quat_wxyz_to_matrix
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import codec
@@ -62,8 +63,7 @@ def truth_fn(truth_msgs):
     position (from p and v at both ends), slerp of attitude; ``(f, t)`` with ``t`` the
     samples' times. Outside ``[t[0], t[-1]]`` ``f`` holds the end sample: evaluate there
     only (``ate(..., t_max_s=t[-1])``: the live node's last poses come after the last
-    truth sample; against the held one, 9 of them were 8.7 mm RMS off in a demo run, and
-    the live EKF's RMSE 0.243 mm instead of 0.184)."""
+    truth sample). The slerp is scipy's (``Slerp`` takes scipy rotations)."""
     from scipy.spatial.transform import Slerp
 
     t = np.array([m.t_s for m in truth_msgs])
@@ -90,7 +90,7 @@ def truth_fn(truth_msgs):
 def poses_to_traj(msgs) -> EstimatedTrajectory:
     tr = EstimatedTrajectory()
     for m in msgs:
-        R = Rotation.from_quat([m.q_wxyz[1], m.q_wxyz[2], m.q_wxyz[3], m.q_wxyz[0]]).as_matrix()
+        R = quat_wxyz_to_matrix(m.q_wxyz)
         cov = np.full((15, 15), np.nan)
         if np.any(m.cov):
             cov[:6, :6] = m.cov

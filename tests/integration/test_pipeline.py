@@ -488,7 +488,7 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
 def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     """IMU samples 150 ms of record time behind the detections (a burst): each is re-fused
     by a replay that leaves the state at the newest detection's epoch. The pose is stamped
-    with that time, not the sample's (which put the poses 187 mm off the truth), and is
+    with that time, not the sample's (a pose of a state at another time), and is
     published only when it moves on."""
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate

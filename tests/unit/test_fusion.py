@@ -85,8 +85,8 @@ def test_out_of_order_records_give_the_same_trajectory_as_in_order(flight_ccd):
 def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, late_s):
     """Every detection arrives behind the IMU samples of the next ``late_s`` (a camera
     pipeline slower than the IMU's): each one is fused by a replay, and the result is the
-    in-order run exactly. Before the start, IMU samples newer than the records that
-    started the filter were dropped: 6 mm off at 10 ms, metres at 30 ms and more."""
+    in-order run exactly, the IMU samples newer than the records that started the filter
+    included."""
     sc, cfg, tr = flight_ccd
     late = sorted(sc.records, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
     ekf = EkfEstimator(cfg)
@@ -102,9 +102,7 @@ def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
     optical record late those restarts are found inside replays: the filter restarts at
     the same record and the rest of the replay starts the new one, as in time order; and
     a replay across the flight's 0.6 s without optical records (longer than
-    ``history_s``) has its IMU samples. The result is the in-order run exactly. Before:
-    restarts skipped in replays, and such a replay on a zero-order hold (the samples
-    were dropped with the horizon): 51 mm after 7 s at 50 ms late, 262 mm at 150 ms."""
+    ``history_s``) has its IMU samples. The result is the in-order run exactly."""
     sc = simulate(preset("flight", "psd", 10.0), seed=8)
     gap = faults.imu_gap(sc.records, 5.0, 0.5)
     cfg = FusionConfig.from_scenario(sc)
@@ -127,9 +125,7 @@ def test_gate_rejects_found_in_replays_restart_the_filter_as_in_time_order(fligh
     """0.3 s of 2 mm multipath on every CCD reading: in time order the gate rejects them,
     the filter declares divergence (``reset_after_rejects``) and restarts, 8 times in all.
     With every detection late that is decided inside replays; restarted there, with the
-    rest of the replay starting the new filter, the result is the in-order run exactly.
-    Before: one restart, deferred to the replay's end, and 56 m (50 ms) or 264 m (150 ms)
-    off after 4.5 s."""
+    rest of the replay starting the new filter, the result is the in-order run exactly."""
     sc, cfg, _ = flight_ccd
     win = [r for r in sc.records if 3.0 <= r.t_s < 3.3]
     bad, _ = faults.outliers(win, 1.0, np.random.default_rng(3), sc.layout.ids, 2e-3)
