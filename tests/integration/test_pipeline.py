@@ -195,18 +195,13 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
 
 
 def test_late_joining_node_gets_the_anchor_map_by_query(net):
+    """A node started while a publisher flies asks for the anchor map (a query) and fuses
+    from then on. The flight (40 s) is stopped once the node has made 1000 poses, so the
+    node may take most of it to start on a busy machine."""
     pub = net.spawn(
-        "simulate",
-        "--agent",
-        "a3",
-        "--sensor",
-        "ccd",
-        "--scenario",
-        "hover",
-        "--duration",
-        "8",
-        *net.flags(listen=True),
-    )
+        "simulate", "--agent", "a3", "--sensor", "ccd", "--scenario", "hover",
+        "--duration", "40", *net.flags(listen=True),
+    )  # fmt: skip
     net.listening()
     got, imu_t = [], []
     with net.session() as s:
@@ -219,12 +214,12 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         s.declare_subscriber(
             f"{net.prefix}/a3/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
         )
-        wait_done(pub, DEADLINE_S)
-        wait_until(lambda: got and got[-1].t_s > 7.9, "the node's poses to the flight's end")
-    fuse.send_signal(signal.SIGTERM)
-    wait_done(fuse, 10)
-    assert len(got) > 1000
-    assert got[0].t_s > 1.0  # it joined late (records before it started are not replayed)
+        wait_until(lambda: len(got) > 1000, "1000 poses from the late node")
+    for p in (pub, fuse):
+        p.send_signal(signal.SIGTERM)
+        wait_done(p, 10)
+    assert got[0].t_s > 1.5  # it joined late (records before it started are not replayed)
+    assert all(b.t_s > a.t_s for a, b in zip(got, got[1:], strict=False))
 
 
 def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
