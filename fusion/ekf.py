@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -126,6 +126,12 @@ class FilterState:
     in_gap: bool = False
     gap_s: float = 0.0
     consecutive_rejects: int = 0
+
+    def copy(self) -> FilterState:
+        return FilterState(
+            self.t_s, self.nav, self.bias, self.P, self.t_imu_s, self.last_imu,
+            self.t_imu_real_s, self.in_gap, self.gap_s, self.consecutive_rejects,
+        )  # fmt: skip
 
 
 class EkfEstimator:
@@ -377,9 +383,10 @@ class EkfEstimator:
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
-        for j in np.flatnonzero(~rows.usable):  # behind the sensor, or not finite
-            self.counters.behind_sensor += 1
-            self._status(rows.keys[j], False, np.nan, np.inf, record.t_s)
+        for key, usable in zip(rows.keys, rows.usable.tolist(), strict=True):
+            if not usable:  # behind the sensor, or not finite
+                self.counters.behind_sensor += 1
+                self._status(key, False, np.nan, np.inf, record.t_s)
         self._mask[rows.items] = self._gate_and_update(rows, record.t_s)
 
     def _gate_and_update(self, rows: EkfRows, t_s: float) -> np.ndarray:
@@ -395,9 +402,14 @@ class EkfEstimator:
         ratios = update.block_nis(self.x.P, rows.H, y, rows.R, dof) / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
-        for j in np.flatnonzero(rows.usable):
-            good = bool(ok[j])
-            self._status(rows.keys[j], good, float(innov[j]), float(ratios[j]), t_s)
+        blocks = zip(
+            rows.keys, rows.usable.tolist(), ok.tolist(), innov.tolist(), ratios.tolist(),
+            strict=True,
+        )  # fmt: skip
+        for key, usable, good, inn, ratio in blocks:
+            if not usable:
+                continue
+            self._status(key, good, inn, ratio, t_s)
             if good:
                 self.x.consecutive_rejects = 0
                 continue
@@ -479,7 +491,7 @@ class EkfEstimator:
         self._mask = None
 
     def _checkpoint(self) -> None:
-        self._history.checkpoint(replace(self.x), self._t_last)  # a copy
+        self._history.checkpoint(self.x.copy(), self._t_last)
 
     def _remember(self, record) -> None:
         self._history.remember(record, self._t_last)
@@ -494,7 +506,8 @@ class EkfEstimator:
         except LateRecordError:
             self.counters.late_refused += 1
             raise
-        self.x = replace(cp, gap_s=0.0)  # a copy: the checkpoint stays as it was
+        self.x = cp.copy()  # a copy: the checkpoint stays as it was
+        self.x.gap_s = 0.0
         # rejects seen before the late record arrived were decided on a state without it:
         # the replay decides again, and only its decisions can declare divergence
         self._diverged = False

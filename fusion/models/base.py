@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import UnknownAnchorError
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class EkfRows:
     """The linearised measurement of one record: ``z - h = H dx_pose + n``, ``n ~ N(0, R)``.
 

@@ -217,8 +217,9 @@ class CcdReadingModel(MeasurementModel):
         return [det.anchor_id]
 
     def ekf_rows(self, det: CcdDetection, R: np.ndarray, t: np.ndarray) -> EkfRows:
-        every = bool(det.valid.all())
-        units = self.all_units if every else np.flatnonzero(det.valid)
+        valid = det.valid
+        every = bool(valid.all())
+        units = self.all_units if every else np.flatnonzero(valid)
         X = self.positions[det.anchor_id]
 
         def repredict(R, t):

@@ -52,7 +52,9 @@ def chain_row(dz_dps, R, R_bs, p_b, H_row, Ha_row) -> None:
     with ``g = R_bs dz/dp_s`` (the row's gradient in the body frame) writes
     ``H_row = g^T [[p_b]x, -I]`` and ``Ha_row = g^T R^T``."""
     g = R_bs @ dz_dps
-    H_row[:] = g @ skew_minus_eye(p_b)
+    M = skew_minus_eye(p_b)
+    for c in range(6):  # g^T M written out: a BLAS call costs more than the row
+        H_row[c] = g[0] * M[0, c] + g[1] * M[1, c] + g[2] * M[2, c]
     Ha_row[:] = R @ g
 
 
