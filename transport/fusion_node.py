@@ -35,7 +35,7 @@ from lumenpose.sensors.scenario import preset, simulate
 from . import codec
 from .anchors import config_from_doc
 from .session import announce_ready, config_from_args, reliable_publisher, stop_event
-from .topics import agent_of, key
+from .topics import RECORD_KINDS, agent_of, key
 
 log = logging.getLogger("lumenpose")
 
@@ -109,7 +109,7 @@ class FusionNode:
         self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
-            for k in ("imu", "ccd", "psd", "anchors")
+            for k in (*RECORD_KINDS, "anchors")
         ]
 
     def _on_sample(self, sample) -> None:  # zenoh thread: no work here

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 DEFAULT_PREFIX = "lumenpose"
 SENSOR_KINDS = ("imu", "ccd", "psd", "raw/ccd", "raw/psd")
+RECORD_KINDS = ("imu", "ccd", "psd")  # the keys whose records the fusion node fuses
 
 
 def key(prefix: str, agent: str, kind: str) -> str:
