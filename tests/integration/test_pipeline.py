@@ -319,12 +319,15 @@ def test_publisher_killed_and_restarted_mid_run(net):
 
 
 def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
+    """The smoother as the demo runs it, at a lower priority than the live EKF. On a busy
+    machine it is starved and refuses the records that come later than its window; each
+    PSD window is then a smoothed state or a counted refusal, never lost silently."""
     fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "300")
     net.listening()
     smooth = net.spawn(
         "fuse", "--estimator", "fixed_lag", "--nice", "10", *net.flags(), "--max-s", "300"
     )  # as the demo runs it: below the live EKF
-    got = {"pose": [], "pose/smoothed": []}
+    got = {"pose": [], "pose/smoothed": [], "status/smoothed": []}
     with net.session() as s:
         for k in got:
             s.declare_subscriber(
@@ -342,12 +345,15 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
             lambda: got["pose/smoothed"] and got["pose/smoothed"][-1].t_s > 6.5,
             "the smoother's poses to its lag before the end",
         )
-    base = os.getpriority(os.PRIO_PROCESS, 0)
-    assert os.getpriority(os.PRIO_PROCESS, smooth.pid) == min(19, base + 10)
-    assert os.getpriority(os.PRIO_PROCESS, fuse.pid) == base
-    for p in (fuse, smooth):
-        p.send_signal(signal.SIGTERM)
-        wait_done(p, 10)
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, smooth.pid) == min(19, base + 10)
+        assert os.getpriority(os.PRIO_PROCESS, fuse.pid) == base
+        n_status = len(got["status/smoothed"])
+        for p in (fuse, smooth):
+            p.send_signal(signal.SIGTERM)
+            wait_done(p, 10)
+        # the smoother's last status, published after its flush
+        wait_until(lambda: len(got["status/smoothed"]) > n_status, "the smoother's last status")
     from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("walk", "psd", 8.0), 1)
@@ -358,7 +364,13 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
 
     r_ekf, n_ekf = rmse(got["pose"])
     r_fl, n_fl = rmse(got["pose/smoothed"])
-    assert n_ekf > 4000 and n_fl > 400  # IMU rate vs one state per PSD window
+    last = got["status/smoothed"][-1]
+    n_windows = len(sc.optical_records())
+    assert n_ekf > 4000  # a pose per IMU sample after 3 s
+    # none lost: a state, a refusal, or one of the start-up snapshot's (its first 0.2 s)
+    n_startup = sum(r.t_s < 0.2 + 0.05 for r in sc.optical_records())
+    assert last["smoothed_states"] + last["refused_records"] >= n_windows - n_startup
+    assert n_fl > 0.4 * (n_windows * 5 / 8)  # most of the windows after 3 s, even starved
     assert all(m.flags == 1 for m in got["pose/smoothed"])
     assert r_fl < 5e-3 and r_ekf < 5e-3
 
