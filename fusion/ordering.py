@@ -55,8 +55,7 @@ class ReorderWindow:
 
     def flush(self) -> list[tuple]:
         """Every record still waiting, in time order."""
-        out = [heapq.heappop(self._heap)[-2:] for _ in range(len(self._heap))]
-        return out
+        return [heapq.heappop(self._heap)[-2:] for _ in range(len(self._heap))]
 
 
 class ReplayHistory:

@@ -263,10 +263,10 @@ class FusionNode:
             self._pub(a, "pose", codec.POSE).put(codec.encode(msg))
 
     # -- status ----------------------------------------------------------------------------
-    def status(self, a: Agent, now: float) -> dict:
-        """The agent's status document (and the rates since the last one)."""
+    def status(self, a: Agent, now: float, latency_ms: dict) -> dict:
+        """The agent's status document (and the rates since the last one); ``latency_ms``:
+        the node's latency statistics (:meth:`_latency_ms`), the same for every agent."""
         c = a.ekf.counters
-        lat = np.array(self.latency) * 1e3
         counts = (a.received, c.imu, c.ccd + c.psd)  # rates: received, IMU, optical
         t_prev, prev = a.rate_base or (now, counts)
         dt = now - t_prev
@@ -288,8 +288,7 @@ class FusionNode:
             "resets": c.resets,
             "late_refused": c.late_refused,
             "initialized": a.ekf.initialized,
-            "latency_ms_median": float(np.median(lat)) if lat.size else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+            **latency_ms,
             "t_s": traj.t_s[-1] if len(traj) else None,
             "received_per_s": rates[0],
             "imu_per_s": rates[1],
@@ -301,13 +300,20 @@ class FusionNode:
             doc["smoothed_states"] = len(a.smoother.online)
         return doc
 
+    def _latency_ms(self) -> dict:
+        lat = np.array(self.latency) * 1e3
+        return {
+            "latency_ms_median": float(np.median(lat)) if lat.size else None,
+            "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+        }
+
     def publish_status(self) -> None:
-        now = time.monotonic()
+        now, latency_ms = time.monotonic(), self._latency_ms()  # once, not per agent
         for a in self.agents.values():
             if a.ekf is None:
                 continue
             kind = "status" if a.smoother is None else "status/smoothed"
-            doc = self.status(a, now)
+            doc = self.status(a, now, latency_ms)
             self._pub(a, kind, codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
 
 
