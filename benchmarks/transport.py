@@ -102,7 +102,9 @@ def run_agents(
     node processes split the agents by name (``--agent s<i>a$*``: zenoh's in-chunk wildcard).
     ``imu_batch``: IMU samples per message (IMUBATCH; the node answers with POSEBATCH)."""
     sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
-    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
     conf = make_config("peer", listen=[b.hub], multicast=False)
     sent: dict[tuple[str, float], float] = {}
     lat, lock = [], threading.Lock()
@@ -241,7 +243,9 @@ def node_ceiling(seconds: float) -> dict:
 
     warm_up_estimators()  # as the node process does before it subscribes (kernels loaded)
     sc = simulate(preset("flight", "ccd", seconds), 1)
-    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
     with zenoh.open(make_config("peer", multicast=False)) as s:
         node = FusionNode(s, "ceiling", reorder_s=0.0)
         node.q.put(("ceiling/a0/anchors", doc, time.monotonic()))

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.psd import PsdCamera
@@ -28,6 +28,7 @@ class FusionConfig:
     anchor_sigma_floor_m: float = 1e-6  # graphs: prior sigma of a perfectly known anchor
     gate_probability: float = 0.999  # chi-square innovation gate
     history_s: float = 0.5  # late records within this horizon are fused at their own time
+    imu_semantics: str = "interval_average"  # or "instantaneous": what a sample means
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
     gap_accel_sigma_m_s2: float = 2.0  # random-acceleration noise across a gap (walking pace)
     gap_gyro_sigma_rad_s: float = 0.3  # tuned on the walk; a 200 deg/s flight is lost anyway
@@ -55,19 +56,27 @@ class FusionConfig:
     reorder_s: float = 0.05  # fixed-lag: records wait this long to be put in time order
     integration_sigma: float = 1e-5  # GTSAM preintegration integration noise
 
+    def __post_init__(self) -> None:
+        if self.imu_semantics not in IMU_SEMANTICS:
+            raise InputError(
+                f"imu_semantics must be one of {', '.join(IMU_SEMANTICS)}, "
+                f"got {self.imu_semantics!r}"
+            )
+
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:
         """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`."""
         c = scenario.config
-        return cls(
-            layout=scenario.layout,
-            imu=c.imu,
-            ccd_sensor=scenario.ccd_sensor,
-            psd_camera=scenario.psd_camera,
-            body_R_sensor=c.body_R_sensor,
-            body_t_sensor_m=c.body_t_sensor_m,
-            **overrides,
-        )
+        kwargs = {
+            "layout": scenario.layout,
+            "imu": c.imu,
+            "ccd_sensor": scenario.ccd_sensor,
+            "psd_camera": scenario.psd_camera,
+            "body_R_sensor": c.body_R_sensor,
+            "body_t_sensor_m": c.body_t_sensor_m,
+            "imu_semantics": c.imu_semantics,
+        }
+        return cls(**{**kwargs, **overrides})
 
     def require_ccd(self) -> LinearCcdSensor:
         """The CCD sensor, or :class:`InputError` if this configuration has none."""

@@ -60,7 +60,7 @@ from lumenpose.sensors.records import ImuSample
 from . import update
 from .config import FusionConfig
 from .errors import LateRecordError, UnknownAnchorError
-from .imu import epoch_transition, gap_covariance, gap_part_s, preintegration_params
+from .imu import ImuCursor, epoch_transition, gap_covariance, preintegration_params, start_cursor
 from .models import EkfRows, models_for
 from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
@@ -111,27 +111,20 @@ class FilterState:
     """Everything the filter's next step depends on; a checkpoint is a copy of it.
 
     ``nav, bias`` the nominal state at the epoch ``t_s``, ``P`` its error-state covariance
-    (replaced, never mutated); the IMU integrated since the epoch up to ``t_imu_s`` (the
-    PIM), its newest sample ``last_imu = (accel, gyro)`` held to the next epoch;
-    ``t_imu_real_s`` the newest real sample's time, ``in_gap`` / ``gap_s`` the IMU gap in
-    the current interval; ``consecutive_rejects`` the run of gate rejects."""
+    (replaced, never mutated); ``imu`` how far the IMU is integrated since the epoch (into
+    the PIM) and the IMU gap in it; ``consecutive_rejects`` the run of gate rejects."""
 
     t_s: float
     nav: gtsam.NavState
     bias: gtsam.imuBias.ConstantBias
     P: np.ndarray
-    t_imu_s: float
-    last_imu: tuple[np.ndarray, np.ndarray]
-    t_imu_real_s: float
-    in_gap: bool = False
-    gap_s: float = 0.0
+    imu: ImuCursor
     consecutive_rejects: int = 0
 
     def copy(self) -> FilterState:
         return FilterState(
-            self.t_s, self.nav, self.bias, self.P, self.t_imu_s, self.last_imu,
-            self.t_imu_real_s, self.in_gap, self.gap_s, self.consecutive_rejects,
-        )  # fmt: skip
+            self.t_s, self.nav, self.bias, self.P, self.imu.copy(), self.consecutive_rejects
+        )
 
 
 class EkfEstimator:
@@ -143,8 +136,13 @@ class EkfEstimator:
         config: FusionConfig,
         initial: InitialState | None = None,
         record_imu_rate: bool = False,
+        on_epoch=None,
     ):
+        """``on_epoch``, if given, is called with ``(record, index)`` for each epoch as it is
+        made (not in replays): the optical record (None: the filter started there) and its
+        index in :meth:`trajectory`."""
         self.config = config
+        self._on_epoch = on_epoch
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self.x: FilterState  # the state, from the start (``_start``) on
         self.counters = EkfCounters()
@@ -162,6 +160,7 @@ class EkfEstimator:
         self._replaying = False
         self._init = SnapshotInitializer(config)
         self._pre_init_imu: deque[ImuSample] = deque()  # samples seen before the start
+        self._waiting: deque = deque()  # optical records waiting for the IMU to cover them
         self.initialized = False
         self._t_last = -np.inf
         self._last_optical = False
@@ -174,7 +173,6 @@ class EkfEstimator:
         ``LateRecordError`` for records it cannot use (after counting them)."""
         if type(record) is ImuSample and self.initialized and not self._is_late(record):
             self._integrate_imu(record)  # the common case, checked cheaply first
-            self._last_optical = False
             self._remember(record)
             return
         self._validate(record)
@@ -204,7 +202,14 @@ class EkfEstimator:
                 if strict:
                     raise
                 self.refused.append((r, exc))
+        self.flush()
         return self.trajectory()
+
+    def flush(self) -> None:
+        """Fuse the optical records still waiting for the IMU sample after them (the end
+        of the data), on the newest sample held."""
+        if self.initialized:
+            self._fuse_waiting(None)
 
     def trajectory(self) -> EstimatedTrajectory:
         return self.traj
@@ -226,7 +231,7 @@ class EkfEstimator:
         """The time of :meth:`predict_now`: the newest IMU sample's, or the newest epoch's
         if an optical record came after it (a late IMU sample fused by a replay leaves the
         state there, not at its own time)."""
-        return self.x.t_imu_s
+        return self.x.imu.t_s
 
     def predict_now(self) -> gtsam.NavState:
         """The state at :attr:`t_now_s`: the epoch state with the IMU integrated since."""
@@ -247,8 +252,8 @@ class EkfEstimator:
         samples = sorted(pre, key=lambda s: s.t_s)
         pre.clear()
         before = [s for s in samples if s.t_s <= init.t_s]
-        if before:  # the newest sample before the start: held into the first epoch
-            self.x.last_imu = (before[-1].accel_m_s2, before[-1].gyro_rad_s)
+        if before:  # the newest sample before the start
+            self.x.imu = start_cursor(self.config, init.t_s, before[-1])
         for s in samples[len(before) :]:
             # newer than the records that started the filter, which came late: they are
             # part of the flight after the start
@@ -257,14 +262,16 @@ class EkfEstimator:
 
     def _start(self, init: InitialState) -> None:
         t = init.t_s
-        zero = (np.zeros(3), np.zeros(3))
-        self.x = FilterState(t, init.nav, init.bias, np.array(init.P, dtype=float), t, zero, t)
+        cursor = start_cursor(self.config, t)
+        self.x = FilterState(t, init.nav, init.bias, np.array(init.P, dtype=float), cursor)
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
         self._t_last = t
         self._diverged = False
         self.initialized = True
         self._record_epoch()
         self._checkpoint()
+        if self._on_epoch is not None and not self._replaying:
+            self._on_epoch((None, len(self.traj) - 1))
 
     # -- validation ----------------------------------------------------------------------
     def _validate(self, record) -> None:
@@ -284,12 +291,39 @@ class EkfEstimator:
 
     # -- record handling -----------------------------------------------------------------
     def _apply(self, record) -> None:
+        """An optical record waits for the IMU sample that covers its time (:class:`~lumenpose
+        .fusion.imu.ImuCursor`), unless the IMU is in a gap; an IMU sample fuses the
+        records that waited for it."""
         if isinstance(record, ImuSample):
             self._integrate_imu(record)
-            self._last_optical = False
             return
         self._last_optical = True
-        self._predict(record.t_s)
+        self._t_last = max(self._t_last, record.t_s)
+        cur = self.x.imu
+        if record.t_s <= cur.t_s:
+            self._epoch(record)
+        elif record.t_s - cur.t_real_s > self.config.imu_gap_s:  # no IMU to wait for
+            self._fuse_waiting(None)
+            self._fuse_or_start(record, None)
+        else:
+            self._waiting.append(record)
+
+    def _fuse_waiting(self, closing: ImuSample | None) -> None:
+        """Fuse the records waiting for the IMU up to ``closing`` (the sample after them;
+        None: all, on the held sample)."""
+        w = self._waiting
+        while w and (closing is None or w[0].t_s <= closing.t_s):
+            self._fuse_or_start(w.popleft(), closing)
+
+    def _fuse_or_start(self, record, closing: ImuSample | None) -> None:
+        if not self.initialized:  # an epoch before restarted the filter
+            self._bootstrap(record)
+            return
+        self._epoch(record, closing)
+
+    def _epoch(self, record, closing: ImuSample | None = None) -> None:
+        """Predict to the record's time, update with it, checkpoint."""
+        self._predict(record.t_s, closing)
         if self._pos_sigma_m() > self.config.lost_sigma_m:
             # a long blackout (no IMU, no optical): the prior is too wide for any
             # linearised update to be trusted - start again from a snapshot
@@ -301,12 +335,13 @@ class EkfEstimator:
             self.counters.optical[model.kind] += 1
         self._update(model, record)
         self._pim.resetIntegrationAndSetBias(self.x.bias)  # empty, with the updated bias
-        self._t_last = max(self._t_last, record.t_s)
         if self._diverged:  # in a replay too: the rest of it starts the new filter
             self._restart()
             return
         self._record_epoch()
         self._checkpoint()
+        if self._on_epoch is not None and not self._replaying:
+            self._on_epoch((record, len(self.traj) - 1))
 
     def _restart(self) -> None:
         """Every reading rejected for a while: the state is lost. Start again from a snapshot."""
@@ -317,59 +352,55 @@ class EkfEstimator:
         self._pre_init_imu.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
-        dt = s.t_s - self.x.t_imu_s
+        """Fuse the optical records waiting for ``s`` (each at its own time inside the
+        interval ``s`` closes), then integrate up to ``s``."""
+        self._last_optical = False
         self.counters.imu += not self._replaying
-        if dt <= 0:
+        if s.t_s <= self.x.imu.t_s:
             self.counters.duplicates += not self._replaying
             return
-        if s.t_s > self.x.t_imu_real_s + self.config.imu_gap_s:
-            self._note_gap(self.x.t_imu_s, s.t_s)
-        self._pim.integrateMeasurement(s.accel_m_s2, s.gyro_rad_s, dt)
-        self.x.t_imu_real_s = s.t_s
-        self.x.in_gap = False
-        self.x.t_imu_s = s.t_s
+        if self._waiting:
+            self._fuse_waiting(s)
+            if not self.initialized:  # restarted by one of them
+                self._bootstrap(s)
+                return
+        self._integrate_to(s.t_s, s)
         if s.t_s > self._t_last:
             self._t_last = s.t_s
-        self.x.last_imu = (s.accel_m_s2, s.gyro_rad_s)
         if self.imu_rate is not None and not self._replaying:
             self.imu_rate.append((s.t_s, self.predict_now()))
 
-    def _predict(self, t_s: float) -> None:
-        """To the epoch ``t_s``: the newest IMU sample held up to it, then ``x <-
-        pim.predict(x)``, ``P <- Phi P Phi^T + Q`` (plus the gap's noise across an IMU gap),
-        and the PIM emptied for the next interval."""
-        dt = t_s - self.x.t_imu_s
-        if dt > 0:  # zero-order hold of the newest IMU sample up to the epoch
-            self._note_gap(self.x.t_imu_s, t_s)
-            accel, gyro = self.x.last_imu
-            self._pim.integrateMeasurement(accel, gyro, dt)
-            self.x.t_imu_s = t_s
+    def _integrate_to(self, t_s: float, closing: ImuSample | None) -> None:
+        cur = self.x.imu
+        gaps = cur.gaps
+        accel, gyro, dt = cur.segment_to(t_s, closing)
+        self._pim.integrateMeasurement(accel, gyro, dt)
+        if not self._replaying:
+            self.counters.imu_gaps += cur.gaps - gaps
+
+    def _predict(self, t_s: float, closing: ImuSample | None = None) -> None:
+        """To the epoch ``t_s``: the IMU integrated up to it (``closing``: the sample whose
+        interval holds ``t_s``; None: the newest held), then ``x <- pim.predict(x)``,
+        ``P <- Phi P Phi^T + Q`` (plus the gap's noise across an IMU gap), and the PIM
+        emptied for the next interval."""
+        if t_s > self.x.imu.t_s:
+            self._integrate_to(t_s, closing)
         if self._pim.deltaTij() <= 0:
             return
         nav_j, F, Q = epoch_transition(self._pim, self.x.nav, self.x.bias)
-        if self.x.gap_s > 0:
+        gap_s = self.x.imu.take_gap()
+        if gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the
             # biases do not act on that part of the prediction, and optical updates must not
             # explain the hold's error as a bias (they would, through Phi's bias columns)
-            held = min(1.0, self.x.gap_s / self._pim.deltaTij())
+            held = min(1.0, gap_s / self._pim.deltaTij())
             F[0:9, 9:15] *= 1.0 - held
             c = self.config
-            Q = Q + gap_covariance(self.x.gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
-            self.x.gap_s = 0.0
+            Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
         _, self.x.P = kalman.predict(_ZERO15, self.x.P, F, Q)  # filterpy: F P F^T + Q
         self.x.nav = nav_j
         self.x.t_s = t_s
         self._pim.resetIntegrationAndSetBias(self.x.bias)
-
-    def _note_gap(self, t0: float, t1: float) -> None:
-        """Accumulate the part of [t0, t1] integrated on a held sample in an IMU gap
-        (:func:`~lumenpose.fusion.imu.gap_part_s`): it gets the gap's process noise."""
-        g = gap_part_s(t0, t1, self.x.t_imu_real_s, self.config.imu_gap_s)
-        if g > 0:
-            if not self.x.in_gap:
-                self.x.in_gap = True
-                self.counters.imu_gaps += not self._replaying
-            self.x.gap_s += g
 
     # -- updates -------------------------------------------------------------------------
     def _pose_rt(self) -> tuple[np.ndarray, np.ndarray]:
@@ -507,7 +538,7 @@ class EkfEstimator:
             self.counters.late_refused += 1
             raise
         self.x = cp.copy()  # a copy: the checkpoint stays as it was
-        self.x.gap_s = 0.0
+        self._waiting.clear()  # they are in the history, after the checkpoint
         # rejects seen before the late record arrived were decided on a state without it:
         # the replay decides again, and only its decisions can declare divergence
         self._diverged = False

@@ -29,7 +29,7 @@ from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
 from .config import FusionConfig
 from .ekf import EkfEstimator
 from .errors import LateRecordError
-from .imu import gap_covariance, gap_part_s, preintegration_params
+from .imu import gap_covariance, preintegration_params, start_cursor
 from .marginals import NotAChainError, chain_marginals
 from .models import models_for
 from .models.ccd_reading import CcdReadingModel
@@ -89,38 +89,31 @@ class _Factors:
 
 
 class _EpochImu:
-    """The IMU samples of one epoch -> its PIM and the IMU gap in it. The newest sample is
-    held up to the epoch; the part of the epoch more than ``imu_gap_s`` after the last real
-    sample is a gap (:func:`~lumenpose.fusion.imu.gap_part_s`, as the EKF counts it), whose
-    noise goes into the factor, or it would claim the hold is an IMU measurement."""
+    """The IMU samples of one epoch -> its PIM and the IMU gap in it, through the EKF's
+    :class:`~lumenpose.fusion.imu.ImuCursor` (the same segments, the same gap seconds,
+    whose noise goes into the factor: a hold is no IMU measurement)."""
 
     def __init__(self, F: _Factors, t_s: float, last: ImuSample | None = None):
-        self.F, self.t, self.last = F, t_s, last
-        self.t_real = last.t_s if last is not None else t_s
-        self.samples: list[tuple] = []
-        self.gap_s = 0.0
-
-    def _hold_to(self, t_s: float) -> None:
-        self.gap_s += gap_part_s(self.t, t_s, self.t_real, self.F.config.imu_gap_s)
+        self.F = F
+        self.cursor = start_cursor(F.config, t_s, last)
+        self.has_imu = last is not None
+        self.segments: list[tuple] = []
 
     def add(self, r: ImuSample) -> None:
-        if r.t_s > self.t:
-            self._hold_to(r.t_s)
-            self.samples.append((r.accel_m_s2, r.gyro_rad_s, r.t_s - self.t))
-            self.t = r.t_s
-        self.last, self.t_real = r, max(self.t_real, r.t_s)
+        if r.t_s > self.cursor.t_s:
+            self.segments.append(self.cursor.segment_to(r.t_s, r))
+        self.has_imu = True
 
-    def pim_to(self, t_s: float, bias):
-        """The epoch's PIM up to ``t_s`` and its gap seconds; the next epoch starts empty."""
-        if t_s > self.t and self.last is not None:
-            self._hold_to(t_s)
-            self.samples.append((self.last.accel_m_s2, self.last.gyro_rad_s, t_s - self.t))
-            self.t = t_s
+    def pim_to(self, t_s: float, bias, closing: ImuSample | None = None):
+        """The epoch's PIM up to ``t_s`` (``closing``: the sample whose interval holds it;
+        None: hold the newest) and its gap seconds; the next epoch starts empty."""
+        if t_s > self.cursor.t_s and self.has_imu:
+            self.segments.append(self.cursor.segment_to(t_s, closing))
         pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, bias)
-        for a, g, dt in self.samples:
+        for a, g, dt in self.segments:
             pim.integrateMeasurement(a, g, dt)
-        self.samples, gap_s, self.gap_s = [], self.gap_s, 0.0
-        return pim, gap_s
+        self.segments = []
+        return pim, self.cursor.take_gap()
 
 
 def _append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:
@@ -257,20 +250,34 @@ def build_batch_graph(
         if isinstance(r, ImuSample):
             last = r
     imu = _EpochImu(F, times[0], last)
+    waiting: list = []  # epochs waiting for the IMU sample after them (as in the EKF)
+
+    def add_epochs(closing: ImuSample | None) -> None:
+        nonlocal k
+        for r in waiting:
+            bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
+            k += 1
+            graph.add(F.imu(k, *imu.pim_to(r.t_s, bias, closing)))
+            acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
+            for f in F.optical(r, X(k), key, acc):
+                graph.add(f)
+        waiting.clear()
+
     for r in recs:
         if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
             continue
         if isinstance(r, ImuSample):
+            if r.t_s > imu.cursor.t_s:
+                add_epochs(r)
             imu.add(r)
             continue
-        if k + 1 >= len(times) or abs(r.t_s - times[k + 1]) > 1e-12:
+        j = k + len(waiting) + 1
+        if j >= len(times) or abs(r.t_s - times[j]) > 1e-12:
             continue  # an optical record the EKF did not make an epoch of
-        bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
-        k += 1
-        graph.add(F.imu(k, *imu.pim_to(r.t_s, bias)))
-        acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
-        for f in F.optical(r, X(k), key, acc):
-            graph.add(f)
+        waiting.append(r)
+        if r.t_s - imu.cursor.t_real_s > config.imu_gap_s:
+            add_epochs(None)  # an IMU gap: the EKF did not wait either
+    add_epochs(None)
     return graph, values, times[: k + 1]
 
 
@@ -308,7 +315,8 @@ class FixedLagEstimator:
         self.record_online = record_online
         self._first_unharvested = 0
         self._window_t = -np.inf  # the smoother's newest (stepped) timestamp
-        self.ekf = EkfEstimator(config, initial)
+        self._epochs: list[tuple] = []  # (record, index) of the epochs the EKF just made
+        self.ekf = EkfEstimator(config, initial, on_epoch=self._epochs.append)
         self.online = EstimatedTrajectory()
         self._smoothed: dict[int, tuple] = {}
         self._window = ReorderWindow(config.reorder_s)
@@ -331,10 +339,6 @@ class FixedLagEstimator:
         for r, _ in self._window.push(record):
             self._apply(r)
 
-    def flush(self) -> None:
-        for r, _ in self._window.flush():
-            self._apply(r)
-
     def run(self, records) -> EstimatedTrajectory:
         for r in records:
             self.process(r)
@@ -351,28 +355,36 @@ class FixedLagEstimator:
 
     # -- internals -----------------------------------------------------------------------
     def _apply(self, r) -> None:
+        """The record to the EKF; a state for each epoch it made (an IMU sample makes the
+        epochs that waited for it, ``r`` closing their interval)."""
         self._t_applied = r.t_s
-        n_before = len(self.ekf.trajectory())
-        self.ekf.process(r)
-        if isinstance(r, ImuSample):
+        try:
+            self.ekf.process(r)
+        finally:
+            epochs, self._epochs[:] = list(self._epochs), []
+        closing = r if isinstance(r, ImuSample) else None
+        for record, i in epochs:
+            if self._last is None:
+                # no IMU sample yet: a state would hang on an IMU factor of zero length, an
+                # indeterminate system; the graph starts at the first epoch after one
+                continue
+            if record is None or self._smoother is None:  # the EKF (re)started there
+                self._reset_from_ekf(i)
+            else:
+                self._add_state(record, i, closing)
+        if closing is not None:
             if self._smoother is not None:
                 self._imu.add(r)
             self._last = r
-            return
-        if not self.ekf.initialized:
-            return
-        if self._last is None:
-            # no IMU sample yet (detections ran ahead of the IMU, or it has not started):
-            # a state now would hang on an IMU factor of zero length, an indeterminate
-            # system. The EKF went on; the graph starts from it at the first epoch after
-            # the first sample.
-            return
-        if self._smoother is None or self.ekf.counters.resets > self._ekf_resets:
-            self._reset_from_ekf()
-            return
-        if len(self.ekf.trajectory()) == n_before:
-            return  # the EKF made no epoch of it (e.g. replayed or refused)
-        self._add_state(r)
+
+    def flush(self) -> None:
+        for r, _ in self._window.flush():
+            self._apply(r)
+        self.ekf.flush()  # the epochs still waiting for an IMU sample, on the held one
+        epochs, self._epochs[:] = list(self._epochs), []
+        for record, i in epochs:
+            if record is not None and self._smoother is not None:
+                self._add_state(record, i, None)
 
     def _keep_window(self) -> None:
         """Store the newest estimate of every state still in the window."""
@@ -387,9 +399,9 @@ class FixedLagEstimator:
                 self._smoothed[k] = (self._times[k], self._snapshot(est, k))
         self._first_unharvested = self._k + 1
 
-    def _reset_from_ekf(self) -> None:
+    def _reset_from_ekf(self, i: int = -1) -> None:
+        """A new graph at the EKF's epoch ``i``, its prior the EKF's state there."""
         self._keep_window()
-        self._ekf_resets = self.ekf.counters.resets
         lag = self.config.lag_s
         isam = gtsam.ISAM2Params()
         isam.setFactorization(self.config.isam2_factorization)
@@ -399,11 +411,11 @@ class FixedLagEstimator:
         gn.setWildfireThreshold(self.config.isam2_wildfire_threshold)
         isam.setOptimizationParams(gn)
         self._smoother = gtsam.IncrementalFixedLagSmoother(lag, isam)
-        tr = self.ekf.trajectory()
+        nav, bias, P = self._ekf_epoch(i)
         self._k += 1
-        k, t = self._k, tr.t_s[-1]
+        k, t = self._k, self.ekf.trajectory().t_s[i]
         self._times[k] = t
-        init = InitialState(t, self.ekf.nav, self.ekf.bias, self.ekf.P.copy())
+        init = InitialState(t, nav, bias, P)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for f in self.F.priors(init, k):
             graph.add(f)
@@ -443,18 +455,27 @@ class FixedLagEstimator:
         q = self.config.lag_step_s
         return math.floor(t / q) * q if q > 0 else t
 
-    def _add_state(self, r) -> None:
+    def _ekf_epoch(self, i: int):
+        """``(NavState, ConstantBias, P)`` of the EKF's epoch ``i``."""
+        tr = self.ekf.trajectory()
+        pose = gtsam.Pose3(gtsam.Rot3(tr.R[i]), tr.p_m[i])
+        bias = gtsam.imuBias.ConstantBias(tr.bias[i][:3], tr.bias[i][3:])
+        return gtsam.NavState(pose, tr.v_m_s[i]), bias, np.array(tr.cov[i], dtype=float)
+
+    def _add_state(self, r, i: int, closing: ImuSample | None) -> None:
+        """A state for the EKF's epoch ``i`` (of record ``r``): its IMU factor (``closing``:
+        the sample after it), its optical factors, the EKF's estimate as initial guess."""
         self._k += 1
         k, t = self._k, r.t_s
         self._times[k] = t
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i)))
-        nav = self.ekf.nav
+        graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i, closing)))
+        nav, bias, _ = self._ekf_epoch(i)
         values.insert(X(k), nav.pose())
         values.insert(V(k), nav.velocity())
-        values.insert(B(k), self.ekf.bias)
+        values.insert(B(k), bias)
         stamps.update(dict.fromkeys((X(k), V(k), B(k)), self._stamp(t)))
-        acc = self.ekf.trajectory().accepted[-1]
+        acc = self.ekf.trajectory().accepted[i]
         for f in self.F.optical(
             r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps), acc
         ):
@@ -466,9 +487,9 @@ class FixedLagEstimator:
         except RuntimeError as exc:
             self.resets += 1
             self.last_error = str(exc)
-            self._reset_from_ekf()
+            self._reset_from_ekf(i)
             return
-        self._bias_i = self.ekf.bias
+        self._bias_i = bias
 
     def _harvest(self, stamp: float) -> None:
         """Before an update that moves the window, keep the estimates of the states it will

@@ -7,11 +7,13 @@ world with gravity 9.81 m/s^2 along -z (DESIGN.md).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gtsam
 import numpy as np
 from numba import njit
 
-from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
+from lumenpose.sensors.imu import GRAVITY_M_S2, INSTANTANEOUS, ImuSpec
 
 _FLOOR = 1e-12  # a perfect IMU still needs a positive-definite factor
 
@@ -32,6 +34,105 @@ def bias_prior_sigmas(spec: ImuSpec) -> np.ndarray:
     return np.array(
         [max(spec.accel_bias_sigma_m_s2, 1e-6)] * 3 + [max(spec.gyro_bias_sigma_rad_s, 1e-7)] * 3
     )
+
+
+@dataclass(slots=True)
+class ImuCursor:
+    """How far an estimator has integrated the IMU, and what it integrates next.
+
+    A preintegration takes constant ``(accel, gyro)`` over each segment ``[t0, t1]``. What
+    that constant is depends on what a sample means (``FusionConfig.imu_semantics``):
+
+    - ``interval_average`` (an integrating IMU, our simulator): the sample at ``t_k`` is the
+      average over ``(t_{k-1}, t_k]``, so every segment inside that interval takes sample
+      ``k``'s value - the sample that *closes* the interval, not the one before it;
+    - ``instantaneous`` (most real IMUs, ROS ``sensor_msgs/Imu``): the sample is the rate at
+      ``t_k``; between samples the rate is linear, and a segment takes the mean of its
+      end values (trapezoid), ``u(t) = u_{k-1} + (t - t_{k-1}) / (t_k - t_{k-1}) (u_k -
+      u_{k-1})``.
+
+    Either way an epoch inside an IMU interval needs the sample after it: the estimators
+    make the epoch when that sample arrives (``closing``). Without one (an IMU gap, the end
+    of the data) the newest value is held (``closing=None``), and the part more than
+    ``imu_gap_s`` after the newest real sample is counted as a gap (:func:`gap_part_s`).
+
+    ``accel, gyro``: the IMU's value at ``t_s`` (instantaneous) or the newest sample's
+    (interval average); ``t_real_s`` the newest real sample's time; ``gap_s`` the gap
+    seconds since the last :meth:`take_gap`; ``gaps`` the gaps entered so far."""
+
+    t_s: float
+    accel: np.ndarray
+    gyro: np.ndarray
+    t_real_s: float
+    instantaneous: bool = False
+    imu_gap_s: float = 0.05
+    gap_s: float = 0.0
+    in_gap: bool = False
+    gaps: int = 0
+
+    def copy(self) -> ImuCursor:
+        return ImuCursor(
+            self.t_s, self.accel, self.gyro, self.t_real_s, self.instantaneous,
+            self.imu_gap_s, self.gap_s, self.in_gap, self.gaps,
+        )  # fmt: skip
+
+    def segment_to(self, t1_s: float, closing=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(accel, gyro, dt)`` to integrate from ``t_s`` to ``t1_s > t_s``, and move
+        there. ``closing``: the first sample at or after ``t1_s``, or None to hold."""
+        dt = t1_s - self.t_s
+        g = gap_part_s(self.t_s, t1_s, self.t_real_s, self.imu_gap_s)
+        if g > 0:
+            self.gaps += not self.in_gap
+            self.in_gap = True
+            self.gap_s += g
+        if closing is None:
+            a, w = self.accel, self.gyro
+        elif not self.instantaneous:
+            a, w = closing.accel_m_s2, closing.gyro_rad_s
+        else:
+            f = dt / (closing.t_s - self.t_s)
+            a1 = self.accel + f * (closing.accel_m_s2 - self.accel)
+            w1 = self.gyro + f * (closing.gyro_rad_s - self.gyro)
+            a, w = _midpoint_segment(self.accel, self.gyro, a1, w1, dt)
+            self.accel, self.gyro = a1, w1
+        self.t_s = t1_s
+        if closing is not None and t1_s >= closing.t_s:
+            self.accel, self.gyro = closing.accel_m_s2, closing.gyro_rad_s
+            self.t_real_s = closing.t_s
+            self.in_gap = False
+        return a, w, dt
+
+    def take_gap(self) -> float:
+        """The gap seconds accumulated since the last call."""
+        g, self.gap_s = self.gap_s, 0.0
+        return g
+
+
+def _midpoint_segment(a0, w0, a1, w1, dt: float):
+    """The constant ``(accel, gyro)`` that integrates like rates linear from ``(a0, w0)``
+    to ``(a1, w1)`` over ``dt``, to O(dt^3), in GTSAM's scheme (each segment's force
+    rotated by the attitude at its start). With ``phi(t) = w0 t + (w1 - w0) t^2 / (2 dt)``
+    the rotation since the segment start:
+
+        rotation (coning):  w = (w0 + w1) / 2 + (w0 x w1) dt / 12
+        velocity (sculling): int R(t) f(t) dt = dt [(a0 + a1) / 2
+            + dt (w0 x a0 / 2 + w0 x da / 3 + dw x a0 / 6 + dw x da / 8)] + O(dt^3),
+
+    ``dw = w1 - w0``, ``da = a1 - a0``. Without the terms an instantaneous IMU at 100 Hz on
+    a 200 deg/s flight carries ~0.2 m/s^2 of error."""
+    dw, da = w1 - w0, a1 - a0
+    w = 0.5 * (w0 + w1) + np.cross(w0, w1) * (dt / 12.0)
+    scull = np.cross(w0, 0.5 * a0 + da / 3.0) + np.cross(dw, a0 / 6.0 + da / 8.0)
+    return 0.5 * (a0 + a1) + dt * scull, w
+
+
+def start_cursor(config, t_s: float, last=None) -> ImuCursor:
+    """A cursor at ``t_s`` for ``config`` (a :class:`~lumenpose.fusion.config.FusionConfig`),
+    holding the newest sample before it (``last``; None: zeros, as if at ``t_s``)."""
+    a, w = (np.zeros(3), np.zeros(3)) if last is None else (last.accel_m_s2, last.gyro_rad_s)
+    t_real = t_s if last is None else last.t_s
+    inst = config.imu_semantics == INSTANTANEOUS
+    return ImuCursor(t_s, a, w, t_real, inst, config.imu_gap_s)
 
 
 def gap_part_s(t0_s: float, t1_s: float, t_real_s: float, imu_gap_s: float) -> float:

@@ -23,6 +23,10 @@ from .frames import so3_log
 from .records import ImuSample
 from .trajectory import Trajectory
 
+INTERVAL_AVERAGE = "interval_average"  # a sample is the mean over the interval it closes
+INSTANTANEOUS = "instantaneous"  # a sample is the rate at its time
+IMU_SEMANTICS = (INTERVAL_AVERAGE, INSTANTANEOUS)
+
 GRAVITY_M_S2 = 9.81  # one source for the whole project
 G_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
 _DEG = np.pi / 180.0
@@ -72,11 +76,51 @@ class ImuSpec:
 
 
 @dataclass(frozen=True)
+class ImuErrors:
+    """Sensor errors beyond white noise and bias random walk, as a datasheet lists them.
+
+    - vibration (rotors, motors): a sinusoid of ``vibration_hz`` on every axis (phases drawn
+      per axis), ``vibration_accel_m_s2`` / ``vibration_gyro_rad_s`` amplitude - a real
+      motion of micrometre amplitude, which an IMU samples (and aliases) as it is;
+    - bias instability: a first-order Gauss-Markov bias of 1-sigma ``bias_instability_*``
+      and correlation time ``bias_instability_tau_s``, on top of the random walk;
+    - ``scale_factor`` (relative, 1-sigma per axis) and ``misalignment_rad`` (1-sigma per
+      off-diagonal entry): the sensed vector is ``(I + S + M) u``, drawn once per run.
+    None of these is in the estimators' model."""
+
+    vibration_hz: float = 0.0
+    vibration_accel_m_s2: float = 0.0
+    vibration_gyro_rad_s: float = 0.0
+    bias_instability_gyro_rad_s: float = 0.0
+    bias_instability_accel_m_s2: float = 0.0
+    bias_instability_tau_s: float = 30.0
+    scale_factor: float = 0.0
+    misalignment_rad: float = 0.0
+
+
+@dataclass(frozen=True)
 class ImuSeries:
     samples: list[ImuSample]
     t_s: np.ndarray
     gyro_bias: np.ndarray  # (N, 3) true bias at each sample
     accel_bias: np.ndarray
+
+
+def _sensitivity(errors: ImuErrors, rng: np.random.Generator) -> np.ndarray:
+    off = rng.normal(0.0, errors.misalignment_rad, (3, 3)) * (1.0 - np.eye(3))
+    return np.eye(3) + np.diag(rng.normal(0.0, errors.scale_factor, 3)) + off
+
+
+def _vibration(errors: ImuErrors, phases: np.ndarray, t0: float, t1: float, average: bool):
+    """Vibration ``(accel, gyro)`` at ``t1`` (instantaneous) or averaged over [t0, t1]."""
+    if errors.vibration_hz <= 0:
+        return 0.0, 0.0
+    w = 2 * np.pi * errors.vibration_hz
+    if average:
+        u = (np.cos(w * t0 + phases) - np.cos(w * t1 + phases)) / (w * (t1 - t0))
+    else:
+        u = np.sin(w * t1 + phases)
+    return errors.vibration_accel_m_s2 * u[0], errors.vibration_gyro_rad_s * u[1]
 
 
 def synthesize_imu(
@@ -86,20 +130,36 @@ def synthesize_imu(
     duration_s: float,
     rng: np.random.Generator,
     t0_s: float = 0.0,
+    semantics: str = INTERVAL_AVERAGE,
+    errors: ImuErrors | None = None,
 ) -> ImuSeries:
-    """IMU samples at ``rate_hz`` from ``t0_s``, as an integrating IMU reports them.
+    """IMU samples at ``rate_hz`` from ``t0_s``.
 
-    Each sample is the exact coning/sculling-compensated increment over the interval it
-    closes, divided by ``dt``: ``gyro = Log(R_s^T R_e) / dt`` and
-    ``accel = R_s^T ((v_e - v_s) / dt - g)`` (s, e: interval start and end), plus biases and
-    white noise. Integrated with the rotation at the interval start (GTSAM's scheme), these
-    reproduce the true rotation and velocity exactly; position to O(dt^3)."""
+    ``interval_average`` (an integrating IMU): each sample is the exact coning/sculling-
+    compensated increment over the interval it closes, divided by ``dt``: ``gyro =
+    Log(R_s^T R_e) / dt`` and ``accel = R_s^T ((v_e - v_s) / dt - g)`` (s, e: interval
+    start and end). Integrated with the rotation at the interval start (GTSAM's scheme),
+    these reproduce the true rotation and velocity exactly; position to O(dt^3).
+    ``instantaneous`` (what most IMUs and ROS ``sensor_msgs/Imu`` deliver): the body rate
+    and ``R^T (a - g)`` at the sample's time. Then biases, white noise and ``errors``."""
     if not (rate_hz > 0 and duration_s > 0):
         raise InputError("rate_hz and duration_s must be positive")
+    if semantics not in IMU_SEMANTICS:
+        raise InputError(f"semantics must be one of {IMU_SEMANTICS}, got {semantics!r}")
+    average = semantics == INTERVAL_AVERAGE
     dt = 1.0 / rate_hz
     n = int(round(duration_s * rate_hz))
     bg = rng.normal(0.0, spec.gyro_bias_sigma_rad_s, 3)
     ba = rng.normal(0.0, spec.accel_bias_sigma_m_s2, 3)
+    # the errors draw from their own stream (spawned: rng's own draws stay as they were)
+    erng = rng.spawn(1)[0]
+    errors = errors or ImuErrors()
+    Sg, Sa = _sensitivity(errors, erng), _sensitivity(errors, erng)
+    phases = erng.uniform(0.0, 2 * np.pi, (2, 3))
+    decay = np.exp(-dt / errors.bias_instability_tau_s)
+    gm_g, gm_a = np.zeros(3), np.zeros(3)
+    gm_step = np.sqrt(1.0 - decay**2)
+    unstable = errors.bias_instability_gyro_rad_s > 0 or errors.bias_instability_accel_m_s2 > 0
     samples, times, BG, BA = [], np.empty(n), np.empty((n, 3)), np.empty((n, 3))
     sg = spec.gyro_noise_rad_s_rthz / np.sqrt(dt)
     sa = spec.accel_noise_m_s2_rthz / np.sqrt(dt)
@@ -109,9 +169,20 @@ def synthesize_imu(
         cur = trajectory.state(t)
         bg = bg + spec.gyro_bias_rw_rad_s2_rthz * np.sqrt(dt) * rng.normal(size=3)
         ba = ba + spec.accel_bias_rw_m_s3_rthz * np.sqrt(dt) * rng.normal(size=3)
-        gyro = so3_log(prev.R.T @ cur.R) / dt + bg + sg * rng.normal(size=3)
-        acc = prev.R.T @ ((cur.v_m_s - prev.v_m_s) / dt - G_WORLD) + ba + sa * rng.normal(size=3)
+        if unstable:
+            e = gm_step * erng.normal(size=6)
+            gm_g = decay * gm_g + errors.bias_instability_gyro_rad_s * e[:3]
+            gm_a = decay * gm_a + errors.bias_instability_accel_m_s2 * e[3:]
+        if average:
+            w = so3_log(prev.R.T @ cur.R) / dt
+            f = prev.R.T @ ((cur.v_m_s - prev.v_m_s) / dt - G_WORLD)
+        else:
+            w = cur.omega_body_rad_s
+            f = cur.R.T @ (cur.a_m_s2 - G_WORLD)
+        va, vg = _vibration(errors, phases, t - dt, t, average)
+        gyro = Sg @ (w + vg) + bg + gm_g + sg * rng.normal(size=3)
+        acc = Sa @ (f + va) + ba + gm_a + sa * rng.normal(size=3)
         prev = cur
         samples.append(ImuSample(t, gyro, acc))
-        times[k], BG[k], BA[k] = t, bg, ba
+        times[k], BG[k], BA[k] = t, bg + gm_g, ba + gm_a
     return ImuSeries(samples, times, BG, BA)

@@ -134,6 +134,30 @@ def psd_paper_layout() -> Layout:
 
 
 # -- files -------------------------------------------------------------------------------------
+def ceiling_grid(
+    spacing_m: float = 0.5, size_m: float = 7.0, height_m: float = 4.0, origin_m=(0.0, 0.0)
+) -> Layout:
+    """Anchors on a square ceiling grid: ``size_m`` wide, ``spacing_m`` apart, at
+    ``height_m``, from ``origin_m`` (x, y); ids row by row from 1."""
+    n = int(round(size_m / spacing_m)) + 1
+    g = np.arange(n) * spacing_m
+    pos = np.array([[origin_m[0] + x, origin_m[1] + y, height_m] for y in g for x in g])
+    return Layout(np.arange(1, len(pos) + 1), pos, np.full(len(pos), np.nan))
+
+
+def sparse_room(center_m=(2.5, 2.5), spacing_m: float = 2.0, height_m: float = 3.0) -> Layout:
+    """Eight ceiling anchors: a 3 x 3 grid ``spacing_m`` apart around ``center_m`` without
+    its middle one, at ``height_m``."""
+    cx, cy = center_m
+    pos = [
+        [cx + i * spacing_m, cy + j * spacing_m, height_m]
+        for j in (-1, 0, 1)
+        for i in (-1, 0, 1)
+        if (i, j) != (0, 0)
+    ]
+    return Layout(np.arange(1, 9), np.array(pos), np.full(8, np.nan))
+
+
 def _parse_rows(rows: list[tuple[str, dict]]) -> Layout:
     ids: list[int] = []
     pos: list[list[float]] = []

@@ -11,6 +11,14 @@ LED schedules (one place for both sensors):
   one emitter per window in turn (``mode="sequential"``). Impact noise is ``sigma_10ms_m``
   at 10 ms and the reference distance, scaled by sqrt(10 ms / window) and by
   (distance / 2.478 m)^2 (seed 001 Sec. 5.2: precision falls with the square of distance).
+
+Model mismatch (all zero by default; the estimators' model has none of it): readings whose
+true noise is ``true_sigma_factor`` times the stated one; anchors whose true positions are
+off the published layout by ``anchor_error_m`` (1-sigma per coordinate); optical time
+stamps ``clock_offset_s`` later than the instant they were taken; readings taken from a
+pose perturbed by ``pose_jitter_m`` / ``pose_jitter_rad`` (white, 1-sigma per axis), as
+when readings are synthesised from a motion-capture truth; IMU errors
+(:class:`~lumenpose.sensors.imu.ImuErrors`) and sample semantics.
 """
 
 from __future__ import annotations
@@ -19,8 +27,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .frames import transform_to
-from .imu import ImuSeries, ImuSpec, synthesize_imu
+from .frames import so3_exp, transform_to
+from .imu import INTERVAL_AVERAGE, ImuErrors, ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
 from .lccd import LinearCcdSensor
 from .psd import PsdCamera
@@ -34,8 +42,9 @@ PSD_REFERENCE_DISTANCE_M = 2.478
 class CcdSchedule:
     slot_s: float = 2.5e-3
     order: tuple[int, ...] | None = None  # anchor ids; None: all, by id
-    sigma_m: float = 1e-6  # reading noise, 1-sigma
+    sigma_m: float = 1e-6  # reading noise, 1-sigma, as stated in each detection
     dead_units: tuple[int, ...] = ()  # 0-based units that never read
+    true_sigma_factor: float = 1.0  # the readings' true noise / the stated sigma_m
 
 
 @dataclass(frozen=True)
@@ -43,6 +52,7 @@ class PsdSchedule:
     window_s: float = 0.01
     mode: str = "fdma"  # or "sequential"
     sigma_10ms_m: float = 6.9e-6
+    true_sigma_factor: float = 1.0  # the impacts' true noise / the stated covariance
 
 
 @dataclass(frozen=True)
@@ -52,11 +62,17 @@ class ScenarioConfig:
     duration_s: float = 60.0
     imu: ImuSpec = field(default_factory=ImuSpec.bmi088)
     imu_rate_hz: float = 1000.0
+    imu_semantics: str = INTERVAL_AVERAGE  # or "instantaneous"
+    imu_errors: ImuErrors | None = None
     ccd: CcdSchedule = field(default_factory=CcdSchedule)
     psd: PsdSchedule = field(default_factory=PsdSchedule)
     layout: Layout | None = None
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    anchor_error_m: float = 0.0  # true anchors off the published layout (1-sigma per axis)
+    clock_offset_s: float = 0.0  # optical stamps later than the measurement by this
+    pose_jitter_m: float = 0.0  # readings taken at a perturbed pose (1-sigma per axis)
+    pose_jitter_rad: float = 0.0
     name: str = "custom"
 
 
@@ -65,9 +81,10 @@ class Scenario:
     config: ScenarioConfig
     records: list[Record]
     imu: ImuSeries
-    layout: Layout
+    layout: Layout  # as published: what an estimator is given
     ccd_sensor: LinearCcdSensor | None
     psd_camera: PsdCamera | None
+    true_layout: Layout | None = None  # where the anchors are (None: as published)
 
     @property
     def trajectory(self) -> Trajectory:
@@ -83,15 +100,36 @@ class Scenario:
         return s.R, s.p_m, s.v_m_s, self.imu.gyro_bias[k], self.imu.accel_bias[k]
 
 
-def sensor_pose(config: ScenarioConfig, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """world_T_sensor = world_T_body * body_T_sensor at ``t_s``."""
+def sensor_pose(config: ScenarioConfig, t_s: float, rng=None) -> tuple[np.ndarray, np.ndarray]:
+    """world_T_sensor = world_T_body * body_T_sensor at ``t_s``; with ``rng``, the body pose
+    perturbed by the configured pose jitter."""
     R, p = config.trajectory.pose(t_s)
+    if rng is not None and (config.pose_jitter_m > 0 or config.pose_jitter_rad > 0):
+        R = R @ so3_exp(rng.normal(0.0, config.pose_jitter_rad, 3))
+        p = p + rng.normal(0.0, config.pose_jitter_m, 3)
     return R @ config.body_R_sensor, p + R @ config.body_t_sensor_m
 
 
+def _mismatch_rng(rng: np.random.Generator) -> np.random.Generator:
+    """The model mismatch's own stream: spawning leaves ``rng``'s draws as they were."""
+    return rng.spawn(1)[0]
+
+
+def _true_layout(config: ScenarioConfig, layout: Layout, rng) -> Layout:
+    if config.anchor_error_m <= 0:
+        return layout
+    off = rng.normal(0.0, config.anchor_error_m, layout.positions_m.shape)
+    return Layout(layout.ids, layout.positions_m + off, layout.freqs_hz)
+
+
 def ccd_detections(
-    config: ScenarioConfig, sensor: LinearCcdSensor, layout: Layout, rng: np.random.Generator
+    config: ScenarioConfig,
+    sensor: LinearCcdSensor,
+    layout: Layout,
+    rng: np.random.Generator,
+    mrng: np.random.Generator | None = None,
 ) -> list[CcdDetection]:
+    """``layout``: where the anchors truly are; ``mrng``: the mismatch's stream (pose jitter)."""
     sch = config.ccd
     order = list(layout.ids) if sch.order is None else list(sch.order)
     out = []
@@ -99,22 +137,27 @@ def ccd_detections(
     for k in range(n_slots):
         t = (k + 0.5) * sch.slot_s
         aid = order[k % len(order)]
-        R, p = sensor_pose(config, t)
+        R, p = sensor_pose(config, t, mrng)
         r, valid = sensor.project(transform_to(R, p, layout.position(aid)[None]))
         r, valid = r[0], valid[0]
         valid[list(sch.dead_units)] = False
         if not valid.any():
             continue
-        noisy = r + rng.normal(0.0, sch.sigma_m, r.shape)
+        noisy = r + rng.normal(0.0, sch.sigma_m * sch.true_sigma_factor, r.shape)
         noisy = np.array(
             [u.quantise(np.array([x]))[0] for u, x in zip(sensor.units, noisy, strict=True)]
         )
-        out.append(CcdDetection(t, aid, np.where(valid, noisy, np.nan), sch.sigma_m))
+        t_stamp = t + config.clock_offset_s
+        out.append(CcdDetection(t_stamp, aid, np.where(valid, noisy, np.nan), sch.sigma_m))
     return out
 
 
 def psd_observations(
-    config: ScenarioConfig, camera: PsdCamera, layout: Layout, rng: np.random.Generator
+    config: ScenarioConfig,
+    camera: PsdCamera,
+    layout: Layout,
+    rng: np.random.Generator,
+    mrng: np.random.Generator | None = None,
 ) -> list[PsdObservation]:
     sch = config.psd
     if sch.mode not in ("fdma", "sequential"):
@@ -123,7 +166,7 @@ def psd_observations(
     n = int(config.duration_s / sch.window_s)
     for k in range(n):
         t = (k + 0.5) * sch.window_s
-        R, p = sensor_pose(config, t)
+        R, p = sensor_pose(config, t, mrng)
         pts = transform_to(R, p, layout.positions_m)
         seen = camera.in_view(pts)
         if sch.mode == "sequential":
@@ -135,30 +178,42 @@ def psd_observations(
         sigma = (
             sch.sigma_10ms_m * np.sqrt(0.01 / sch.window_s) * (d / PSD_REFERENCE_DISTANCE_M) ** 2
         )
-        m = camera.project(pts[seen]) + sigma[:, None] * rng.normal(size=(len(d), 2))
+        true_sigma = sigma * sch.true_sigma_factor
+        m = camera.project(pts[seen]) + true_sigma[:, None] * rng.normal(size=(len(d), 2))
         cov = (sigma**2)[:, None, None] * np.eye(2)[None]
-        out.append(PsdObservation(t, layout.ids[seen], m, cov))
+        out.append(PsdObservation(t + config.clock_offset_s, layout.ids[seen], m, cov))
     return out
 
 
 def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
     """Run the simulator: IMU + optical records, merged and sorted by time."""
     rng = np.random.default_rng(seed)
-    imu = synthesize_imu(config.trajectory, config.imu, config.imu_rate_hz, config.duration_s, rng)
+    imu = synthesize_imu(
+        config.trajectory,
+        config.imu,
+        config.imu_rate_hz,
+        config.duration_s,
+        rng,
+        semantics=config.imu_semantics,
+        errors=config.imu_errors,
+    )
+    mrng = _mismatch_rng(rng)
     if config.sensor == "ccd":
         layout = config.layout or ccd_paper_layout()
+        true = _true_layout(config, layout, mrng)
         sensor, camera = LinearCcdSensor.paper(), None
         optical: list[CcdDetection] | list[PsdObservation] = ccd_detections(
-            config, sensor, layout, rng
+            config, sensor, true, rng, mrng
         )
     elif config.sensor == "psd":
         layout = config.layout or psd_paper_layout()
+        true = _true_layout(config, layout, mrng)
         sensor, camera = None, PsdCamera.paper()
-        optical = psd_observations(config, camera, layout, rng)
+        optical = psd_observations(config, camera, true, rng, mrng)
     else:
         raise ValueError(f"sensor must be 'ccd' or 'psd', got {config.sensor!r}")
     records: list[Record] = sorted([*imu.samples, *optical], key=time_order)
-    return Scenario(config, records, imu, layout, sensor, camera)
+    return Scenario(config, records, imu, layout, sensor, camera, true)
 
 
 # -- presets ---------------------------------------------------------------------------------

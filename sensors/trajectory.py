@@ -217,3 +217,31 @@ def aggressive_flight(
         dz_m=0.2,
         ramp_s=3.0,
     )
+
+
+def handheld_shake(
+    center_m,
+    duration_s: float = 60.0,
+    amplitude_m: float = 0.004,
+    amplitude_rad: float = np.deg2rad(2.0),
+    ramp_s: float = 1.0,
+) -> AnalyticTrajectory:
+    """A hand holding the sensor: a slow 0.3 m sway with 2-6 Hz tremor of ``amplitude_m``
+    and ``amplitude_rad`` on every axis (by default up to ~2 rad/s and ~0.8 g)."""
+    c = np.asarray(center_m, dtype=float)
+    two_pi = 2 * np.pi
+    terms = {
+        k: [
+            Sinusoid(0.15, 0.6 + 0.2 * k, 0.7 * k),
+            Sinusoid(amplitude_m, two_pi * (2.3 + 1.1 * k), 0.4 + k),
+            Sinusoid(0.5 * amplitude_m, two_pi * (5.7 - 0.6 * k), 1.3 * k),
+        ]
+        for k in range(3)
+    }
+    for k in range(3, 6):
+        terms[k] = [
+            Sinusoid(0.1, 0.5 + 0.1 * k, 0.9 * k),
+            Sinusoid(amplitude_rad, two_pi * (1.9 + 0.8 * (k - 3)), 0.2 * k),
+            Sinusoid(0.4 * amplitude_rad, two_pi * (4.9 + 0.5 * (k - 3)), 1.1 * k),
+        ]
+    return AnalyticTrajectory((*c, 0.0, 0.0, 0.0), terms, duration_s=duration_s, ramp_s=ramp_s)

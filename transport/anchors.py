@@ -7,7 +7,7 @@ from dataclasses import asdict
 import numpy as np
 
 from lumenpose.fusion.config import FusionConfig
-from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.psd import PsdCamera
@@ -15,14 +15,26 @@ from lumenpose.sensors.psd import PsdCamera
 from .codec import DecodeError
 
 
-def map_doc(layout: Layout, sensor: str, imu: ImuSpec) -> dict:
-    return {"sensor": sensor, "imu": asdict(imu), "anchors": layout.entries()}
+def map_doc(layout: Layout, sensor: str, imu: ImuSpec, imu_semantics: str) -> dict:
+    """The map a publisher serves: its anchors, its optical sensor, its IMU's noise and what
+    its IMU samples mean (``interval_average`` or ``instantaneous``)."""
+    return {
+        "sensor": sensor,
+        "imu": asdict(imu),
+        "imu_semantics": imu_semantics,
+        "anchors": layout.entries(),
+    }
 
 
 def config_from_doc(doc: dict) -> FusionConfig:
+    """The fusion configuration of a map; without ``imu_semantics``, instantaneous samples
+    (what real IMUs and ROS ``sensor_msgs/Imu`` deliver)."""
     try:
         sensor = doc["sensor"]
         imu = ImuSpec(**doc["imu"])
+        semantics = doc.get("imu_semantics", INSTANTANEOUS)
+        if semantics not in IMU_SEMANTICS:
+            raise ValueError(f"imu_semantics must be one of {IMU_SEMANTICS}, got {semantics!r}")
         a = doc["anchors"]
         layout = Layout(
             np.array([e["id"] for e in a]),
@@ -32,7 +44,11 @@ def config_from_doc(doc: dict) -> FusionConfig:
     except (KeyError, TypeError, ValueError) as exc:
         raise DecodeError(f"anchors: malformed map ({exc})") from None
     if sensor == "ccd":
-        return FusionConfig(layout=layout, imu=imu, ccd_sensor=LinearCcdSensor.paper())
+        return FusionConfig(
+            layout=layout, imu=imu, ccd_sensor=LinearCcdSensor.paper(), imu_semantics=semantics
+        )
     if sensor == "psd":
-        return FusionConfig(layout=layout, imu=imu, psd_camera=PsdCamera.paper())
+        return FusionConfig(
+            layout=layout, imu=imu, psd_camera=PsdCamera.paper(), imu_semantics=semantics
+        )
     raise DecodeError(f"anchors: unknown sensor {sensor!r}")

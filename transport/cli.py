@@ -53,6 +53,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS
+
     ap = argparse.ArgumentParser(prog="lumenpose", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML file with defaults for the flags")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -146,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
     p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
     p.add_argument("--imu", choices=("bmi088", "adis16470"), default="bmi088")
+    p.add_argument(
+        "--imu-semantics",
+        choices=IMU_SEMANTICS,
+        default=INSTANTANEOUS,
+        help="what an IMU sample is: the rate at its time (most IMUs) or the interval's mean",
+    )
     p.add_argument("--publish-raw", action="store_true", help="also publish raw/ccd, raw/psd")
     p.add_argument("--speed", type=float, default=1.0, help="file: x real time (0: no pacing)")
     p.add_argument("--max-s", type=float, default=0.0, help="stop after (0: at the end)")

@@ -411,7 +411,9 @@ def run_device_publisher(args) -> int:
     fe = CcdFrontEnd() if args.sensor == "ccd" else PsdFrontEnd(layout)
     pipe = DevicePipeline(fe)
     imu = getattr(ImuSpec, args.imu)()
-    anchors = codec.encode_json(codec.ANCHORS, map_doc(layout, args.sensor, imu))
+    anchors = codec.encode_json(
+        codec.ANCHORS, map_doc(layout, args.sensor, imu, args.imu_semantics)
+    )
     try:
         read, close = open_source(args.source)
     except OSError as exc:  # no such file / port, address in use: say which, exit 2

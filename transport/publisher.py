@@ -43,7 +43,7 @@ def run_simulated_publisher(args) -> int:
     """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
     stop = stop_event()
     sc = scenario_from_args(args)
-    doc = map_doc(sc.layout, args.sensor, sc.config.imu)
+    doc = map_doc(sc.layout, args.sensor, sc.config.imu, sc.config.imu_semantics)
     anchors_payload = codec.encode_json(codec.ANCHORS, doc)
     with zenoh.open(config_from_args(args)) as s:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})

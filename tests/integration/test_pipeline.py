@@ -141,7 +141,9 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     ]
     n_bad = 0
     with net.session() as s:
-        doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "psd", sc.config.imu))
+        doc = codec.encode_json(
+            codec.ANCHORS, map_doc(sc.layout, "psd", sc.config.imu, sc.config.imu_semantics)
+        )
         s.declare_queryable(
             f"{net.prefix}/a2/anchors", lambda q: q.reply(f"{net.prefix}/a2/anchors", doc)
         )
@@ -391,7 +393,9 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
         assert node.step(0.0)
         assert time.monotonic() - t0 < 0.2  # the query is in flight, the loop goes on
         assert node.agents["x"].ekf is None and len(node.agents["x"].pending) == 1
-        doc = codec.encode_json(codec.ANCHORS, map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088()))
+        doc = codec.encode_json(
+            codec.ANCHORS, map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), "interval_average")
+        )
         s.declare_queryable(f"{prefix}/x/anchors", lambda q: q.reply(f"{prefix}/x/anchors", doc))
         node.agents["x"].map_asked_s = -np.inf  # as if the first query had timed out
         node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
@@ -408,7 +412,9 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("hover", "ccd", 1.0), seed=3)
-    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
     out = {}
     t_last = max(r.t_s for r in sc.records if isinstance(r, ImuSample))
     for batched in (False, True):
@@ -466,7 +472,9 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     from lumenpose.transport.fusion_node import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
 
     sc = simulate(preset("walk", "ccd", 3.0), seed=2)
-    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
 
     def arrival(r):  # IMU samples arrive behind the detections of 150 ms later
         return r.t_s + (0.15 if isinstance(r, ImuSample) else 0.0)
@@ -503,7 +511,9 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("flight", "ccd", 4.0), seed=2)
-    doc = codec.encode_json(codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu))
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
     prefix = "e" + os.urandom(4).hex()
     with zenoh.open(make_config("peer", multicast=False)) as s:
         node = FusionNode(s, prefix, reorder_s=0.05)
