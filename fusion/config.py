@@ -29,6 +29,8 @@ class FusionConfig:
     gate_probability: float = 0.999  # chi-square innovation gate
     history_s: float = 0.5  # late records within this horizon are fused at their own time
     imu_semantics: str = "interval_average"  # or "instantaneous": what a sample means
+    gyro_scale_sigma: float = 0.0  # the IMU's scale/misalignment error (relative, 1-sigma)
+    accel_scale_sigma: float = 0.0  # as its datasheet gives it after calibration
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
     gap_accel_sigma_m_s2: float = 2.0  # random-acceleration noise across a gap (walking pace)
     gap_gyro_sigma_rad_s: float = 0.3  # tuned on the walk; a 200 deg/s flight is lost anyway
@@ -36,7 +38,12 @@ class FusionConfig:
     init_velocity_sigma_m_s: float = 0.3
     init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
     init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
-    reset_after_rejects: int = 40  # consecutive gate rejects that trigger a re-start
+    reset_after_rejects: int = 40  # consecutive gate rejects: evidence of divergence ...
+    divergence_s: float = 0.5  # ... once the run has lasted this long
+    restart_holdoff_s: float = 2.0  # no divergence declared this soon after a (re)start
+    adapt_noise: bool = True  # each sensor's noise scale follows its innovations
+    noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
+    noise_scale_max: float = 1e6  # of the variance: a sigma up to 1000x the stated one
     lost_sigma_m: float = 0.1  # prior position sigma at an update above which: re-start
     restart_window_s: float = 0.03  # a restart's snapshot window (the agent may be moving)
     restart_velocity_sigma_m_s: float = 3.0
@@ -52,7 +59,7 @@ class FusionConfig:
     isam2_wildfire_threshold: float = (
         1e-9  # GTSAM's 1e-3 (1 mm!) freezes sub-mm updates  # fixed-lag smoother window
     )
-    robust_k: float | None = 3.0  # Huber threshold (whitened) in the graphs; None: Gaussian
+    robust_k: float | None = 3.0  # Cauchy kernel scale (whitened) in the graphs; None: Gaussian
     reorder_s: float = 0.05  # fixed-lag: records wait this long to be put in time order
     integration_sigma: float = 1e-5  # GTSAM preintegration integration noise
 

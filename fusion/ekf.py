@@ -33,9 +33,15 @@ anchor's error correlating the rows as it should; iterated (IEKF) while the prio
 The error state is injected, ``x <- x [+] dx`` (``Pose3.retract``, velocity and bias
 added), and reset to zero.
 
-Restarts. A run of ``reset_after_rejects`` gate rejects (divergence), or a prior wider than
-``lost_sigma_m`` at an update (a long blackout), starts the filter again from a snapshot
-(:mod:`lumenpose.fusion.startup`), counted in ``counters.resets``.
+Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
+that follows the median of its innovations (seeded by the start-up's residuals): a stated
+sigma too small costs accuracy in proportion, not divergence.
+
+Restarts, only on evidence that persists and never in the ``restart_holdoff_s`` after a
+(re)start: a run of at least ``reset_after_rejects`` gate rejects lasting ``divergence_s``
+(diverged), or a prior wider than ``lost_sigma_m`` at an update (lost, after a long
+blackout). The filter starts again from a snapshot (:mod:`lumenpose.fusion.startup`),
+counted in ``counters.resets`` and by cause in ``counters.restart_causes``.
 
 Late records (:class:`lumenpose.fusion.ordering.ReplayHistory`). A record older than the
 newest rolls the filter back to the checkpoint before it and re-fuses everything after it
@@ -58,9 +64,17 @@ from lumenpose.sensors.errors import InputError, LumenposeError
 from lumenpose.sensors.records import ImuSample
 
 from . import update
+from .adaptive import NoiseScale
 from .config import FusionConfig
 from .errors import LateRecordError, UnknownAnchorError
-from .imu import ImuCursor, epoch_transition, gap_covariance, preintegration_params, start_cursor
+from .imu import (
+    ImuCursor,
+    epoch_transition,
+    gap_covariance,
+    preintegration_params,
+    scale_error_covariance,
+    start_cursor,
+)
 from .models import EkfRows, models_for
 from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
@@ -95,7 +109,8 @@ class EkfCounters:
     unknown_anchor: int = 0
     imu_gaps: int = 0
     duplicates: int = 0
-    resets: int = 0  # divergence detected (consecutive gate rejects): re-started
+    resets: int = 0  # re-starts, each counted with its cause in ``restart_causes``
+    restart_causes: Counter = field(default_factory=Counter)  # "diverged" / "lost"
 
     @property
     def ccd(self) -> int:
@@ -112,19 +127,25 @@ class FilterState:
 
     ``nav, bias`` the nominal state at the epoch ``t_s``, ``P`` its error-state covariance
     (replaced, never mutated); ``imu`` how far the IMU is integrated since the epoch (into
-    the PIM) and the IMU gap in it; ``consecutive_rejects`` the run of gate rejects."""
+    the PIM) and the IMU gap in it; ``scales`` each sensor's noise scale;
+    ``consecutive_rejects`` the run of gate rejects, since ``t_first_reject_s``."""
 
     t_s: float
     nav: gtsam.NavState
     bias: gtsam.imuBias.ConstantBias
     P: np.ndarray
     imu: ImuCursor
+    scales: dict[str, NoiseScale]  # per sensor kind (:mod:`lumenpose.fusion.adaptive`)
+    t_started_s: float  # the (re)start's time: no divergence is declared in its hold-off
     consecutive_rejects: int = 0
+    t_first_reject_s: float = math.inf  # the run of rejects began here
 
     def copy(self) -> FilterState:
         return FilterState(
-            self.t_s, self.nav, self.bias, self.P, self.imu.copy(), self.consecutive_rejects
-        )
+            self.t_s, self.nav, self.bias, self.P, self.imu.copy(),
+            {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
+            self.consecutive_rejects, self.t_first_reject_s,
+        )  # fmt: skip
 
 
 class EkfEstimator:
@@ -263,7 +284,12 @@ class EkfEstimator:
     def _start(self, init: InitialState) -> None:
         t = init.t_s
         cursor = start_cursor(self.config, t)
-        self.x = FilterState(t, init.nav, init.bias, np.array(init.P, dtype=float), cursor)
+        scales = {
+            m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
+            for m in self._models.values()
+        }
+        P = np.array(init.P, dtype=float)
+        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t)
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
         self._t_last = t
         self._diverged = False
@@ -272,6 +298,18 @@ class EkfEstimator:
         self._checkpoint()
         if self._on_epoch is not None and not self._replaying:
             self._on_epoch((None, len(self.traj) - 1))
+
+    def _new_scale(self, model, value: float) -> NoiseScale:
+        c = self.config
+        scale = NoiseScale(model.dof, c.noise_window, lambda_max=c.noise_scale_max)
+        if c.adapt_noise:
+            scale.value = min(max(1.0, value), c.noise_scale_max)
+        return scale
+
+    @property
+    def noise_scales(self) -> dict[str, float]:
+        """Each sensor kind's current noise scale (``R_eff = scale * R``)."""
+        return {k: v.value for k, v in self.x.scales.items()} if self.initialized else {}
 
     # -- validation ----------------------------------------------------------------------
     def _validate(self, record) -> None:
@@ -324,28 +362,33 @@ class EkfEstimator:
     def _epoch(self, record, closing: ImuSample | None = None) -> None:
         """Predict to the record's time, update with it, checkpoint."""
         self._predict(record.t_s, closing)
-        if self._pos_sigma_m() > self.config.lost_sigma_m:
+        c = self.config
+        if (
+            self._pos_sigma_m() > c.lost_sigma_m
+            and record.t_s - self.x.t_started_s >= c.restart_holdoff_s
+        ):
             # a long blackout (no IMU, no optical): the prior is too wide for any
             # linearised update to be trusted - start again from a snapshot
-            self._restart()
+            self._restart("lost")
             self._bootstrap(record)
             return
         model = self._models[type(record)]
         if not self._replaying:
             self.counters.optical[model.kind] += 1
-        self._update(model, record)
+        self._update(model, record, self.x.scales.get(model.kind))
         self._pim.resetIntegrationAndSetBias(self.x.bias)  # empty, with the updated bias
         if self._diverged:  # in a replay too: the rest of it starts the new filter
-            self._restart()
+            self._restart("diverged")
             return
         self._record_epoch()
         self._checkpoint()
         if self._on_epoch is not None and not self._replaying:
             self._on_epoch((record, len(self.traj) - 1))
 
-    def _restart(self) -> None:
-        """Every reading rejected for a while: the state is lost. Start again from a snapshot."""
+    def _restart(self, cause: str) -> None:
+        """The state is lost (``cause``: "diverged", "lost"): start again from a snapshot."""
         self.counters.resets += 1
+        self.counters.restart_causes[cause] += 1
         self.initialized = False
         self._init = SnapshotInitializer(self.config, restart=True)
         self._history.clear()
@@ -388,6 +431,8 @@ class EkfEstimator:
         if self._pim.deltaTij() <= 0:
             return
         nav_j, F, Q = epoch_transition(self._pim, self.x.nav, self.x.bias)
+        c = self.config
+        Q = Q + scale_error_covariance(self._pim, c.gyro_scale_sigma, c.accel_scale_sigma)
         gap_s = self.x.imu.take_gap()
         if gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the
@@ -395,7 +440,6 @@ class EkfEstimator:
             # explain the hold's error as a bias (they would, through Phi's bias columns)
             held = min(1.0, gap_s / self._pim.deltaTij())
             F[0:9, 9:15] *= 1.0 - held
-            c = self.config
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
         _, self.x.P = kalman.predict(_ZERO15, self.x.P, F, Q)  # filterpy: F P F^T + Q
         self.x.nav = nav_j
@@ -407,9 +451,10 @@ class EkfEstimator:
         pose = self.x.nav.pose()
         return pose.rotation().matrix(), pose.translation()
 
-    def _update(self, model, record) -> None:
+    def _update(self, model, record, scale: NoiseScale | None) -> None:
         """The record's rows (its model's :meth:`ekf_rows`): each block gated on its own,
-        the blocks that pass in one Joseph update. Sets the epoch's accepted mask."""
+        the blocks that pass in one Joseph update, ``R`` times the sensor's noise
+        ``scale``. Sets the epoch's accepted mask."""
         rows = model.ekf_rows(record, *self._pose_rt())
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
@@ -418,47 +463,61 @@ class EkfEstimator:
             if not usable:  # behind the sensor, or not finite
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, record.t_s)
-        self._mask[rows.items] = self._gate_and_update(rows, record.t_s)
+        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scale)
 
-    def _gate_and_update(self, rows: EkfRows, t_s: float) -> np.ndarray:
+    def _gate_and_update(self, rows: EkfRows, t_s: float, scale: NoiseScale | None) -> np.ndarray:
         """Gate, then update; returns which blocks were accepted.
 
         Gate: each block of ``dof`` rows on its own, ``y^T S^-1 y <= chi2(dof, p)`` with
-        its marginal ``S = H P H^T + R``; rejects are counted, and a run of them declares
-        divergence (``reset_after_rejects``). Update: the blocks that pass, in one Joseph
-        form (:func:`lumenpose.fusion.update.joseph_update`; the rows are ``[H, 0]``:
-        optical readings measure the pose alone)."""
+        its marginal ``S = H P H^T + lambda R`` (``lambda``: the sensor's noise scale,
+        which every block's NIS then updates); rejects are counted, and a run of them
+        lasting ``divergence_s`` after the start's hold-off declares divergence. Update:
+        the blocks that pass, in one Joseph form
+        (:func:`lumenpose.fusion.update.joseph_update`; the rows are ``[H, 0]``: optical
+        readings measure the pose alone)."""
         dof = rows.dof
         y = rows.z - rows.h
-        ratios = update.block_nis(self.x.P, rows.H, y, rows.R, dof) / self._gate[dof]
+        lam = 1.0 if scale is None else scale.value
+        Rm = rows.R if lam == 1.0 else lam * rows.R
+        nis = update.block_nis(self.x.P, rows.H, y, Rm, dof)
+        ratios = nis / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
         blocks = zip(
             rows.keys, rows.usable.tolist(), ok.tolist(), innov.tolist(), ratios.tolist(),
             strict=True,
         )  # fmt: skip
+        x = self.x
         for key, usable, good, inn, ratio in blocks:
             if not usable:
                 continue
             self._status(key, good, inn, ratio, t_s)
             if good:
-                self.x.consecutive_rejects = 0
+                x.consecutive_rejects = 0
+                x.t_first_reject_s = math.inf
                 continue
             self.counters.gate_rejects += not self._replaying
-            self.x.consecutive_rejects += 1
-            if self.x.consecutive_rejects >= self.config.reset_after_rejects:
+            x.consecutive_rejects += 1
+            x.t_first_reject_s = min(x.t_first_reject_s, t_s)
+        if x.consecutive_rejects >= self.config.reset_after_rejects:
+            c = self.config
+            persisted = t_s - x.t_first_reject_s >= c.divergence_s
+            if persisted and t_s - x.t_started_s >= c.restart_holdoff_s:
                 self._diverged = True
+        if scale is not None and self.config.adapt_noise:
+            scale.observe(nis[rows.usable].tolist())
         n_ok = int(np.count_nonzero(ok))
         if n_ok == 0:
             return ok
         idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
-        self._inject(self._joseph_iterated(rows, idx))
+        self._inject(self._joseph_iterated(rows, idx, Rm))
         if not self._replaying:
             self.counters.readings_fused += n_ok
         return ok
 
-    def _joseph_iterated(self, rows: EkfRows, idx) -> np.ndarray:
-        """The error state of the Joseph update with the rows ``idx`` (None: all); sets P.
+    def _joseph_iterated(self, rows: EkfRows, idx, R: np.ndarray) -> np.ndarray:
+        """The error state of the Joseph update with the rows ``idx`` (None: all) and
+        noise ``R``; sets P.
 
         While the prior position sigma exceeds ``config.iterate_above_m`` (after a gap, at
         start-up) the update is iterated (IEKF: a 1 um reading is more precise than the
@@ -466,7 +525,7 @@ class EkfEstimator:
         the prior kept, ``h <- h(x_i) - H_i dx_i``."""
         pick = (lambda a: a) if idx is None else (lambda a: a[idx])
         z, h, H = pick(rows.z), pick(rows.h), pick(rows.H)
-        Rm = rows.R if idx is None else rows.R[np.ix_(idx, idx)]
+        Rm = R if idx is None else R[np.ix_(idx, idx)]
         iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
         P0 = self.x.P
         dx, self.x.P = update.joseph_update(P0, H, z - h, Rm)

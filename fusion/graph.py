@@ -12,7 +12,7 @@ intrinsics (``lumenpose.fusion.models``; exactness is tested). Anchors are ``Poi
 variables pinned by tight ``PriorFactorPoint3`` (sigma ``max(anchor_sigma_m, 1e-7)``); in the
 fixed-lag smoother an anchor key is re-stamped whenever observed and replaced by a fresh key
 (a new "generation") after half a lag unseen, so no factor ever lands on a marginalised key.
-Optical factors carry a Huber kernel (``robust_k``) against outliers.
+Optical factors carry a Cauchy kernel (``robust_k``) against outliers.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
 from .config import FusionConfig
 from .ekf import EkfEstimator
 from .errors import LateRecordError
-from .imu import gap_covariance, preintegration_params, start_cursor
+from .imu import gap_covariance, preintegration_params, scale_error_covariance, start_cursor
 from .marginals import NotAChainError, chain_marginals
 from .models import models_for
 from .models.ccd_reading import CcdReadingModel
@@ -65,7 +65,8 @@ class _Factors:
         ]
 
     def imu(self, k: int, pim, gap_s: float = 0.0):
-        """``CombinedImuFactor`` with the PIM's full covariance, plus the IMU gap's noise
+        """``CombinedImuFactor`` with the PIM's full covariance plus the unmodelled scale
+        errors' (:func:`~lumenpose.fusion.imu.scale_error_covariance`), plus the IMU gap's noise
         for ``gap_s`` seconds of held sample (:func:`~lumenpose.fusion.imu.gap_covariance`,
         as the EKF adds it). GTSAM's constructor takes a "smart" Gaussian, which turns
         Diagonal when every off-diagonal entry is below 1e-9 (absolute), as over a few ms of
@@ -73,14 +74,18 @@ class _Factors:
         c = self.config
         f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
         cov = pim.residualCovariance()
+        cov = cov + scale_error_covariance(pim, c.gyro_scale_sigma, c.accel_scale_sigma)
         if gap_s > 0:
             cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
         return f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(cov, False))
 
-    def optical(self, record, pose_key: int, anchor_key, accepted=None) -> list:
+    def optical(self, record, pose_key: int, anchor_key, accepted=None, scales=None) -> list:
         """Factors of one optical record, by its model; ``anchor_key(anchor_id) -> key``;
-        ``accepted``: the readings that passed the EKF's gate (None: all)."""
-        return self.models[type(record)].factors(record, pose_key, anchor_key, accepted)
+        ``accepted``: the readings to use (None: all); ``scales``: each sensor kind's
+        noise scale (:mod:`lumenpose.fusion.adaptive`; None: as stated)."""
+        model = self.models[type(record)]
+        scale = 1.0 if scales is None else scales.get(model.kind, 1.0)
+        return model.factors(record, pose_key, anchor_key, accepted, scale)
 
     def anchor_prior(self, key: int, anchor_id: int):
         return gtsam.PriorFactorPoint3(
@@ -137,8 +142,13 @@ class BatchEstimator:
         initial: InitialState | None = None,
         max_iterations: int = 20,
         covariances: bool = True,
+        gated: bool = False,
     ):
+        """``gated``: only the readings the EKF's gate accepted get factors; by default
+        every reading does, and the graph's robust kernel (``robust_k``) judges them
+        against the graph's own estimate."""
         self.config = config
+        self.gated = gated
         self.initial = initial
         self.max_iterations = max_iterations
         self.covariances = covariances
@@ -164,7 +174,9 @@ class BatchEstimator:
             ekf.process(r)
         init_traj = ekf.trajectory()
         stage("graph")
-        graph, values, times = build_batch_graph(self.config, recs, init_traj)
+        graph, values, times = build_batch_graph(
+            self.config, recs, init_traj, gated=self.gated, scales=ekf.noise_scales
+        )
         stage("lm")
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.max_iterations)
@@ -210,13 +222,15 @@ def build_batch_graph(
     tr: EstimatedTrajectory,
     gated: bool = True,
     custom_ccd: bool = False,
+    scales: dict | None = None,
 ):
     """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
 
     ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
-    ``gated``: only the readings the EKF's chi-square gate accepted get factors (the EKF is
-    the front-end that rejects gross outliers; the Huber kernel handles the rest).
-    ``custom_ccd``: CCD readings as Python CustomFactors instead of the built-in equivalent.
+    ``gated``: only the readings the EKF's chi-square gate accepted get factors (else
+    every reading, and the robust kernel alone judges them). ``scales``: each sensor's
+    noise scale (the EKF's estimate). ``custom_ccd``: CCD readings as Python
+    CustomFactors instead of the built-in equivalent.
     """
     F = _Factors(config, custom_ccd)
     times = list(tr.t_s)
@@ -259,7 +273,7 @@ def build_batch_graph(
             k += 1
             graph.add(F.imu(k, *imu.pim_to(r.t_s, bias, closing)))
             acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
-            for f in F.optical(r, X(k), key, acc):
+            for f in F.optical(r, X(k), key, acc, scales):
                 graph.add(f)
         waiting.clear()
 
@@ -471,13 +485,13 @@ class FixedLagEstimator:
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i, closing)))
         nav, bias, _ = self._ekf_epoch(i)
+        scales = self.ekf.noise_scales
         values.insert(X(k), nav.pose())
         values.insert(V(k), nav.velocity())
         values.insert(B(k), bias)
         stamps.update(dict.fromkeys((X(k), V(k), B(k)), self._stamp(t)))
-        acc = self.ekf.trajectory().accepted[i]
-        for f in self.F.optical(
-            r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps), acc
+        for f in self.F.optical(  # every reading: the robust kernel judges them
+            r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps), None, scales
         ):
             graph.add(f)
         self._harvest(stamps[X(k)])

@@ -154,6 +154,27 @@ def gap_covariance(gap_s: float, gyro_sigma_rad_s: float, accel_sigma_m_s2: floa
     return Q
 
 
+def scale_error_covariance(pim, gyro_scale_sigma: float, accel_scale_sigma: float) -> np.ndarray:
+    """Process noise of the IMU's unmodelled scale-factor and misalignment errors over the
+    PIM, in its order ``[theta, p, v, b_acc, b_gyro]`` (15x15): an error of relative sigma
+    ``s`` on each sensed increment, ``s^2 |dtheta|^2 I`` on the rotation and ``s^2 |dv|^2
+    I`` on the velocity (``dv`` the integrated specific force), ``dt^2 / 3`` of that on the
+    position. A datasheet's 0.3 % gyro scale error on a 200 deg/s flight is ~10 mrad/s that
+    no bias random walk follows; white over an epoch (ms between optical updates) it is
+    bounded, and isotropic (the same in the body and the world frame)."""
+    Q = np.zeros((15, 15))
+    if gyro_scale_sigma <= 0 and accel_scale_sigma <= 0:
+        return Q
+    dth = float(np.linalg.norm(gtsam.Rot3.Logmap(pim.deltaRij())))
+    dv = float(np.linalg.norm(pim.deltaVij()))
+    dt = pim.deltaTij()
+    Q[0:3, 0:3] = (gyro_scale_sigma * dth) ** 2 * np.eye(3)
+    qv = (accel_scale_sigma * dv) ** 2
+    Q[3:6, 3:6] = qv * dt * dt / 3.0 * np.eye(3)
+    Q[6:9, 6:9] = qv * np.eye(3)
+    return Q
+
+
 def epoch_transition(
     pim, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias
 ) -> tuple[gtsam.NavState, np.ndarray, np.ndarray]:

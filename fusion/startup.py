@@ -13,7 +13,7 @@ rest to the iterated updates.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -33,6 +33,7 @@ class InitialState:
     nav: gtsam.NavState
     bias: gtsam.imuBias.ConstantBias
     P: np.ndarray  # (15, 15), tangent [omega, p, v, b_acc, b_gyro]
+    noise_scales: dict[str, float] = field(default_factory=dict)  # sensor kind -> scale
 
 
 def initial_state_from_truth(t_s, R, p, v, P_diag_sigmas, bias=None) -> InitialState:
@@ -84,7 +85,8 @@ class SnapshotInitializer:
             X = np.array([cfg.layout.position(r.anchor_id) for r in ccd])
             U = np.array([r.readings_m for r in ccd])
             sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
-            sol = self._robust_ccd(X, U, sig)
+            sol, n = self._robust_ccd(X, U, sig)
+            kind = "ccd"
         elif psd and cfg.psd_camera is not None:
             acc: dict[int, list] = {}
             for r in psd:
@@ -95,9 +97,16 @@ class SnapshotInitializer:
             M = np.array([np.mean(acc[i], axis=0) for i in ids])
             sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
             sol = pnp(E, M, cfg.psd_camera, sigma_m=sigma, full=True)
+            n, kind = 2 * len(ids), "psd"
         else:
             raise DegenerateGeometryError("no optical records for the configured sensor")
-        return self._to_body(sol, t_s)
+        # the readings' noise scale, as the residuals give it (a stated sigma too small,
+        # motion in the window): it widens the snapshot's covariance and seeds the filter's
+        # noise scale (lumenpose.fusion.adaptive)
+        scale = max(1.0, sol.cost / max(1, n - 6))
+        init = self._to_body(sol, t_s, scale)
+        init.noise_scales[kind] = scale
+        return init
 
     def _robust_ccd(self, X, U, sig, max_rounds: int = 5):
         """ML snapshot with outlier rejection: a detection whose worst whitened reading
@@ -114,11 +123,11 @@ class SnapshotInitializer:
             scale = max(1.0, 1.4826 * float(np.median(r[keep][np.isfinite(r[keep])])))
             bad = keep & (worst > self.OUTLIER_SIGMA * scale)
             if not bad.any():
-                return sol
+                return sol, int(np.isfinite(U[keep]).sum())
             keep &= ~bad
         raise DegenerateGeometryError("start-up snapshot: too many outliers")
 
-    def _to_body(self, sol, t_s: float) -> InitialState:
+    def _to_body(self, sol, t_s: float, scale: float = 1.0) -> InitialState:
         cfg = self.config
         # body pose: world_T_body = world_T_sensor * sensor_T_body
         R_bs, t_bs = cfg.body_R_sensor, cfg.body_t_sensor_m
@@ -126,7 +135,7 @@ class SnapshotInitializer:
         t_b = sol.t - R_b @ t_bs
         P = np.zeros((15, 15))
         Ad = gtsam.Pose3(gtsam.Rot3(R_bs), t_bs).AdjointMap()  # sensor -> body tangent
-        P[:6, :6] = 4.0 * Ad @ sol.covariance @ Ad.T
+        P[:6, :6] = 4.0 * scale * Ad @ sol.covariance @ Ad.T
         P[0:3, 0:3] += self.motion_sigmas[0] ** 2 * np.eye(3)
         P[3:6, 3:6] += self.motion_sigmas[1] ** 2 * np.eye(3)
         P[6:9, 6:9] = self.velocity_sigma**2 * np.eye(3)

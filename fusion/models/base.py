@@ -6,7 +6,7 @@ owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
 - ``check(record)``: the record against the config (``InputError``, ``UnknownAnchorError``);
 - ``anchor_ids(record)``: the anchors it observes;
 - ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``;
-- ``factors(record, pose_key, anchor_key, accepted)``: its GTSAM factors.
+- ``factors(record, pose_key, anchor_key, accepted, noise_scale)``: its GTSAM factors.
 
 The EKF and the graphs look the model up by record type (:func:`models_for`) and know
 nothing else of the sensor: a new sensor is a model module, a record type and a wire type.
@@ -46,10 +46,11 @@ class EkfRows:
 class MeasurementModel:
     """What every model shares: the anchors' positions and survey sigma, the sensor's
     mounting on the body (``body_T_sensor``) and the graphs' robust kernel. A subclass
-    sets ``record_type`` and ``kind`` and implements the four methods above."""
+    sets ``record_type``, ``kind`` and ``dof`` and implements the four methods above."""
 
     record_type: type
     kind: str
+    dof: int  # rows per gated block (EkfRows.dof)
 
     def __init__(self, config):
         import gtsam

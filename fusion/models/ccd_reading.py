@@ -13,6 +13,7 @@ a CCD unit is a 1-D pinhole (camera at the lens axis, optical axis along the uni
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,6 +193,7 @@ class CcdReadingModel(MeasurementModel):
 
     record_type = CcdDetection
     kind = "ccd"
+    dof = 1  # rows per gated block: one unit's reading
 
     def __init__(self, config, custom_factors: bool = False):
         super().__init__(config)
@@ -235,20 +237,24 @@ class CcdReadingModel(MeasurementModel):
             z, z_hat, H, Rm, front, [key] * units.size, 1, units, det.readings_m.size, repredict
         )
 
-    def factors(self, det: CcdDetection, pose_key: int, anchor_key, accepted=None) -> list:
+    def factors(
+        self, det: CcdDetection, pose_key: int, anchor_key, accepted=None, noise_scale=1.0
+    ) -> list:
         """A factor per reading (``accepted``: the readings to use; None: every valid
-        one); ``anchor_key(anchor_id) -> key`` of the anchor's ``Point3``."""
+        one); ``anchor_key(anchor_id) -> key`` of the anchor's ``Point3``; the stated
+        variance times ``noise_scale``."""
         use = det.valid if accepted is None else det.valid & accepted
         if not use.any():
             return []
         lk = anchor_key(det.anchor_id)
+        sigma_m = det.sigma_m * math.sqrt(noise_scale)
         out = []
         for u in np.flatnonzero(use):
             z, unit = float(det.readings_m[u]), self.sensor.units[u]
             if self.custom_factors:
                 out.append(
                     custom_factor(
-                        unit, z, det.sigma_m, pose_key, lk, self.R_bs, self.t_bs, self.robust_k
+                        unit, z, sigma_m, pose_key, lk, self.R_bs, self.t_bs, self.robust_k
                     )
                 )
             else:
@@ -256,7 +262,7 @@ class CcdReadingModel(MeasurementModel):
                     builtin_factor(
                         unit,
                         z,
-                        det.sigma_m,
+                        sigma_m,
                         pose_key,
                         lk,
                         self.body_P_sensor,

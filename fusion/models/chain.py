@@ -59,9 +59,14 @@ def chain_row(dz_dps, R, R_bs, p_b, H_row, Ha_row) -> None:
 
 
 def robust_noise(base, robust_k: float | None):
-    """``base`` wrapped in a Huber kernel of threshold ``robust_k`` (whitened); None: as is."""
+    """``base`` wrapped in a Cauchy kernel of scale ``robust_k`` (whitened); None: as is.
+
+    Redescending: a reading ``r`` sigma off weighs ``1 / (1 + (r / k)^2)``, so a gross
+    outlier's pull on the estimate (``k^2 / r``) vanishes, where Huber's stays ``k`` sigma
+    however far it is (5 % outliers on the flight: 14 mm for the batch with Huber). The
+    smoothers judge every reading so, against their own estimate, with no gate before."""
     if robust_k is None:
         return base
     import gtsam
 
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base)
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k), base)

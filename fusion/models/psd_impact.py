@@ -105,6 +105,7 @@ class PsdImpactModel(MeasurementModel):
 
     record_type = PsdObservation
     kind = "psd"
+    dof = 2  # rows per gated block: one emitter's impact point
 
     def __init__(self, config):
         super().__init__(config)
@@ -138,14 +139,17 @@ class PsdImpactModel(MeasurementModel):
             obs.impacts_m.ravel(), z_hat, H, Rm, front, keys, 2, np.arange(n), n, repredict
         )
 
-    def factors(self, obs: PsdObservation, pose_key: int, anchor_key, accepted=None) -> list:
-        """A factor per emitter (``accepted``: the emitters to use; None: all)."""
+    def factors(
+        self, obs: PsdObservation, pose_key: int, anchor_key, accepted=None, noise_scale=1.0
+    ) -> list:
+        """A factor per emitter (``accepted``: the emitters to use; None: all); the stated
+        covariance times ``noise_scale``."""
         use = np.ones(len(obs.emitter_ids), bool) if accepted is None else accepted
         return [
             builtin_factor(
                 self.camera,
                 m,
-                cov,
+                noise_scale * cov,
                 pose_key,
                 anchor_key(int(eid)),
                 self.body_P_sensor,

@@ -98,7 +98,8 @@ def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, lat
 @pytest.mark.parametrize("late_s", [0.05, 0.15])
 def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
     """Across a 0.5 s IMU gap at 200 deg/s the PSD filter's prior grows past
-    ``lost_sigma_m`` and it restarts twice, in time order, to 2.1 mm after 7 s. With every
+    ``lost_sigma_m`` and it restarts (once: the restart's hold-off keeps the new filter
+    from restarting again while it converges), in time order, to 2.1 mm after 7 s. With every
     optical record late those restarts are found inside replays: the filter restarts at
     the same record and the rest of the replay starts the new one, as in time order; and
     a replay across the flight's 0.6 s without optical records (longer than
@@ -108,7 +109,8 @@ def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
     cfg = FusionConfig.from_scenario(sc)
     ref = EkfEstimator(cfg)
     tr = ref.run(gap)
-    assert ref.counters.resets == 2 and ate(tr, sc.truth_at, 7.0).pos_rmse_m < 3e-3
+    assert ref.counters.restart_causes == {"lost": 1} == {"lost": ref.counters.resets}
+    assert ate(tr, sc.truth_at, 7.0).pos_rmse_m < 3e-3
     t_opt = np.array([r.t_s for r in gap if type(r) is not ImuSample])
     assert np.diff(t_opt[t_opt > 7.0]).max() > cfg.history_s  # the blackout
     late = sorted(gap, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
@@ -122,21 +124,23 @@ def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
 
 @pytest.mark.parametrize("late_s", [0.05, 0.15])
 def test_gate_rejects_found_in_replays_restart_the_filter_as_in_time_order(flight_ccd, late_s):
-    """0.3 s of 2 mm multipath on every CCD reading: in time order the gate rejects them,
-    the filter declares divergence (``reset_after_rejects``) and restarts, 8 times in all.
-    With every detection late that is decided inside replays; restarted there, with the
-    rest of the replay starting the new filter, the result is the in-order run exactly."""
+    """0.8 s of 2 mm multipath on every CCD reading, the noise scale fixed: in time order
+    the gate rejects them, the filter declares divergence once the run has lasted
+    ``divergence_s`` and restarts. With every detection late that is decided inside
+    replays; restarted there, with the rest of the replay starting the new filter, the
+    result is the in-order run exactly."""
     sc, cfg, _ = flight_ccd
-    win = [r for r in sc.records if 3.0 <= r.t_s < 3.3]
+    cfg = replace(cfg, adapt_noise=False)
+    win = [r for r in sc.records if 3.0 <= r.t_s < 3.8]
     bad, _ = faults.outliers(win, 1.0, np.random.default_rng(3), sc.layout.ids, 2e-3)
-    recs = [r for r in sc.records if r.t_s < 3.0] + bad + [r for r in sc.records if r.t_s >= 3.3]
+    recs = [r for r in sc.records if r.t_s < 3.0] + bad + [r for r in sc.records if r.t_s >= 3.8]
     ref = EkfEstimator(cfg)
     tr = ref.run(recs)
-    assert ref.counters.resets == 8 and ref.counters.gate_rejects > cfg.reset_after_rejects
+    assert ref.counters.restart_causes["diverged"] >= 1
     late = sorted(recs, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else late_s))
     ekf = EkfEstimator(cfg)
     tl = ekf.run(late)
-    assert ekf.counters.resets == 8 and ekf.counters.replays > 500
+    assert ekf.counters.resets == ref.counters.resets and ekf.counters.replays > 500
     assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
 
 

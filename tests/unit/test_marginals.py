@@ -27,7 +27,7 @@ def smoothed(request):
 
 def test_chain_marginals_equal_gtsams_for_every_state_cross_terms_included(smoothed):
     """Pose, velocity, bias and their cross terms, anchors (uncertain, with priors) and
-    the Huber weights included: the same numbers as GTSAM's Bayes tree (the system's
+    the robust kernel's weights included: the same numbers as GTSAM's Bayes tree (the system's
     condition number is ~1e10: a few 1e-9 is the precision of either)."""
     b, n = smoothed
     cov = chain_marginals(b.graph, b.result, n)
