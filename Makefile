@@ -30,6 +30,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/snapshot_accuracy.py
 	$(BIN)/python benchmarks/fusion_accuracy.py
+	$(BIN)/python benchmarks/robustness.py
 	$(BIN)/python benchmarks/fusion_speed.py
 	$(BIN)/python benchmarks/ccd_centroid.py
 	$(BIN)/python benchmarks/psd_precision.py

@@ -26,6 +26,7 @@ as ratios within one run (the machines are shared and their speed varies by seve
 |---|---|
 | `snapshot_accuracy.py` | the papers' snapshot solvers against their Cramer-Rao bounds |
 | `fusion_accuracy.py` | EKF, fixed-lag and batch on nine flights against the bounds; faults |
+| `robustness.py` | the same outside the matched regime: IMU rates and realism, layouts, mismatch |
 | `fusion_speed.py` | real-time factors, the EKF's parts, batch marginals, custom vs built-in |
 | `ccd_centroid.py` | CCD spot detectors against the spot-position bound |
 | `psd_precision.py` | PSD I/Q precision against integration time and distance |
@@ -63,6 +64,26 @@ def fusion_accuracy(d: dict) -> str:
     return f"## fusion_accuracy ({d['written']})\n\nPosition RMSE (mm).\n\n" + _table(head, rows)
 
 
+def robustness(d: dict) -> str:
+    rows = []
+    for c in d["cells"]:
+        by = {r["estimator"]: r for r in c["rows"]}
+        ekf = by.get("ekf", {})
+        rows.append(
+            [c["cell"], c["detections_per_s"], c["ekf_restarts"], ekf.get("pos_rmse_mm")]
+            + [ekf.get("ratio_bound"), ekf.get("nees"), ekf.get("max_over_rmse")]
+            + [by.get(e, {}).get("pos_rmse_mm") for e in ("fixed_lag", "batch")]
+            + [by.get("batch", {}).get("ratio_bound"), ekf.get("outage_s"), c["longest_data_gap_s"]]
+        )
+    head = ["cell", "detections/s", "EKF restarts", "EKF mm", "EKF / filtering bound",
+            "EKF NEES", "EKF max / RMSE", "fixed-lag mm", "batch mm", "batch / CRB",
+            "outage s", "data gap s"]  # fmt: skip
+    return (
+        f"## robustness ({d['written']}, {d['duration_s']:g} s, after {d['t_min_s']:g} s)\n\n"
+        "Position RMSE; the bounds are the matched scenario's.\n\n" + _table(head, rows)
+    )
+
+
 def fusion_speed(d: dict) -> str:
     rows = [
         [sensor, est, r["realtime_factor"], r["wall_s"], r["pos_rmse_mm"]]
@@ -92,8 +113,8 @@ def transport(d: dict) -> str:
 
 def render() -> str:
     parts = [INTRO]
-    for name, fn in (("fusion_accuracy", fusion_accuracy), ("fusion_speed", fusion_speed),
-                     ("transport", transport)):  # fmt: skip
+    for name, fn in (("fusion_accuracy", fusion_accuracy), ("robustness", robustness),
+                     ("fusion_speed", fusion_speed), ("transport", transport)):  # fmt: skip
         d = _load(name)
         if d is not None:
             parts.append(fn(d))

@@ -1,0 +1,87 @@
+"""The estimators outside the matched regime: noise scale, IMU errors, robust smoothers."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lumenpose.fusion.adaptive import NoiseScale
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.graph import BatchEstimator
+from lumenpose.sensors import faults
+from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
+from lumenpose.sensors.layouts import ceiling_grid
+from lumenpose.sensors.scenario import CcdSchedule, preset, simulate
+
+T0, T1 = 4.0, 6.9
+
+
+def test_noise_scale_follows_the_median_and_ignores_a_few_outliers():
+    rng = np.random.default_rng(0)
+    s = NoiseScale(dof=1)
+    for _ in range(40):  # matched: chi2(1) innovations
+        s.observe((rng.normal(size=25) ** 2).tolist())
+    assert s.value == 1.0
+    for _ in range(40):  # 5 % gross outliers: the median barely moves
+        u = rng.normal(size=25) ** 2
+        u[:1] = 1e6
+        s.observe(u.tolist())
+    assert s.value == 1.0
+    for _ in range(200):  # a true sigma 30x the stated one: the scale finds 900
+        u = (30.0 * rng.normal(size=25)) ** 2 / s.value
+        s.observe(u.tolist())
+    assert 900 / 1.6 < s.value < 900 * 1.6
+
+
+@pytest.fixture(scope="module")
+def grid_flight_sigma_x30():
+    grid = ceiling_grid(0.5, 7.0, 4.0, (-1.0, -1.0))
+    cfg = preset(
+        "flight", "ccd", 7.0, imu_rate_hz=200.0, imu_semantics=INSTANTANEOUS, layout=grid,
+        ccd=CcdSchedule(slot_s=1e-3, true_sigma_factor=30.0),
+    )  # fmt: skip
+    return simulate(cfg, seed=1)
+
+
+def test_a_stated_sigma_30x_too_small_costs_accuracy_not_divergence(grid_flight_sigma_x30):
+    """Readings 30x noisier than stated on a 0.5 m ceiling grid, 200 Hz IMU: with its
+    noise scale the EKF keeps the track and stays consistent; with the scale fixed at the
+    stated sigma it rejects the readings, coasts and restarts."""
+    sc = grid_flight_sigma_x30
+    cfg = FusionConfig.from_scenario(sc)
+    ekf = EkfEstimator(cfg)
+    acc = ate(ekf.run(sc.records), sc.truth_at, T0, T1)
+    assert ekf.counters.resets == 0 and acc.pos_rmse_m < 3e-3
+    assert acc.nees_mean < 12.0  # within 2x the pose's 6 dof
+    assert 300 < ekf.noise_scales["ccd"] < 3000  # ~ 30^2
+    fixed = EkfEstimator(replace(cfg, adapt_noise=False))
+    bad = ate(fixed.run(sc.records), sc.truth_at, T0, T1)
+    assert bad.pos_rmse_m > 10 * acc.pos_rmse_m or fixed.counters.resets > 0
+
+
+def test_a_stated_imu_scale_error_keeps_the_filter_consistent():
+    """A datasheet's 0.3 % gyro/accelerometer scale error on a 200 deg/s flight: unstated,
+    no bias random walk follows it and the EKF is off by millimetres and over-confident;
+    stated (``gyro_scale_sigma``), it is sub-millimetre and consistent."""
+    errors = ImuErrors(scale_factor=3e-3)
+    sc = simulate(preset("flight", "ccd", 7.0, imu_rate_hz=200.0, imu_errors=errors), seed=1)
+    unstated = ate(
+        EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records), sc.truth_at, T0, T1
+    )
+    cfg = FusionConfig.from_scenario(sc, gyro_scale_sigma=3e-3, accel_scale_sigma=3e-3)
+    stated = ate(EkfEstimator(cfg).run(sc.records), sc.truth_at, T0, T1)
+    assert stated.pos_rmse_m < 0.6e-3 and stated.nees_mean < 9.0
+    assert unstated.pos_rmse_m > 4 * stated.pos_rmse_m and unstated.nees_mean > 30
+
+
+def test_the_batch_rejects_outliers_on_its_own():
+    """5 % gross outliers and no gate before the graph: the Cauchy kernel against the
+    graph's own estimate leaves the batch at its clean accuracy (Huber: ~14 mm)."""
+    sc = simulate(preset("flight", "ccd", 7.0), seed=2)
+    cfg = FusionConfig.from_scenario(sc)
+    recs, _ = faults.outliers(sc.records, 0.05, np.random.default_rng(2), sc.layout.ids)
+    clean = ate(BatchEstimator(cfg, covariances=False).run(sc.records), sc.truth_at, T0, T1)
+    dirty = ate(BatchEstimator(cfg, covariances=False).run(recs), sc.truth_at, T0, T1)
+    assert dirty.pos_rmse_m < 1.3 * clean.pos_rmse_m < 0.15e-3
