@@ -181,27 +181,26 @@ def main(argv=None) -> int:
     ap.add_argument("--no-smoothers", action="store_true", help="the EKF only")
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    cells = []
-    for name in args.cells:
-        t0 = time.perf_counter()
-        cells.append(run_cell(name, args.duration, args.seed, not args.no_smoothers))
-        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
     head = ["cell", "det/s", "gap s", "restarts", "estimator", "RMSE mm", "/bound", "NEES"]
     head += ["outage s", "max/RMSE"]
-    rows = []
-    for c in cells:
-        for r in c["rows"]:
-            rows.append(
-                [
-                    c["cell"], c["detections_per_s"], c["longest_data_gap_s"], c["ekf_restarts"],
-                    r["estimator"], r.get("pos_rmse_mm"), r["ratio_bound"], r.get("nees"),
-                    r.get("outage_s"), r["max_over_rmse"],
-                ]
-            )  # fmt: skip
-    print(fmt_table(head, rows))
-    if not args.no_write:
-        doc = {"duration_s": args.duration, "seed": args.seed, "t_min_s": T_MIN, "cells": cells}
-        print(write_results("robustness", doc))
+    cells: list[dict] = []
+    for name in args.cells:  # each cell printed, and the results written, as it ends
+        t0 = time.perf_counter()
+        c = run_cell(name, args.duration, args.seed, not args.no_smoothers)
+        cells.append(c)
+        rows = [
+            [
+                c["cell"], c["detections_per_s"], c["longest_data_gap_s"], c["ekf_restarts"],
+                r["estimator"], r.get("pos_rmse_mm"), r["ratio_bound"], r.get("nees"),
+                r.get("outage_s"), r["max_over_rmse"],
+            ]
+            for r in c["rows"]
+        ]  # fmt: skip
+        print(fmt_table(head, rows), f"\n({time.perf_counter() - t0:.0f} s)\n", flush=True)
+        if not args.no_write:
+            doc = {"duration_s": args.duration, "seed": args.seed, "t_min_s": T_MIN}
+            doc["smoothers"] = not args.no_smoothers
+            write_results("robustness", {**doc, "cells": cells})
     return 0
 
 
