@@ -34,12 +34,8 @@ from lumenpose.fusion import update
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import ate
-from lumenpose.fusion.graph import (
-    BatchEstimator,
-    FixedLagEstimator,
-    build_batch_graph,
-    gtsam_state_marginals,
-)
+from lumenpose.fusion.factors import build_batch_graph, gtsam_state_marginals
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.imu import epoch_transition, factor_transition, preintegration_params
 from lumenpose.fusion.marginals import chain_marginals
 from lumenpose.sensors.records import ImuSample, time_order
@@ -83,7 +79,8 @@ def ekf_operations(sc, n_imu: int = 20000) -> dict:
         ekf2._predict(r.t_s)
         t1 = time.perf_counter()
         before = ekf2.counters.readings_fused + ekf2.counters.gate_rejects
-        ekf2._update(ekf2._models[type(r)], r)
+        model = ekf2._models[type(r)]
+        ekf2._update(model, r, ekf2.x.scales.get(model.kind))
         t2 = time.perf_counter()
         t_prop += t1 - t0
         t_upd += t2 - t1

@@ -34,10 +34,14 @@ class FusionConfig:
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
     gap_accel_sigma_m_s2: float = 2.0  # random-acceleration noise across a gap (walking pace)
     gap_gyro_sigma_rad_s: float = 0.3  # tuned on the walk; a 200 deg/s flight is lost anyway
-    init_window_s: float = 0.2  # detections collected for the snapshot start-up
-    init_velocity_sigma_m_s: float = 0.3
-    init_motion_sigma_m: float = 0.03  # extra position sigma for motion during the window
-    init_motion_sigma_rad: float = 0.03  # extra attitude sigma likewise
+    init_window_s: float = 0.2  # start-up: records before the first try (lumenpose.fusion.startup)
+    init_max_window_s: float = 1.0  # ... the window grows to this while undetermined, then slides
+    init_velocity_sigma_m_s: float = 0.3  # the start-up graph's prior on the first velocity
+    init_motion_sigma_m: float = 0.03  # ... on the snapshot's position (the agent moved)
+    init_motion_sigma_rad: float = 0.03  # ... and attitude
+    init_max_sigma_m: float = 0.01  # the start-up state's marginal must be within these:
+    init_max_sigma_rad: float = 0.02  # the data, not the prior, determine it
+    init_max_sigma_m_s: float = 0.1
     reset_after_rejects: int = 40  # consecutive gate rejects: evidence of divergence ...
     divergence_s: float = 0.5  # ... once the run has lasted this long
     restart_holdoff_s: float = 2.0  # no divergence declared this soon after a (re)start
@@ -45,7 +49,7 @@ class FusionConfig:
     noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
     noise_scale_max: float = 1e6  # of the variance: a sigma up to 1000x the stated one
     lost_sigma_m: float = 0.1  # prior position sigma at an update above which: re-start
-    restart_window_s: float = 0.03  # a restart's snapshot window (the agent may be moving)
+    restart_window_s: float = 0.03  # a restart's first window (the agent may be moving)
     restart_velocity_sigma_m_s: float = 3.0
     restart_motion_sigma_m: float = 0.05
     restart_motion_sigma_rad: float = 0.1

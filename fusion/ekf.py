@@ -40,7 +40,7 @@ sigma too small costs accuracy in proportion, not divergence.
 Restarts, only on evidence that persists and never in the ``restart_holdoff_s`` after a
 (re)start: a run of at least ``reset_after_rejects`` gate rejects lasting ``divergence_s``
 (diverged), or a prior wider than ``lost_sigma_m`` at an update (lost, after a long
-blackout). The filter starts again from a snapshot (:mod:`lumenpose.fusion.startup`),
+blackout). The filter starts again from a start-up graph (:mod:`lumenpose.fusion.startup`),
 counted in ``counters.resets`` and by cause in ``counters.restart_causes``.
 
 Late records (:class:`lumenpose.fusion.ordering.ReplayHistory`). A record older than the
@@ -78,7 +78,7 @@ from .imu import (
 from .models import EkfRows, models_for
 from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
-from .startup import InitialState, SnapshotInitializer
+from .startup import GraphInitializer, InitialState
 
 _ZERO15 = np.zeros(15)
 
@@ -179,8 +179,7 @@ class EkfEstimator:
         self._models = models_for(config)  # record type -> its measurement model
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
-        self._init = SnapshotInitializer(config)
-        self._pre_init_imu: deque[ImuSample] = deque()  # samples seen before the start
+        self._init = GraphInitializer(config)
         self._waiting: deque = deque()  # optical records waiting for the IMU to cover them
         self.initialized = False
         self._t_last = -np.inf
@@ -260,30 +259,25 @@ class EkfEstimator:
 
     # -- start-up ------------------------------------------------------------------------
     def _bootstrap(self, record) -> None:
-        pre = self._pre_init_imu
-        if isinstance(record, ImuSample):
-            pre.append(record)
-            while pre[0].t_s < record.t_s - self.config.history_s:
-                pre.popleft()
-            return
+        """Before the start every record goes to the start-up graph; once it determines the
+        state, the filter starts there and takes the records after it."""
         init = self._init.add(record)
         if init is None:
             return
-        self._start(init)
-        samples = sorted(pre, key=lambda s: s.t_s)
-        pre.clear()
-        before = [s for s in samples if s.t_s <= init.t_s]
-        if before:  # the newest sample before the start
-            self.x.imu = start_cursor(self.config, init.t_s, before[-1])
-        for s in samples[len(before) :]:
-            # newer than the records that started the filter, which came late: they are
-            # part of the flight after the start
-            self._integrate_imu(s)
-            self._remember(s)
+        held, later = self._init.handover()
+        self._start(init, held)
+        for r in later:  # newer than the start: part of the flight after it
+            if not self.initialized:  # restarted by one of them
+                self._bootstrap(r)
+                continue
+            self._apply(r)
+            self._remember(r)
 
-    def _start(self, init: InitialState) -> None:
+    def _start(self, init: InitialState, held: ImuSample | None = None) -> None:
+        """The filter at ``init``, its IMU cursor holding ``held`` (the newest sample
+        before the start; None: none yet)."""
         t = init.t_s
-        cursor = start_cursor(self.config, t)
+        cursor = start_cursor(self.config, t, held)
         scales = {
             m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
             for m in self._models.values()
@@ -368,7 +362,7 @@ class EkfEstimator:
             and record.t_s - self.x.t_started_s >= c.restart_holdoff_s
         ):
             # a long blackout (no IMU, no optical): the prior is too wide for any
-            # linearised update to be trusted - start again from a snapshot
+            # linearised update to be trusted - start again from a start-up graph
             self._restart("lost")
             self._bootstrap(record)
             return
@@ -386,13 +380,13 @@ class EkfEstimator:
             self._on_epoch((record, len(self.traj) - 1))
 
     def _restart(self, cause: str) -> None:
-        """The state is lost (``cause``: "diverged", "lost"): start again from a snapshot."""
+        """The state is lost (``cause``: "diverged", "lost"): start again from a start-up
+        graph (:class:`~lumenpose.fusion.startup.GraphInitializer`)."""
         self.counters.resets += 1
         self.counters.restart_causes[cause] += 1
         self.initialized = False
-        self._init = SnapshotInitializer(self.config, restart=True)
+        self._init = GraphInitializer(self.config, restart=True)
         self._history.clear()
-        self._pre_init_imu.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
         """Fuse the optical records waiting for ``s`` (each at its own time inside the

@@ -21,6 +21,7 @@ from lumenpose.sensors.frames import so3_log, transform_to
 from lumenpose.sensors.records import Record, time_order
 
 from .config import FusionConfig
+from .factors import build_batch_graph, state_marginals
 from .results import EstimatedTrajectory
 
 TruthFn = Callable[[float], tuple]  # t -> (R, p, v, gyro_bias, accel_bias)
@@ -124,8 +125,6 @@ def cramer_rao(
 ) -> EstimatedTrajectory:
     """CRB trajectory: the truth at ``times`` with the batch graph's marginal pose
     covariances linearised at the truth (Gaussian factors, prior ``P0`` on epoch 0)."""
-    from .graph import build_batch_graph, state_marginals  # late: graph imports its users
-
     cfg = replace(config, robust_k=None)
     recs = sorted(records, key=time_order)
     tt = truth_trajectory(times, truth, P0)

@@ -195,7 +195,7 @@ def epoch_transition(
     (:func:`factor_transition`, tested) without building a factor - except that the built-in
     factor's noise model loses every off-diagonal entry when all are below 1e-9 (GTSAM's
     "smart" diagonal test, absolute), as they are over a few ms; ``Q`` keeps them, and so
-    do the smoothers' IMU factors (``lumenpose.fusion.graph._Factors.imu``).
+    do the smoothers' IMU factors (``lumenpose.fusion.factors.Factors.imu``).
     """
     H1 = np.empty((9, 9), order="F")  # column-major: GTSAM writes into the buffers
     H2 = np.empty((9, 6), order="F")

@@ -9,6 +9,7 @@ CCD sensor (seed 000):
 - :func:`rodrigues_transform` - the paper's Rodrigues (Cayley) transform, Eqs. 9-19, 25.
 - :func:`svd_transform` - Horn/Umeyama closed form (least squares, any rotation angle).
 - :func:`ccd_ml_pose` - one-stage maximum likelihood from the raw readings (Gauss-Newton).
+- :func:`ccd_levelled_poses` - its seeds from the planes and the up axis (nothing triangulable).
 
 PSD receiver (seed 001, Sec. 3):
 - :func:`psd_one_emitter` (Eqs. 4-7), :func:`psd_two_emitters` (Eqs. 8-13),
@@ -253,6 +254,70 @@ def ccd_ml_pose(
         return ccd_residuals(sensor, R, t, X, U, sigma_m)
 
     return _solution(*_gauss_newton(rj, R0, t0, max_iter, tol))
+
+
+def ccd_levelled_poses(
+    sensor: LinearCcdSensor, anchors_world, readings_m, up_sensor, candidates: int = 1
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Sensor poses ``(R, t)`` from >= 5 readings and the world's up axis in the sensor
+    frame (the accelerometer's specific force at rest): seeds for :func:`ccd_ml_pose`
+    where no anchor is read by three units, so nothing can be triangulated. The best
+    ``candidates`` local minima over the yaw, best first (a symmetric layout seen from its
+    centre fits two yaws equally well).
+
+    Each reading is a plane ``n . x_s = d`` of the sensor frame (``Odiu.plane``), and
+    ``x_s = M X + w`` with ``M = R^T``, ``w = -R^T t``. With the up axis ``a = M e_z``
+    known, ``M = [m1, m2, a]``, ``m1 = c b1 + s b2``, ``m2 = a x m1 = c b2 - s b1`` for a
+    basis ``b1 _|_ a``, ``b2 = a x b1``, and each plane is linear in ``(c, s, w)``::
+
+        c (X_x n.b1 + X_y n.b2) + s (X_x n.b2 - X_y n.b1) + n.w = d - X_z n.a
+
+    with ``(c, s) = (cos psi, sin psi)``, the yaw. ``w`` is eliminated by least squares for
+    each ``psi`` and the residual's minima over ``psi`` found on a 0.1 deg grid (the unit circle
+    constraint matters: without it anchors at one height leave a scale unobservable). Tilt
+    errors of the up axis (motion in the window) go into the seed, not the refined pose.
+    """
+    X = as_points(anchors_world, "anchors_world")
+    U = np.asarray(readings_m, dtype=float)
+    if U.shape != (len(X), sensor.n_units):
+        raise InputError(f"readings_m must have shape ({len(X)}, {sensor.n_units}), got {U.shape}")
+    a = np.asarray(up_sensor, dtype=float).reshape(3)
+    if not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-9:
+        raise InputError("up_sensor must be a finite non-zero vector")
+    a = a / np.linalg.norm(a)
+    b1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(a, b1)
+    rows, rhs = [], []
+    for Xk, Uk in zip(X, U, strict=True):
+        for _, n, d in sensor.planes(Uk):
+            rows.append([Xk[0] * n @ b1 + Xk[1] * n @ b2, Xk[0] * n @ b2 - Xk[1] * n @ b1, *n])
+            rhs.append(d - Xk[2] * n @ a)
+    A, y = np.array(rows).reshape(-1, 5), np.array(rhs)
+    scale = max(float(np.abs(A).max()), 1e-300) if len(A) else 1.0
+    if len(A) < 5 or np.linalg.matrix_rank(A[:, 2:], tol=1e-9 * scale) < 3:
+        raise DegenerateGeometryError(
+            f"a levelled CCD pose needs >= 5 independent reading planes, got {len(A)}"
+        )
+    # residual of every yaw on the grid after w's least squares: Q^T (y - c A_c - s A_s)
+    Q = np.linalg.qr(A[:, 2:])[0]
+
+    def off(v):
+        return v - Q @ (Q.T @ v)
+
+    yr, cr, sr = off(y), off(A[:, 0]), off(A[:, 1])
+    psi = np.deg2rad(np.arange(0.0, 360.0, 0.1))
+    res = yr[None, :] - np.cos(psi)[:, None] * cr[None, :] - np.sin(psi)[:, None] * sr[None, :]
+    f = np.einsum("ij,ij->i", res, res)
+    minima = np.flatnonzero((f <= np.roll(f, 1)) & (f < np.roll(f, -1)))
+    out = []
+    for i in minima[np.argsort(f[minima])][:candidates]:
+        c, s = np.cos(psi[i]), np.sin(psi[i])
+        w = np.linalg.lstsq(A[:, 2:], y - A[:, 0] * c - A[:, 1] * s, rcond=None)[0]
+        m1 = c * b1 + s * b2
+        R = np.column_stack([m1, np.cross(a, m1), a]).T  # M = R^T = [m1, m2, a]
+        out.append((R, -R @ w))
+    return out
 
 
 def ccd_two_stage(

@@ -1,30 +1,57 @@
-"""Start-up: the first state from a snapshot solve of the first optical records.
+"""Start-up: the first state from a small IMU-aided graph over the first records.
 
-Optical records are collected for ``init_window_s`` after the first one; the paper's
-snapshot solvers then give the sensor pose as if the agent had stood still (CCD: one-stage
-ML over every reading of the window; PSD: PnP on each emitter's mean impact point). The
-body pose follows from ``body_T_sensor``. The covariance is the snapshot's, inflated by
-``init_motion_sigma_m`` and ``init_motion_sigma_rad`` for motion during the window;
-velocity starts at zero with ``init_velocity_sigma_m_s``, the biases at zero with the IMU's
-turn-on sigmas. The start-up assumes the agent nearly at rest during the window; a restart
-after divergence does not (shorter window, wide velocity and motion sigmas) and leaves the
-rest to the iterated updates.
+Every record before the start goes to :class:`GraphInitializer`. Once its optical records
+span ``init_window_s`` (a restart: ``restart_window_s``) and an IMU sample closes the last
+of them, it tries:
+
+1. **Hypotheses** for the pose at the window's start, from the records of its first
+   ``init_window_s``, as if the agent had stood still: CCD, the one-stage ML snapshot
+   (seed 000) seeded by triangulation where anchors are read by three units, and by the
+   gravity-levelled solve (:func:`~lumenpose.fusion.snapshot.ccd_levelled_pose`, the up
+   axis from the mean specific force) where they are not; PSD, PnP on each emitter's mean
+   impact point (seed 001). Distinct local minima are kept: a symmetric layout seen from
+   its centre has two yaws that fit equally well.
+2. **A graph** per hypothesis (:func:`~lumenpose.fusion.factors.build_batch_graph`): a
+   state per optical record, IMU factors between them, the hypothesis as a loose prior on
+   the first state (``init_motion_sigma_*``, ``init_velocity_sigma_m_s``, the IMU's
+   turn-on bias sigmas), initial values dead-reckoned from it. Levenberg-Marquardt
+   without a robust kernel first (far from the solution a redescending kernel mutes every
+   reading), then the readings' noise scale from the residuals (``2 E / n`` over the
+   ``n`` scalar readings: the graph's degrees of freedom) and a second solve with it and
+   the Cauchy kernel (``robust_k``).
+3. **Acceptance**: the best graph beats every other hypothesis by ``AMBIGUITY_CHI2`` (in
+   units of its noise scale), and the last state's marginal covariance is within
+   ``init_max_sigma_m``, ``init_max_sigma_rad`` and ``init_max_sigma_m_s`` (the data, not
+   the prior, determine it). The filter then starts at the last state with that marginal
+   covariance and the noise scale; the records after it are handed back
+   (:meth:`GraphInitializer.handover`).
+
+Otherwise the window grows with the records (up to ``init_max_window_s``, then slides) and
+the next try waits ``window / 2`` of new data: a start or restart never uses a window that
+cannot determine the state. Without IMU samples the snapshot alone starts the filter, its
+covariance widened by the motion sigmas, as if the agent were at rest.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import bisect
+from collections import Counter
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import B, V, X
 
-from lumenpose.sensors.frames import transform_to
-from lumenpose.sensors.records import CcdDetection, PsdObservation
+from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation, time_order
 
 from .config import FusionConfig
 from .errors import DegenerateGeometryError
+from .factors import build_batch_graph, state_marginals
 from .imu import bias_prior_sigmas
-from .snapshot import ccd_ml_pose, pnp
+from .models import models_for
+from .results import EstimatedTrajectory
+from .snapshot import ccd_levelled_poses, ccd_ml_pose, pnp
 
 
 @dataclass
@@ -43,72 +70,201 @@ def initial_state_from_truth(t_s, R, p, v, P_diag_sigmas, bias=None) -> InitialS
     return InitialState(float(t_s), nav, b, np.diag(np.asarray(P_diag_sigmas, float) ** 2))
 
 
-class SnapshotInitializer:
-    """Feed optical records; ``ready`` once a snapshot over the window succeeds."""
+@dataclass(frozen=True)
+class _Hypothesis:
+    R: np.ndarray  # world_R_sensor
+    t: np.ndarray
+    cost: float  # the snapshot's whitened squared residual
+    n: int  # its scalar readings
+    covariance: np.ndarray  # (6, 6) in the sensor's [omega, v] tangent, as stated
 
-    OUTLIER_SIGMA = 8.0
+
+class GraphInitializer:
+    """Feed every record before the start; :meth:`add` returns the
+    :class:`InitialState` once the start-up graph determines it (module docstring)."""
+
+    OUTLIER_SIGMA = 8.0  # snapshot: a detection this far off the robust scale is dropped
+    AMBIGUITY_CHI2 = 25.0  # the best hypothesis must beat the next by this (x noise scale)
+    MAX_HYPOTHESES = 3
+    LM_ITERATIONS = 100
 
     def __init__(self, config: FusionConfig, restart: bool = False):
         """``restart``: the agent may be moving fast (the filter lost it in flight): a
-        short window (``restart_window_s``) and wide velocity and motion sigmas."""
+        short first window (``restart_window_s``), wide velocity and motion sigmas."""
+        c = config
         self.config = config
+        self._models = models_for(config)
         if restart:
-            self.window_s = config.restart_window_s
-            self.velocity_sigma = config.restart_velocity_sigma_m_s
-            self.motion_sigmas = (config.restart_motion_sigma_rad, config.restart_motion_sigma_m)
+            self.window_s = c.restart_window_s
+            self.velocity_sigma = c.restart_velocity_sigma_m_s
+            self.motion_sigmas = (c.restart_motion_sigma_rad, c.restart_motion_sigma_m)
         else:
-            self.window_s = config.init_window_s
-            self.velocity_sigma = config.init_velocity_sigma_m_s
-            self.motion_sigmas = (config.init_motion_sigma_rad, config.init_motion_sigma_m)
-        self.records: list = []
+            self.window_s = c.init_window_s
+            self.velocity_sigma = c.init_velocity_sigma_m_s
+            self.motion_sigmas = (c.init_motion_sigma_rad, c.init_motion_sigma_m)
+        self.optical: list = []  # in time order
+        self.imu: list[ImuSample] = []  # in time order
         self.result: InitialState | None = None
-        self.failures = 0
+        self.failures: Counter = Counter()  # why a try did not start: its cause
+        self._next_try_s = -np.inf
+        self.last_failure = ""
 
+    # -- feeding -------------------------------------------------------------------------
     def add(self, record) -> InitialState | None:
-        self.records.append(record)
-        t0 = self.records[0].t_s
-        if record.t_s - t0 < self.window_s:
+        """Take one record (any order); the start-up state once determined, else None."""
+        if isinstance(record, ImuSample):
+            _insort(self.imu, record)
+        else:
+            _insort(self.optical, record)
+        self._slide()
+        if not self._due(record):
             return None
         try:
-            self.result = self._solve(record.t_s)
-        except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError):
-            self.failures += 1
-            self.records = self.records[1:]  # slide the window
+            self.result = self._solve()
+        except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
+            self.failures[type(e).__name__] += 1
+            self.last_failure = str(e)
             return None
         return self.result
 
-    def _solve(self, t_s: float) -> InitialState:
-        cfg = self.config
-        ccd = [r for r in self.records if isinstance(r, CcdDetection)]
-        psd = [r for r in self.records if isinstance(r, PsdObservation)]
-        if ccd and cfg.ccd_sensor is not None:
-            X = np.array([cfg.layout.position(r.anchor_id) for r in ccd])
-            U = np.array([r.readings_m for r in ccd])
-            sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
-            sol, n = self._robust_ccd(X, U, sig)
-            kind = "ccd"
-        elif psd and cfg.psd_camera is not None:
-            acc: dict[int, list] = {}
-            for r in psd:
-                for i, m in zip(r.emitter_ids, r.impacts_m, strict=True):
-                    acc.setdefault(int(i), []).append(m)
-            ids = sorted(acc)
-            E = np.array([cfg.layout.position(i) for i in ids])
-            M = np.array([np.mean(acc[i], axis=0) for i in ids])
-            sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
-            sol = pnp(E, M, cfg.psd_camera, sigma_m=sigma, full=True)
-            n, kind = 2 * len(ids), "psd"
-        else:
-            raise DegenerateGeometryError("no optical records for the configured sensor")
-        # the readings' noise scale, as the residuals give it (a stated sigma too small,
-        # motion in the window): it widens the snapshot's covariance and seeds the filter's
-        # noise scale (lumenpose.fusion.adaptive)
-        scale = max(1.0, sol.cost / max(1, n - 6))
-        init = self._to_body(sol, t_s, scale)
-        init.noise_scales[kind] = scale
+    def handover(self) -> tuple[ImuSample | None, list]:
+        """After a start: the newest IMU sample at or before the start (the filter's
+        cursor holds it) and the records after the start, in time order."""
+        assert self.result is not None
+        t = self.result.t_s
+        held = [s for s in self.imu if s.t_s <= t]
+        later = [r for r in self.imu + self.optical if r.t_s > t]
+        return (held[-1] if held else None), sorted(later, key=time_order)
+
+    def _slide(self) -> None:
+        newest = max(r[-1].t_s for r in (self.optical, self.imu) if r)
+        edge = newest - self.config.init_max_window_s
+        while self.optical and self.optical[0].t_s < edge:
+            self.optical.pop(0)
+        while len(self.imu) > 1 and self.imu[1].t_s < edge:
+            self.imu.pop(0)  # keep one sample before the window: the first state's
+
+    def _due(self, record) -> bool:
+        """A try: the window is long enough, the last try's wait is over, and the last
+        optical record is closed by an IMU sample (or the IMU is in a gap: none to wait
+        for)."""
+        opt = self.optical
+        if not opt or opt[-1].t_s - opt[0].t_s < self.window_s or opt[-1].t_s < self._next_try_s:
+            return False
+        if isinstance(record, ImuSample):
+            return record.t_s > opt[-1].t_s and record is self.imu[-1]
+        return not self.imu or record.t_s - self.imu[-1].t_s > self.config.imu_gap_s
+
+    # -- solving -------------------------------------------------------------------------
+    def _solve(self) -> InitialState:
+        """The start from the shortest window ending at the newest optical record that
+        determines it: ``window_s``, doubled while not, up to every record held."""
+        opt = self.optical
+        self._next_try_s = opt[-1].t_s + self.window_s
+        if not self.imu or self.imu[-1].t_s < opt[0].t_s:  # no IMU: the snapshot, at rest
+            return self._at_rest()
+        # the optical records the IMU covers (it may lag behind them), and the IMU up to
+        # the sample that closes the last of them: what arrived later (records late, or
+        # early) must not change the start
+        opt = [r for r in opt if r.t_s < self.imu[-1].t_s]
+        if not opt or opt[-1].t_s - opt[0].t_s < self.window_s:
+            raise DegenerateGeometryError("start-up: the IMU does not cover the window yet")
+        t_last = opt[-1].t_s
+        closing = next(i for i, s in enumerate(self.imu) if s.t_s > t_last)
+        imu = self.imu[: closing + 1]
+        span = t_last - opt[0].t_s
+        w = self.window_s
+        while True:
+            self._next_try_s = self.optical[-1].t_s + max(self.window_s, 0.25 * w)
+            try:
+                return self._solve_window(imu, [r for r in opt if r.t_s >= t_last - w])
+            except DegenerateGeometryError:
+                if w >= span:
+                    raise
+            w = min(2.0 * w, span)
+
+    def _solve_window(self, imu: list[ImuSample], opt: list) -> InitialState:
+        t0 = self._first_state_time(imu, opt[0].t_s)
+        opt = [r for r in opt if r.t_s > t0]
+        if not opt:
+            raise DegenerateGeometryError("start-up: no optical record after the first state")
+        hyps = self._hypotheses_from_start(imu, t0, opt)
+        recs = sorted([s for s in imu if s.t_s >= t0] + opt, key=time_order)
+        solved = sorted((self._graph(h, t0, recs, opt) for h in hyps), key=lambda g: g[0])
+        cost, init = solved[0][0], solved[0][1]
+        scale = max(init.noise_scales.values(), default=1.0)
+        if len(solved) > 1 and solved[1][0] - cost < self.AMBIGUITY_CHI2 * scale:
+            raise DegenerateGeometryError("start-up: two poses fit the window equally well")
+        self._check_determined(init.P)
         return init
 
-    def _robust_ccd(self, X, U, sig, max_rounds: int = 5):
+    def _hypotheses_from_start(self, imu, t0: float, opt: list) -> list[_Hypothesis]:
+        """Hypotheses from the window's first ``window_s`` of records, doubled until a
+        snapshot fits (few detections, or none triangulable, in a short stretch)."""
+        w = self.window_s
+        while True:
+            first = [r for r in opt if r.t_s <= opt[0].t_s + w]
+            up = self._up_sensor([s for s in imu if t0 <= s.t_s <= first[-1].t_s])
+            try:
+                return self._hypotheses(first, up)
+            except DegenerateGeometryError:
+                if len(first) == len(opt):
+                    raise
+            w *= 2.0
+
+    def _first_state_time(self, imu: list[ImuSample], t_first: float) -> float:
+        """The first state's time: the newest IMU sample at or before the first optical
+        record ``t_first``, else the first sample (the records before it are left out)."""
+        before = [s.t_s for s in imu if s.t_s <= t_first]
+        return before[-1] if before else imu[0].t_s
+
+    def _up_sensor(self, imu: list[ImuSample]) -> np.ndarray | None:
+        """The world's up axis in the sensor frame: the mean specific force, normalised."""
+        if not imu:
+            return None
+        f = np.mean([s.accel_m_s2 for s in imu], axis=0)
+        return self.config.body_R_sensor.T @ (f / max(np.linalg.norm(f), 1e-12))
+
+    def _hypotheses(self, records, up) -> list[_Hypothesis]:
+        """Sensor poses that fit ``records`` as a snapshot: distinct local minima, best
+        first, at most ``MAX_HYPOTHESES``."""
+        cfg = self.config
+        ccd = [r for r in records if isinstance(r, CcdDetection)]
+        psd = [r for r in records if isinstance(r, PsdObservation)]
+        if ccd and cfg.ccd_sensor is not None:
+            hyps = self._ccd_hypotheses(ccd, up)
+        elif psd and cfg.psd_camera is not None:
+            hyps = [self._psd_hypothesis(psd)]
+        else:
+            raise DegenerateGeometryError("no optical records for the configured sensor")
+        distinct: list[_Hypothesis] = []
+        for h in sorted(hyps, key=lambda h: h.cost):
+            if all(not _same_pose(h, d) for d in distinct):
+                distinct.append(h)
+        return distinct[: self.MAX_HYPOTHESES]
+
+    def _ccd_hypotheses(self, ccd: list[CcdDetection], up) -> list[_Hypothesis]:
+        sensor = self.config.require_ccd()
+        X = np.array([self.config.layout.position(r.anchor_id) for r in ccd])
+        U = np.array([r.readings_m for r in ccd])
+        sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
+        seeds: list = [None]  # None: triangulation's seed inside ccd_ml_pose
+        if up is not None:
+            try:
+                seeds += ccd_levelled_poses(sensor, X, U, up, self.MAX_HYPOTHESES)
+            except DegenerateGeometryError:
+                pass
+        out = []
+        for seed in seeds:
+            try:
+                out.append(self._robust_ccd(X, U, sig, seed))
+            except (DegenerateGeometryError, np.linalg.LinAlgError):
+                continue
+        if not out:
+            raise DegenerateGeometryError("start-up: no CCD snapshot fits the window")
+        return out
+
+    def _robust_ccd(self, X, U, sig, seed, max_rounds: int = 5) -> _Hypothesis:
         """ML snapshot with outlier rejection: a detection whose worst whitened reading
         residual exceeds ``OUTLIER_SIGMA`` times the residuals' robust scale (MAD, at least
         1: motion in the window inflates every residual) is dropped and the pose solved
@@ -116,29 +272,132 @@ class SnapshotInitializer:
         sensor = self.config.require_ccd()
         keep = np.ones(len(X), dtype=bool)
         for _ in range(max_rounds):
-            sol = ccd_ml_pose(sensor, X[keep], U[keep], sig[keep])
+            sol = ccd_ml_pose(sensor, X[keep], U[keep], sig[keep], init=seed)
             p = transform_to(sol.R, sol.t, X)
             r = np.abs(U - sensor.project_raw(p)) / sig
             worst = np.nanmax(np.where(np.isfinite(U), r, 0.0), axis=1)
             scale = max(1.0, 1.4826 * float(np.median(r[keep][np.isfinite(r[keep])])))
             bad = keep & (worst > self.OUTLIER_SIGMA * scale)
             if not bad.any():
-                return sol, int(np.isfinite(U[keep]).sum())
+                n = int(np.isfinite(U[keep]).sum())
+                return _Hypothesis(sol.R, sol.t, sol.cost, n, sol.covariance)
             keep &= ~bad
         raise DegenerateGeometryError("start-up snapshot: too many outliers")
 
-    def _to_body(self, sol, t_s: float, scale: float = 1.0) -> InitialState:
+    def _psd_hypothesis(self, psd: list[PsdObservation]) -> _Hypothesis:
+        """PnP on each emitter's mean impact point over the window."""
         cfg = self.config
-        # body pose: world_T_body = world_T_sensor * sensor_T_body
-        R_bs, t_bs = cfg.body_R_sensor, cfg.body_t_sensor_m
-        R_b = sol.R @ R_bs.T
-        t_b = sol.t - R_b @ t_bs
+        acc: dict[int, list] = {}
+        for r in psd:
+            for i, m in zip(r.emitter_ids, r.impacts_m, strict=True):
+                acc.setdefault(int(i), []).append(m)
+        ids = sorted(acc)
+        E = np.array([cfg.layout.position(i) for i in ids])
+        M = np.array([np.mean(acc[i], axis=0) for i in ids])
+        sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
+        sol = pnp(E, M, cfg.require_psd(), sigma_m=sigma, full=True)
+        return _Hypothesis(sol.R, sol.t, sol.cost, 2 * len(ids), sol.covariance)
+
+    def _graph(self, h: _Hypothesis, t0: float, recs: list, opt: list):
+        """``(cost, InitialState)`` of the start-up graph from hypothesis ``h``; the cost
+        is the first (Gaussian, unscaled) solve's ``2 E``, comparable across hypotheses."""
+        c = self.config
+        R_b, p_b = self._body_pose(h.R, h.t)
+        tr = EstimatedTrajectory()
+        nan = np.full((15, 15), np.nan)
+        for k, t in enumerate([t0] + [r.t_s for r in opt]):
+            tr.append(t, R_b, p_b, np.zeros(3), np.zeros(6), self._prior() if k == 0 else nan)
+        gauss = replace(c, robust_k=None)
+        graph, values, times = build_batch_graph(gauss, recs, tr, gated=False)
+        if len(times) < 2:
+            raise DegenerateGeometryError("start-up: no optical record after the first state")
+        values = self._optimise(graph, _dead_reckoned(graph, values))
+        cost = 2.0 * graph.error(values)
+        kind = self._kind(opt[0])
+        n = sum(self._models[type(r)].readings(r) for r in opt if r.t_s <= times[-1])
+        scale = max(1.0, cost / max(n, 1)) if c.adapt_noise else 1.0
+        graph, _, times = build_batch_graph(c, recs, tr, gated=False, scales={kind: scale})
+        values = self._optimise(graph, values)
+        k = len(times) - 1
+        P = state_marginals(graph, values, k + 1)[k]
+        nav = gtsam.NavState(values.atPose3(X(k)), values.atVector(V(k)))
+        return cost, InitialState(times[-1], nav, values.atConstantBias(B(k)), P, {kind: scale})
+
+    def _optimise(self, graph, values) -> gtsam.Values:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.LM_ITERATIONS)
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+    def _check_determined(self, P: np.ndarray) -> None:
+        """The last state's marginal within the thresholds: the data determine it."""
+        c = self.config
+        worst = [np.sqrt(np.linalg.eigvalsh(P[i : i + 3, i : i + 3]).max()) for i in (0, 3, 6)]
+        limits = (c.init_max_sigma_rad, c.init_max_sigma_m, c.init_max_sigma_m_s)
+        over = [w > lim for w, lim in zip(worst, limits, strict=True)]
+        if not all(np.isfinite(worst)) or any(over):
+            raise DegenerateGeometryError(
+                "start-up: the window does not determine the state (sigma "
+                f"{worst[0]:.3g} rad, {worst[1]:.3g} m, {worst[2]:.3g} m/s)"
+            )
+
+    def _prior(self) -> np.ndarray:
+        """The first state's prior: the snapshot taken as the pose at the window's start."""
         P = np.zeros((15, 15))
-        Ad = gtsam.Pose3(gtsam.Rot3(R_bs), t_bs).AdjointMap()  # sensor -> body tangent
-        P[:6, :6] = 4.0 * scale * Ad @ sol.covariance @ Ad.T
-        P[0:3, 0:3] += self.motion_sigmas[0] ** 2 * np.eye(3)
-        P[3:6, 3:6] += self.motion_sigmas[1] ** 2 * np.eye(3)
+        P[0:3, 0:3] = self.motion_sigmas[0] ** 2 * np.eye(3)
+        P[3:6, 3:6] = self.motion_sigmas[1] ** 2 * np.eye(3)
         P[6:9, 6:9] = self.velocity_sigma**2 * np.eye(3)
-        P[9:15, 9:15] = np.diag(bias_prior_sigmas(cfg.imu) ** 2)
-        nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_b), t_b), np.zeros(3))
-        return InitialState(t_s, nav, gtsam.imuBias.ConstantBias(), P)
+        P[9:15, 9:15] = np.diag(bias_prior_sigmas(self.config.imu) ** 2)
+        return P
+
+    def _kind(self, record) -> str:
+        return self._models[type(record)].kind
+
+    def _body_pose(self, R_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``world_T_body = world_T_sensor * sensor_T_body``."""
+        R_bs, t_bs = self.config.body_R_sensor, self.config.body_t_sensor_m
+        R_b = R_s @ R_bs.T
+        return R_b, t_s - R_b @ t_bs
+
+    def _at_rest(self) -> InitialState:
+        """No IMU in the window: the snapshot of every record, its covariance scaled by the
+        residuals and widened by the prior's motion sigmas, at rest at the last record."""
+        h = self._hypotheses(self.optical, None)[0]
+        scale = max(1.0, h.cost / max(1, h.n - 6))
+        R_b, p_b = self._body_pose(h.R, h.t)
+        cfg = self.config
+        Ad = gtsam.Pose3(gtsam.Rot3(cfg.body_R_sensor), cfg.body_t_sensor_m).AdjointMap()
+        P = self._prior()
+        P[:6, :6] += scale * Ad @ h.covariance @ Ad.T  # sensor -> body tangent
+        nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_b), p_b), np.zeros(3))
+        kind = self._kind(self.optical[0])
+        bias = gtsam.imuBias.ConstantBias()
+        return InitialState(self.optical[-1].t_s, nav, bias, P, {kind: scale})
+
+
+def _insort(records: list, record) -> None:
+    if not records or records[-1].t_s <= record.t_s:
+        records.append(record)
+    else:
+        bisect.insort(records, record, key=lambda r: r.t_s)
+
+
+def _same_pose(a: _Hypothesis, b: _Hypothesis) -> bool:
+    """Within 1 deg and 1 cm: the same local minimum."""
+    angle = float(np.linalg.norm(so3_log(a.R.T @ b.R)))
+    return angle < np.deg2rad(1.0) and float(np.linalg.norm(a.t - b.t)) < 0.01
+
+
+def _dead_reckoned(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
+    """``values`` with every state after the first predicted through its IMU factor from
+    the one before (at the bias guess): initial values that follow the motion."""
+    out = gtsam.Values(values)
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if not isinstance(f, gtsam.CombinedImuFactor):
+            continue
+        k = gtsam.Symbol(f.keys()[2]).index()
+        prev = gtsam.NavState(out.atPose3(X(k - 1)), out.atVector(V(k - 1)))
+        nav = f.preintegratedMeasurements().predict(prev, out.atConstantBias(B(k - 1)))
+        out.update(X(k), nav.pose())
+        out.update(V(k), nav.velocity())
+    return out

@@ -4,7 +4,7 @@ A model object (one per sensor, built from the :class:`~lumenpose.fusion.config.
 owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
 
 - ``check(record)``: the record against the config (``InputError``, ``UnknownAnchorError``);
-- ``anchor_ids(record)``: the anchors it observes;
+- ``anchor_ids(record)``: the anchors it observes; ``readings(record)``: its scalar readings;
 - ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``;
 - ``factors(record, pose_key, anchor_key, accepted, noise_scale)``: its GTSAM factors.
 
@@ -46,7 +46,7 @@ class EkfRows:
 class MeasurementModel:
     """What every model shares: the anchors' positions and survey sigma, the sensor's
     mounting on the body (``body_T_sensor``) and the graphs' robust kernel. A subclass
-    sets ``record_type``, ``kind`` and ``dof`` and implements the four methods above."""
+    sets ``record_type``, ``kind`` and ``dof`` and implements the methods above."""
 
     record_type: type
     kind: str

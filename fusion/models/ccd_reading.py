@@ -218,6 +218,10 @@ class CcdReadingModel(MeasurementModel):
     def anchor_ids(self, det: CcdDetection) -> list[int]:
         return [det.anchor_id]
 
+    def readings(self, det: CcdDetection) -> int:
+        """The detection's scalar readings: its valid units."""
+        return int(det.valid.sum())
+
     def ekf_rows(self, det: CcdDetection, R: np.ndarray, t: np.ndarray) -> EkfRows:
         valid = det.valid
         every = bool(valid.all())

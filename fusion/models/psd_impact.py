@@ -121,6 +121,10 @@ class PsdImpactModel(MeasurementModel):
     def anchor_ids(self, obs: PsdObservation) -> list[int]:
         return [int(i) for i in obs.emitter_ids]
 
+    def readings(self, obs: PsdObservation) -> int:
+        """The window's scalar readings: two per emitter's impact point."""
+        return 2 * len(obs.emitter_ids)
+
     def ekf_rows(self, obs: PsdObservation, R: np.ndarray, t: np.ndarray) -> EkfRows:
         ids = self.anchor_ids(obs)
         X = np.array([self.positions[i] for i in ids]).reshape(-1, 3)

@@ -5,8 +5,11 @@ import struct
 import numpy as np
 import pytest
 
+from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE, ImuSpec
+from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.transport import codec
+from lumenpose.transport.anchors import config_from_doc, map_doc
 
 
 def _round(msg):
@@ -186,3 +189,17 @@ def test_node_pose_message_is_gtsams_state_in_every_quaternion_branch():
         M = R.matrix()
         branches.add(int(np.argmax([np.trace(M), *np.diag(M)])))
     assert branches == {0, 1, 2, 3}
+
+
+def test_the_anchor_map_carries_the_imu_semantics_and_refuses_an_unknown_one():
+    """The map says what its IMU samples mean; a map without the field means instantaneous
+    samples (real IMUs); an unknown value is a DecodeError naming the field, which a node
+    refuses and counts like any malformed map."""
+    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INTERVAL_AVERAGE)
+    assert config_from_doc(doc).imu_semantics == INTERVAL_AVERAGE
+    del doc["imu_semantics"]
+    assert config_from_doc(doc).imu_semantics == INSTANTANEOUS
+    for bad in ("midpoint", 3, None):
+        doc["imu_semantics"] = bad
+        with pytest.raises(codec.DecodeError, match="imu_semantics"):
+            config_from_doc(doc)

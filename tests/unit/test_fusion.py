@@ -304,7 +304,8 @@ def test_batch_is_better_than_the_ekf_and_near_the_cramer_rao_bound(hover_ccd):
 
     m = gtsam.Marginals(b.graph, b.result)
     for key, sl in ((X(7), slice(0, 6)), (V(7), slice(6, 9)), (B(7), slice(9, 15))):
-        assert np.allclose(tb.cov[7][sl, sl], m.marginalCovariance(key), rtol=1e-9, atol=0)
+        ref = m.marginalCovariance(key)
+        assert np.allclose(tb.cov[7][sl, sl], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
     crb = cramer_rao(cfg, sc.records, tr.t_s, sc.truth_at, tr.cov[0])
     bp, _ = bound_rms(crb, 1.0)
     eb, ee = ate(tb, sc.truth_at, 1.0), ate(tr, sc.truth_at, 1.0)

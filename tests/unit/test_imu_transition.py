@@ -79,12 +79,12 @@ def test_the_smoothers_imu_factor_keeps_the_full_covariance_at_short_epochs():
     """Where GTSAM's own factor turns Diagonal (above), the smoothers' factor carries the
     PIM's full residual covariance, and its error is the built-in factor's."""
     from lumenpose.fusion.config import FusionConfig
-    from lumenpose.fusion.graph import _Factors
+    from lumenpose.fusion.factors import Factors
     from lumenpose.sensors.scenario import preset, simulate
 
     pim, nav, bias = _pim(4, 2.0)
     cfg = FusionConfig.from_scenario(simulate(preset("hover", "ccd", 0.3), 0))
-    f = _Factors(cfg, False).imu(1, pim)
+    f = Factors(cfg, False).imu(1, pim)
     assert not isinstance(f.noiseModel(), gtsam.noiseModel.Diagonal)
     C = np.array(pim.residualCovariance())
     assert np.abs(f.noiseModel().covariance() - C).max() < 1e-12 * np.abs(C).max()

@@ -6,7 +6,8 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from lumenpose.fusion.config import FusionConfig
-from lumenpose.fusion.graph import BatchEstimator, gtsam_state_marginals, state_marginals
+from lumenpose.fusion.factors import gtsam_state_marginals, state_marginals
+from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.marginals import NotAChainError, chain_marginals
 from lumenpose.sensors.scenario import preset, simulate
 

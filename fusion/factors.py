@@ -1,0 +1,220 @@
+"""How records become GTSAM factors: one definition for every graph of the project.
+
+A state ``X(k), V(k), B(k)`` (pose, world velocity, IMU bias) per optical record, joined by
+``CombinedImuFactor`` (IMU preintegration, bias random walk). Every record is then fused at
+its own time exactly, with no interpolation model.
+
+Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are far slower):
+each CCD reading is a ``GenericProjectionFactorCal3_S2`` of its 1-D pinhole with the second
+image coordinate unweighted, each PSD impact point the same factor with the PSD's
+intrinsics (``lumenpose.fusion.models``; exactness is tested). Anchors are ``Point3``
+variables pinned by tight ``PriorFactorPoint3`` (sigma ``max(anchor_sigma_m, 1e-7)``).
+Optical factors carry a Cauchy kernel (``robust_k``) against outliers.
+
+Used by the smoothers (:mod:`lumenpose.fusion.graph`) and by the start-up graph
+(:mod:`lumenpose.fusion.startup`).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+
+from lumenpose.sensors.records import CcdDetection, ImuSample
+
+from .config import FusionConfig
+from .imu import gap_covariance, preintegration_params, scale_error_covariance, start_cursor
+from .marginals import NotAChainError, chain_marginals
+from .models import models_for
+from .models.ccd_reading import CcdReadingModel
+from .results import EstimatedTrajectory
+
+
+class Factors:
+    """Builds the factors of one configuration (shared by both smoothers)."""
+
+    def __init__(self, config: FusionConfig, custom_ccd: bool = False):
+        self.config = config
+        self.params = preintegration_params(config.imu, config.integration_sigma)
+        self.models = models_for(config)
+        if custom_ccd and CcdDetection in self.models:  # Python CustomFactors (benchmarks)
+            self.models[CcdDetection] = CcdReadingModel(config, custom_factors=True)
+        s = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
+        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, s)
+
+    def priors(self, nav: gtsam.NavState, bias, P: np.ndarray, k: int = 0) -> list:
+        """Priors on state ``k``: ``nav``, ``bias`` with the (15, 15) covariance ``P``'s
+        diagonal blocks."""
+        return [
+            gtsam.PriorFactorPose3(
+                X(k), nav.pose(), gtsam.noiseModel.Gaussian.Covariance(P[0:6, 0:6])
+            ),
+            gtsam.PriorFactorVector(
+                V(k), nav.velocity(), gtsam.noiseModel.Gaussian.Covariance(P[6:9, 6:9])
+            ),
+            gtsam.PriorFactorConstantBias(
+                B(k), bias, gtsam.noiseModel.Gaussian.Covariance(P[9:15, 9:15])
+            ),
+        ]
+
+    def imu(self, k: int, pim, gap_s: float = 0.0):
+        """``CombinedImuFactor`` with the PIM's full covariance plus the unmodelled scale
+        errors' (:func:`~lumenpose.fusion.imu.scale_error_covariance`), plus the IMU gap's noise
+        for ``gap_s`` seconds of held sample (:func:`~lumenpose.fusion.imu.gap_covariance`,
+        as the EKF adds it). GTSAM's constructor takes a "smart" Gaussian, which turns
+        Diagonal when every off-diagonal entry is below 1e-9 (absolute), as over a few ms of
+        IMU: the theta-p-v correlations were lost (DESIGN.md pitfall); this keeps them."""
+        c = self.config
+        f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
+        cov = pim.residualCovariance()
+        cov = cov + scale_error_covariance(pim, c.gyro_scale_sigma, c.accel_scale_sigma)
+        if gap_s > 0:
+            cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
+        return f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(cov, False))
+
+    def optical(self, record, pose_key: int, anchor_key, accepted=None, scales=None) -> list:
+        """Factors of one optical record, by its model; ``anchor_key(anchor_id) -> key``;
+        ``accepted``: the readings to use (None: all); ``scales``: each sensor kind's
+        noise scale (:mod:`lumenpose.fusion.adaptive`; None: as stated)."""
+        model = self.models[type(record)]
+        scale = 1.0 if scales is None else scales.get(model.kind, 1.0)
+        return model.factors(record, pose_key, anchor_key, accepted, scale)
+
+    def anchor_prior(self, key: int, anchor_id: int):
+        return gtsam.PriorFactorPoint3(
+            key, self.config.layout.position(anchor_id), self.anchor_noise
+        )
+
+
+class EpochImu:
+    """The IMU samples of one epoch -> its PIM and the IMU gap in it, through the EKF's
+    :class:`~lumenpose.fusion.imu.ImuCursor` (the same segments, the same gap seconds,
+    whose noise goes into the factor: a hold is no IMU measurement)."""
+
+    def __init__(self, F: Factors, t_s: float, last: ImuSample | None = None):
+        self.F = F
+        self.cursor = start_cursor(F.config, t_s, last)
+        self.has_imu = last is not None
+        self.segments: list[tuple] = []
+
+    def add(self, r: ImuSample) -> None:
+        if r.t_s > self.cursor.t_s:
+            self.segments.append(self.cursor.segment_to(r.t_s, r))
+        self.has_imu = True
+
+    def pim_to(self, t_s: float, bias, closing: ImuSample | None = None):
+        """The epoch's PIM up to ``t_s`` (``closing``: the sample whose interval holds it;
+        None: hold the newest) and its gap seconds; the next epoch starts empty."""
+        if t_s > self.cursor.t_s and self.has_imu:
+            self.segments.append(self.cursor.segment_to(t_s, closing))
+        pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, bias)
+        for a, g, dt in self.segments:
+            pim.integrateMeasurement(a, g, dt)
+        self.segments = []
+        return pim, self.cursor.take_gap()
+
+
+def append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:
+    pose = values.atPose3(X(k))
+    traj.append(
+        t,
+        pose.rotation().matrix(),
+        pose.translation(),
+        values.atVector(V(k)),
+        values.atConstantBias(B(k)).vector(),
+        cov,
+    )
+
+
+def state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
+    """``(n, 15, 15)`` joint marginal covariances of ``[X(k), V(k), B(k)]``: in one sweep
+    along the chain (:func:`lumenpose.fusion.marginals.chain_marginals`), or from GTSAM's
+    ``Marginals`` for a graph that is no chain."""
+    try:
+        return chain_marginals(graph, values, n)
+    except NotAChainError:
+        return gtsam_state_marginals(graph, values, range(n))
+
+
+def gtsam_state_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ks):
+    """The joint marginals of ``[X(k), V(k), B(k)]`` for each ``k`` in ``ks`` from GTSAM's
+    ``Marginals``, one query per state: the general way, and the sweep's reference."""
+    marg = gtsam.Marginals(graph, values)
+    keys = (gtsam.KeyVector([X(k), V(k), B(k)]) for k in ks)
+    return np.array([marg.jointMarginalCovariance(kv).fullMatrix() for kv in keys])
+
+
+def build_batch_graph(
+    config: FusionConfig,
+    recs,
+    tr: EstimatedTrajectory,
+    gated: bool = True,
+    custom_ccd: bool = False,
+    scales: dict | None = None,
+):
+    """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
+
+    ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
+    ``gated``: only the readings the EKF's chi-square gate accepted get factors (else
+    every reading, and the robust kernel alone judges them). ``scales``: each sensor's
+    noise scale (the EKF's estimate). ``custom_ccd``: CCD readings as Python
+    CustomFactors instead of the built-in equivalent.
+    """
+    F = Factors(config, custom_ccd)
+    times = list(tr.t_s)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    nav0 = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p_m[0]), tr.v_m_s[0])
+    bias0 = gtsam.imuBias.ConstantBias(tr.bias[0][:3], tr.bias[0][3:])
+    for f in F.priors(nav0, bias0, tr.cov[0]):
+        graph.add(f)
+    for k in range(len(times)):
+        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
+        values.insert(V(k), tr.v_m_s[k])
+        values.insert(B(k), gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:]))
+    anchors: set[int] = set()
+
+    def key(aid: int) -> int:
+        if aid not in anchors:
+            anchors.add(aid)
+            values.insert(L(aid), config.layout.position(aid))
+            graph.add(F.anchor_prior(L(aid), aid))
+        return L(aid)
+
+    k, last = 0, None
+    for r in recs:  # the newest IMU sample before the start is held into the first epoch
+        if r.t_s >= times[0]:
+            break
+        if isinstance(r, ImuSample):
+            last = r
+    imu = EpochImu(F, times[0], last)
+    waiting: list = []  # epochs waiting for the IMU sample after them (as in the EKF)
+
+    def add_epochs(closing: ImuSample | None) -> None:
+        nonlocal k
+        for r in waiting:
+            bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
+            k += 1
+            graph.add(F.imu(k, *imu.pim_to(r.t_s, bias, closing)))
+            acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
+            for f in F.optical(r, X(k), key, acc, scales):
+                graph.add(f)
+        waiting.clear()
+
+    for r in recs:
+        if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
+            continue
+        if isinstance(r, ImuSample):
+            if r.t_s > imu.cursor.t_s:
+                add_epochs(r)
+            imu.add(r)
+            continue
+        j = k + len(waiting) + 1
+        if j >= len(times) or abs(r.t_s - times[j]) > 1e-12:
+            continue  # an optical record the EKF did not make an epoch of
+        waiting.append(r)
+        if r.t_s - imu.cursor.t_real_s > config.imu_gap_s:
+            add_epochs(None)  # an IMU gap: the EKF did not wait either
+    add_epochs(None)
+    return graph, values, times[: k + 1]
