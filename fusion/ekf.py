@@ -109,6 +109,7 @@ class EkfCounters:
     unknown_anchor: int = 0
     imu_gaps: int = 0
     duplicates: int = 0
+    out_of_range: int = 0  # IMU samples beyond the IMU's measurement range, refused
     resets: int = 0  # re-starts, each counted with its cause in ``restart_causes``
     restart_causes: Counter = field(default_factory=Counter)  # "diverged" / "lost"
 
@@ -191,10 +192,12 @@ class EkfEstimator:
     def process(self, record) -> None:
         """Fuse one record. Raises ``InputError``, ``UnknownAnchorError`` or
         ``LateRecordError`` for records it cannot use (after counting them)."""
-        if type(record) is ImuSample and self.initialized and not self._is_late(record):
-            self._integrate_imu(record)  # the common case, checked cheaply first
-            self._remember(record)
-            return
+        if type(record) is ImuSample:
+            self._check_range(record)
+            if self.initialized and not self._is_late(record):
+                self._integrate_imu(record)  # the common case, checked cheaply first
+                self._remember(record)
+                return
         self._validate(record)
         if not self.initialized:
             self._bootstrap(record)
@@ -306,6 +309,22 @@ class EkfEstimator:
         return {k: v.value for k, v in self.x.scales.items()} if self.initialized else {}
 
     # -- validation ----------------------------------------------------------------------
+    def _check_range(self, s: ImuSample) -> None:
+        """A sample beyond the IMU's measurement range (``ImuSpec.gyro_range_rad_s``,
+        ``accel_range_m_s2``) is clipped or corrupt: refused (``InputError``), counted."""
+        imu = self.config.imu
+        if (
+            max(abs(s.gyro_rad_s[0]), abs(s.gyro_rad_s[1]), abs(s.gyro_rad_s[2]))
+            > imu.gyro_range_rad_s
+            or max(abs(s.accel_m_s2[0]), abs(s.accel_m_s2[1]), abs(s.accel_m_s2[2]))
+            > imu.accel_range_m_s2
+        ):
+            self.counters.out_of_range += 1
+            raise InputError(
+                f"IMU sample at t={s.t_s} beyond the IMU's range "
+                f"(gyro {imu.gyro_range_rad_s:.3g} rad/s, accel {imu.accel_range_m_s2:.3g} m/s^2)"
+            )
+
     def _validate(self, record) -> None:
         if type(record) is ImuSample:
             return

@@ -42,6 +42,10 @@ class ImuSpec:
     gyro_bias_sigma_rad_s: float = 0.0
     accel_bias_sigma_m_s2: float = 0.0
     name: str = "custom"
+    # measurement ranges: a sample beyond them is no measurement (clipped, or corrupt) and
+    # is refused; defaults of a consumer MEMS part (+-2000 deg/s, +-24 g)
+    gyro_range_rad_s: float = 2000.0 * _DEG
+    accel_range_m_s2: float = 24.0 * _G0
 
     @classmethod
     def bmi088(cls) -> ImuSpec:

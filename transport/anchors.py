@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import numpy as np
 
@@ -32,10 +32,21 @@ def config_from_doc(doc: dict) -> FusionConfig:
     try:
         sensor = doc["sensor"]
         imu = ImuSpec(**doc["imu"])
+        for f in fields(imu):
+            v = getattr(imu, f.name)
+            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if f.name != "name" and not (number and np.isfinite(v) and v >= 0):
+                raise ValueError(f"imu field {f.name} must be a non-negative number, got {v!r}")
         semantics = doc.get("imu_semantics", INSTANTANEOUS)
         if semantics not in IMU_SEMANTICS:
             raise ValueError(f"imu_semantics must be one of {IMU_SEMANTICS}, got {semantics!r}")
         a = doc["anchors"]
+        for e in a:
+            i = e["id"]
+            if isinstance(i, bool) or not isinstance(i, (int, float)) or not 0 < i < 2**31:
+                raise ValueError(f"anchor id {i!r} is not an integer in 1 .. 2^31 - 1")
+            if i != int(i) or not all(np.isfinite(float(e[c])) for c in "xyz"):
+                raise ValueError(f"anchor {i!r}: a non-integral id or a non-finite coordinate")
         layout = Layout(
             np.array([e["id"] for e in a]),
             np.array([[e["x"], e["y"], e["z"]] for e in a], dtype=float),

@@ -29,7 +29,7 @@ from lumenpose.fusion.graph import FixedLagEstimator
 from lumenpose.fusion.ordering import ReorderWindow
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz
-from lumenpose.sensors.records import ImuSample
+from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import preset, simulate
 
 from . import codec
@@ -47,6 +47,13 @@ EKF_REORDER_MS = 50.0
 FIXED_LAG_REORDER_MS = 300.0
 _ZERO6 = np.zeros((6, 6))
 _PENDING_MAX = 20000  # records held per agent while its anchor map is unknown
+#: what each key accepts: anything else on it is refused and counted, however well-formed
+_ACCEPTS = {
+    "imu": (ImuSample, codec.ImuBatch),
+    "ccd": (CcdDetection,),
+    "psd": (PsdObservation,),
+}
+MAX_LEAD_S = 10.0  # a record this far ahead of the agent's newest is refused (a bad clock)
 
 
 def pose_msg(t_s: float, nav, P: np.ndarray, flags: int = 0) -> codec.PoseMsg:
@@ -73,6 +80,9 @@ class Agent:
     records: int = 0  # handed to the estimator
     refused_payloads: int = 0  # payloads that did not decode
     refused_records: int = 0  # records the estimator refused (late, unknown anchor, ...)
+    estimator_failures: int = 0  # errors inside the estimator, or a non-finite state:
+    # each restarts this agent's estimator (the others go on)
+    newest_t_s: float = -np.inf  # the newest record time handed to the estimator
     rate_base: tuple | None = None  # (time, counts) at the last status
     pubs: dict = field(default_factory=dict)
 
@@ -140,6 +150,10 @@ class FusionNode:
             self.received.append((k, payload))
         try:
             msg = codec.decode(payload)
+            if kind == "anchors" and codec.peek_type(payload) != codec.ANCHORS:
+                raise codec.DecodeError("anchors: not an ANCHORS message")
+            if kind != "anchors" and not isinstance(msg, _ACCEPTS[kind]):
+                raise codec.DecodeError(f"{kind}: a {type(msg).__name__} is not accepted here")
         except codec.DecodeError as exc:
             a.refused_payloads += 1
             log.warning("refused payload on %s: %s", k, exc)
@@ -147,12 +161,23 @@ class FusionNode:
         if kind == "anchors":
             if a.ekf is None:
                 try:
-                    self._start(a, config_from_doc(msg))
+                    cfg = config_from_doc(msg)
+                    self._start(a, cfg)
                 except codec.DecodeError as exc:
                     a.refused_payloads += 1
                     log.warning("refused anchor map on %s: %s", k, exc)
+                except Exception as exc:  # noqa: BLE001 - a map no estimator can take
+                    a.refused_payloads += 1
+                    a.ekf = a.smoother = None
+                    log.warning("refused anchor map on %s: %s: %s", k, type(exc).__name__, exc)
             return True
         items = msg.samples if isinstance(msg, codec.ImuBatch) else (msg,)
+        ahead = a.newest_t_s + MAX_LEAD_S if a.newest_t_s > -np.inf else np.inf
+        n_ahead = sum(r.t_s > ahead for r in items)
+        if n_ahead:
+            a.refused_records += n_ahead
+            log.warning("agent %s: %d record(s) over %g s ahead refused", name, n_ahead, MAX_LEAD_S)
+            items = [r for r in items if r.t_s <= ahead]
         a.received += len(items)
         if a.ekf is None:
             a.pending.extend(items)
@@ -211,23 +236,42 @@ class FusionNode:
 
     def _fuse(self, a: Agent, record, t_rx) -> None:
         a.records += 1
+        a.newest_t_s = max(a.newest_t_s, record.t_s)
         try:
             if a.smoother is not None:
                 self._fuse_smoother(a, record)
                 return
             a.ekf.process(record)
-        except LumenposeError as exc:
-            a.refused_records += 1
-            log.info("agent %s: record refused: %s", a.name, exc)
-            return
-        if type(record) is ImuSample and a.ekf.initialized:
+            if type(record) is not ImuSample or not a.ekf.initialized:
+                return
             # the pose is the EKF's newest state, stamped with its own time: after a late
             # sample (re-fused by a replay) that is a newer epoch's, not the sample's; a
             # pose is published only when that time moves on
             t_now = a.ekf.t_now_s
             if t_now > a.last_pose_t_s:
+                pose = pose_msg(t_now, a.ekf.predict_now(), a.ekf.P)
+                if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
+                    raise FloatingPointError("the state is not finite")
                 a.last_pose_t_s = t_now
-                self._out.append((a, pose_msg(t_now, a.ekf.predict_now(), a.ekf.P), t_rx))
+                self._out.append((a, pose, t_rx))
+        except LumenposeError as exc:
+            a.refused_records += 1
+            log.info("agent %s: record refused: %s", a.name, exc)
+        except Exception as exc:  # noqa: BLE001 - one agent's failure is not the node's
+            a.estimator_failures += 1
+            log.warning(
+                "agent %s: estimator failed (%s: %s), restarted", a.name, type(exc).__name__, exc
+            )
+            self._restart_agent(a)
+
+    def _restart_agent(self, a: Agent) -> None:
+        """A fresh estimator for ``a`` on its configuration: the start-up graph again."""
+        cfg = a.ekf.config
+        if a.smoother is not None:
+            a.smoother = FixedLagEstimator(cfg, record_online=True)
+            a.ekf = a.smoother.ekf
+        else:
+            a.ekf = EkfEstimator(cfg)
 
     def _fuse_smoother(self, a: Agent, record) -> None:
         """The fixed-lag smoother: the newest state's estimate on ``pose/smoothed``."""
@@ -279,6 +323,8 @@ class FusionNode:
             "received": a.received,
             "refused_payloads": a.refused_payloads,
             "refused_records": a.refused_records,
+            "estimator_failures": a.estimator_failures,
+            "imu_out_of_range": c.out_of_range,
             "imu": c.imu,
             "ccd": c.ccd,
             "psd": c.psd,
