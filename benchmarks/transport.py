@@ -41,7 +41,7 @@ from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import map_doc
-from lumenpose.transport.session import make_config
+from lumenpose.transport.session import OWN_PORT, open_session
 
 
 def _port() -> int:
@@ -65,7 +65,6 @@ class Bench:
                 *args,
                 "--prefix",
                 self.prefix,
-                "--no-multicast",
                 "--connect",
                 self.hub,
             ],
@@ -105,11 +104,11 @@ def run_agents(
     doc = codec.encode_json(
         codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
     )
-    conf = make_config("peer", listen=[b.hub], multicast=False)
+    conf = open_session(listen=[b.hub])
     sent: dict[tuple[str, float], float] = {}
     lat, lock = [], threading.Lock()
     status: dict[str, dict] = {}
-    with zenoh.open(conf) as s:
+    with conf as s:
         if shards == 1:
             nodes = [b.spawn(*node_args)]
             agents = [f"a{i}" for i in range(n_agents)]
@@ -246,7 +245,7 @@ def node_ceiling(seconds: float) -> dict:
     doc = codec.encode_json(
         codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
     )
-    with zenoh.open(make_config("peer", multicast=False)) as s:
+    with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, "ceiling", reorder_s=0.0)
         node.q.put(("ceiling/a0/anchors", doc, time.monotonic()))
         for r in sc.records:

@@ -11,9 +11,8 @@ import time
 import uuid
 
 import pytest
-import zenoh
 
-from lumenpose.transport.session import make_config, wait_for_nodes
+from lumenpose.transport.session import open_session, wait_for_nodes
 
 #: how long a test waits for a condition: generous, since a busy machine starts a process
 #: (imports, compiled kernels loaded) in seconds, not the usual fraction of one
@@ -62,7 +61,7 @@ class Net:
         wait_port(self.port)
 
     def flags(self, listen=False):
-        f = ["--no-multicast", "--prefix", self.prefix]
+        f = ["--prefix", self.prefix]
         return f + (["--listen", self.hub] if listen else ["--connect", self.hub])
 
     def spawn(self, *args):
@@ -80,7 +79,7 @@ class Net:
         return p
 
     def session(self):
-        return zenoh.open(make_config("peer", connect=[self.hub], multicast=False))
+        return open_session(connect=[self.hub])
 
     def wait_ready(self, session, roles: dict[str, int], timeout_s: float = DEADLINE_S):
         """Until the spawned nodes of ``roles`` (e.g. ``{"fuse": 1}``) have announced that

@@ -1,72 +1,190 @@
 """``lumenpose`` command: demo, simulate, fuse, router, record, replay, smooth, reproduce.
 
-Every process takes ``--mode/--connect/--listen/--no-multicast/--prefix``; with no flags it
-uses the embedded default (peer sessions on loopback, no router). ``--config FILE.toml``
-supplies defaults for any flag (keys as the long option names, e.g. ``speed = 2.0``).
+Every process takes the session flags of :mod:`.session` (``--mode/--connect/--listen/
+--discover/--zenoh-config/--prefix``); with none it uses the embedded default (peers on
+loopback, no router). ``--config FILE.toml``, anywhere on the line, supplies defaults for any
+flag (keys as the long option names, e.g. ``speed = 2.0``; unknown keys and values of the
+wrong type are refused).
+
+One error boundary (:func:`main`): bad input or usage is one line on stderr naming the file,
+flag or line, exit 2; an internal error exits 1 with a short message (the traceback with
+``-v``); SIGINT exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import logging
 import sys
 import time
+import traceback
+
+from lumenpose.sensors.errors import LumenposeError
 
 from .. import __version__
-from .session import add_session_args, config_from_args, stop_event
+from .session import RENDEZVOUS, add_session_args, session_from_args, stop_event, zenoh_message
 
 
-def _increment(text: str) -> int:
-    """A niceness increment: 0 or more (an unprivileged process can only lower its own
-    priority)."""
-    n = int(text)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"0 or more (priority can only be lowered), got {n}")
-    return n
+class UsageError(LumenposeError, ValueError):
+    """A bad command line or ``--config`` file: the message names the flag, file or line."""
 
 
-def _load_toml(path: str, cmd: str) -> dict:
-    """Flag defaults from a TOML file: top-level keys, then a table named after the command
-    (``[publish-device]``) over them. Keys are flag names, ``-`` or ``_`` alike."""
+class _Parser(argparse.ArgumentParser):
+    """An argparse parser whose errors are :class:`UsageError` (one line, exit 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _number(kind, low: float, strict: bool, what: str):
+    """An argparse ``type``: a ``kind`` number ``> low`` (``strict``) or ``>= low``."""
+
+    def parse(text) -> float:
+        try:
+            x = kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
+        if not (x > low if strict else x >= low) or x != x:
+            raise argparse.ArgumentTypeError(f"{what}, got {text!r}")
+        return x
+
+    return parse
+
+
+_positive = _number(float, 0.0, True, "a number > 0")
+_nonneg = _number(float, 0.0, False, "a number >= 0")
+_count = _number(int, 1, False, "an integer >= 1")
+
+
+def _agent_name(text: str) -> str:
+    if not text or "/" in text or "*" in text or text != text.strip():
+        raise argparse.ArgumentTypeError(f"a word without '/', '*' or spaces, got {text!r}")
+    return text
+
+
+_increment = _number(int, 0, False, "0 or more (priority can only be lowered)")
+
+
+def _settable(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
+    """The options a ``--config`` file may set on this (sub)command, by ``dest``."""
+    return {
+        a.dest: a
+        for a in parser._actions  # argparse has no public list of a parser's options
+        if a.option_strings and a.dest not in ("help", "version", "config", "verbose")
+    }
+
+
+def _config_value(path: str, key: str, a: argparse.Action, v):
+    """``v`` checked and converted as the flag ``a`` would take it on the command line."""
+    where = f"{path}: {key} = {v!r}"
+    if a.nargs == 0:  # store_true
+        if not isinstance(v, bool):
+            raise UsageError(f"{where}: must be true or false")
+        return v
+    if isinstance(a, argparse._AppendAction):  # a list (or one string) of strings
+        v = [v] if isinstance(v, str) else v
+        if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
+            raise UsageError(f"{where}: must be a string or a list of strings")
+        return v
+    if isinstance(v, bool) or not isinstance(v, str | int | float):
+        raise UsageError(f"{where}: must be a {'string' if a.type is None else 'number'}")
+    if a.type is None and not isinstance(v, str):
+        raise UsageError(f"{where}: must be a string")
+    try:
+        v = a.type(v) if a.type is not None else v
+    except (argparse.ArgumentTypeError, TypeError, ValueError) as exc:
+        raise UsageError(f"{where}: {exc}") from None
+    if a.choices is not None and v not in a.choices:
+        raise UsageError(f"{where}: must be one of {', '.join(map(str, a.choices))}")
+    return v
+
+
+def _nearest(word: str, names) -> str:
+    close = difflib.get_close_matches(word, list(names), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _load_toml(path: str, cmd: str, commands: dict) -> dict:
+    """Flag defaults for ``cmd`` from a TOML file: top-level keys (for every command that has
+    the flag), then a table named after the command (``[publish-device]``) over them. Keys
+    are long flag names, ``-`` or ``_`` alike. Unknown keys or tables and values of the
+    wrong type raise :class:`UsageError` naming the file and key."""
     import tomllib
 
-    with open(path, "rb") as f:
-        doc = tomllib.load(f)
-    flat = {k: v for k, v in doc.items() if not isinstance(v, dict)}
-    flat.update(doc.get(cmd, {}))
-    return {k.replace("-", "_"): v for k, v in flat.items()}
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{path}: {exc}") from None
+    every = {d: a for p in commands.values() for d, a in _settable(p).items()}
+    out = {}
+    for table, keys in [("", {k: v for k, v in doc.items() if not isinstance(v, dict)})] + [
+        (k, v) for k, v in doc.items() if isinstance(v, dict)
+    ]:
+        if table and table not in commands:
+            raise UsageError(f"{path}: [{table}] is not a command{_nearest(table, commands)}")
+        own = _settable(commands[table or cmd])
+        for k, v in keys.items():
+            d = k.replace("-", "_")
+            valid = own if table else every
+            if d not in valid:
+                names = [n.replace("_", "-") for n in valid]
+                raise UsageError(f"{path}: unknown key {k!r}{_nearest(k.replace('_', '-'), names)}")
+            if table in ("", cmd) and d in own:
+                out[d] = _config_value(path, k, own[d], v)
+    return out
+
+
+def _global_flags(argv: list[str]) -> tuple[list[str], str | None, bool]:
+    """``argv`` without ``--config FILE`` and ``-v``, which may stand anywhere on the line."""
+    rest, config, verbose = [], None, False
+    it = iter(argv)
+    for a in it:
+        if a == "--config":
+            config = next(it, None)
+            if config is None:
+                raise UsageError("lumenpose: --config: expected a file")
+        elif a.startswith("--config="):
+            config = a.partition("=")[2]
+        elif a in ("-v", "--verbose"):
+            verbose = True
+        else:
+            rest.append(a)
+    return rest, config, verbose
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--agent", default="agent1")
+    p.add_argument("--agent", type=_agent_name, default="agent1")
     p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
     p.add_argument("--scenario", choices=("hover", "walk", "flight"), default="flight")
     p.add_argument("--psd-mode", choices=("fdma", "sequential"), default="fdma")
-    p.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
+    p.add_argument("--duration", type=_positive, default=30.0, help="simulated seconds")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--speed", type=float, default=1.0, help="x real time")
-    p.add_argument("--start-s", type=float, default=0.0, help="skip records before this time")
-    p.add_argument("--startup-s", type=float, default=0.5, help="wait before publishing")
+    p.add_argument("--speed", type=_positive, default=1.0, help="x real time")
+    p.add_argument("--start-s", type=_nonneg, default=0.0, help="skip records before this time")
+    p.add_argument("--startup-s", type=_nonneg, default=0.5, help="wait before publishing")
     p.add_argument(
-        "--imu-batch", type=int, default=1, help="IMU samples per message (IMUBATCH if > 1)"
+        "--imu-batch", type=_count, default=1, help="IMU samples per message (IMUBATCH if > 1)"
     )
 
 
 def build_parser() -> argparse.ArgumentParser:
     from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS
 
-    ap = argparse.ArgumentParser(prog="lumenpose", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="TOML file with defaults for the flags")
-    ap.add_argument("-v", "--verbose", action="store_true")
+    ap = _Parser(prog="lumenpose", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML file with defaults for the flags (anywhere on the line)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log more; tracebacks")
     ap.add_argument("--version", action="version", version=f"lumenpose {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
     ap.set_defaults(_commands=sub.choices)  # for --config: defaults go on the command's parser
 
     p = sub.add_parser("demo", help="the main job: 2 simulated agents, fusion, recorder")
     add_session_args(p)
-    p.add_argument("--duration", type=float, default=30.0)
+    p.set_defaults(prefix=None)  # a random one of its own (transport/demo.py)
+    p.add_argument("--duration", type=_positive, default=30.0)
     p.add_argument("--out", default="out")
-    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--speed", type=_positive, default=1.0)
     p.add_argument(
         "--fixed-lag",
         action="store_true",
@@ -80,10 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fuse", help="fusion node: EKF per agent, pose at IMU rate")
     add_session_args(p)
     p.add_argument("--agent", default="*", help="agent name, or * for all")
-    p.add_argument("--max-s", type=float, default=0.0, help="stop after (0: never)")
+    p.add_argument("--max-s", type=_nonneg, default=0.0, help="stop after (0: never)")
     p.add_argument(
         "--reorder-ms",
-        type=float,
+        type=_nonneg,
         default=None,
         help="records wait this long (record time) to be fused in time order; default "
         "50 for the EKF, 300 for the fixed-lag smoother (which refuses what comes later)",
@@ -96,6 +214,26 @@ def build_parser() -> argparse.ArgumentParser:
         "(run it as its own process beside the EKF node)",
     )
     p.add_argument(
+        "--anchors",
+        metavar="FILE",
+        help="the anchor map (JSON, as on <agent>/anchors) every agent runs on; without it "
+        "each agent's first map is pinned. Either way a different map is refused and counted",
+    )
+    p.add_argument("--max-agents", type=_count, default=64, help="agents beyond are refused")
+    p.add_argument(
+        "--converged-mm",
+        type=_positive,
+        default=5.0,
+        help="position sigma under which an agent's poses are published after a (re)start",
+    )
+    p.add_argument(
+        "--lost-mm",
+        type=_positive,
+        default=50.0,
+        help="position sigma over which its poses are withheld until back under --converged-mm",
+    )
+    p.add_argument("--idle-s", type=_positive, default=60.0, help="forget an agent idle this long")
+    p.add_argument(
         "--nice",
         type=_increment,
         default=0,
@@ -106,34 +244,39 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a zenoh router for several machines")
     add_session_args(p)
     p.set_defaults(mode="router")
-    p.add_argument("--max-s", type=float, default=0.0)
+    p.add_argument("--max-s", type=_nonneg, default=0.0)
 
     p = sub.add_parser("record", help="write every payload to an MCAP file")
     add_session_args(p)
     p.add_argument("out", help="MCAP file to write")
-    p.add_argument("--max-s", type=float, default=0.0)
+    p.add_argument("--max-s", type=_nonneg, default=0.0)
 
     p = sub.add_parser("replay", help="play an MCAP log back onto zenoh")
     add_session_args(p)
+    p.set_defaults(prefix=None)  # the log's own
     p.add_argument("log")
-    p.add_argument("--speed", type=float, default=1.0)
-    p.add_argument("--prefix-from", default="", help="rewrite this prefix to --prefix")
-    p.add_argument("--startup-s", type=float, default=0.5)
+    p.add_argument("--speed", type=_positive, default=1.0)
+    p.add_argument(
+        "--prefix-from",
+        default=None,
+        help="the log's prefix to replay (default: its only one), published under --prefix",
+    )
+    p.add_argument("--startup-s", type=_nonneg, default=0.5)
 
     p = sub.add_parser("smooth", help="batch-smooth a log: TUM, JSON report, PNG plot")
     p.add_argument("log")
     p.add_argument("--out", default="out")
-    p.add_argument("--prefix", default="lumenpose")
+    p.add_argument("--prefix", default=None, help="the agents' prefix (default: the log's)")
     p.add_argument("--no-plot", action="store_true")
 
     p = sub.add_parser("reproduce", help="the papers' tables (CCD and PSD)")
     p.add_argument("paper", choices=("ccd", "psd"))
     p.add_argument("--json", help="also write the tables to this JSON file")
-    p.add_argument("--trials", type=int, help="Monte-Carlo draws (psd; default 100)")
+    p.add_argument("--trials", type=_count, help="Monte-Carlo draws (psd; default 100)")
 
     p = sub.add_parser("relay", help="benchmark baseline: republish <agent>/imu as <agent>/pose")
     add_session_args(p)
-    p.add_argument("--max-s", type=float, default=0.0)
+    p.add_argument("--max-s", type=_nonneg, default=0.0)
 
     p = sub.add_parser(
         "publish-device",
@@ -144,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(  # not argparse-required: a --config TOML may give it
         "--source", help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT (required)"
     )
-    p.add_argument("--agent", default="device1")
+    p.add_argument("--agent", type=_agent_name, default="device1")
     p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
     p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
     p.add_argument("--imu", choices=("bmi088", "adis16470"), default="bmi088")
@@ -155,9 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="what an IMU sample is: the rate at its time (most IMUs) or the interval's mean",
     )
     p.add_argument("--publish-raw", action="store_true", help="also publish raw/ccd, raw/psd")
-    p.add_argument("--speed", type=float, default=1.0, help="file: x real time (0: no pacing)")
-    p.add_argument("--max-s", type=float, default=0.0, help="stop after (0: at the end)")
-    p.add_argument("--startup-s", type=float, default=0.5)
+    p.add_argument("--speed", type=_nonneg, default=1.0, help="file: x real time (0: no pacing)")
+    p.add_argument("--max-s", type=_nonneg, default=0.0, help="stop after (0: at the end)")
+    p.add_argument("--startup-s", type=_nonneg, default=0.5)
 
     p = sub.add_parser(
         "device-frames", help="write a simulated device's raw frame stream (for publish-device)"
@@ -168,12 +311,47 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """The ``lumenpose`` command, inside its error boundary (module docstring)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    verbose = "-v" in argv or "--verbose" in argv
+    try:
+        return _run(argv)
+    except KeyboardInterrupt:
+        return 130
+    except (LumenposeError, zenoh_error()) as exc:  # bad input, usage, or an endpoint
+        msg = str(exc)
+        if not isinstance(exc, LumenposeError):  # zenoh's, less the Rust source locations
+            msg = f"zenoh session: {zenoh_message(exc)}"
+        print(msg if msg.startswith("lumenpose") else f"lumenpose: {msg}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        print(f"lumenpose: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - the boundary: one line, or the traceback
+        if verbose:
+            traceback.print_exc()
+        msg = f"lumenpose: internal error: {type(exc).__name__}: {exc}"
+        print(msg + ("" if verbose else " (-v for the traceback)"), file=sys.stderr)
+        return 1
+
+
+def zenoh_error() -> type:
+    import zenoh
+
+    return zenoh.ZError
+
+
+def _run(argv: list[str]) -> int:
+    argv, config, verbose = _global_flags(argv)
     ap = build_parser()
     args = ap.parse_args(argv)
-    if args.config:  # the command's own parser: a parent's defaults do not reach its flags
-        args._commands[args.cmd].set_defaults(**_load_toml(args.config, args.cmd))
+    if config:  # the command's own parser: a parent's defaults do not reach its flags
+        commands = args._commands
+        commands[args.cmd].set_defaults(**_load_toml(config, args.cmd, commands))
         args = ap.parse_args(argv)
+    args.verbose, args.config = verbose, config
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
@@ -200,12 +378,10 @@ def main(argv=None) -> int:
 
         return run_relay(args)
     if args.cmd == "router":
-        import zenoh
-
         stop = stop_event()
         t_end = time.monotonic() + args.max_s if args.max_s else None
-        with zenoh.open(config_from_args(args)):
-            print(f"router listening on {args.listen or 'the default endpoint'}", flush=True)
+        with session_from_args(args):
+            print(f"router listening on {', '.join(args.listen) or RENDEZVOUS}", flush=True)
             while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                 time.sleep(0.1)
         return 0
@@ -213,6 +389,12 @@ def main(argv=None) -> int:
         from .smooth import smooth_log
 
         rep = smooth_log(args.log, args.out, args.prefix, plot=not args.no_plot)
+        if rep["read"]["truncated"]:
+            print(
+                f"{args.log}: truncated, {rep['read']['bytes_lost']} bytes lost after "
+                f"{rep['read']['messages']} messages",
+                file=sys.stderr,
+            )
         import json
 
         print(json.dumps(rep, indent=1))

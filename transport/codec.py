@@ -69,6 +69,13 @@ class DecodeError(LumenposeError, ValueError):
     """A payload that is not a valid lumenpose message; the message says why."""
 
 
+#: POSE ``flags`` bits
+SMOOTHED = 1  # the fixed-lag smoother's estimate (``pose/smoothed``)
+TRUTH = 2  # ground truth (simulated agents' ``truth``)
+DEGRADED = 4  # the position sigma exceeds the node's converged bound (``--converged-mm``)
+NEW_TRACK = 8  # within a second of an estimator (re)start: not continuous with the poses before
+
+
 @dataclass(frozen=True)
 class PoseMsg:
     t_s: float
@@ -76,7 +83,7 @@ class PoseMsg:
     q_wxyz: np.ndarray  # (4,)
     v_m_s: np.ndarray  # (3,)
     cov: np.ndarray  # (6, 6) [omega, p]
-    flags: int = 0  # bit 0: smoothed
+    flags: int = 0  # SMOOTHED | TRUTH | DEGRADED | NEW_TRACK
 
 
 @dataclass(frozen=True)

@@ -9,37 +9,47 @@ trajectories, a JSON report and PNG plots in ``--out``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from lumenpose.fusion.baselines import sequential_snapshot
 from lumenpose.fusion.evaluation import ate
 
 from . import codec
 from .anchors import config_from_doc
-from .session import config_from_args, wait_for_nodes
+from .session import LOOPBACK, session_flags, session_from_args, stop_event, wait_for_nodes
 from .smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
 
 AGENTS = (("ccd1", "ccd", "fdma"), ("psd1", "psd", "sequential"))
 NODES_READY_TIMEOUT_S = 300.0
+INTERRUPTED = 130  # the exit status after SIGINT / SIGTERM (128 + SIGINT, as shells report)
 
 
-def _session_flags(args) -> list[str]:
-    out = ["--mode", "peer" if args.mode == "router" else args.mode, "--prefix", args.prefix]
-    for e in args.connect:
-        out += ["--connect", e]
-    if args.no_multicast:
-        out.append("--no-multicast")
-    return out
+def _own_network(args) -> list[str]:
+    """The children's session flags. Unless the demo was given endpoints, it runs on a random
+    prefix and a loopback port of its own, so that two demos on one host never meet: the
+    demo listens there and its children connect to it."""
+    if args.prefix is None:
+        args.prefix = f"demo-{uuid.uuid4().hex[:8]}"
+    if not (args.connect or args.listen or args.discover or args.zenoh_config):
+        with socket.socket() as sock:  # a free port, taken by the demo's session next
+            sock.bind((LOOPBACK, 0))
+            args.listen = [f"tcp/{LOOPBACK}:{sock.getsockname()[1]}"]
+    child = argparse.Namespace(**vars(args))
+    child.mode = None if args.mode == "router" else args.mode
+    child.connect, child.listen = [*args.connect, *args.listen], []
+    return session_flags(child)
 
 
 def _spawn(cmd: list[str]) -> subprocess.Popen:
@@ -67,15 +77,17 @@ def run_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "demo.mcap"
-    flags = _session_flags(args)
-    procs = [_spawn(["record", str(log_path), *flags]), _spawn(["fuse", *flags])]
-    if getattr(args, "fixed_lag", False):  # the smoother as its own process (~half a core)
-        # below the live EKF: on 2 cores at the same priority it took the EKF's CPU, whose
-        # records then came late (live EKF 0.59 mm against 0.18 mm without the smoother)
-        procs.append(_spawn(["fuse", "--estimator", "fixed_lag", "--nice", "10", *flags]))
+    flags = _own_network(args)
+    stop = stop_event()  # SIGINT / SIGTERM: stop the children, then report what was logged
+    procs: list[subprocess.Popen] = []
     q: queue.SimpleQueue = queue.SimpleQueue()
     try:
-        with zenoh.open(config_from_args(args)) as s:
+        with session_from_args(args) as s:
+            procs += [_spawn(["record", str(log_path), *flags]), _spawn(["fuse", *flags])]
+            if args.fixed_lag:  # the smoother as its own process (~half a core) below the
+                # live EKF: on 2 cores at the same priority it took the EKF's CPU, whose
+                # records then came late (live EKF 0.59 mm against 0.18 mm without it)
+                procs.append(_spawn(["fuse", "--estimator", "fixed_lag", "--nice", "10", *flags]))
             s.declare_subscriber(
                 f"{args.prefix}/*/pose", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
             )
@@ -84,8 +96,10 @@ def run_demo(args) -> int:
             )
             # the agents fly once the recorder and the fusion nodes take records (a node's
             # first start after an install compiles its kernels: tens of seconds)
-            roles = {"record": 1, "fuse": 2 if getattr(args, "fixed_lag", False) else 1}
-            if not wait_for_nodes(s, args.prefix, roles, NODES_READY_TIMEOUT_S):
+            roles = {"record": 1, "fuse": 2 if args.fixed_lag else 1}
+            if not wait_for_nodes(s, args.prefix, roles, NODES_READY_TIMEOUT_S, stop):
+                if stop.is_set():
+                    return INTERRUPTED
                 print(
                     f"lumenpose demo: the recorder and fusion nodes were not ready after "
                     f"{NODES_READY_TIMEOUT_S:g} s",
@@ -123,7 +137,11 @@ def run_demo(args) -> int:
             status: dict[str, dict] = {}
             t_next = time.monotonic() + 1.0
             t_end = time.monotonic() + args.duration / args.speed + 30.0
-            while any(p.poll() is None for p in pubs) and time.monotonic() < t_end:
+            while (
+                any(p.poll() is None for p in pubs)
+                and time.monotonic() < t_end
+                and not stop.is_set()
+            ):
                 try:
                     k, payload = q.get(timeout=0.1)
                     msg = codec.decode(payload)
@@ -154,10 +172,14 @@ def run_demo(args) -> int:
                             f"resets={st.get('resets', 0)}"
                         )
                     print(" | ".join(parts), flush=True)
-        time.sleep(1.0)
+            if not stop.is_set():
+                time.sleep(1.0)  # the recorder takes the last poses before it stops
     finally:
         _stop(procs)
-    return _report(log_path, out, args.prefix)
+    if stop.is_set():
+        print("lumenpose demo: interrupted; the report covers what was logged", file=sys.stderr)
+    code = _report(log_path, out, args.prefix)
+    return INTERRUPTED if stop.is_set() else code
 
 
 def _report(log_path: Path, out: Path, prefix: str) -> int:

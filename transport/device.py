@@ -4,7 +4,8 @@ Device frame stream, little-endian, one frame after another (byte boundaries of 
 datagrams do not matter)::
 
     sync    4 bytes   b"\\xa5\\x5aLF"
-    length  u32       payload bytes (at most 1 MiB)
+    length  u32       payload bytes: at most the payload type's MAX_PAYLOAD (IMU 60,
+                      RAWCCD 8192 pixels, RAWPSD 8192 samples)
     payload           one lumenpose wire message (transport/codec.py): IMU, RAWCCD or RAWPSD
     crc     u32       CRC-32 (zlib) of the payload
 
@@ -12,9 +13,14 @@ A device sends, in time order: IMU samples (type 1); per CCD exposure slot one R
 per unit (type 6: same ``t`` and anchor id, ``unit`` 0..3, the line indexed from the
 CCD's inner end); per PSD integration window one RAWPSD block of anode samples (type 7).
 
-The publisher resynchronises on the sync word after garbage, a bad CRC or an impossible
-length (all counted), runs the raw-signal front-ends (``lumenpose.sensors.ccd_line.detect_spots``,
-``lumenpose.sensors.psd_signal.Demodulator``) and publishes IMU samples, CCD detections and PSD
+The publisher resynchronises on the sync word after garbage, a bad CRC, or a header whose
+payload does not start as a device message (``LP``, version, one of the three types) or is
+longer than that type's maximum (all counted): a fake header costs at most one maximum
+frame of the link's time. It drops decoded records that are implausible (a time not finite,
+behind the source's newest or far ahead of it; IMU values beyond the sensor's range;
+counted as ``implausible``), runs the raw-signal front-ends
+(``lumenpose.sensors.ccd_line.detect_spots``, ``lumenpose.sensors.psd_signal.Demodulator``)
+and publishes IMU samples, CCD detections and PSD
 observations on the agent's keys, as the simulated publisher does (plus ``raw/ccd`` and
 ``raw/psd`` with ``--publish-raw``), serves the anchor map, and publishes its counters as
 JSON on ``<agent>/device/status`` once a second.
@@ -44,6 +50,7 @@ from lumenpose.sensors.ccd_line import (
 )
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import transform_to
+from lumenpose.sensors.imu import ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.psd import PsdCamera
@@ -51,12 +58,20 @@ from lumenpose.sensors.psd_signal import Demodulator, simulate_receiver
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import codec
+from .clocks import SourceClock
+from .ratelog import RateLimitedLog
 
 log = logging.getLogger("lumenpose.device")
 
 SYNC = b"\xa5\x5aLF"
 _LEN = struct.Struct("<I")
-MAX_PAYLOAD = 1 << 20
+MAX_LINE_PIXELS = MAX_BLOCK_SAMPLES = 8192
+#: the longest payload of each type a device sends (codec: header 4 bytes + body)
+MAX_PAYLOAD = {
+    codec.IMU: 4 + 56,
+    codec.RAWCCD: 4 + 15 + 2 * MAX_LINE_PIXELS,
+    codec.RAWPSD: 4 + 20 + 16 * MAX_BLOCK_SAMPLES,
+}
 
 
 def encode_frame(payload: bytes) -> bytes:
@@ -88,10 +103,11 @@ class FrameReader:
             if i:
                 self.skipped_bytes += i
                 del buf[:i]
-            if len(buf) < 8:
+            if len(buf) < 12:  # sync, length, and the payload's own 4-byte header
                 return out
             (n,) = _LEN.unpack_from(buf, 4)
-            if n > MAX_PAYLOAD:
+            kind = buf[11] if buf[8:11] == b"LP" + bytes([codec.VERSION]) else None
+            if not 4 <= n <= MAX_PAYLOAD.get(kind, -1):  # type: ignore[arg-type]  # None: none
                 self.bad_lengths += 1
                 self.skipped_bytes += 1
                 del buf[:1]
@@ -325,15 +341,26 @@ class DeviceCounters:
     psd: int = 0
     refused: int = 0  # payloads that did not decode or a front-end refused
     unexpected: int = 0  # valid messages a device does not send (pose, status, ...)
+    implausible: int = 0  # decoded, but a time or an IMU value no device gives
+    clock_resets: int = 0  # the device's clock started again (a reboot): a new session
 
 
 class DevicePipeline:
-    """Bytes in, records out (no zenoh): what the publisher runs, testable on its own."""
+    """Bytes in, records out (no zenoh): what the publisher runs, testable on its own.
 
-    def __init__(self, front_end: CcdFrontEnd | PsdFrontEnd):
+    Each message kind's times go through a :class:`~.clocks.SourceClock` (finite, in order,
+    at most 10 s ahead; a consistent jump is the device's new clock); IMU samples beyond
+    ``imu``'s range are dropped too. After a new clock :attr:`clock_reset` is set until the
+    caller clears it (the publisher starts a new session)."""
+
+    def __init__(self, front_end: CcdFrontEnd | PsdFrontEnd, imu: ImuSpec | None = None):
         self.fe = front_end
+        self.imu = imu
         self.reader = FrameReader()
         self.counters = DeviceCounters()
+        self.clocks = {k: SourceClock() for k in ("imu", "raw/ccd", "raw/psd")}
+        self.clock_reset = False
+        self.warn = RateLimitedLog(log)
 
     def feed(self, data: bytes) -> list[tuple[str, object, bytes]]:
         """``(kind, record, payload)`` for every record ready: kind ``imu|ccd|psd`` (records)
@@ -345,7 +372,7 @@ class DevicePipeline:
                 out += self._dispatch(msg, payload)
             except (codec.DecodeError, InputError) as exc:
                 self.counters.refused += 1
-                log.warning("refused a device payload: %s", exc)
+                self.warn(logging.WARNING, "refused", "refused a device payload: %s", exc)
         return out
 
     def status(self) -> dict:
@@ -369,8 +396,33 @@ class DevicePipeline:
         self.counters.ccd += len(recs)
         return [("ccd", d, codec.encode(d)) for d in recs]
 
+    def _plausible(self, kind: str, msg) -> bool:
+        t = msg.t0_s if kind == "raw/psd" else msg.t_s
+        why = self.clocks[kind].check(t)
+        if why is None and kind == "imu" and self.imu is not None:
+            lim = (self.imu.gyro_range_rad_s, self.imu.accel_range_m_s2)
+            for v, top in zip((msg.gyro_rad_s, msg.accel_m_s2), lim, strict=True):
+                if not np.all(np.abs(v) <= top):
+                    why = "beyond the IMU's range"
+        if why is not None:
+            self.counters.implausible += 1
+            self.warn(logging.WARNING, "implausible", "device %s record at t = %r dropped: %s",
+                      kind, t, why)  # fmt: skip
+            return False
+        if self.clocks[kind].rebased:
+            self.counters.clock_resets += 1
+            self.clock_reset = True
+            for other in self.clocks.values():  # one device, one clock
+                other.newest_s = None
+            self.clocks[kind].newest_s = t
+            log.warning("device clock started again at t = %g s (a reboot?): new session", t)
+        return True
+
     def _dispatch(self, msg, payload: bytes) -> list[tuple[str, object, bytes]]:
         c = self.counters
+        kind = {ImuSample: "imu", codec.RawCcdLine: "raw/ccd", codec.RawPsdBlock: "raw/psd"}
+        if type(msg) in kind and not self._plausible(kind[type(msg)], msg):
+            return []
         if isinstance(msg, ImuSample):
             c.imu += 1
             return [("imu", msg, payload)]
@@ -385,7 +437,8 @@ class DevicePipeline:
             c.psd += len(recs)
             return [("raw/psd", msg, payload)] + [("psd", o, codec.encode(o)) for o in recs]
         c.unexpected += 1
-        log.warning("device sent a %s message; ignored", type(msg).__name__)
+        self.warn(logging.WARNING, "unexpected", "device sent a %s message; ignored",
+                  type(msg).__name__)  # fmt: skip
         return []
 
 
@@ -394,14 +447,11 @@ def run_device_publisher(args) -> int:
     SIGINT/SIGTERM; publish; serve the anchor map; status once a second."""
     import json
 
-    import zenoh
-
-    from lumenpose.sensors.imu import ImuSpec
     from lumenpose.sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
 
-    from .anchors import map_doc
+    from .anchors import map_doc, new_session
     from .publisher import agent_publishers
-    from .session import announce_ready, config_from_args, stop_event
+    from .session import announce_ready, session_from_args, stop_event
 
     stop = stop_event()
     if args.layout:
@@ -409,11 +459,14 @@ def run_device_publisher(args) -> int:
     else:
         layout = ccd_paper_layout() if args.sensor == "ccd" else psd_paper_layout()
     fe = CcdFrontEnd() if args.sensor == "ccd" else PsdFrontEnd(layout)
-    pipe = DevicePipeline(fe)
     imu = getattr(ImuSpec, args.imu)()
-    anchors = codec.encode_json(
-        codec.ANCHORS, map_doc(layout, args.sensor, imu, args.imu_semantics)
-    )
+    pipe = DevicePipeline(fe, imu)
+
+    def session_map() -> bytes:  # a new session: on start, and when the device reboots
+        doc = map_doc(layout, args.sensor, imu, args.imu_semantics, new_session())
+        return codec.encode_json(codec.ANCHORS, doc)
+
+    anchors = session_map()
     try:
         read, close = open_source(args.source)
     except OSError as exc:  # no such file / port, address in use: say which, exit 2
@@ -421,9 +474,9 @@ def run_device_publisher(args) -> int:
         return 2
     t_end = time.monotonic() + args.max_s if args.max_s else None
     speed = args.speed if args.source.startswith("file:") else 0.0
-    with zenoh.open(config_from_args(args)) as s:
+    with session_from_args(args) as s:
         extra = {"raw/ccd": codec.RAWCCD, "raw/psd": codec.RAWPSD, "device/status": codec.STATUS}
-        pubs = agent_publishers(s, args.prefix, args.agent, anchors, extra)
+        pubs = agent_publishers(s, args.prefix, args.agent, lambda: anchors, extra)
         time.sleep(args.startup_s)
         pubs["anchors"].put(anchors)
         token = announce_ready(s, args.prefix, "device")  # noqa: F841 - reading from now on
@@ -431,7 +484,11 @@ def run_device_publisher(args) -> int:
         next_status = time.monotonic() + 1.0
 
         def publish(items) -> None:
-            nonlocal t_wall0, t_rec0
+            nonlocal t_wall0, t_rec0, anchors
+            if pipe.clock_reset:  # the device rebooted: its records start a new session
+                pipe.clock_reset, anchors = False, session_map()
+                pubs["anchors"].put(anchors)
+                t_wall0 = None
             for kind, rec, payload in items:
                 if kind.startswith("raw/") and not args.publish_raw:
                     continue

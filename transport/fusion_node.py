@@ -17,11 +17,10 @@ import os
 import pickle
 import queue
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import zenoh
 
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
@@ -33,9 +32,11 @@ from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import preset, simulate
 
 from . import codec
-from .anchors import config_from_doc
-from .session import announce_ready, config_from_args, reliable_publisher, stop_event
-from .topics import RECORD_KINDS, agent_of, key
+from .anchors import config_from_doc, load_map, map_hash
+from .clocks import SourceClock
+from .ratelog import RateLimitedLog
+from .session import announce_ready, reliable_publisher, session_from_args, stop_event
+from .topics import RECORD_KINDS, agent_of, key, node_key
 
 log = logging.getLogger("lumenpose")
 
@@ -46,7 +47,15 @@ log = logging.getLogger("lumenpose")
 EKF_REORDER_MS = 50.0
 FIXED_LAG_REORDER_MS = 300.0
 _ZERO6 = np.zeros((6, 6))
-_PENDING_MAX = 20000  # records held per agent while its anchor map is unknown
+PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
+QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
+MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
+IDLE_S = 60.0  # an agent with no payload for this long is forgotten
+CONVERGED_M = 0.005  # position sigma (3-D) under which poses are published after a start:
+#                       the error is then under 2 CONVERGED_M (10 mm) at 99 %
+LOST_M = 0.05  # ... and over which they are withheld again, until back under CONVERGED_M
+NEW_TRACK_S = 1.0  # poses this long after a (re)start carry NEW_TRACK
+NODE_COUNTS = ("queue_dropped", "agents_refused", "agents_expired")
 #: what each key accepts: anything else on it is refused and counted, however well-formed
 _ACCEPTS = {
     "imu": (ImuSample, codec.ImuBatch),
@@ -54,6 +63,7 @@ _ACCEPTS = {
     "psd": (PsdObservation,),
 }
 MAX_LEAD_S = 10.0  # a record this far ahead of the agent's newest is refused (a bad clock)
+MAX_BACK_S = 2.0  # ... or this far behind (no estimator takes it: the EKF's history is 0.5 s)
 
 
 def pose_msg(t_s: float, nav, P: np.ndarray, flags: int = 0) -> codec.PoseMsg:
@@ -72,6 +82,18 @@ class Agent:
     name: str
     window: ReorderWindow
     ekf: EkfEstimator | None = None  # the EKF, or the fixed-lag smoother's front end
+    map_hash: str | None = None  # the map it runs on (:func:`anchors.map_hash`)
+    map_conflicts: int = 0  # maps received that differ from it: refused
+    session: str | None = None  # its publisher's session (the map's ``session``)
+    converged: bool = False  # poses are published (:meth:`FusionNode._publishable`)
+    track_t0_s: float = -np.inf  # the first pose time after the last (re)start
+    withheld: int = 0  # poses not published: not converged yet, or lost
+    #: its record times (:class:`~.clocks.SourceClock`): implausible ones are refused
+    clock: SourceClock = field(default_factory=lambda: SourceClock(MAX_LEAD_S, MAX_BACK_S))
+    #: new time bases, by cause: ``session`` (a new publisher session), ``clock`` (its
+    #: times jumped for good without one); each restarts its estimator
+    time_bases: Counter = field(default_factory=Counter)
+    last_rx_s: float = 0.0  # monotonic time of its last payload (idle agents expire)
     smoother: FixedLagEstimator | None = None
     pending: list = field(default_factory=list)  # records that came before the map
     map_asked_s: float = -np.inf
@@ -82,7 +104,6 @@ class Agent:
     refused_records: int = 0  # records the estimator refused (late, unknown anchor, ...)
     estimator_failures: int = 0  # errors inside the estimator, or a non-finite state:
     # each restarts this agent's estimator (the others go on)
-    newest_t_s: float = -np.inf  # the newest record time handed to the estimator
     rate_base: tuple | None = None  # (time, counts) at the last status
     pubs: dict = field(default_factory=dict)
 
@@ -102,7 +123,18 @@ class FusionNode:
         map_timeout_s: float = 2.0,
         reorder_s: float | None = None,
         estimator: str = "ekf",
+        anchors: dict | None = None,
+        max_agents: int = MAX_AGENTS,
+        idle_s: float = IDLE_S,
+        converged_m: float = CONVERGED_M,
+        lost_m: float = LOST_M,
     ):
+        """``anchors``: the map every agent runs on (``--anchors FILE``); without it, each
+        agent's first valid map is pinned. Either way a map that differs is refused and
+        counted (``map_conflicts``). ``converged_m`` / ``lost_m``: the position sigma
+        (root of the covariance's trace) under which an agent's poses start to be published
+        after a (re)start, and over which they stop again until it is back under
+        ``converged_m``; between the two they carry ``DEGRADED``."""
         if estimator not in ("ekf", "fixed_lag"):
             raise ValueError(f"estimator must be 'ekf' or 'fixed_lag', got {estimator!r}")
         self.s, self.prefix, self.estimator = session, prefix, estimator
@@ -112,8 +144,17 @@ class FusionNode:
             )
         self.reorder_s = reorder_s
         self.map_timeout_s = map_timeout_s
+        self.anchors = anchors
+        self.max_agents, self.idle_s = max_agents, idle_s
+        self.converged_m, self.lost_m = converged_m, lost_m
         self.agents: dict[str, Agent] = {}
         self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.warn = RateLimitedLog(log)
+        #: node-wide: ``queue_dropped``, ``agents_refused`` (over ``max_agents``),
+        #: ``agents_expired``, ``refused_keys`` (not an agent's key)
+        self.counts: Counter[str] = Counter()
+        self.started_s = time.monotonic()
+        self._node_pub = None
         self.latency: deque[float] = deque(maxlen=5000)  # the status's window
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
@@ -123,12 +164,23 @@ class FusionNode:
         ]
 
     def _on_sample(self, sample) -> None:  # zenoh thread: no work here
+        if self.q.qsize() >= QUEUE_MAX:  # the loop is far behind: drop, never grow
+            self.counts["queue_dropped"] += 1
+            return
         self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
 
-    def _agent(self, name: str) -> Agent:
+    def _agent(self, name: str) -> Agent | None:
         a = self.agents.get(name)
         if a is None:
+            if len(self.agents) >= self.max_agents:
+                self.counts["agents_refused"] += 1
+                self.warn(logging.WARNING, "agents", "agent %s refused: %d agents already",
+                          name, self.max_agents)  # fmt: skip
+                return None
             a = self.agents[name] = Agent(name, ReorderWindow(self.reorder_s))
+            if self.anchors is not None:
+                self._start(a, config_from_doc(self.anchors), map_hash(self.anchors))
+        a.last_rx_s = time.monotonic()
         return a
 
     def _pub(self, a: Agent, kind: str, msg_type: int):
@@ -144,10 +196,12 @@ class FusionNode:
             k, payload, t_rx = self.q.get(timeout=timeout_s)
         except queue.Empty:
             return False
-        name, kind = agent_of(self.prefix, k)
-        a = self._agent(name)
         if self.received is not None:
             self.received.append((k, payload))
+        name, kind = agent_of(self.prefix, k)
+        a = self._agent(name)
+        if a is None:
+            return True
         try:
             msg = codec.decode(payload)
             if kind == "anchors" and codec.peek_type(payload) != codec.ANCHORS:
@@ -156,32 +210,16 @@ class FusionNode:
                 raise codec.DecodeError(f"{kind}: a {type(msg).__name__} is not accepted here")
         except codec.DecodeError as exc:
             a.refused_payloads += 1
-            log.warning("refused payload on %s: %s", k, exc)
+            self.warn(logging.WARNING, "payload", "refused payload on %s: %s", k, exc)
             return True
         if kind == "anchors":
-            if a.ekf is None:
-                try:
-                    cfg = config_from_doc(msg)
-                    self._start(a, cfg)
-                except codec.DecodeError as exc:
-                    a.refused_payloads += 1
-                    log.warning("refused anchor map on %s: %s", k, exc)
-                except Exception as exc:  # noqa: BLE001 - a map no estimator can take
-                    a.refused_payloads += 1
-                    a.ekf = a.smoother = None
-                    log.warning("refused anchor map on %s: %s: %s", k, type(exc).__name__, exc)
+            self._on_map(a, k, msg)
             return True
-        items = msg.samples if isinstance(msg, codec.ImuBatch) else (msg,)
-        ahead = a.newest_t_s + MAX_LEAD_S if a.newest_t_s > -np.inf else np.inf
-        n_ahead = sum(r.t_s > ahead for r in items)
-        if n_ahead:
-            a.refused_records += n_ahead
-            log.warning("agent %s: %d record(s) over %g s ahead refused", name, n_ahead, MAX_LEAD_S)
-            items = [r for r in items if r.t_s <= ahead]
+        items = self._plausible(a, msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
         a.received += len(items)
         if a.ekf is None:
             a.pending.extend(items)
-            del a.pending[:-_PENDING_MAX]  # bounded while no map is known
+            del a.pending[:-PENDING_MAX]  # bounded while no map is known
             self._query_map(a)
             return True
         for r in items:
@@ -212,7 +250,69 @@ class FusionNode:
 
         self.s.get(k, on_reply, timeout=self.map_timeout_s)
 
-    def _start(self, a: Agent, cfg: FusionConfig) -> None:
+    def _plausible(self, a: Agent, records) -> list:
+        """The records whose times ``a``'s clock finds plausible; the others are refused and
+        counted. A time base the clock takes (a publisher's clock that started again with no
+        new session) restarts the agent first."""
+        out = []
+        for r in records:
+            why = a.clock.check(r.t_s)
+            if why is not None:
+                a.refused_records += 1
+                self.warn(logging.WARNING, "clock", "agent %s: record at t = %r refused: %s",
+                          a.name, r.t_s, why)  # fmt: skip
+                continue
+            if a.clock.rebased:
+                out.clear()  # the old time base's, not yet fused: dropped with it
+                self._new_time_base(a, "clock")
+            out.append(r)
+        return out
+
+    def _new_time_base(self, a: Agent, cause: str) -> None:
+        """``a``'s clock started again: forget what ran on the old one, restart its
+        estimator (the start-up graph: no pose until it has converged)."""
+        a.time_bases[cause] += 1
+        a.window = ReorderWindow(self.reorder_s)
+        a.pending.clear()
+        a.last_pose_t_s = -np.inf
+        if cause != "clock":
+            a.clock = SourceClock(MAX_LEAD_S, MAX_BACK_S)
+        if a.ekf is not None:
+            self._restart_agent(a)
+        log.warning("agent %s: new time base (%s); estimator restarted", a.name, cause)
+
+    def _on_map(self, a: Agent, k: str, doc) -> None:
+        """An anchor map for ``a``: the first valid one starts its estimator (pinned); one
+        that differs from the map it runs on is refused and counted. The same map with a
+        new ``session`` is the publisher started again: a new time base, whether or not its
+        clock went on (across the outage in fast flight, the EKF's IMU-gap model is too
+        optimistic: 65-620 mm off after 0.3 s at 2 m/s and 200 deg/s, inside its sigma)."""
+        h = map_hash(doc)
+        if a.map_hash is not None:
+            if h != a.map_hash:
+                a.map_conflicts += 1
+                self.warn(logging.WARNING, "map conflict",
+                          "agent %s: a different anchor map (%s, runs on %s) refused",
+                          a.name, h, a.map_hash)  # fmt: skip
+                return
+            session = doc.get("session")
+            if session is not None and session != a.session:
+                if a.session is not None:  # (the first one begins nothing)
+                    self._new_time_base(a, "session")
+                a.session = session
+            return
+        try:
+            a.session = doc.get("session")
+            self._start(a, config_from_doc(doc), h)
+        except Exception as exc:  # noqa: BLE001 - a malformed map, or one no estimator takes
+            a.refused_payloads += 1
+            a.ekf = a.smoother = None
+            a.map_hash = None
+            self.warn(logging.WARNING, "map", "refused anchor map on %s: %s: %s",
+                      k, type(exc).__name__, exc)  # fmt: skip
+
+    def _new_estimator(self, a: Agent, cfg: FusionConfig) -> None:
+        a.converged, a.track_t0_s = False, -np.inf
         if self.estimator == "fixed_lag":
             # the node's window already puts records in time order: a second one inside
             # the smoother would only delay its poses
@@ -220,6 +320,10 @@ class FusionNode:
             a.ekf = a.smoother.ekf
         else:
             a.ekf = EkfEstimator(cfg)
+
+    def _start(self, a: Agent, cfg: FusionConfig, h: str) -> None:
+        a.map_hash = h
+        self._new_estimator(a, cfg)
         # the first status's rates run from here (records that waited for the map included)
         a.rate_base = (time.monotonic(), (0, 0, 0))
         log.info(
@@ -236,7 +340,6 @@ class FusionNode:
 
     def _fuse(self, a: Agent, record, t_rx) -> None:
         a.records += 1
-        a.newest_t_s = max(a.newest_t_s, record.t_s)
         try:
             if a.smoother is not None:
                 self._fuse_smoother(a, record)
@@ -253,25 +356,39 @@ class FusionNode:
                 if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
                     raise FloatingPointError("the state is not finite")
                 a.last_pose_t_s = t_now
-                self._out.append((a, pose, t_rx))
+                flags = self._publishable(a, pose)
+                if flags is not None:
+                    self._out.append((a, replace(pose, flags=flags), t_rx))
         except LumenposeError as exc:
             a.refused_records += 1
-            log.info("agent %s: record refused: %s", a.name, exc)
+            self.warn(logging.INFO, "record", "agent %s: record refused: %s", a.name, exc)
         except Exception as exc:  # noqa: BLE001 - one agent's failure is not the node's
             a.estimator_failures += 1
-            log.warning(
-                "agent %s: estimator failed (%s: %s), restarted", a.name, type(exc).__name__, exc
-            )
+            self.warn(logging.WARNING, "estimator", "agent %s: estimator failed (%s: %s), "
+                      "restarted", a.name, type(exc).__name__, exc)  # fmt: skip
             self._restart_agent(a)
+
+    def _publishable(self, a: Agent, pose: codec.PoseMsg) -> int | None:
+        """The flags to publish ``pose`` with, or None to withhold it (counted): nothing
+        until the position sigma is under ``converged_m`` after a (re)start, nothing while
+        it is over ``lost_m``; ``DEGRADED`` in between, ``NEW_TRACK`` for the first
+        ``NEW_TRACK_S`` of a track."""
+        sigma_m = float(np.sqrt(np.trace(pose.cov[3:, 3:])))
+        if not a.converged and sigma_m <= self.converged_m:
+            a.converged = True
+            if a.track_t0_s == -np.inf:
+                a.track_t0_s = pose.t_s
+        elif a.converged and sigma_m > self.lost_m:
+            a.converged = False
+        if not a.converged:
+            a.withheld += 1
+            return None
+        flags = codec.DEGRADED if sigma_m > self.converged_m else 0
+        return flags | (codec.NEW_TRACK if pose.t_s < a.track_t0_s + NEW_TRACK_S else 0)
 
     def _restart_agent(self, a: Agent) -> None:
         """A fresh estimator for ``a`` on its configuration: the start-up graph again."""
-        cfg = a.ekf.config
-        if a.smoother is not None:
-            a.smoother = FixedLagEstimator(cfg, record_online=True)
-            a.ekf = a.smoother.ekf
-        else:
-            a.ekf = EkfEstimator(cfg)
+        self._new_estimator(a, a.ekf.config)
 
     def _fuse_smoother(self, a: Agent, record) -> None:
         """The fixed-lag smoother: the newest state's estimate on ``pose/smoothed``."""
@@ -281,11 +398,14 @@ class FusionNode:
             sm.process(record)
         except RuntimeError as exc:  # GTSAM's: the smoother restarts from its EKF
             a.refused_records += 1
-            log.warning("agent %s: smoother failed on a record: %s", a.name, exc)
+            self.warn(logging.WARNING, "smoother", "agent %s: smoother failed on a record: %s",
+                      a.name, exc)  # fmt: skip
             return
         o = sm.online
         for k in range(n_before, len(o)):
-            smoothed = codec.PoseMsg(o.t_s[k], o.p_m[k], quat_wxyz(o.R[k]), np.zeros(3), _ZERO6, 1)
+            smoothed = codec.PoseMsg(
+                o.t_s[k], o.p_m[k], quat_wxyz(o.R[k]), np.zeros(3), _ZERO6, codec.SMOOTHED
+            )
             self._pub(a, "pose/smoothed", codec.POSE).put(codec.encode(smoothed))
 
     def _publish_poses(self, batch: bool) -> None:
@@ -324,6 +444,12 @@ class FusionNode:
             "refused_payloads": a.refused_payloads,
             "refused_records": a.refused_records,
             "estimator_failures": a.estimator_failures,
+            "map_hash": a.map_hash,
+            "map_conflicts": a.map_conflicts,
+            "session": a.session,
+            "time_bases": dict(a.time_bases),
+            "converged": a.converged,
+            "withheld_poses": a.withheld,
             "imu_out_of_range": c.out_of_range,
             "imu": c.imu,
             "ccd": c.ccd,
@@ -353,14 +479,46 @@ class FusionNode:
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
         }
 
+    def node_status(self) -> dict:
+        """The node's own status: its agents, and what it refused outside any agent."""
+        waiting = [a for a in self.agents.values() if a.ekf is None]
+        return {
+            "role": "fuse" if self.estimator == "ekf" else "fuse/fixed_lag",
+            "pid": os.getpid(),
+            "up_s": time.monotonic() - self.started_s,
+            "agents": len(self.agents),
+            "agents_without_map": len(waiting),
+            "records_without_map": sum(len(a.pending) for a in waiting),
+            "max_agents": self.max_agents,
+            "queued": self.q.qsize(),
+            "log_lines_held": sum(self.warn.held.values()),
+            **{k: self.counts[k] for k in NODE_COUNTS},
+        }
+
+    def expire_idle(self, now: float) -> None:
+        """Forget the agents that sent nothing for ``idle_s`` (their publishers too)."""
+        for name, a in list(self.agents.items()):
+            if now - a.last_rx_s > self.idle_s:
+                for p in a.pubs.values():
+                    p.undeclare()
+                del self.agents[name]
+                self.counts["agents_expired"] += 1
+                log.info("agent %s: idle for %g s, forgotten", name, self.idle_s)
+
     def publish_status(self) -> None:
         now, latency_ms = time.monotonic(), self._latency_ms()  # once, not per agent
+        self.expire_idle(now)
         for a in self.agents.values():
             if a.ekf is None:
                 continue
             kind = "status" if a.smoother is None else "status/smoothed"
             doc = self.status(a, now, latency_ms)
             self._pub(a, kind, codec.STATUS).put(codec.encode_json(codec.STATUS, doc))
+        if self._node_pub is None:
+            self._node_pub = reliable_publisher(
+                self.s, f"{node_key(self.prefix, 'fuse', os.getpid())}/status", codec.STATUS
+            )
+        self._node_pub.put(codec.encode_json(codec.STATUS, self.node_status()))
 
 
 def warm_up_estimators() -> float:
@@ -385,13 +543,19 @@ def run_fusion_node(args) -> int:
     # frozen, the collector's full passes skip it (each one a latency spike)
     gc.collect()
     gc.freeze()
-    with zenoh.open(config_from_args(args)) as s:
+    anchors = load_map(args.anchors) if args.anchors else None
+    with session_from_args(args) as s:
         node = FusionNode(
             s,
             args.prefix,
             args.agent,
             reorder_s=None if args.reorder_ms is None else args.reorder_ms * 1e-3,
-            estimator=getattr(args, "estimator", "ekf"),
+            estimator=args.estimator,
+            anchors=anchors,
+            max_agents=args.max_agents,
+            idle_s=args.idle_s,
+            converged_m=args.converged_mm * 1e-3,
+            lost_m=args.lost_mm * 1e-3,
         )
         token = announce_ready(s, args.prefix, "fuse")  # noqa: F841 - alive while we run
         next_status = time.monotonic() + 1.0

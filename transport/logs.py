@@ -7,6 +7,7 @@ memory). Reading uses the stream reader (no footer needed) and stops at the firs
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -14,6 +15,8 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
+
+from lumenpose.sensors.errors import LumenposeError
 
 from . import codec
 
@@ -73,21 +76,87 @@ class McapLogWriter:
         self.close()
 
 
-def read_log(path) -> list[tuple[str, bytes, int]]:
-    """``(key, payload, log_time_ns)`` of every message, in file order, up to the first
-    damaged or missing record (a truncated file gives what was completely written)."""
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class LogError(LumenposeError, ValueError):
+    """A file that is not an MCAP log, or a log without what was asked of it."""
+
+
+class LogContents(list):
+    """``(key, payload, log_time_ns)`` of every message read, in log-time order, and what
+    was lost: ``bytes_lost`` after the last complete record (0 for a whole file)."""
+
+    def __init__(self, messages, path, bytes_total: int, bytes_lost: int):
+        super().__init__(messages)
+        self.path, self.bytes_total, self.bytes_lost = str(path), bytes_total, bytes_lost
+
+    @property
+    def truncated(self) -> bool:
+        return self.bytes_lost > 0
+
+    def prefixes(self) -> list[str]:
+        """The key prefixes of the agents in the log: those of its ``<prefix>/<agent>/anchors``
+        channels (every publisher sends its anchor map), sorted."""
+        return sorted({k.rsplit("/", 2)[0] for k, _, _ in self if k.endswith("/anchors")})
+
+    def summary(self) -> dict:
+        return {"messages": len(self), "truncated": self.truncated, "bytes_lost": self.bytes_lost}
+
+
+class _Counting:
+    """A binary file whose ``read`` counts the bytes it has returned."""
+
+    def __init__(self, f):
+        self.f, self.count = f, 0
+
+    def read(self, n: int = -1) -> bytes:
+        b = self.f.read(n)
+        self.count += len(b)
+        return b
+
+
+def read_log(path) -> LogContents:
+    """Every message of an MCAP log, up to the first damaged or missing record (a truncated
+    file gives what was completely written, and says how much was lost).
+
+    Raises :class:`LogError` naming the file if it is not an MCAP file, ``OSError`` if it
+    cannot be read."""
     channels: dict[int, str] = {}
     out = []
     with open(path, "rb") as f:
+        total = os.fstat(f.fileno()).st_size
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise LogError(f"{path}: not an MCAP file")
+        f.seek(0)
+        src = _Counting(f)
+        good = 0  # bytes through the last complete record (chunk) read
         try:
-            for rec in StreamReader(f).records:
+            for rec in StreamReader(src).records:  # type: ignore[arg-type]  # has read()
+                good = src.count
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message) and rec.channel_id in channels:
                     out.append((channels[rec.channel_id], bytes(rec.data), rec.log_time))
                 elif isinstance(rec, Schema):
                     continue
+            good = total
         except (McapError, EOFError, ValueError, OSError):
             pass  # truncated: keep what was read
     out.sort(key=lambda m: m[2])
-    return out
+    return LogContents(out, path, total, total - good)
+
+
+def log_prefix(log: LogContents, prefix: str | None) -> str:
+    """The prefix to read ``log`` under: ``prefix`` if the log has agents under it, else the
+    log's only one. Raises :class:`LogError` naming what the log has otherwise."""
+    have = log.prefixes()
+    if prefix is None and len(have) == 1:
+        return have[0]
+    if prefix is not None and prefix in have:
+        return prefix
+    if not have:
+        raise LogError(f"{log.path}: no agent in the log (no <prefix>/<agent>/anchors channel)")
+    if prefix is None:
+        raise LogError(f"{log.path}: several prefixes, choose one with --prefix: {have}")
+    raise LogError(f"{log.path}: no agent under prefix {prefix!r}; the log has {have}")

@@ -6,15 +6,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import zenoh
 
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
-from .anchors import map_doc
-from .session import config_from_args, reliable_publisher, stop_event
+from .anchors import map_doc, new_session
+from .session import reliable_publisher, session_from_args, stop_event
 from .topics import key
 
 _KIND = {ImuSample: "imu", CcdDetection: "ccd", PsdObservation: "psd"}
@@ -22,15 +21,17 @@ _ZERO6 = np.zeros((6, 6))
 
 
 def agent_publishers(
-    session, prefix: str, agent: str, anchors: bytes, extra: dict[str, int] | None = None
+    session, prefix: str, agent: str, anchors, extra: dict[str, int] | None = None
 ) -> dict:
     """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``anchors`` and the ``extra``
-    kinds with their message types), and its anchor map served as a queryable."""
+    kinds with their message types), and its anchor map served as a queryable: ``anchors``
+    is the map's payload, or a function giving the current one (a new session's)."""
     kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "anchors": codec.ANCHORS}
     kinds.update(extra or {})
     pubs = {k: reliable_publisher(session, key(prefix, agent, k), t) for k, t in kinds.items()}
     k_map = key(prefix, agent, "anchors")
-    session.declare_queryable(k_map, lambda q: q.reply(k_map, anchors))
+    current = anchors if callable(anchors) else lambda: anchors
+    session.declare_queryable(k_map, lambda q: q.reply(k_map, current()))
     return pubs
 
 
@@ -43,9 +44,9 @@ def run_simulated_publisher(args) -> int:
     """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
     stop = stop_event()
     sc = scenario_from_args(args)
-    doc = map_doc(sc.layout, args.sensor, sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(sc.layout, args.sensor, sc.config.imu, sc.config.imu_semantics, new_session())
     anchors_payload = codec.encode_json(codec.ANCHORS, doc)
-    with zenoh.open(config_from_args(args)) as s:
+    with session_from_args(args) as s:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})
         time.sleep(args.startup_s)  # let subscribers discover us
         pubs["anchors"].put(anchors_payload)
@@ -66,7 +67,7 @@ def run_simulated_publisher(args) -> int:
                 )
             if r.t_s >= next_truth:
                 st = sc.trajectory.state(r.t_s)
-                truth = codec.PoseMsg(r.t_s, st.p_m, quat_wxyz(st.R), st.v_m_s, _ZERO6, 2)
+                truth = codec.PoseMsg(r.t_s, st.p_m, quat_wxyz(st.R), st.v_m_s, _ZERO6, codec.TRUTH)
                 pubs["truth"].put(codec.encode(truth))
                 next_truth += 0.01
             if r.t_s >= next_map:

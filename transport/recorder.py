@@ -10,15 +10,15 @@ import time
 
 import zenoh
 
-from .logs import McapLogWriter, read_log
+from .logs import McapLogWriter, log_prefix, read_log
 from .progress import progress
-from .session import announce_ready, config_from_args, stop_event
+from .session import announce_ready, session_from_args, stop_event
 
 
 def run_recorder(args) -> int:
     stop = stop_event()
     q: queue.SimpleQueue = queue.SimpleQueue()
-    with zenoh.open(config_from_args(args)) as s, McapLogWriter(args.out) as w:
+    with session_from_args(args) as s, McapLogWriter(args.out) as w:
         s.declare_subscriber(
             f"{args.prefix}/**",
             lambda smp: q.put((str(smp.key_expr), smp.payload.to_bytes(), time.time_ns())),
@@ -41,7 +41,15 @@ def run_recorder(args) -> int:
 def run_replay(args) -> int:
     stop = stop_event()
     msgs = read_log(args.log)
-    with zenoh.open(config_from_args(args)) as s:
+    src = log_prefix(msgs, args.prefix_from or None)
+    dst = args.prefix or src
+    if msgs.truncated:
+        print(
+            f"{args.log}: truncated, {msgs.bytes_lost} bytes lost after {len(msgs)} messages",
+            file=sys.stderr,
+        )
+    n = 0
+    with session_from_args(args) as s:
         pubs = {}
         time.sleep(args.startup_s)
         t0_log = msgs[0][2] if msgs else 0
@@ -49,8 +57,9 @@ def run_replay(args) -> int:
         for k, payload, t_ns in progress(msgs, desc="replay", unit="msg"):
             if stop.is_set():
                 break
-            if args.prefix_from and k.startswith(args.prefix_from + "/"):
-                k = args.prefix + k[len(args.prefix_from) :]
+            if not k.startswith(src + "/"):
+                continue
+            k = dst + k[len(src) :]
             wait = t0 + (t_ns - t0_log) * 1e-9 / args.speed - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
@@ -61,6 +70,7 @@ def run_replay(args) -> int:
                     reliability=zenoh.Reliability.RELIABLE,
                 )
             pubs[k].put(payload)
+            n += 1
         time.sleep(0.2)
-    print(json.dumps({"replayed": len(msgs)}), file=sys.stderr)
+    print(json.dumps({"replayed": n, "prefix": dst, **msgs.summary()}), file=sys.stderr)
     return 0

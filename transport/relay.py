@@ -6,10 +6,8 @@ from __future__ import annotations
 import queue
 import time
 
-import zenoh
-
 from . import codec
-from .session import config_from_args, reliable_publisher, stop_event
+from .session import reliable_publisher, session_from_args, stop_event
 
 
 def run_relay(args) -> int:
@@ -17,7 +15,7 @@ def run_relay(args) -> int:
     unchanged on ``<agent>/pose`` from the main loop, through the same queue as the node."""
     stop = stop_event()
     q: queue.SimpleQueue = queue.SimpleQueue()
-    with zenoh.open(config_from_args(args)) as s:
+    with session_from_args(args) as s:
         s.declare_subscriber(
             f"{args.prefix}/*/imu", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
         )

@@ -17,14 +17,19 @@ from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 
 from . import codec
 from .anchors import config_from_doc
-from .logs import read_log
+from .logs import LogContents, log_prefix, read_log
 from .progress import progress
 from .topics import agent_of
 
 
-def records_from_log(path, prefix: str = "lumenpose"):
+def records_from_log(log, prefix: str | None = None):
     """Per agent: ``{"records": [...], "anchors": doc, "truth": [PoseMsg], "pose": [PoseMsg],
-    "refused": n}`` decoded from a log (refused payloads are counted, never fatal)."""
+    "refused": n}`` decoded from a log (a path, or :func:`read_log`'s contents) under
+    ``prefix`` (default: the log's own, :func:`log_prefix`). Refused payloads are counted,
+    never fatal; a file that is not a log raises :class:`LogError`."""
+    if not isinstance(log, LogContents):
+        log = read_log(log)
+    prefix = log_prefix(log, prefix)
     agents: dict[str, dict] = defaultdict(
         lambda: {
             "records": [],
@@ -35,7 +40,9 @@ def records_from_log(path, prefix: str = "lumenpose"):
             "refused": 0,
         }
     )
-    for k, payload, _ in read_log(path):
+    for k, payload, _ in log:
+        if not k.startswith(prefix + "/"):
+            continue
         agent, kind = agent_of(prefix, k)
         a = agents[agent]
         try:
@@ -98,12 +105,17 @@ def poses_to_traj(msgs) -> EstimatedTrajectory:
     return tr
 
 
-def smooth_log(path, out_dir, prefix: str = "lumenpose", plot: bool = True) -> dict:
+def smooth_log(path, out_dir, prefix: str | None = None, plot: bool = True) -> dict:
+    """Batch-smooth every agent of the log at ``path`` (under ``prefix``, default the log's
+    own): a TUM trajectory, a PNG plot and an entry in the JSON report per agent, in
+    ``out_dir``. The report also says how much of the log was read (``"log"``)."""
+    log = read_log(path)
+    prefix = log_prefix(log, prefix)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    report = {"log": str(path), "agents": {}}
+    report = {"log": str(path), "prefix": prefix, "read": log.summary(), "agents": {}}
     agents = {
-        k: a for k, a in records_from_log(path, prefix).items() if a["anchors"] and a["records"]
+        k: a for k, a in records_from_log(log, prefix).items() if a["anchors"] and a["records"]
     }
     bar = progress(total=4 * len(agents), desc="smooth", unit="stage")
     for agent, a in agents.items():

@@ -22,6 +22,8 @@ from lumenpose.sensors.records import CcdDetection, ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
 from lumenpose.transport.device import (
+    MAX_PAYLOAD,
+    SYNC,
     CcdFrontEnd,
     DevicePipeline,
     FrameReader,
@@ -71,6 +73,30 @@ def test_frame_reader_resyncs_and_counts_every_kind_of_damage():
     assert r.feed(good[5][-3:]) == [payloads[5]]
 
 
+def test_a_fake_header_costs_at_most_one_maximum_frame():
+    """A length beyond its payload type's maximum, a type no device sends, a payload that
+    is not a lumenpose message: each header is refused at once, and the frames right after
+    it come through (the old reader waited for up to 1 MiB of the link on each)."""
+    payloads = [
+        codec.encode(ImuSample(0.001 * k, np.zeros(3), np.array([0, 0, 9.81]))) for k in range(4)
+    ]
+
+    def header(n: int, head: bytes) -> bytes:
+        return SYNC + n.to_bytes(4, "little") + head
+
+    fakes = [
+        header(1 << 20, b"LP\x01\x01"),  # an IMU sample of 1 MiB
+        header(MAX_PAYLOAD[codec.IMU] + 1, b"LP\x01\x01"),  # one byte over
+        header(200, b"LP\x01\x04"),  # a POSE: devices send none
+        header(60, b"XX\x01\x01"),  # not a lumenpose payload
+    ]
+    r = FrameReader()
+    blob = b"".join(f + encode_frame(p) for f, p in zip(fakes, payloads, strict=True))
+    assert r.feed(blob) == payloads
+    assert r.bad_lengths == 4 and r.pending_bytes == 0
+    assert MAX_PAYLOAD[codec.RAWPSD] < 140_000  # 2 s of a 72 kB/s link, at most
+
+
 def test_ccd_front_end_recovers_the_readings_and_a_silent_unit_is_a_dead_unit(ccd_walk):
     sc, frames = ccd_walk
     truth = {(r.t_s, r.anchor_id): r for r in sc.optical_records()}
@@ -111,9 +137,10 @@ def test_front_ends_refuse_malformed_raw_data_precisely():
     pipe = DevicePipeline(CcdFrontEnd())
     imu = codec.encode(ImuSample(1.0, np.zeros(3), np.zeros(3)))
     bad = encode_frame(codec.encode(codec.RawCcdLine(1.0, 1, 9, np.zeros(3648, np.uint16))))
-    junk = encode_frame(b"LP\x01\x63")  # a valid frame holding an invalid message
+    junk = encode_frame(b"LP\x01\x63")  # a CRC-valid frame of a type no device sends
     out = pipe.feed(encode_frame(imu) + bad + junk + encode_frame(imu))
-    assert [k for k, _, _ in out] == ["imu", "imu"] and pipe.counters.refused == 2
+    assert [k for k, _, _ in out] == ["imu", "imu"] and pipe.counters.refused == 1
+    assert pipe.reader.bad_lengths == 1  # the junk: refused by its header
 
 
 def test_device_records_fuse_like_the_simulated_ones(ccd_walk, psd_walk):
@@ -277,11 +304,9 @@ def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path
     assert [codec.peek_type(p) for p in FrameReader().feed(out.read_bytes())].count(1) == 200
     capsys.readouterr()
     toml.write_text(f'[publish-device]\nsource = "file:{tmp_path}/missing.lpf"\n')
-    assert main(["--config", str(toml), "publish-device", "--no-multicast"]) == 2
+    assert main(["--config", str(toml), "publish-device"]) == 2
     assert "cannot open file:" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["publish-device"])  # no --source anywhere
+    assert main(["publish-device"]) == 2  # no --source anywhere
     assert "needs --source" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["fuse", "--nice", "-5"])  # a process can lower its own priority, not raise it
+    assert main(["fuse", "--nice", "-5"]) == 2  # a process can lower its priority, not raise it
     assert "--nice: 0 or more" in capsys.readouterr().err

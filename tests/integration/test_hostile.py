@@ -2,16 +2,16 @@
 is refused and counted, no pose is non-finite, the node and the agent go on."""
 
 import os
+import time
 
 import numpy as np
-import zenoh
 
 from lumenpose.sensors.records import CcdDetection, ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
-from lumenpose.transport.anchors import map_doc
+from lumenpose.transport.anchors import map_doc, map_hash
 from lumenpose.transport.fusion_node import FusionNode
-from lumenpose.transport.session import make_config
+from lumenpose.transport.session import OWN_PORT, open_session
 
 
 def _hostile(sc, t: float) -> list[tuple[str, bytes]]:
@@ -54,7 +54,7 @@ def test_hostile_payloads_are_refused_counted_and_the_agent_goes_on():
     doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
     prefix = "h" + os.urandom(4).hex()
     hostile = _hostile(sc, 2.0)
-    with zenoh.open(make_config("peer", multicast=False)) as s:
+    with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, prefix, reorder_s=0.01)
         poses = []
         publish = node._publish_poses
@@ -88,3 +88,99 @@ def test_hostile_payloads_are_refused_counted_and_the_agent_goes_on():
     assert len(after) > 1000 and np.sqrt(np.mean(np.square(after))) < 1e-3
     status = node.status(a, 0.0, node._latency_ms())
     assert status["refused_payloads"] == 5 and status["imu_out_of_range"] == 2
+
+
+def test_anchor_maps_are_pinned_and_agents_bounded():
+    """With ``anchors`` (``--anchors FILE``) a different map, even the first one received, is
+    refused and counted; without, the first valid map is pinned. Agents beyond
+    ``max_agents`` are refused and counted; idle ones are forgotten."""
+    sc = simulate(preset("hover", "ccd", 3.0), seed=3)
+    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    shifted = {**doc, "anchors": [{**e, "x": e["x"] + 0.5} for e in doc["anchors"]]}
+    prefix = "m" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node = FusionNode(s, prefix, reorder_s=0.01, anchors=doc, max_agents=3)
+        node.q.put((f"{prefix}/a/anchors", codec.encode_json(codec.ANCHORS, shifted), None))
+        for r in sc.records:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+        for name in "bcdef":  # b, c: the 2nd and 3rd agents; d, e, f: refused
+            node.q.put((f"{prefix}/{name}/imu", codec.encode(sc.records[0]), None))
+        while node.step(0.0):
+            pass
+        node.flush()
+        a = node.agents["a"]
+        assert a.map_conflicts == 1 and a.map_hash == map_hash(doc)
+        err = np.linalg.norm(a.ekf.predict_now().position() - sc.truth_at(a.ekf.t_now_s)[1])
+        assert a.ekf.initialized and err < 2e-3  # on the file's map, not the shifted one
+        assert sorted(node.agents) == ["a", "b", "c"] and node.counts["agents_refused"] == 3
+        st = node.node_status()
+        assert st["agents"] == 3 and st["agents_refused"] == 3 and st["queued"] == 0
+        assert node.status(a, 0.0, node._latency_ms())["map_conflicts"] == 1
+
+        pinned = FusionNode(s, prefix + "p", reorder_s=0.01)  # no file: the first map is pinned
+        for d in (doc, shifted, doc):
+            pinned.q.put((f"{prefix}p/a/anchors", codec.encode_json(codec.ANCHORS, d), None))
+        while pinned.step(0.0):
+            pass
+        pa = pinned.agents["a"]
+        assert pa.map_hash == map_hash(doc) and pa.map_conflicts == 1 and pa.ekf is not None
+
+        node.expire_idle(time.monotonic() + node.idle_s + 1.0)
+        assert node.agents == {} and node.counts["agents_expired"] == 3
+
+
+def _run_node(node, prefix, feed):
+    """Put ``(kind, payload)`` for agent ``a`` through ``node``; the poses it made."""
+    poses = []
+    publish = node._publish_poses
+
+    def keep(batch: bool) -> None:
+        poses.extend(m for _, m, _ in node._out)
+        publish(batch)
+
+    node._publish_poses = keep
+    for kind, payload in feed:
+        node.q.put((f"{prefix}/a/{kind}", payload, None))
+        node.step(0.0)
+    node.flush()
+    return poses
+
+
+def _records(sc):
+    for r in sc.records:
+        yield ("imu" if type(r) is ImuSample else "ccd"), codec.encode(r)
+
+
+def test_a_rebooted_publisher_gives_converged_poses_within_a_second():
+    """A device reboots: its clock starts again at 0. With a new session in its map the node
+    restarts the agent at once; without one, the clock takes the new time base after
+    ``rebase_after`` records. Either way the first pose after it is within 10 mm, within
+    1 s of record time; one stray record from another time base restarts nothing."""
+    before, after = (simulate(preset("walk", "ccd", 4.0), seed) for seed in (4, 5))
+    doc = map_doc(before.layout, "ccd", before.config.imu, before.config.imu_semantics)
+    prefix = "r" + os.urandom(4).hex()
+    stray = codec.encode(ImuSample(0.5, np.zeros(3), np.array([0.0, 0.0, 9.81])))
+    with open_session(listen=[OWN_PORT]) as s:
+        for session in (True, False):
+            node = FusionNode(s, f"{prefix}{session:d}", reorder_s=0.01)
+
+            def anchors(sid, session=session):
+                d = {**doc, "session": sid} if session else doc
+                return ("anchors", codec.encode_json(codec.ANCHORS, d))
+
+            feed = [anchors("s1"), *_records(before)]
+            feed.insert(len(feed) // 2, ("imu", stray))
+            feed += [anchors("s2"), *_records(after)]
+            poses = _run_node(node, f"{prefix}{session:d}", feed)
+            a = node.agents["a"]
+            assert dict(a.time_bases) == ({"session": 1} if session else {"clock": 1})
+            assert a.estimator_failures == 0 and a.refused_records >= 1  # the stray
+            t = np.array([p.t_s for p in poses])
+            first = int(np.argmax(np.diff(t) < 0)) + 1  # the new time base's first pose
+            assert first > 1000 and np.all(np.diff(t[first:]) > 0)
+            p0 = poses[first]
+            assert p0.t_s < 1.0, p0.t_s
+            assert np.linalg.norm(p0.p_m - after.truth_at(p0.t_s)[1]) < 0.01
+            err = [np.linalg.norm(p.p_m - after.truth_at(p.t_s)[1]) for p in poses[first:]]
+            assert max(err) < 0.01 and len(err) > 2500

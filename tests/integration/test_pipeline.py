@@ -18,7 +18,7 @@ from lumenpose.fusion.evaluation import ate
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import config_from_doc
 from lumenpose.transport.logs import read_log
-from lumenpose.transport.session import make_config
+from lumenpose.transport.session import OWN_PORT, open_session
 from lumenpose.transport.smooth import poses_to_traj, records_from_log, smooth_log, truth_fn
 
 
@@ -61,12 +61,13 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     off = {round(t, 6): n.pose().translation() for t, n in ekf.imu_rate}
     live = {round(m.t_s, 6): m.p_m for m in a["pose"]}
     common = sorted(set(off) & set(live))
-    assert len(common) > 0.9 * len(off)
+    assert len(common) > 0.9 * sum(t >= min(live) for t in off)  # from its first (converged)
+    assert min(live) < 2.0 and not any(m.flags & codec.DEGRADED for m in a["pose"][100:])
     d = np.array([np.linalg.norm(off[t] - live[t]) for t in common])
     assert np.mean(d < 1e-9) > 0.9  # identical but for records later than the reorder window
     tf, _ = truth_fn(a["truth"])
     assert ate(poses_to_traj(a["pose"]), tf, 3.0).pos_rmse_m < 5e-3
-    status = [m for k, p, _ in read_log(log) if k.endswith("/status") for m in [codec.decode(p)]]
+    status = [m for k, p, _ in read_log(log) if k.endswith("a1/status") for m in [codec.decode(p)]]
     assert status and status[-1]["refused_payloads"] == 0 and status[-1]["initialized"]
     rep = smooth_log(log, tmp_path / "out", net.prefix, plot=True)
     e = rep["agents"]["a1"]
@@ -87,7 +88,6 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     rec2 = net.spawn(
         "record",
         str(log2),
-        "--no-multicast",
         "--listen",
         net.hub,
         "--prefix",
@@ -111,7 +111,6 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         other,
         "--connect",
         net.hub,
-        "--no-multicast",
         "--startup-s",
         "1.0",
     )
@@ -197,11 +196,12 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
 
 
 def test_late_joining_node_gets_the_anchor_map_by_query(net):
-    """A node started while a publisher flies asks for the anchor map (a query) and fuses
-    from then on. The flight (40 s) is stopped once the node has made 1000 poses, so the
-    node may take most of it to start on a busy machine."""
+    """A node started while a publisher flies (2 m/s, 200 deg/s) asks for the anchor map (a
+    query) and fuses from then on; its first pose is a converged one (the start-up graph,
+    then the node's sigma gate). The flight (40 s) is stopped once the node has made 1000
+    poses, so the node may take most of it to start on a busy machine."""
     pub = net.spawn(
-        "simulate", "--agent", "a3", "--sensor", "ccd", "--scenario", "hover",
+        "simulate", "--agent", "a3", "--sensor", "ccd", "--scenario", "flight",
         "--duration", "40", *net.flags(listen=True),
     )  # fmt: skip
     net.listening()
@@ -222,6 +222,11 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         wait_done(p, 10)
     assert got[0].t_s > 1.5  # it joined late (records before it started are not replayed)
     assert all(b.t_s > a.t_s for a, b in zip(got, got[1:], strict=False))
+    from lumenpose.sensors.scenario import preset, simulate
+
+    sc = simulate(preset("flight", "ccd", 40.0), 1)
+    err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in got]
+    assert err[0] < 0.01 and max(err) < 0.01  # from its first pose on
 
 
 def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
@@ -255,13 +260,12 @@ def test_killed_recorder_leaves_a_readable_log(net, tmp_path):
 
 
 def test_router_mode_with_two_clients(net):
-    router = net.spawn("router", "--listen", net.hub, "--no-multicast", "--max-s", "20")
+    router = net.spawn("router", "--listen", net.hub, "--max-s", "20")
     net.listening()
     got = []
-    cfg = make_config("client", connect=[net.hub], multicast=False)
     with (
-        zenoh.open(cfg) as a,
-        zenoh.open(make_config("client", connect=[net.hub], multicast=False)) as b,
+        open_session("client", connect=[net.hub]) as a,
+        open_session("client", connect=[net.hub]) as b,
     ):
         b.declare_subscriber(f"{net.prefix}/x/imu", lambda m: got.append(m.payload.to_bytes()))
         pub = a.declare_publisher(f"{net.prefix}/x/imu")
@@ -294,7 +298,7 @@ def test_publisher_killed_and_restarted_mid_run(net):
             "--sensor",
             "ccd",
             "--scenario",
-            "hover",
+            "flight",
             "--duration",
             "9",
             *net.flags(),
@@ -311,13 +315,16 @@ def test_publisher_killed_and_restarted_mid_run(net):
         wait_until(lambda: got[-1].t_s > 8.9, "the node's poses to the flight's end")
     fuse.send_signal(signal.SIGTERM)
     wait_done(fuse, 10)
-    after = [m for m in got if m.t_s > t_crash + 2.5]
-    assert len(after) > 2000  # the node kept going and fused the restarted stream
+    # its new session restarts the agent: poses again within 1 s, converged from the first
+    t_back = t_crash + 1.5  # the restarted publisher's first record
+    after = [m for m in got if m.t_s >= t_back]
+    assert after[0].t_s < t_back + 1.0 and len(after) > 2000
+    assert after[0].flags & codec.NEW_TRACK
     from lumenpose.sensors.scenario import preset, simulate
 
-    sc = simulate(preset("hover", "ccd", 9.0), 1)
+    sc = simulate(preset("flight", "ccd", 9.0), 1)
     err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after]
-    assert np.sqrt(np.mean(np.square(err))) < 2e-3
+    assert max(err) < 0.01 and np.sqrt(np.mean(np.square(err))) < 2e-3
 
 
 def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
@@ -386,7 +393,7 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
 
     prefix = "m" + os.urandom(4).hex()
     imu = codec.encode(ImuSample(0.001, np.zeros(3), np.array([0.0, 0.0, 9.81])))
-    with zenoh.open(make_config("peer", multicast=False)) as s:
+    with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, prefix, map_timeout_s=2.0, reorder_s=0.0)
         node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
         t0 = time.monotonic()
@@ -420,7 +427,7 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     for batched in (False, True):
         prefix = "b" + os.urandom(4).hex()
         got = []
-        with zenoh.open(make_config("peer", multicast=False)) as s:
+        with open_session(listen=[OWN_PORT]) as s:
             s.declare_subscriber(
                 f"{prefix}/a/pose", lambda m, g=got: g.append(m.payload.to_bytes())
             )
@@ -482,7 +489,7 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     refused, states = {}, {}
     for window_ms in (EKF_REORDER_MS, FIXED_LAG_REORDER_MS):
         prefix = "w" + os.urandom(4).hex()
-        with zenoh.open(make_config("peer", multicast=False)) as s:
+        with open_session(listen=[OWN_PORT]) as s:
             node = FusionNode(s, prefix, reorder_s=window_ms * 1e-3, estimator="fixed_lag")
             node.q.put((f"{prefix}/a/anchors", doc, None))
             for r in sorted(sc.records, key=arrival):
@@ -515,8 +522,9 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
         codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
     )
     prefix = "e" + os.urandom(4).hex()
-    with zenoh.open(make_config("peer", multicast=False)) as s:
-        node = FusionNode(s, prefix, reorder_s=0.05)
+    with open_session(listen=[OWN_PORT]) as s:
+        # each state waits 150 ms for its IMU (sigma ~10 mm): no convergence gate here
+        node = FusionNode(s, prefix, reorder_s=0.05, converged_m=1.0, lost_m=1.0)
         node.q.put((f"{prefix}/a/anchors", doc, None))
         late = sorted(sc.records, key=lambda r: r.t_s + (0.15 if type(r) is ImuSample else 0.0))
         stamps, publish = [], node._publish_poses

@@ -1,0 +1,76 @@
+"""The node's guards on their own: plausible clocks, rate-limited logs, anchor-map checks."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
+from lumenpose.sensors.layouts import ccd_paper_layout
+from lumenpose.transport.anchors import config_from_doc, map_doc, map_hash, new_session
+from lumenpose.transport.clocks import AHEAD, BEHIND, NOT_FINITE, SourceClock
+from lumenpose.transport.codec import DecodeError
+from lumenpose.transport.ratelog import RateLimitedLog
+
+
+def test_one_implausible_time_is_refused_and_changes_nothing():
+    c = SourceClock(max_lead_s=10.0, max_back_s=0.5, rebase_after=5)
+    assert [c.check(t) for t in (1.0, 1.001, 0.7, 1.002)] == [None] * 4  # 0.3 s late: taken
+    assert c.check(float("nan")) == NOT_FINITE and c.check(np.inf) == NOT_FINITE
+    assert c.check(1e300) == AHEAD and c.check(0.0) == BEHIND and c.check(11.1) == AHEAD
+    assert c.newest_s == 1.002 and c.rebases == 0
+    assert c.check(11.0) is None  # 10 s ahead: the bound itself is plausible
+
+
+def test_a_consistent_new_clock_becomes_the_time_base():
+    c = SourceClock(max_lead_s=10.0, max_back_s=0.0, rebase_after=5)
+    c.check(100.0)
+    got = [c.check(0.001 * k) for k in range(1, 6)]  # a reboot: the clock starts again
+    assert got == [BEHIND] * 4 + [None] and c.rebased and c.rebases == 1
+    assert c.newest_s == 0.005 and c.check(0.006) is None and not c.rebased
+    # refusals that are not in order among themselves never make a time base
+    c = SourceClock(rebase_after=3)
+    c.check(100.0)
+    assert [c.check(t) for t in (0.0, 1e300, 0.1, 0.0, 0.2, 1e300)] == [
+        BEHIND, AHEAD, BEHIND, BEHIND, BEHIND, AHEAD,
+    ]  # fmt: skip
+    assert c.rebases == 0 and c.newest_s == 100.0
+
+
+def test_rate_limited_log_says_how_many_lines_it_held(caplog):
+    now = [0.0]
+    log = RateLimitedLog(logging.getLogger("lumenpose.test"), 1.0, clock=lambda: now[0])
+    with caplog.at_level(logging.WARNING, logger="lumenpose.test"):
+        for k in range(1000):  # a flood: 1000 in 0.5 s, of two causes
+            now[0] = 5e-4 * k
+            log(logging.WARNING, "a" if k % 2 else "b", "bad %d", k)
+        now[0] = 1.2
+        log(logging.WARNING, "a", "bad %d", 1000)
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["bad 0", "bad 1", "bad 1000 (and 499 more since the last)"]
+    assert log.held == {"b": 499}
+
+
+def _doc(**over):
+    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS)
+    return {**doc, **over}
+
+
+def test_anchor_maps_are_checked_and_their_hash_ignores_the_session():
+    doc = _doc()
+    config_from_doc(doc)
+    a, b = new_session(), new_session()
+    assert a != b and map_hash({**doc, "session": a}) == map_hash({**doc, "session": b})
+    moved = _doc(anchors=[{**e, "x": e["x"] + 1e-3} for e in doc["anchors"]])
+    assert map_hash(moved) != map_hash(doc)
+    far = _doc(anchors=[{**doc["anchors"][0], "z": 5000.0}])
+    for bad, says in [
+        (far, "beyond 1000 m"),
+        (_doc(anchors=[{**doc["anchors"][0], "x": "1"}]), "must be numbers"),
+        (_doc(anchors=[{**doc["anchors"][0], "x": float("nan")}]), "not finite"),
+        (_doc(anchors=[{**doc["anchors"][0], "id": 0}]), "not an integer in 1"),
+        (_doc(imu={**doc["imu"], "gyro_range_rad_s": -1.0}), "non-negative number"),
+    ]:
+        with pytest.raises(DecodeError, match=says):
+            config_from_doc(bad)
+    config_from_doc(far, room_half_size_m=6000.0)  # a bigger room, when configured

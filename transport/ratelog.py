@@ -1,0 +1,30 @@
+"""Rate-limited logging: a node under a flood of bad input logs one line per cause per second,
+with the number of lines it held back, instead of one line per payload."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+
+
+class RateLimitedLog:
+    """``log(level, cause, msg, *args)``: at most one line per ``cause`` per ``period_s``;
+    the next line of that cause says how many were held back since the last one.
+
+    ``cause`` is a fixed short string (``"refused payload"``), never a value from the
+    input, so that the causes - and this object's memory - stay few."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 1.0, clock=time.monotonic):
+        self.logger, self.period_s, self.clock = logger, period_s, clock
+        self._last: dict[str, float] = {}
+        self.held: Counter[str] = Counter()
+
+    def __call__(self, level: int, cause: str, msg: str, *args) -> None:
+        now = self.clock()
+        if now - self._last.get(cause, -float("inf")) < self.period_s:
+            self.held[cause] += 1
+            return
+        self._last[cause] = now
+        n = self.held.pop(cause, 0)
+        self.logger.log(level, msg + (f" (and {n} more since the last)" if n else ""), *args)
