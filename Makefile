@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/ccd_centroid.py
 	$(BIN)/python benchmarks/psd_precision.py
 	$(BIN)/python benchmarks/transport.py
+	$(BIN)/python benchmarks/faults.py
 
 # the wheel as a user gets it: built, installed into a fresh venv outside the checkout, run
 # from an empty folder (CI runs this after make test)

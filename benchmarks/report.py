@@ -31,6 +31,7 @@ as ratios within one run (the machines are shared and their speed varies by seve
 | `ccd_centroid.py` | CCD spot detectors against the spot-position bound |
 | `psd_precision.py` | PSD I/Q precision against integration time and distance |
 | `transport.py` | the fusion node on loopback: latency against a relay, agents per node |
+| `faults.py` | the fusion node attacked live: hostile payloads, maps, reboots, floods |
 """
 
 
@@ -111,10 +112,32 @@ def transport(d: dict) -> str:
     return f"## transport ({d['written']})\n\n" + _table(["figure", "value"], rows)
 
 
+def faults(d: dict) -> str:
+    rows = []
+    for c in d["cells"]:
+        st = c.get("status", {})
+        rows.append(
+            [c["cell"], "yes" if c.get("node_alive") and c.get("exit_code") == 0 else "NO"]
+            + [c.get(k) for k in ("nonfinite_poses", "outage_s", "pos_rmse_mm", "pos_max_mm")]
+            + [c.get("pose_rate_fraction"), c.get("latency_ms_p99")]
+            + [(st.get("refused_payloads") or 0) + (st.get("refused_records") or 0)]
+            + [st.get("map_conflicts"), c.get("rss_mib_start"), c.get("rss_mib_end")]
+        )
+    head = ["cell", "node up", "non-finite poses", "outage s", "RMSE mm", "max mm",
+            "pose rate / nominal", "p99 latency ms", "refused", "map conflicts",
+            "RSS MiB before", "after"]  # fmt: skip
+    return (
+        f"## faults ({d['written']}, {d['seconds']:g} s flights, fault at {d['t_fault_s']:g} s)"
+        "\n\nErrors of the poses after the fault; the node with `--reorder-ms 0`.\n\n"
+        + _table(head, rows)
+    )
+
+
 def render() -> str:
     parts = [INTRO]
     for name, fn in (("fusion_accuracy", fusion_accuracy), ("robustness", robustness),
-                     ("fusion_speed", fusion_speed), ("transport", transport)):  # fmt: skip
+                     ("fusion_speed", fusion_speed), ("transport", transport),
+                     ("faults", faults)):  # fmt: skip
         d = _load(name)
         if d is not None:
             parts.append(fn(d))

@@ -43,6 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.imu import GRAVITY_M_S2
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation, time_order
 
 from .config import FusionConfig
@@ -88,20 +89,21 @@ class GraphInitializer:
     MAX_HYPOTHESES = 3
     LM_ITERATIONS = 100
 
+    #: an IMU sample beyond these says the agent moves (a first start then takes the
+    #: restart's parameters): rotation rate, and specific force off gravity
+    MOVING_RAD_S = 0.5
+    MOVING_M_S2 = 2.0
+
     def __init__(self, config: FusionConfig, restart: bool = False):
-        """``restart``: the agent may be moving fast (the filter lost it in flight): a
-        short first window (``restart_window_s``), wide velocity and motion sigmas."""
-        c = config
+        """``restart``, or an IMU sample that shows motion (a node that joins an agent in
+        flight): the agent may be moving fast, so a short first window
+        (``restart_window_s``) and wide velocity and motion sigmas; else the first
+        start's (``init_*``: a snapshot over 0.2 s of a 2 m/s, 200 deg/s flight is 0.4 m
+        and 40 degrees off, and its graphs cost seconds to fail)."""
         self.config = config
         self._models = models_for(config)
-        if restart:
-            self.window_s = c.restart_window_s
-            self.velocity_sigma = c.restart_velocity_sigma_m_s
-            self.motion_sigmas = (c.restart_motion_sigma_rad, c.restart_motion_sigma_m)
-        else:
-            self.window_s = c.init_window_s
-            self.velocity_sigma = c.init_velocity_sigma_m_s
-            self.motion_sigmas = (c.init_motion_sigma_rad, c.init_motion_sigma_m)
+        self.moving = False
+        self._params(restart)
         self.optical: list = []  # in time order
         self.imu: list[ImuSample] = []  # in time order
         self.result: InitialState | None = None
@@ -109,10 +111,24 @@ class GraphInitializer:
         self._next_try_s = -np.inf
         self.last_failure = ""
 
+    def _params(self, moving: bool) -> None:
+        c = self.config
+        self.moving = moving
+        if moving:
+            self.window_s = c.restart_window_s
+            self.velocity_sigma = c.restart_velocity_sigma_m_s
+            self.motion_sigmas = (c.restart_motion_sigma_rad, c.restart_motion_sigma_m)
+        else:
+            self.window_s = c.init_window_s
+            self.velocity_sigma = c.init_velocity_sigma_m_s
+            self.motion_sigmas = (c.init_motion_sigma_rad, c.init_motion_sigma_m)
+
     # -- feeding -------------------------------------------------------------------------
     def add(self, record) -> InitialState | None:
         """Take one record (any order); the start-up state once determined, else None."""
         if isinstance(record, ImuSample):
+            if not self.moving and self._shows_motion(record):
+                self._params(moving=True)
             _insort(self.imu, record)
         else:
             _insort(self.optical, record)
@@ -135,6 +151,12 @@ class GraphInitializer:
         held = [s for s in self.imu if s.t_s <= t]
         later = [r for r in self.imu + self.optical if r.t_s > t]
         return (held[-1] if held else None), sorted(later, key=time_order)
+
+    def _shows_motion(self, s: ImuSample) -> bool:
+        return bool(
+            np.linalg.norm(s.gyro_rad_s) > self.MOVING_RAD_S
+            or abs(np.linalg.norm(s.accel_m_s2) - GRAVITY_M_S2) > self.MOVING_M_S2
+        )
 
     def _slide(self) -> None:
         newest = max(r[-1].t_s for r in (self.optical, self.imu) if r)

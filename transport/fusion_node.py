@@ -64,6 +64,12 @@ _ACCEPTS = {
 }
 MAX_LEAD_S = 10.0  # a record this far ahead of the agent's newest is refused (a bad clock)
 MAX_BACK_S = 2.0  # ... or this far behind (no estimator takes it: the EKF's history is 0.5 s)
+REBASE_S = 0.5  # a new clock without a new session: records on it alone for this long
+
+
+def _clock() -> SourceClock:
+    """An agent's record clock: a new time base after 50 records and REBASE_S on it alone."""
+    return SourceClock(MAX_LEAD_S, MAX_BACK_S, rebase_after=50, rebase_s=REBASE_S)
 
 
 def pose_msg(t_s: float, nav, P: np.ndarray, flags: int = 0) -> codec.PoseMsg:
@@ -89,7 +95,7 @@ class Agent:
     track_t0_s: float = -np.inf  # the first pose time after the last (re)start
     withheld: int = 0  # poses not published: not converged yet, or lost
     #: its record times (:class:`~.clocks.SourceClock`): implausible ones are refused
-    clock: SourceClock = field(default_factory=lambda: SourceClock(MAX_LEAD_S, MAX_BACK_S))
+    clock: SourceClock = field(default_factory=lambda: _clock())
     #: new time bases, by cause: ``session`` (a new publisher session), ``clock`` (its
     #: times jumped for good without one); each restarts its estimator
     time_bases: Counter = field(default_factory=Counter)
@@ -276,7 +282,7 @@ class FusionNode:
         a.pending.clear()
         a.last_pose_t_s = -np.inf
         if cause != "clock":
-            a.clock = SourceClock(MAX_LEAD_S, MAX_BACK_S)
+            a.clock = _clock()
         if a.ekf is not None:
             self._restart_agent(a)
         log.warning("agent %s: new time base (%s); estimator restarted", a.name, cause)

@@ -134,3 +134,15 @@ def test_benchmarks_readme_is_what_the_results_give(script):
     """benchmarks/README.md is generated from benchmarks/results/ (report.py): a results
     file rerun without regenerating it fails here."""
     assert script("benchmarks/report.py").main(["--check"]) == 0
+
+
+def test_faults_benchmark_small_one_message_attacks(script):
+    """One live cell of the faults benchmark (a real node process, 6 s): the node stays up,
+    publishes no non-finite pose, counts the ten attacks, and its poses stay on the truth."""
+    mod = script("benchmarks/faults.py")
+    r = mod.run_cell("one-message attacks", 6.0)
+    assert r["node_alive"] and r["exit_code"] == 0 and r["nonfinite_poses"] == 0
+    st = r["status"]
+    assert st["refused_payloads"] == 5 and st["refused_records"] == 5
+    assert st["imu_out_of_range"] == 2 and st["estimator_failures"] == 0
+    assert r["pos_max_mm"] < 2.0 and r["outage_s"] < 0.05

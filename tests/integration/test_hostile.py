@@ -152,11 +152,15 @@ def _records(sc):
         yield ("imu" if type(r) is ImuSample else "ccd"), codec.encode(r)
 
 
-def test_a_rebooted_publisher_gives_converged_poses_within_a_second():
+def test_a_rebooted_publisher_gives_converged_poses_within_a_second(monkeypatch):
     """A device reboots: its clock starts again at 0. With a new session in its map the node
     restarts the agent at once; without one, the clock takes the new time base after
-    ``rebase_after`` records. Either way the first pose after it is within 10 mm, within
+    ``rebase_after`` records (and REBASE_S of wall time: 0 here, where records come as fast
+    as the loop takes them). Either way the first pose after it is within 10 mm, within
     1 s of record time; one stray record from another time base restarts nothing."""
+    import lumenpose.transport.fusion_node as fusion_node
+
+    monkeypatch.setattr(fusion_node, "REBASE_S", 0.0)
     before, after = (simulate(preset("walk", "ccd", 4.0), seed) for seed in (4, 5))
     doc = map_doc(before.layout, "ccd", before.config.imu, before.config.imu_semantics)
     prefix = "r" + os.urandom(4).hex()

@@ -37,6 +37,24 @@ def test_a_consistent_new_clock_becomes_the_time_base():
     assert c.rebases == 0 and c.newest_s == 100.0
 
 
+def test_a_burst_of_old_records_is_no_new_clock_but_a_reboot_is():
+    """Captured traffic replayed at once is thousands of old records in a row, in order, but
+    within milliseconds and between live ones; a rebooted device's are alone on the link."""
+    now = [0.0]
+    c = SourceClock(max_back_s=2.0, rebase_after=50, rebase_s=0.5, clock=lambda: now[0])
+    c.check(10.0)
+    for k in range(5000):  # 5 s of 1 kHz records, 8 s old, delivered in 50 ms
+        now[0] = 1e-5 * k
+        assert c.check(2.0 + 1e-3 * k) == BEHIND
+    assert c.check(10.001) is None and c.rebases == 0  # a live record: the streak is over
+    for k in range(600):  # a reboot: the old clock is silent, the new one alone for 0.6 s
+        now[0] = 1.0 + 1e-3 * k
+        why = c.check(1e-3 * k)
+        if why is None:
+            break
+    assert c.rebased and c.rebases == 1 and 0.5 <= now[0] - 1.0 < 0.51
+
+
 def test_rate_limited_log_says_how_many_lines_it_held(caplog):
     now = [0.0]
     log = RateLimitedLog(logging.getLogger("lumenpose.test"), 1.0, clock=lambda: now[0])

@@ -122,3 +122,25 @@ def test_without_imu_the_start_is_the_snapshot_at_rest():
     assert np.sqrt(init.P[3, 3]) >= cfg.init_motion_sigma_m
     s = sc.config.trajectory.state(init.t_s)
     assert np.linalg.norm(init.nav.pose().translation() - s.p_m) < cfg.init_motion_sigma_m
+
+
+def test_a_first_start_in_flight_is_seen_by_the_imu_and_takes_the_restart_parameters():
+    """A node that joins an agent in flight (2 m/s, 200 deg/s): its IMU shows the motion,
+    so the start-up takes the restart's short window and wide priors and starts within
+    0.2 s of records, on the truth; at rest it keeps the first start's."""
+    sc = simulate(preset("flight", "ccd", 4.5), seed=1)
+    cfg = FusionConfig.from_scenario(sc)
+    g = GraphInitializer(cfg)
+    init = None
+    for r in (r for r in sc.records if r.t_s >= 4.0):
+        init = g.add(r)
+        if init is not None:
+            break
+    assert g.moving and g.window_s == cfg.restart_window_s
+    assert init is not None and init.t_s < 4.2
+    s = sc.config.trajectory.state(init.t_s)
+    assert np.linalg.norm(init.nav.pose().translation() - s.p_m) < 2e-3
+    at_rest = GraphInitializer(cfg)
+    for r in sc.records[:100]:  # the first 0.1 s: still at rest
+        at_rest.add(r)
+    assert not at_rest.moving and at_rest.window_s == cfg.init_window_s
