@@ -130,7 +130,7 @@ def run_demo(args) -> int:
             procs += pubs
             print(
                 f"lumenpose demo: {args.duration:g} s flight at x{args.speed:g}, agents "
-                f"{', '.join(a for a, _, _ in AGENTS)}; log {log_path}",
+                f"{', '.join(a for a, _, _ in AGENTS)}; prefix {args.prefix}; log {log_path}",
                 flush=True,
             )
             last: dict[str, codec.PoseMsg] = {}

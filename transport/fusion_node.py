@@ -358,9 +358,12 @@ class FusionNode:
             # pose is published only when that time moves on
             t_now = a.ekf.t_now_s
             if t_now > a.last_pose_t_s:
-                pose = pose_msg(t_now, a.ekf.predict_now(), a.ekf.P)
-                if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
+                P = a.ekf.P
+                pose = pose_msg(t_now, a.ekf.predict_now(), P)
+                if not (np.isfinite(pose.p_m).all() and np.isfinite(P).all()):
                     raise FloatingPointError("the state is not finite")
+                if np.abs(P - P.T).max() > 1e-9 * np.abs(P).max():
+                    raise FloatingPointError("the covariance is not symmetric")
                 a.last_pose_t_s = t_now
                 flags = self._publishable(a, pose)
                 if flags is not None:

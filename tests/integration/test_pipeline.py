@@ -1,12 +1,14 @@
 """Multi-process tests on loopback: real zenoh sessions, real processes, real MCAP files.
 
-Each test uses its own key prefix and explicit tcp/127.0.0.1 endpoints with multicast
-scouting off, so parallel runs on one machine never see each other. Every process is
+Each test uses its own key prefix and explicit tcp/127.0.0.1 endpoints (multicast
+scouting is off by default), so parallel runs on one machine never see each other. Every process is
 bounded in time and reaped in ``finally``.
 """
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -564,3 +566,42 @@ def test_poses_after_the_last_truth_sample_are_not_scored_against_a_held_truth()
     held = ate(est, tf)
     assert abs(held.pos_max_m - 0.049) < 1e-9  # the last estimate, at 1.049 s
     assert ate(est, tf, t_max_s=t_truth[-1]).pos_max_m < 1e-9
+
+
+def _processes_with(word: str) -> list[int]:
+    """PIDs whose command line holds ``word``."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if word.encode() in f.read():
+                        pids.append(int(d))
+            except OSError:
+                continue
+    return pids
+
+
+def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
+    """SIGTERM to ``lumenpose demo`` mid-flight: its recorder, node and agents stop with it,
+    and it prints the accuracy of what was logged (exit 130), on a prefix of its own."""
+    out = tmp_path / "demo.out"
+    with open(out, "w") as f:
+        demo = subprocess.Popen(
+            [sys.executable, "-m", "lumenpose.transport.cli", "demo", "--duration", "20",
+             "--out", str(tmp_path / "o")],
+            stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+        )  # fmt: skip
+    try:
+        wait_until(lambda: " p=(" in out.read_text(), "the demo's first pose")
+        prefix = out.read_text().split("prefix ")[1].split(";")[0]
+        assert prefix.startswith("demo-") and len(_processes_with(prefix)) >= 4
+        demo.send_signal(signal.SIGTERM)
+        assert wait_done(demo, DEADLINE_S) == 130
+    finally:
+        if demo.poll() is None:
+            os.killpg(demo.pid, signal.SIGKILL)
+    text = out.read_text()
+    assert "interrupted" in text and "accuracy against ground truth" in text
+    assert "psd1" in text.split("accuracy against ground truth")[1]
+    assert _processes_with(prefix) == []  # every child gone with it
