@@ -104,6 +104,7 @@ def transport(d: dict) -> str:
         ["node median latency, ms", lr["node_ms_median"]],
         ["relay median latency, ms", lr["relay_ms_median"]],
         ["node work alone, records/s", d["ceiling"]["records_per_s"]],
+        ["... once the agent has started", d["ceiling"].get("steady_records_per_s")],
         ["agents, one node", d["agents_kept_up"]],
         ["agents, one node, IMU batched", d["agents_batched_kept_up"]],
         ["agents, two nodes", d["machine_agents_kept_up"]],

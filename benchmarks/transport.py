@@ -237,7 +237,9 @@ def latency_rounds(b: Bench, rounds: int, seconds: float) -> dict:
 def node_ceiling(seconds: float) -> dict:
     """The node's own work without the network: a FusionNode in this process fed from its
     queue (one CCD flight), poses put on a session nobody listens to. Records/s, and the
-    agents (1 kHz IMU + detections) that would make one core busy."""
+    agents (1 kHz IMU + detections) that would make one core busy; also the same once the
+    agent has started (``steady_*``: the start-up graph, a one-time cost of ~0.1 s, left
+    out)."""
     from lumenpose.transport.fusion_node import FusionNode, warm_up_estimators
 
     warm_up_estimators()  # as the node process does before it subscribes (kernels loaded)
@@ -253,15 +255,21 @@ def node_ceiling(seconds: float) -> dict:
             node.q.put((f"ceiling/a0/{kind}", codec.encode(r), time.monotonic()))
         n = node.q.qsize()
         t0 = time.perf_counter()
+        t_started, left = None, 0
         while node.step(0.0):
-            pass
+            a = node.agents.get("a0")
+            if t_started is None and a is not None and a.ekf is not None and a.ekf.initialized:
+                t_started, left = time.perf_counter(), node.q.qsize()
         wall = time.perf_counter() - t0
     per_agent = n / seconds
+    steady = left / (t0 + wall - t_started) if t_started else None
     return {
         "records": n,
         "wall_s": wall,
         "records_per_s": n / wall,
         "agents_per_core": n / wall / per_agent,
+        "steady_records_per_s": steady,
+        "steady_agents_per_core": steady / per_agent if steady else None,
     }
 
 
@@ -328,7 +336,9 @@ def main(argv=None) -> int:
     res["ceiling"] = ce = node_ceiling(sec)
     print(
         f"node work alone (no network, one core): {ce['records_per_s']:.0f} records/s = "
-        f"{ce['agents_per_core']:.1f} agents' worth (CCD flight, 1 kHz IMU + detections)"
+        f"{ce['agents_per_core']:.1f} agents' worth (CCD flight, 1 kHz IMU + detections); "
+        f"once started {ce['steady_records_per_s']:.0f} records/s = "
+        f"{ce['steady_agents_per_core']:.1f} agents"
     )
     counts = (1, 2, 4) if args.quick else (1, 2, 4, 8, 12, 16)
     res["agents"] = [run_agents(b, n, sec, ["fuse"], poses=False) for n in counts]

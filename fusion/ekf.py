@@ -66,7 +66,7 @@ from lumenpose.sensors.records import ImuSample
 from . import update
 from .adaptive import NoiseScale
 from .config import FusionConfig
-from .errors import LateRecordError, UnknownAnchorError
+from .errors import DuplicateRecordError, LateRecordError, UnknownAnchorError
 from .imu import (
     ImuCursor,
     epoch_transition,
@@ -608,6 +608,9 @@ class EkfEstimator:
             cp, records = self._history.rewind(record)
         except LateRecordError:
             self.counters.late_refused += 1
+            raise
+        except DuplicateRecordError:
+            self.counters.duplicates += 1
             raise
         self.x = cp.copy()  # a copy: the checkpoint stays as it was
         self._waiting.clear()  # they are in the history, after the checkpoint

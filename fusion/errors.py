@@ -17,6 +17,11 @@ class LateRecordError(LumenposeError, ValueError):
     """A record older than the estimator's history horizon (or its applied window)."""
 
 
+class DuplicateRecordError(LumenposeError, ValueError):
+    """A late record the estimator already holds (the same sensor, time and anchors):
+    captured traffic played again would otherwise be fused twice."""
+
+
 class UnknownAnchorError(LumenposeError, KeyError):
     """A record names an anchor/emitter id that is not in the layout."""
 
@@ -25,6 +30,7 @@ __all__ = [
     "DegenerateGeometryError",
     "InputError",
     "LateRecordError",
+    "DuplicateRecordError",
     "LumenposeError",
     "NotConvergedError",
     "UnknownAnchorError",

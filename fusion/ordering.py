@@ -22,7 +22,7 @@ from typing import Any
 
 from lumenpose.sensors.records import ImuSample, time_order
 
-from .errors import LateRecordError
+from .errors import DuplicateRecordError, LateRecordError
 
 
 class ReorderWindow:
@@ -107,7 +107,13 @@ class ReplayHistory:
         checkpoint with the late one, in time order. The checkpoints after it are dropped
         (the replay makes them again); the records stay in the history, the late one in its
         place. :class:`LateRecordError` if that checkpoint, or the records after it, are no
-        longer kept."""
+        longer kept; :class:`DuplicateRecordError` if the history holds it already."""
+        key = _identity(record)
+        for it in reversed(self._records):  # the late ones are near the end
+            if it[0] < record.t_s:
+                break
+            if _identity(it[-1]) == key:
+                raise DuplicateRecordError(f"record at t={record.t_s:.6f} s is held already")
         cps = self._checkpoints
         times = [c.t_s for c in cps]
         if type(record) is ImuSample:
@@ -134,3 +140,13 @@ class ReplayHistory:
         items.sort()
         self._records.extend(items)  # in time order, the late one in its place
         return cp, [it[-1] for it in items]
+
+
+def _identity(record) -> tuple:
+    """What makes two records the same reading: sensor kind, time, anchors."""
+    return (
+        type(record),
+        record.t_s,
+        getattr(record, "anchor_id", None),
+        tuple(getattr(record, "emitter_ids", ())),
+    )

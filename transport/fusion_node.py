@@ -72,6 +72,14 @@ def _clock() -> SourceClock:
     return SourceClock(MAX_LEAD_S, MAX_BACK_S, rebase_after=50, rebase_s=REBASE_S)
 
 
+def _check_covariance(P: np.ndarray) -> None:
+    """After an update: a covariance not finite or not symmetric is a failed estimator."""
+    if not np.isfinite(P).all():
+        raise FloatingPointError("the covariance is not finite")
+    if np.abs(P - P.T).max() > 1e-9 * np.abs(P).max():
+        raise FloatingPointError("the covariance is not symmetric")
+
+
 def pose_msg(t_s: float, nav, P: np.ndarray, flags: int = 0) -> codec.PoseMsg:
     """The POSE message of a ``gtsam.NavState`` with the ``[omega, p]`` block of its
     covariance ``P`` (6x6 or larger)."""
@@ -351,23 +359,25 @@ class FusionNode:
                 self._fuse_smoother(a, record)
                 return
             a.ekf.process(record)
-            if type(record) is not ImuSample or not a.ekf.initialized:
+            if not a.ekf.initialized:
+                return
+            if type(record) is not ImuSample:  # an update: its covariance checked
+                _check_covariance(a.ekf.P)
                 return
             # the pose is the EKF's newest state, stamped with its own time: after a late
             # sample (re-fused by a replay) that is a newer epoch's, not the sample's; a
             # pose is published only when that time moves on
             t_now = a.ekf.t_now_s
             if t_now > a.last_pose_t_s:
-                P = a.ekf.P
-                pose = pose_msg(t_now, a.ekf.predict_now(), P)
-                if not (np.isfinite(pose.p_m).all() and np.isfinite(P).all()):
-                    raise FloatingPointError("the state is not finite")
-                if np.abs(P - P.T).max() > 1e-9 * np.abs(P).max():
-                    raise FloatingPointError("the covariance is not symmetric")
                 a.last_pose_t_s = t_now
-                flags = self._publishable(a, pose)
-                if flags is not None:
-                    self._out.append((a, replace(pose, flags=flags), t_rx))
+                P = a.ekf.P
+                flags = self._publishable(a, t_now, float(np.sqrt(P[3, 3] + P[4, 4] + P[5, 5])))
+                if flags is None:
+                    return
+                pose = pose_msg(t_now, a.ekf.predict_now(), P, flags)
+                if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
+                    raise FloatingPointError("the state is not finite")
+                self._out.append((a, pose, t_rx))
         except LumenposeError as exc:
             a.refused_records += 1
             self.warn(logging.INFO, "record", "agent %s: record refused: %s", a.name, exc)
@@ -377,23 +387,23 @@ class FusionNode:
                       "restarted", a.name, type(exc).__name__, exc)  # fmt: skip
             self._restart_agent(a)
 
-    def _publishable(self, a: Agent, pose: codec.PoseMsg) -> int | None:
-        """The flags to publish ``pose`` with, or None to withhold it (counted): nothing
-        until the position sigma is under ``converged_m`` after a (re)start, nothing while
-        it is over ``lost_m``; ``DEGRADED`` in between, ``NEW_TRACK`` for the first
+    def _publishable(self, a: Agent, t_s: float, sigma_m: float) -> int | None:
+        """The flags to publish the pose at ``t_s`` with (``sigma_m``: its position sigma,
+        the root of the covariance's trace), or None to withhold it (counted): nothing
+        until the sigma is under ``converged_m`` after a (re)start, nothing while it is
+        over ``lost_m``; ``DEGRADED`` in between, ``NEW_TRACK`` for the first
         ``NEW_TRACK_S`` of a track."""
-        sigma_m = float(np.sqrt(np.trace(pose.cov[3:, 3:])))
         if not a.converged and sigma_m <= self.converged_m:
             a.converged = True
             if a.track_t0_s == -np.inf:
-                a.track_t0_s = pose.t_s
+                a.track_t0_s = t_s
         elif a.converged and sigma_m > self.lost_m:
             a.converged = False
         if not a.converged:
             a.withheld += 1
             return None
         flags = codec.DEGRADED if sigma_m > self.converged_m else 0
-        return flags | (codec.NEW_TRACK if pose.t_s < a.track_t0_s + NEW_TRACK_S else 0)
+        return flags | (codec.NEW_TRACK if t_s < a.track_t0_s + NEW_TRACK_S else 0)
 
     def _restart_agent(self, a: Agent) -> None:
         """A fresh estimator for ``a`` on its configuration: the start-up graph again."""

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from lumenpose.fusion.errors import LateRecordError
+from lumenpose.fusion.errors import DuplicateRecordError, LateRecordError
 from lumenpose.fusion.ordering import ReorderWindow, ReplayHistory
 from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
 
@@ -77,6 +77,44 @@ def test_replay_history_rewinds_to_the_checkpoint_before_the_late_record():
     assert cp.t_s == pytest.approx(0.94)
     with pytest.raises(LateRecordError, match="older than the history horizon"):
         h.rewind(_ccd(0.1))
+
+
+def test_a_record_held_already_is_a_duplicate_not_a_late_one():
+    """Captured traffic played again: a copy of a record the history holds is refused
+    (fused twice it would halve its variance); the same time on another anchor is not."""
+    h = ReplayHistory(history_s=0.5, keep_max_s=5.0)
+    for k in range(1, 51):
+        for r in (_imu(0.01 * k - 0.005), _ccd(0.01 * k)):
+            h.remember(r, r.t_s)
+        h.checkpoint(_Cp(0.01 * k), 0.01 * k)
+    with pytest.raises(DuplicateRecordError, match="held already"):
+        h.rewind(_ccd(0.45))
+    with pytest.raises(DuplicateRecordError):
+        h.rewind(_imu(0.445))
+    other = CcdDetection(0.45, 2, np.array([0.07, np.nan, -0.08, 0.07]))
+    cp, again = h.rewind(other)
+    assert cp.t_s == pytest.approx(0.45) and other in again
+
+
+def test_ekf_refuses_a_replayed_copy_and_its_state_is_unchanged():
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.sensors.scenario import preset, simulate
+
+    sc = simulate(preset("hover", "ccd", 1.5), seed=3)
+    ref, ekf = (EkfEstimator(FusionConfig.from_scenario(sc)) for _ in range(2))
+    ref.run(sc.records)
+    copies = [r for r in sc.records if isinstance(r, CcdDetection) and 1.2 < r.t_s < 1.3]
+    n = 0
+    for r in sc.records:
+        ekf.process(r)
+        if r.t_s > 1.4 and n < len(copies):  # the copies come back 0.1-0.2 s late
+            with pytest.raises(DuplicateRecordError):
+                ekf.process(copies[n])
+            n += 1
+    assert n == len(copies) > 5 and ekf.counters.duplicates == n
+    assert np.array_equal(ekf.P, ref.P) and np.array_equal(ekf.trajectory().p_m[-1],
+                                                           ref.trajectory().p_m[-1])  # fmt: skip
 
 
 def test_replay_history_keeps_records_back_to_the_oldest_checkpoint_after_a_blackout():
