@@ -57,8 +57,13 @@ def test_a_stated_sigma_30x_too_small_costs_accuracy_not_divergence(grid_flight_
     assert acc.nees_mean < 12.0  # within 2x the pose's 6 dof
     assert 300 < ekf.noise_scales["ccd"] < 3000  # ~ 30^2
     fixed = EkfEstimator(replace(cfg, adapt_noise=False))
-    bad = ate(fixed.run(sc.records), sc.truth_at, T0, T1)
-    assert bad.pos_rmse_m > 10 * acc.pos_rmse_m or fixed.counters.resets > 0
+    for r in sc.records:  # until its first restart: what follows is more of the same
+        fixed.process(r)
+        if fixed.counters.resets:
+            break
+    else:
+        bad = ate(fixed.trajectory(), sc.truth_at, T0, T1)
+        assert bad.pos_rmse_m > 10 * acc.pos_rmse_m
 
 
 def test_a_stated_imu_scale_error_keeps_the_filter_consistent():
