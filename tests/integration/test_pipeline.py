@@ -519,7 +519,7 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     from lumenpose.transport.anchors import map_doc
     from lumenpose.transport.fusion_node import FusionNode
 
-    sc = simulate(preset("flight", "ccd", 4.0), seed=2)
+    sc = simulate(preset("flight", "ccd", 3.0), seed=2)
     doc = codec.encode_json(
         codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
     )
