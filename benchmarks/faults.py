@@ -79,10 +79,10 @@ def _rss_mib(pid: int) -> float | None:
 class Cell:
     """One run: the node, this publisher, the collected poses and statuses."""
 
-    def __init__(self, b: Bench, seconds: float, node_args=()):
-        self.b, self.seconds, self.node_args = b, seconds, list(node_args)
-        self.sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
-        self.doc = map_doc(self.sc.layout, "ccd", self.sc.config.imu, self.sc.config.imu_semantics)
+    def __init__(self, b: Bench, seconds: float, node_args=(), sensor: str = "ccd"):
+        self.b, self.seconds, self.node_args, self.sensor = b, seconds, list(node_args), sensor
+        self.sc = simulate(preset("flight", sensor, seconds + 1.0), 1)
+        self.doc = map_doc(self.sc.layout, sensor, self.sc.config.imu, self.sc.config.imu_semantics)
         self.poses: list[tuple[float, codec.PoseMsg]] = []  # (wall time received, pose)
         self.status: dict = {}
         self.node_status: dict = {}
@@ -119,7 +119,7 @@ class Cell:
             f"{p}/_node/fuse/*/status",
             lambda m: self.node_status.update(codec.decode(m.payload.to_bytes())),
         )
-        self.pubs = {k: s.declare_publisher(f"{p}/a1/{k}") for k in ("imu", "ccd", "anchors")}
+        self.pubs = {k: s.declare_publisher(f"{p}/a1/{k}") for k in ("imu", self.sensor, "anchors")}
         self.s = s
 
     def start_node(self):
@@ -149,7 +149,7 @@ class Cell:
                 time.sleep(wait)
             if offset_s:
                 r = _shift(r, offset_s)
-            kind = "imu" if type(r) is ImuSample else "ccd"
+            kind = "imu" if type(r) is ImuSample else self.sensor
             if kind == "imu":
                 with self.lock:
                     self.sent[round(r.t_s, 6)] = time.perf_counter()
@@ -255,14 +255,14 @@ def _inject(cell: Cell, sc, t: float) -> None:
         cell.put(kind, payload)
 
 
-def run_cell(name: str, seconds: float) -> dict:
+def run_cell(name: str, seconds: float, sensor: str = "ccd") -> dict:
     b = Bench()
     anchors_file = None
     node_args = ["--reorder-ms", "0"]  # latency: the node's own (the 50 ms window adds 50)
     if name == "shifted map first, --anchors":
         anchors_file = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
         node_args += ["--anchors", anchors_file.name]
-    cell = Cell(b, seconds, node_args)
+    cell = Cell(b, seconds, node_args, sensor)
     if anchors_file is not None:
         json.dump(cell.doc, anchors_file)
         anchors_file.close()
@@ -293,7 +293,7 @@ def run_cell(name: str, seconds: float) -> dict:
             extra["outage_s"] = cell.poses[0][0] - cell.t_ready if cell.poses else None
         elif name == "reboot, clock at 0":
             w = cell.play(sc.records, 0.0, T_FAULT_S, wall0)
-            second = simulate(preset("flight", "ccd", seconds), 2)
+            second = simulate(preset("flight", sensor, seconds), 2)
             cell.session = "s2"
             with cell.lock:
                 cell.sent.clear()  # the new clock's times are the old one's again
@@ -320,7 +320,7 @@ def run_cell(name: str, seconds: float) -> dict:
 
             def replay_all() -> None:
                 for r in capture:
-                    cell.put("imu" if type(r) is ImuSample else "ccd", codec.encode(r))
+                    cell.put("imu" if type(r) is ImuSample else sensor, codec.encode(r))
 
             burst = threading.Thread(target=replay_all)
             burst.start()
@@ -343,9 +343,10 @@ def run_cell(name: str, seconds: float) -> dict:
                 _inject(cell, sc, T_FAULT_S)
             cell.play(sc.records, T_FAULT_S, seconds, w)
         extra.update(cell.finish())
-    return {"cell": name, **_metrics(cell, segments, window, extra)}
+    return {"cell": name, "sensor": sensor, **_metrics(cell, segments, window, extra)}
 
 
+PSD_CELLS = ("baseline", "reboot, clock at 0", "restart, clock continuing", "late join")
 CELLS = (
     "baseline",
     "one-message attacks",
@@ -364,19 +365,27 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=12.0)
     ap.add_argument("--only", nargs="*", help="cells to run (names as in the table)")
+    ap.add_argument(
+        "--psd",
+        nargs="*",
+        default=list(PSD_CELLS),
+        help="cells also run on the PSD flight (one emitter at a time is not covered)",
+    )
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     rows = []
-    for name in CELLS:
+    runs = [(n, "ccd") for n in CELLS] + [(n, "psd") for n in args.psd]
+    for name, sensor in runs:
         if args.only and name not in args.only:
             continue
-        r = run_cell(name, args.seconds)
+        r = run_cell(name, args.seconds, sensor)
         rows.append(r)
         print(json.dumps(r), flush=True)
     header = ["cell", "up", "non-finite", "outage s", "RMSE mm", "max mm", "pose rate",
               "p99 ms", "refused", "conflicts", "time bases", "RSS MiB"]  # fmt: skip
     table = [
-        [r["cell"], "yes" if r.get("node_alive") and r.get("exit_code") == 0 else "NO",
+        [f"{r['cell']} ({r['sensor']})",
+         "yes" if r.get("node_alive") and r.get("exit_code") == 0 else "NO",
          r.get("nonfinite_poses"), r.get("outage_s"), r.get("pos_rmse_mm"), r.get("pos_max_mm"),
          r.get("pose_rate_fraction"), r.get("latency_ms_p99"),
          (r["status"]["refused_payloads"] or 0) + (r["status"]["refused_records"] or 0)

@@ -118,7 +118,8 @@ def faults(d: dict) -> str:
     for c in d["cells"]:
         st = c.get("status", {})
         rows.append(
-            [c["cell"], "yes" if c.get("node_alive") and c.get("exit_code") == 0 else "NO"]
+            [f"{c['cell']} ({c.get('sensor', 'ccd')})"]
+            + ["yes" if c.get("node_alive") and c.get("exit_code") == 0 else "NO"]
             + [c.get(k) for k in ("nonfinite_poses", "outage_s", "pos_rmse_mm", "pos_max_mm")]
             + [c.get("pose_rate_fraction"), c.get("latency_ms_p99")]
             + [(st.get("refused_payloads") or 0) + (st.get("refused_records") or 0)]
