@@ -16,6 +16,7 @@ import logging
 import os
 import pickle
 import queue
+import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
@@ -47,6 +48,7 @@ log = logging.getLogger("lumenpose")
 EKF_REORDER_MS = 50.0
 FIXED_LAG_REORDER_MS = 300.0
 _ZERO6 = np.zeros((6, 6))
+_HEADER = codec.MAGIC + bytes([codec.VERSION])  # every lumenpose payload starts so
 PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
 QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
 MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
@@ -169,6 +171,10 @@ class FusionNode:
         self.counts: Counter[str] = Counter()
         self.started_s = time.monotonic()
         self._node_pub = None
+        #: payloads refused in the zenoh thread, by agent name ("": beyond max_agents names)
+        self._door: Counter[str] = Counter()
+        self._door_lock = threading.Lock()
+        self._door_logged = 0
         self.latency: deque[float] = deque(maxlen=5000)  # the status's window
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
@@ -177,11 +183,19 @@ class FusionNode:
             for k in (*RECORD_KINDS, "anchors")
         ]
 
-    def _on_sample(self, sample) -> None:  # zenoh thread: no work here
+    def _on_sample(self, sample) -> None:  # zenoh thread: next to no work here
+        payload = sample.payload.to_bytes()
+        if payload[:3] != _HEADER:  # not a lumenpose message: refused at the door, so that
+            # a flood of noise costs the loop nothing (counted per agent, logged by status)
+            name = agent_of(self.prefix, str(sample.key_expr))[0]
+            with self._door_lock:  # by agent name, for at most max_agents names
+                known = name in self._door or len(self._door) <= self.max_agents
+                self._door[name if known else ""] += 1
+            return
         if self.q.qsize() >= QUEUE_MAX:  # the loop is far behind: drop, never grow
             self.counts["queue_dropped"] += 1
             return
-        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+        self.q.put((str(sample.key_expr), payload, time.monotonic()))
 
     def _agent(self, name: str) -> Agent | None:
         a = self.agents.get(name)
@@ -460,7 +474,7 @@ class FusionNode:
             "agent": a.name,
             "records": a.records,
             "received": a.received,
-            "refused_payloads": a.refused_payloads,
+            "refused_payloads": a.refused_payloads + self._door[a.name],
             "refused_records": a.refused_records,
             "estimator_failures": a.estimator_failures,
             "map_hash": a.map_hash,
@@ -510,6 +524,7 @@ class FusionNode:
             "records_without_map": sum(len(a.pending) for a in waiting),
             "max_agents": self.max_agents,
             "queued": self.q.qsize(),
+            "refused_other_agents": self._door[""],  # names beyond max_agents
             "log_lines_held": sum(self.warn.held.values()),
             **{k: self.counts[k] for k in NODE_COUNTS},
         }
@@ -526,6 +541,12 @@ class FusionNode:
 
     def publish_status(self) -> None:
         now, latency_ms = time.monotonic(), self._latency_ms()  # once, not per agent
+        with self._door_lock:
+            door = sum(self._door.values())
+        if door > self._door_logged:
+            log.warning("%d payloads that are no lumenpose message refused in the last second",
+                        door - self._door_logged)  # fmt: skip
+            self._door_logged = door
         self.expire_idle(now)
         for a in self.agents.values():
             if a.ekf is None:
