@@ -313,12 +313,7 @@ class EkfEstimator:
         """A sample beyond the IMU's measurement range (``ImuSpec.gyro_range_rad_s``,
         ``accel_range_m_s2``) is clipped or corrupt: refused (``InputError``), counted."""
         imu = self.config.imu
-        if (
-            max(abs(s.gyro_rad_s[0]), abs(s.gyro_rad_s[1]), abs(s.gyro_rad_s[2]))
-            > imu.gyro_range_rad_s
-            or max(abs(s.accel_m_s2[0]), abs(s.accel_m_s2[1]), abs(s.accel_m_s2[2]))
-            > imu.accel_range_m_s2
-        ):
+        if not imu.in_range(s.gyro_rad_s, s.accel_m_s2):
             self.counters.out_of_range += 1
             raise InputError(
                 f"IMU sample at t={s.t_s} beyond the IMU's range "

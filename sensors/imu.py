@@ -47,6 +47,13 @@ class ImuSpec:
     gyro_range_rad_s: float = 2000.0 * _DEG
     accel_range_m_s2: float = 24.0 * _G0
 
+    def in_range(self, gyro_rad_s, accel_m_s2) -> bool:
+        """Every axis of a (finite) sample within the measurement ranges."""
+        return bool(
+            np.max(np.abs(gyro_rad_s)) <= self.gyro_range_rad_s
+            and np.max(np.abs(accel_m_s2)) <= self.accel_range_m_s2
+        )
+
     @classmethod
     def bmi088(cls) -> ImuSpec:
         """Consumer MEMS (Bosch BMI088, datasheet BST-BMI088-DS001): gyro rate noise

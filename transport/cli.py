@@ -20,6 +20,8 @@ import sys
 import time
 import traceback
 
+import zenoh
+
 from lumenpose.sensors.errors import LumenposeError
 
 from .. import __version__
@@ -318,7 +320,7 @@ def main(argv=None) -> int:
         return _run(argv)
     except KeyboardInterrupt:
         return 130
-    except (LumenposeError, zenoh_error()) as exc:  # bad input, usage, or an endpoint
+    except (LumenposeError, zenoh.ZError) as exc:  # bad input, usage, or an endpoint
         msg = str(exc)
         if not isinstance(exc, LumenposeError):  # zenoh's, less the Rust source locations
             msg = f"zenoh session: {zenoh_message(exc)}"
@@ -335,12 +337,6 @@ def main(argv=None) -> int:
         msg = f"lumenpose: internal error: {type(exc).__name__}: {exc}"
         print(msg + ("" if verbose else " (-v for the traceback)"), file=sys.stderr)
         return 1
-
-
-def zenoh_error() -> type:
-    import zenoh
-
-    return zenoh.ZError
 
 
 def _run(argv: list[str]) -> int:

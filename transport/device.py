@@ -400,10 +400,8 @@ class DevicePipeline:
         t = msg.t0_s if kind == "raw/psd" else msg.t_s
         why = self.clocks[kind].check(t)
         if why is None and kind == "imu" and self.imu is not None:
-            lim = (self.imu.gyro_range_rad_s, self.imu.accel_range_m_s2)
-            for v, top in zip((msg.gyro_rad_s, msg.accel_m_s2), lim, strict=True):
-                if not np.all(np.abs(v) <= top):
-                    why = "beyond the IMU's range"
+            if not self.imu.in_range(msg.gyro_rad_s, msg.accel_m_s2):
+                why = "beyond the IMU's range"
         if why is not None:
             self.counters.implausible += 1
             self.warn(logging.WARNING, "implausible", "device %s record at t = %r dropped: %s",

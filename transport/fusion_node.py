@@ -105,7 +105,7 @@ class Agent:
     track_t0_s: float = -np.inf  # the first pose time after the last (re)start
     withheld: int = 0  # poses not published: not converged yet, or lost
     #: its record times (:class:`~.clocks.SourceClock`): implausible ones are refused
-    clock: SourceClock = field(default_factory=lambda: _clock())
+    clock: SourceClock = field(default_factory=_clock)
     #: new time bases, by cause: ``session`` (a new publisher session), ``clock`` (its
     #: times jumped for good without one); each restarts its estimator
     time_bases: Counter = field(default_factory=Counter)
@@ -167,7 +167,7 @@ class FusionNode:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.warn = RateLimitedLog(log)
         #: node-wide: ``queue_dropped``, ``agents_refused`` (over ``max_agents``),
-        #: ``agents_expired``, ``refused_keys`` (not an agent's key)
+        #: ``agents_expired`` (NODE_COUNTS)
         self.counts: Counter[str] = Counter()
         self.started_s = time.monotonic()
         self._node_pub = None
