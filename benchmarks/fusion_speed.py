@@ -130,6 +130,9 @@ def filterpy_plain_update(n: int = 20000) -> float:
     return n / (time.perf_counter() - t0)
 
 
+POSE_COLS = np.arange(6)
+
+
 def update_costs(n: int = 20000, k: int = 2) -> dict:
     """The filter's compiled rank-k Joseph update (``lumenpose.fusion.update.joseph_update``) beside
     filterpy's functional ``kalman.update`` on the same inputs (k pose-only rows)."""
@@ -140,11 +143,13 @@ def update_costs(n: int = 20000, k: int = 2) -> dict:
     H[:, :6] = rng.normal(size=(k, 6))
     H6 = np.ascontiguousarray(H[:, :6])
     R, y, x0 = np.eye(k) * 1e-12, rng.normal(size=k) * 1e-6, np.zeros(15)
-    update.joseph_update(P, H6, y, R)  # compiled (or loaded from the cache) before timing
+    update.joseph_update(
+        P, H6, POSE_COLS, y, R
+    )  # compiled (or loaded from the cache) before timing
     out = {"rows": k}
     for name, fn in (
         ("filterpy_us", lambda: kalman.update(x0, P, y, R, H)),
-        ("compiled_us", lambda: update.joseph_update(P, H6, y, R)),
+        ("compiled_us", lambda: update.joseph_update(P, H6, POSE_COLS, y, R)),
     ):
         t0 = time.perf_counter()
         for _ in range(n):

@@ -69,8 +69,8 @@ def _motion(name: str, duration: float, **kw) -> ScenarioConfig:
     return preset(name, "ccd", duration, **kw)
 
 
-#: cell name -> (motion, scenario overrides)
-CELLS: dict[str, tuple[str, dict]] = {
+#: cell name -> (motion, scenario overrides[, FusionConfig overrides])
+CELLS: dict[str, tuple] = {
     "paper flight 1k": ("flight", {}),
     "paper flight 200 inst": ("flight", INST200),
     "paper flight 100 inst": ("flight", {"imu_rate_hz": 100.0, "imu_semantics": INSTANTANEOUS}),
@@ -89,6 +89,9 @@ CELLS: dict[str, tuple[str, dict]] = {
     ),
     "paper flight 200 anchors 2 mm": ("flight", {**INST200, "anchor_error_m": 2e-3}),
     "paper flight 200 clock 5 ms": ("flight", {**INST200, "clock_offset_s": 5e-3}),
+    "paper flight 200 clock 5 ms, td state": (
+        "flight", {**INST200, "clock_offset_s": 5e-3}, {"estimate_time_offset": True}
+    ),
     "grid flight 200 mocap": (
         "flight", {**INST200, **GRID, "pose_jitter_m": 0.5e-3, "pose_jitter_rad": np.deg2rad(0.1)}
     ),
@@ -128,10 +131,10 @@ def _stats(tr, truth, t_max: float) -> dict:
 
 
 def run_cell(name: str, duration: float, seed: int = 1, smoothers: bool = True) -> dict:
-    motion, kw = CELLS[name]
+    motion, kw, *fusion = CELLS[name]
     sc_cfg = _motion(motion, duration, **kw)
     sc = simulate_scenario(sc_cfg, seed)
-    cfg = FusionConfig.from_scenario(sc, **_stated(name, sc_cfg))
+    cfg = FusionConfig.from_scenario(sc, **_stated(name, sc_cfg), **(fusion[0] if fusion else {}))
     t_max = duration - 0.1
     matched = replace(  # the same flight as its model states it: the bounds' scenario
         sc_cfg,
@@ -162,7 +165,10 @@ def run_cell(name: str, duration: float, seed: int = 1, smoothers: bool = True) 
         r["ratio_bound"] = r.get("pos_rmse_mm", np.nan) / r["bound_mm"]
         r["max_over_rmse"] = r.get("pos_max_mm", np.nan) / r.get("pos_rmse_mm", np.nan)
     c = ekf.counters
+    td_s, td_sigma_s = ekf.time_offset_s
     return {
+        "ekf_time_offset_ms": td_s * 1e3,
+        "ekf_time_offset_sigma_ms": td_sigma_s * 1e3,
         "cell": name,
         "detections_per_s": sum(1 for r in sc.records if not isinstance(r, ImuSample)) / duration,
         "longest_data_gap_s": _data_gap_s(sc.records, T_MIN),

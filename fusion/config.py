@@ -45,6 +45,10 @@ class FusionConfig:
     reset_after_rejects: int = 40  # consecutive gate rejects: evidence of divergence ...
     divergence_s: float = 0.5  # ... once the run has lasted this long
     restart_holdoff_s: float = 2.0  # no divergence declared this soon after a (re)start
+    estimate_time_offset: bool = False  # the optical-IMU time offset as a 16th state
+    time_offset_s: float = 0.0  # a reading stamped t was taken at t + this (IMU clock)
+    time_offset_sigma_s: float = 0.01  # ... its prior sigma, when estimated
+    time_offset_walk_s_sqrt_s: float = 1e-5  # ... and its random walk
     adapt_noise: bool = True  # each sensor's noise scale follows its innovations
     noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
     noise_scale_max: float = 1e6  # of the variance: a sigma up to 1000x the stated one

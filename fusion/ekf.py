@@ -33,6 +33,21 @@ anchor's error correlating the rows as it should; iterated (IEKF) while the prio
 The error state is injected, ``x <- x [+] dx`` (``Pose3.retract``, velocity and bias
 added), and reset to zero.
 
+Optical-IMU time offset (``FusionConfig.estimate_time_offset``; OpenVINS's camera-IMU
+``t_d``). A 16th error state ``td``: a reading stamped ``t`` was taken at ``t + td`` on the
+IMU's clock. The epoch stays at the stamp; the reading is predicted at the pose there,
+extrapolated by ``td`` on the IMU's rates (:meth:`EkfEstimator._reading_pose`),
+
+    R' = R Exp(omega td + omega' td^2 / 2),   p' = p + v td + a td^2 / 2,
+
+``omega`` the bias-corrected gyro and ``omega'`` its slope, as the IMU integration takes
+them (:class:`~lumenpose.fusion.imu.ImuCursor`), ``a = R (f - b_a) + g``; its Jacobian
+``J`` maps the error state ``[dtheta, dp, dv, dtd]`` to the reading pose's tangent, so a
+model's rows ``H6`` become ``H6 J``, and the one sample's noise is added to ``R``. ``td``
+is a random walk (``time_offset_walk_s_sqrt_s``) from a prior ``N(time_offset_s,
+time_offset_sigma_s^2)``; a restart keeps the estimate, with the prior's sigma. The
+smoothers take ``time_offset_s`` as given (0 by default): no state for it.
+
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
 sigma too small costs accuracy in proportion, not divergence.
@@ -65,6 +80,7 @@ from filterpy import kalman
 from scipy.stats import chi2
 
 from lumenpose.sensors.errors import InputError, LumenposeError
+from lumenpose.sensors.frames import skew
 from lumenpose.sensors.records import ImuSample
 
 from . import update
@@ -84,7 +100,9 @@ from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
 from .startup import GraphInitializer, InitialState
 
-_ZERO15 = np.zeros(15)
+_POSE_COLS = np.arange(6)  # the error-state columns an optical row measures ...
+_POSE_V_COLS = np.arange(9)  # ... with a known time offset: the pose and the velocity
+_POSE_DT_COLS = np.r_[0:9, 15]  # ... with an estimated one: and the offset
 
 
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
@@ -145,12 +163,13 @@ class FilterState:
     t_started_s: float  # the (re)start's time: no divergence is declared in its hold-off
     consecutive_rejects: int = 0
     t_first_reject_s: float = math.inf  # the run of rejects began here
+    td_s: float = 0.0  # the optical-IMU time offset (the 16th state, when estimated)
 
     def copy(self) -> FilterState:
         return FilterState(
             self.t_s, self.nav, self.bias, self.P, self.imu.copy(),
             {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
-            self.consecutive_rejects, self.t_first_reject_s,
+            self.consecutive_rejects, self.t_first_reject_s, self.td_s,
         )  # fmt: skip
 
 
@@ -183,6 +202,13 @@ class EkfEstimator:
             2: chi2.ppf(config.gate_probability, 2),
         }
         self._models = models_for(config)  # record type -> its measurement model
+        self._n = 16 if config.estimate_time_offset else 15  # error-state dimension
+        if config.estimate_time_offset:
+            self._cols = _POSE_DT_COLS
+        else:
+            self._cols = _POSE_V_COLS if config.time_offset_s != 0.0 else _POSE_COLS
+        self._zero = np.zeros(self._n)
+        self._td_s = config.time_offset_s  # kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
         #: called with a late record and the number of records its replay would re-fuse,
@@ -295,7 +321,9 @@ class EkfEstimator:
             for m in self._models.values()
         }
         P = np.array(init.P, dtype=float)
-        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t)
+        if self._n == 16:
+            P = _embed(P, self.config.time_offset_sigma_s**2)
+        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t, td_s=self._td_s)
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
         self._t_last = t
         self._diverged: str | None = None  # the cause, once there is evidence
@@ -311,6 +339,14 @@ class EkfEstimator:
         if c.adapt_noise:
             scale.value = min(max(1.0, value), c.noise_scale_max)
         return scale
+
+    @property
+    def time_offset_s(self) -> tuple[float, float]:
+        """``(td, sigma)``: the optical-IMU time offset estimate and its sigma, s (``(the
+        configured td, 0)`` when it is not estimated)."""
+        if self._n == 15 or not self.initialized:
+            return self._td_s, 0.0
+        return self.x.td_s, math.sqrt(self.x.P[15, 15])
 
     @property
     def noise_scales(self) -> dict[str, float]:
@@ -458,21 +494,78 @@ class EkfEstimator:
             held = min(1.0, gap_s / self._pim.deltaTij())
             F[0:9, 9:15] *= 1.0 - held
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
-        _, self.x.P = kalman.predict(_ZERO15, self.x.P, F, Q)  # filterpy: F P F^T + Q
+        if self._n == 16:  # td: a random walk, not moved by the IMU
+            walk = c.time_offset_walk_s_sqrt_s
+            F, Q = _embed(F, 1.0), _embed(Q, walk * walk * self._pim.deltaTij())
+        _, self.x.P = kalman.predict(self._zero, self.x.P, F, Q)  # filterpy: F P F^T + Q
         self.x.nav = nav_j
         self.x.t_s = t_s
         self._pim.resetIntegrationAndSetBias(self.x.bias)
 
     # -- updates -------------------------------------------------------------------------
-    def _pose_rt(self) -> tuple[np.ndarray, np.ndarray]:
-        pose = self.x.nav.pose()
-        return pose.rotation().matrix(), pose.translation()
+    def _reading_pose(self, nav: gtsam.NavState, td_s: float):
+        """``(R', p', J)``: the body pose a reading stamped at the epoch was taken at, and
+        ``J`` (6 x len(cols)), the derivative of its tangent by the error state's columns
+        ``cols``. With no time offset (not estimated, configured 0) it is the epoch's pose,
+        ``J = None`` (I).
+
+        With one, the pose ``td`` later on the IMU's rates (module docstring), to first
+        order in the error state ``d = [dtheta, dp, dv, dtd]`` (``C = R^T R' = Exp(phi)``,
+        ``J_r`` its right Jacobian, ``f_b = f - b_a``):
+
+            dtheta' = C^T dtheta + J_r(phi) (omega + omega' td) dtd
+            dp'     = C^T dp - (td^2 / 2) C^T [f_b]x dtheta + td R'^T dv + R'^T (v + a td) dtd
+
+        (the biases' terms, ``-td`` times their error, are left out: ``< 1e-6`` of a
+        reading for ``|td| <= 10 ms``). The rates are one sample's, noisy: see
+        :meth:`_extrapolation_covariance`."""
+        pose = nav.pose()
+        R, p = pose.rotation().matrix(), pose.translation()
+        if len(self._cols) == 6:
+            return R, p, None
+        cur, bias = self.x.imu, self.x.bias
+        f, w, w_dot = cur.rate if cur.rate is not None else (cur.accel, cur.gyro, np.zeros(3))
+        omega = w - bias.gyroscope()
+        v = nav.velocity()
+        f_b = f - bias.accelerometer()
+        a = R @ f_b + self.params.n_gravity
+        phi = omega * td_s + 0.5 * td_s * td_s * w_dot
+        C = gtsam.Rot3.Expmap(phi).matrix()
+        R1 = R @ C
+        p1 = p + v * td_s + 0.5 * td_s * td_s * a
+        J = np.zeros((6, 10))
+        J[0:3, 0:3] = C.T
+        J[3:6, 0:3] = (-0.5 * td_s * td_s) * C.T @ skew(f_b)
+        J[3:6, 3:6] = C.T
+        J[3:6, 6:9] = td_s * R1.T
+        J[0:3, 9] = gtsam.Rot3.ExpmapDerivative(phi) @ (omega + w_dot * td_s)
+        J[3:6, 9] = R1.T @ (v + a * td_s)
+        return R1, p1, J[:, : len(self._cols)]
+
+    def _extrapolation_covariance(self, td_s: float) -> np.ndarray:
+        """The covariance (6 x 6, reading pose tangent) the sample's white noise gives the
+        extrapolation by ``td``: ``td^2`` times the gyro's per-sample variance ``N_g^2 /
+        dt`` (``N_g`` the noise density, ``dt`` the sample interval), and ``(td^2 / 2)^2``
+        times the accelerometer's. At 200 Hz and ``td`` = 5 ms a BMI088-class gyro gives
+        ~2e-5 rad: more than a 1 um reading resolves at a metre."""
+        dt = self.x.imu.interval_s
+        if not dt > 0.0:
+            dt = self.config.imu_gap_s
+        imu = self.config.imu
+        var_rot = (td_s * imu.gyro_noise_rad_s_rthz) ** 2 / dt
+        var_pos = (0.5 * td_s * td_s * imu.accel_noise_m_s2_rthz) ** 2 / dt
+        return np.diag([var_rot] * 3 + [var_pos] * 3)
 
     def _update(self, model, record, scale: NoiseScale | None) -> None:
-        """The record's rows (its model's :meth:`ekf_rows`): each block gated on its own,
-        the blocks that pass in one Joseph update, ``R`` times the sensor's noise
-        ``scale``. Sets the epoch's accepted mask."""
-        rows = model.ekf_rows(record, *self._pose_rt())
+        """The record's rows (its model's :meth:`ekf_rows`, at the reading's pose): each
+        block gated on its own, the blocks that pass in one Joseph update, ``R`` times the
+        sensor's noise ``scale``. Sets the epoch's accepted mask."""
+        R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
+        rows = model.ekf_rows(record, R1, p1)
+        if J is not None:
+            td = self.x.td_s
+            rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
+            rows.H = rows.H @ J
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -490,13 +583,13 @@ class EkfEstimator:
         which every block's NIS then updates); rejects are counted, and a run of them
         lasting ``divergence_s`` after the start's hold-off declares divergence. Update:
         the blocks that pass, in one Joseph form
-        (:func:`lumenpose.fusion.update.joseph_update`; the rows are ``[H, 0]``: optical
-        readings measure the pose alone)."""
+        (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
+        columns ``self._cols``: optical readings measure the pose, and the time offset)."""
         dof = rows.dof
         y = rows.z - rows.h
         lam = 1.0 if scale is None else scale.value
         Rm = rows.R if lam == 1.0 else lam * rows.R
-        nis = update.block_nis(self.x.P, rows.H, y, Rm, dof)
+        nis = update.block_nis(self.x.P, rows.H, self._cols, y, Rm, dof)
         ratios = nis / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
@@ -550,13 +643,16 @@ class EkfEstimator:
         z, h, H = pick(rows.z), pick(rows.h), pick(rows.H)
         Rm = R if idx is None else R[np.ix_(idx, idx)]
         iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
-        P0 = self.x.P
-        dx, self.x.P = update.joseph_update(P0, H, z - h, Rm)
+        P0, cols = self.x.P, self._cols
+        dx, self.x.P = update.joseph_update(P0, H, cols, z - h, Rm)
         for _ in range(1, self.config.iterations_max if iterate else 1):
-            pose = self._retract(dx)[0].pose()
-            h, H = map(pick, rows.repredict(pose.rotation().matrix(), pose.translation()))
-            h = h - H @ dx[0:6]  # the prediction at the prior mean, linearised at dx
-            new, self.x.P = update.joseph_update(P0, H, z - h, Rm)
+            nav, _, td = self._retract(dx)
+            R1, p1, J = self._reading_pose(nav, td)
+            h, H = map(pick, rows.repredict(R1, p1))
+            if J is not None:
+                H = H @ J
+            h = h - H @ dx[cols]  # the prediction at the prior mean, linearised at dx
+            new, self.x.P = update.joseph_update(P0, H, cols, z - h, Rm)
             step, dx = new - dx, new
             if np.abs(step[0:6]).max() < 1e-7:
                 break
@@ -568,13 +664,17 @@ class EkfEstimator:
         return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
 
     def _retract(self, dx: np.ndarray):
+        """``(nav, bias, td) = x [+] dx``."""
         pose = self.x.nav.pose().retract(dx[0:6])
-        return gtsam.NavState(pose, self.x.nav.velocity() + dx[6:9]), self.x.bias.retract(dx[9:15])
+        nav = gtsam.NavState(pose, self.x.nav.velocity() + dx[6:9])
+        td = self.x.td_s + dx[15] if self._n == 16 else self.x.td_s
+        return nav, self.x.bias.retract(dx[9:15]), td
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
-        self.x.nav, self.x.bias = self._retract(dx)
+        self.x.nav, self.x.bias, self.x.td_s = self._retract(dx)
+        self._td_s = self.x.td_s
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.get(key)
@@ -598,7 +698,7 @@ class EkfEstimator:
             pose.translation(),
             self.x.nav.velocity(),
             self.x.bias.vector(),
-            self.x.P,
+            self.x.P[:15, :15],
             self._mask,
         )
         self._mask = None
@@ -652,3 +752,12 @@ class EkfEstimator:
                     pass  # accepted when it arrived; a start-up refusal is no news
         finally:
             self._replaying = replaying
+
+
+def _embed(A: np.ndarray, td_entry: float) -> np.ndarray:
+    """The (15, 15) ``A`` as the (16, 16) matrix of the state with the time offset, whose
+    diagonal entry is ``td_entry`` (uncorrelated with the rest)."""
+    out = np.zeros((16, 16))
+    out[:15, :15] = A
+    out[15, 15] = td_entry
+    return out

@@ -10,6 +10,7 @@ so no factor ever lands on a marginalised key.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 import gtsam
@@ -29,7 +30,12 @@ from .startup import InitialState
 
 
 class BatchEstimator:
-    """Offline Levenberg-Marquardt over a whole record list, initialised by the EKF."""
+    """Offline Levenberg-Marquardt over a whole record list, initialised by the EKF.
+
+    An optical-IMU time offset the EKF estimated (or was given: ``time_offset_s``) moves
+    every optical record to ``t + td`` before the graph is built: the states are at the
+    instants the readings were taken (and the EKF runs again on them, to initialise those
+    states)."""
 
     def __init__(
         self,
@@ -65,9 +71,12 @@ class BatchEstimator:
             self.records.extend(records)
         recs = sorted(self.records, key=time_order)
         stage("ekf")
-        ekf = EkfEstimator(self.config, self.initial)
-        for r in recs:
-            ekf.process(r)
+        ekf = self._ekf_pass(self.config, recs)
+        td_s = ekf.time_offset_s[0]
+        if td_s != 0.0:
+            recs = sorted(shifted(recs, td_s), key=time_order)
+            ekf = self._ekf_pass(replace(self.config, time_offset_s=0.0,
+                                         estimate_time_offset=False), recs)  # fmt: skip
         init_traj = ekf.trajectory()
         stage("graph")
         graph, values, times = build_batch_graph(
@@ -94,6 +103,12 @@ class BatchEstimator:
         self.traj = traj
         return traj
 
+    def _ekf_pass(self, config: FusionConfig, recs) -> EkfEstimator:
+        ekf = EkfEstimator(config, self.initial)
+        for r in recs:
+            ekf.process(r)
+        return ekf
+
     def poses_at(self, times) -> EstimatedTrajectory:
         """The pose at each of ``times`` between the smoothed states (after :meth:`run`):
         IMU prediction from the neighbouring states, :func:`~.continuous.poses_at`."""
@@ -119,6 +134,10 @@ class FixedLagEstimator:
     ``trajectory()`` gives each state's estimate as it leaves the window (taken just before
     the update that marginalises it: smoothed over the full lag; states still in the window
     at their newest estimate); ``online`` has the estimate of each state when it was added.
+
+    A configured ``time_offset_s`` moves each optical record to ``t + td`` as it comes (the
+    EKF alongside then has none); the smoother estimates no offset
+    (``estimate_time_offset`` is the EKF's alone).
     """
 
     def __init__(
@@ -135,7 +154,9 @@ class FixedLagEstimator:
         self._first_unharvested = 0
         self._window_t = -np.inf  # the smoother's newest (stepped) timestamp
         self._epochs: list[tuple] = []  # (record, index) of the epochs the EKF just made
-        self.ekf = EkfEstimator(config, initial, on_epoch=self._epochs.append)
+        self._td_s = config.time_offset_s
+        ekf_config = replace(config, time_offset_s=0.0, estimate_time_offset=False)
+        self.ekf = EkfEstimator(ekf_config, initial, on_epoch=self._epochs.append)
         self.online = EstimatedTrajectory()
         self._smoothed: dict[int, tuple] = {}
         self._window = ReorderWindow(config.reorder_s)
@@ -149,6 +170,8 @@ class FixedLagEstimator:
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
+        if self._td_s != 0.0 and not isinstance(record, ImuSample):
+            record = replace(record, t_s=record.t_s + self._td_s)
         if record.t_s < self._t_applied:
             self.late_refused += 1
             raise LateRecordError(
@@ -370,3 +393,8 @@ class FixedLagEstimator:
             np.full(6, np.nan),
             np.full((15, 15), np.nan),
         )
+
+
+def shifted(records, td_s: float) -> list:
+    """``records`` with each optical one moved to ``t + td_s`` (its IMU-clock instant)."""
+    return [r if isinstance(r, ImuSample) else replace(r, t_s=r.t_s + td_s) for r in records]

@@ -7,6 +7,7 @@ world with gravity 9.81 m/s^2 along -z (DESIGN.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -57,8 +58,11 @@ class ImuCursor:
     ``imu_gap_s`` after the newest real sample is counted as a gap (:func:`gap_part_s`).
 
     ``accel, gyro``: the IMU's value at ``t_s`` (instantaneous) or the newest sample's
-    (interval average); ``t_real_s`` the newest real sample's time; ``gap_s`` the gap
-    seconds since the last :meth:`take_gap`; ``gaps`` the gaps entered so far."""
+    (interval average); ``t_real_s`` the newest real sample's time, ``interval_s`` the
+    interval it closed; ``gap_s`` the gap seconds since the last :meth:`take_gap`; ``gaps``
+    the gaps entered so far. ``rate`` is ``(accel, gyro, d gyro / dt)`` at ``t_s`` as the
+    integration took them (the interval's value; the interpolated value and its slope).
+    """
 
     t_s: float
     accel: np.ndarray
@@ -69,11 +73,13 @@ class ImuCursor:
     gap_s: float = 0.0
     in_gap: bool = False
     gaps: int = 0
+    interval_s: float = math.nan
+    rate: tuple | None = None
 
     def copy(self) -> ImuCursor:
         return ImuCursor(
             self.t_s, self.accel, self.gyro, self.t_real_s, self.instantaneous,
-            self.imu_gap_s, self.gap_s, self.in_gap, self.gaps,
+            self.imu_gap_s, self.gap_s, self.in_gap, self.gaps, self.interval_s, self.rate,
         )  # fmt: skip
 
     def segment_to(self, t1_s: float, closing=None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -87,17 +93,21 @@ class ImuCursor:
             self.gap_s += g
         if closing is None:
             a, w = self.accel, self.gyro
+            self.rate = (a, w, _ZERO3)
         elif not self.instantaneous:
             a, w = closing.accel_m_s2, closing.gyro_rad_s
+            self.rate = (a, w, _ZERO3)
         else:
             f = dt / (closing.t_s - self.t_s)
             a1 = self.accel + f * (closing.accel_m_s2 - self.accel)
             w1 = self.gyro + f * (closing.gyro_rad_s - self.gyro)
+            self.rate = (a1, w1, (closing.gyro_rad_s - self.gyro) / (closing.t_s - self.t_s))
             a, w = _midpoint_segment(self.accel, self.gyro, a1, w1, dt)
             self.accel, self.gyro = a1, w1
         self.t_s = t1_s
         if closing is not None and t1_s >= closing.t_s:
             self.accel, self.gyro = closing.accel_m_s2, closing.gyro_rad_s
+            self.interval_s = closing.t_s - self.t_real_s
             self.t_real_s = closing.t_s
             self.in_gap = False
         return a, w, dt
@@ -106,6 +116,9 @@ class ImuCursor:
         """The gap seconds accumulated since the last call."""
         g, self.gap_s = self.gap_s, 0.0
         return g
+
+
+_ZERO3 = np.zeros(3)
 
 
 def _midpoint_segment(a0, w0, a1, w1, dt: float):

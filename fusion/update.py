@@ -1,10 +1,12 @@
-"""The EKF's measurement update on pose-only rows, compiled with numba.
+"""The EKF's measurement update on rows with few non-zero columns, compiled with numba.
 
-Every optical model here (``lumenpose.fusion.models``) measures the pose alone: its rows of ``H``
-are ``[H6, 0]`` with ``H6 = d z / d[omega, v]`` of the body pose, the velocity and bias
-columns zero. With ``A = P H^T = P[:, :6] H6^T`` (15 x k) the update is
+Every optical model here (``lumenpose.fusion.models``) measures the pose (and, when the
+filter estimates it, the optical-IMU time offset) alone: its rows of ``H`` are zero but in
+the columns ``cols`` (the pose's ``[omega, v]``, 0..5, and the offset's), the velocity and
+bias columns zero. With ``Hc`` those columns and ``A = P H^T = P[:, cols] Hc^T`` (n x k)
+the update is
 
-    S  = H6 P[:6, :6] H6^T + R                          innovation covariance
+    S  = Hc P[cols, cols] Hc^T + R                      innovation covariance
     K  = A S^-1                                         gain
     dx = K y                                            (prior error mean zero)
     P+ = (I - K H) P (I - K H)^T + K R K^T              Joseph form
@@ -28,15 +30,15 @@ from numba import njit
 
 
 @njit(cache=True)
-def _pht(P: np.ndarray, H6: np.ndarray) -> np.ndarray:
-    """``A = P[:, :6] H6^T`` (n, k)."""
-    n, k = P.shape[0], H6.shape[0]
+def _pht(P: np.ndarray, H: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``A = P[:, cols] H^T`` (n, k)."""
+    n, k = P.shape[0], H.shape[0]
     A = np.empty((n, k))
     for i in range(n):
         for r in range(k):
             s = 0.0
-            for c in range(6):
-                s += P[i, c] * H6[r, c]
+            for c in range(cols.shape[0]):
+                s += P[i, cols[c]] * H[r, c]
             A[i, r] = s
     return A
 
@@ -75,9 +77,11 @@ def _solve_right(S: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def block_nis(P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray, dof: int) -> np.ndarray:
+def block_nis(
+    P: np.ndarray, H: np.ndarray, cols: np.ndarray, y: np.ndarray, R: np.ndarray, dof: int
+) -> np.ndarray:
     """NIS ``y_j^T S_jj^-1 y_j`` of each block ``j`` of ``dof`` rows (``dof`` 1 or 2)."""
-    A = _pht(P, H6)
+    A = _pht(P, H, cols)
     n = y.shape[0] // dof
     out = np.empty(n)
     for j in range(n):
@@ -86,8 +90,8 @@ def block_nis(P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray, dof: 
         for r in range(dof):
             for q in range(dof):
                 s = R[a + r, a + q]
-                for c in range(6):
-                    s += H6[a + r, c] * A[c, a + q]
+                for c in range(cols.shape[0]):
+                    s += H[a + r, c] * A[cols[c], a + q]
                 S[r, q] = s
         if dof == 1:
             out[j] = y[a] * y[a] / S[0, 0]
@@ -100,17 +104,18 @@ def block_nis(P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray, dof: 
 
 @njit(cache=True)
 def joseph_update(
-    P: np.ndarray, H6: np.ndarray, y: np.ndarray, R: np.ndarray
+    P: np.ndarray, H: np.ndarray, cols: np.ndarray, y: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(dx, P+)`` of one update with rows ``[H6, 0]``, innovation ``y`` and noise ``R``."""
-    n, k = P.shape[0], H6.shape[0]
-    A = _pht(P, H6)
+    """``(dx, P+)`` of one update with rows ``H`` in the columns ``cols`` (zero elsewhere),
+    innovation ``y`` and noise ``R``."""
+    n, k = P.shape[0], H.shape[0]
+    A = _pht(P, H, cols)
     S = R.copy()
     for r in range(k):
         for q in range(k):
             s = 0.0
-            for c in range(6):
-                s += H6[r, c] * A[c, q]
+            for c in range(cols.shape[0]):
+                s += H[r, c] * A[cols[c], q]
             S[r, q] += s
     K = _solve_right(S, A)
     dx = np.zeros(n)

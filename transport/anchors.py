@@ -7,7 +7,12 @@ node starts from the network.
      "ccd": {"units": [{"ccd_in_m", "ccd_out_m", "lens_a_m", "lens_b_m": [3],
                         "pixel_pitch_m": float | null}, ...]},   optional: the paper's
      "psd_camera": {PsdCamera fields},                        optional: the paper's
+     "time_offset": {"s": float, "estimate": bool},           optional: 0, not estimated
      "session": "..."}
+
+``time_offset``: a reading stamped ``t`` was taken at ``t + s`` on the IMU's clock
+(``FusionConfig.time_offset_s``); ``estimate``: the EKF estimates it from there
+(``FusionConfig.estimate_time_offset``). ``|s| <= 0.1``.
 
 The same ``ccd`` / ``psd_camera`` objects make a sensor-model file (``--sensor-model FILE``).
 """
@@ -41,13 +46,15 @@ def map_doc(
     model: LinearCcdSensor | PsdCamera | None = None,
     body_R_sensor=None,
     body_t_sensor_m=None,
+    time_offset_s: float = 0.0,
+    estimate_time_offset: bool = False,
 ) -> dict:
     """The map a publisher serves: its anchors, its optical sensor (and ``model``, if not the
     paper's), where it sits on the body (``body_R_sensor``, ``body_t_sensor_m``, if not the
-    identity), its IMU's noise and what its IMU samples mean (``interval_average`` or
-    ``instantaneous``); ``session``: an id new on every start of the publisher (and every
-    reboot of its device), so that a node knows when the agent's clock started again
-    (:func:`new_session`)."""
+    identity), its optical-IMU time offset (if not 0 or estimated), its IMU's noise and what
+    its IMU samples mean (``interval_average`` or ``instantaneous``); ``session``: an id
+    new on every start of the publisher (and every reboot of its device), so that a node
+    knows when the agent's clock started again (:func:`new_session`)."""
     doc = {
         "sensor": sensor,
         "imu": asdict(imu),
@@ -60,6 +67,8 @@ def map_doc(
         R = np.eye(3) if body_R_sensor is None else np.asarray(body_R_sensor, float)
         t = np.zeros(3) if body_t_sensor_m is None else np.asarray(body_t_sensor_m, float)
         doc["body_T_sensor"] = {"q_wxyz": quat_wxyz(R).tolist(), "t_m": t.tolist()}
+    if time_offset_s != 0.0 or estimate_time_offset:
+        doc["time_offset"] = {"s": float(time_offset_s), "estimate": bool(estimate_time_offset)}
     if session is not None:
         doc["session"] = session
     return doc
@@ -169,6 +178,19 @@ def mounting_from_doc(doc: dict) -> tuple[np.ndarray, np.ndarray]:
     return quat_wxyz_to_matrix(q), _vector(m["t_m"], 3, "body_T_sensor.t_m", 10.0)
 
 
+def time_offset_from_doc(doc: dict) -> dict:
+    """The ``FusionConfig`` fields of a map's ``time_offset`` (none without one)."""
+    d = doc.get("time_offset")
+    if d is None:
+        return {}
+    s, estimate = d.get("s", 0.0), d.get("estimate", False)
+    if isinstance(s, bool) or not isinstance(s, (int, float)) or not abs(s) <= 0.1:
+        raise ValueError(f"time_offset.s must be a number of seconds within 0.1, got {s!r}")
+    if not isinstance(estimate, bool):
+        raise ValueError(f"time_offset.estimate must be true or false, got {estimate!r}")
+    return {"time_offset_s": float(s), "estimate_time_offset": estimate}
+
+
 def new_session() -> str:
     return os.urandom(6).hex()
 
@@ -231,6 +253,7 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
             raise ValueError(f"unknown sensor {sensor!r}")
         model = sensor_from_doc(doc, sensor)
         R_bs, t_bs = mounting_from_doc(doc)
+        offset = time_offset_from_doc(doc)
     except (KeyError, TypeError, ValueError, GeometryError) as exc:
         raise DecodeError(f"anchors: malformed map ({exc})") from None
     return FusionConfig(
@@ -241,4 +264,5 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
         imu_semantics=semantics,
         body_R_sensor=R_bs,
         body_t_sensor_m=t_bs,
+        **offset,
     )

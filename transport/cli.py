@@ -192,7 +192,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
 
 
 def _mounting_args(p: argparse.ArgumentParser) -> None:
-    """Where the optical sensor sits on the body (the IMU frame): into the anchor map."""
+    """Where the optical sensor sits on the body (the IMU frame), and its clock against the
+    IMU's: into the anchor map."""
     p.add_argument(
         "--body-t-sensor", type=_finite, nargs=3, metavar=("X", "Y", "Z"),
         help="the sensor's origin in the body frame, m (default 0 0 0)",
@@ -201,6 +202,14 @@ def _mounting_args(p: argparse.ArgumentParser) -> None:
         "--body-rpy-sensor-deg", type=_finite, nargs=3, metavar=("R", "P", "Y"),
         help="the sensor's attitude in the body frame: roll, pitch, yaw about fixed x, y, z "
         "(as in URDF), degrees (default 0 0 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--time-offset-ms", type=_finite, default=0.0, metavar="MS",
+        help="a reading stamped t was taken at t + MS on the IMU's clock (default 0)",
+    )  # fmt: skip
+    p.add_argument(
+        "--estimate-time-offset", action="store_true",
+        help="the fusion node estimates the optical-IMU time offset (from --time-offset-ms)",
     )  # fmt: skip
 
 

@@ -448,7 +448,7 @@ def run_device_publisher(args) -> int:
     from lumenpose.sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
 
     from .anchors import load_imu, load_sensor_model, map_doc, new_session
-    from .publisher import agent_publishers, mounting_from_args
+    from .publisher import agent_publishers, mounting_from_args, time_offset_from_args
     from .session import announce_ready, session_from_args, stop_event
 
     stop = stop_event()
@@ -462,10 +462,11 @@ def run_device_publisher(args) -> int:
 
     model = load_sensor_model(args.sensor_model, args.sensor) if args.sensor_model else None
     R_bs, t_bs = mounting_from_args(args)
+    offset = time_offset_from_args(args)
 
     def session_map() -> bytes:  # a new session: on start, and when the device reboots
         doc = map_doc(layout, args.sensor, imu, args.imu_semantics, new_session(), model,
-                      R_bs, t_bs)  # fmt: skip
+                      R_bs, t_bs, **offset)  # fmt: skip
         return codec.encode_json(codec.ANCHORS, doc)
 
     anchors = session_map()

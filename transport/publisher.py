@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
@@ -45,6 +46,18 @@ def mounting_from_args(args) -> tuple[np.ndarray, np.ndarray]:
     return Rotation.from_euler("xyz", rpy, degrees=True).as_matrix(), np.array(t, dtype=float)
 
 
+def time_offset_from_args(args) -> dict:
+    """``map_doc``'s time-offset arguments from ``--time-offset-ms`` and
+    ``--estimate-time-offset``."""
+    ms = getattr(args, "time_offset_ms", 0.0) or 0.0
+    if abs(ms) > 100.0:
+        raise InputError(f"--time-offset-ms: {ms:g} ms is beyond 100 ms")
+    return {
+        "time_offset_s": ms * 1e-3,
+        "estimate_time_offset": bool(getattr(args, "estimate_time_offset", False)),
+    }
+
+
 def scenario_from_args(args):
     kw = {"psd": PsdSchedule(mode=args.psd_mode)} if args.sensor == "psd" else {}
     R, t = mounting_from_args(args)
@@ -54,19 +67,20 @@ def scenario_from_args(args):
     return simulate(cfg, args.seed)
 
 
-def scenario_map(sc, session: str) -> dict:
-    """The anchor map of a simulated agent: its layout, sensor model and mounting, IMU."""
+def scenario_map(sc, session: str, **time_offset) -> dict:
+    """The anchor map of a simulated agent: its layout, sensor model and mounting, IMU;
+    ``time_offset``: :func:`time_offset_from_args`'s."""
     c = sc.config
     model = sc.ccd_sensor if c.sensor == "ccd" else sc.psd_camera
     return map_doc(sc.layout, c.sensor, c.imu, c.imu_semantics, session, model,
-                   c.body_R_sensor, c.body_t_sensor_m)  # fmt: skip
+                   c.body_R_sensor, c.body_t_sensor_m, **time_offset)  # fmt: skip
 
 
 def run_simulated_publisher(args) -> int:
     """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
     stop = stop_event()
     sc = scenario_from_args(args)
-    doc = scenario_map(sc, new_session())
+    doc = scenario_map(sc, new_session(), **time_offset_from_args(args))
     anchors_payload = codec.encode_json(codec.ANCHORS, doc)
     with session_from_args(args) as s:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})

@@ -5,6 +5,7 @@ import logging
 import numpy as np
 import pytest
 
+from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
 from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.transport.anchors import config_from_doc, map_doc, map_hash, new_session
@@ -92,6 +93,34 @@ def test_anchor_maps_are_checked_and_their_hash_ignores_the_session():
         with pytest.raises(DecodeError, match=says):
             config_from_doc(bad)
     config_from_doc(far, room_half_size_m=6000.0)  # a bigger room, when configured
+
+
+def test_the_map_carries_the_time_offset_and_whether_to_estimate_it():
+    import json
+
+    from lumenpose.transport.cli import build_parser
+    from lumenpose.transport.publisher import time_offset_from_args
+
+    assert "time_offset" not in _doc()  # 0 and not estimated: nothing to say
+    cfg = config_from_doc(_doc())
+    assert cfg.time_offset_s == 0.0 and not cfg.estimate_time_offset
+    args = build_parser().parse_args(
+        ["simulate", "--time-offset-ms", "-4.5", "--estimate-time-offset"]
+    )
+    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS,
+                  **time_offset_from_args(args))  # fmt: skip
+    cfg = config_from_doc(json.loads(json.dumps(doc)))
+    assert cfg.time_offset_s == pytest.approx(-4.5e-3, abs=1e-15) and cfg.estimate_time_offset
+    assert map_hash(doc) != map_hash(_doc())
+    for bad, says in [
+        ({"s": 0.5}, "within 0.1"),
+        ({"s": "1"}, "within 0.1"),
+        ({"s": 0.0, "estimate": 1}, "true or false"),
+    ]:
+        with pytest.raises(DecodeError, match=says):
+            config_from_doc(_doc(time_offset=bad))
+    with pytest.raises(InputError, match="beyond 100 ms"):
+        time_offset_from_args(build_parser().parse_args(["simulate", "--time-offset-ms", "200"]))
 
 
 def test_token_bucket_allows_its_burst_then_its_rate():

@@ -1,7 +1,9 @@
 """The estimators outside the matched regime: noise scale, IMU errors, robust smoothers."""
 
+from collections import deque
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -10,9 +12,12 @@ from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
+from lumenpose.fusion.numerical import numerical_jacobian
 from lumenpose.sensors import faults
+from lumenpose.sensors.frames import so3_exp, so3_log
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
 from lumenpose.sensors.layouts import ceiling_grid
+from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import CcdSchedule, preset, simulate
 
 T0, T1 = 4.0, 6.9
@@ -90,3 +95,58 @@ def test_the_batch_rejects_outliers_on_its_own():
     clean = ate(BatchEstimator(cfg, covariances=False).run(sc.records), sc.truth_at, T0, T1)
     dirty = ate(BatchEstimator(cfg, covariances=False).run(recs), sc.truth_at, T0, T1)
     assert dirty.pos_rmse_m < 1.3 * clean.pos_rmse_m < 0.15e-3
+
+
+@pytest.fixture(scope="module")
+def flight_clock_5ms():
+    """The 200 Hz instantaneous-IMU flight with optical stamps 5 ms late."""
+    cfg = preset(
+        "flight", "ccd", 7.0, imu_rate_hz=200.0, imu_semantics=INSTANTANEOUS,
+        clock_offset_s=5e-3,
+    )  # fmt: skip
+    return simulate(cfg, seed=1)
+
+
+def test_the_time_offset_state_finds_a_5_ms_offset(flight_clock_5ms):
+    """Readings stamped 5 ms after they were taken on a 2 m/s, 200 deg/s flight: the
+    time-offset state finds td = -5 ms to 0.1 ms and the track is as good as without the
+    offset (0.15 mm), consistent; without it the EKF is off by centimetres. The batch,
+    on the EKF's td, is at its matched accuracy (0.08 mm)."""
+    sc = flight_clock_5ms
+    cfg = FusionConfig.from_scenario(sc, estimate_time_offset=True)
+    ekf = EkfEstimator(cfg)
+    acc = ate(ekf.run(sc.records), sc.truth_at, T0, T1)
+    td, sigma = ekf.time_offset_s
+    assert abs(td + 5e-3) < 1e-4 and 5e-6 < sigma < 1e-4
+    assert abs(td + 5e-3) < 5 * sigma
+    assert ekf.counters.resets == 0 and acc.pos_rmse_m < 0.3e-3 and acc.nees_mean < 9.0
+    plain = ate(EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records), sc.truth_at, T0, T1)
+    assert plain.pos_rmse_m > 10e-3
+    batch = ate(BatchEstimator(cfg, covariances=False).run(sc.records), sc.truth_at, T0, T1)
+    assert batch.pos_rmse_m < 0.15e-3  # its states at the readings' instants, by the EKF's td
+
+
+def test_the_time_offset_jacobian_is_the_numerical_derivative(flight_clock_5ms):
+    """``_reading_pose``'s ``J``: the reading pose's tangent against the error state
+    ``[dtheta, dp, dv, dtd]``, by central differences on a mid-flight state."""
+    sc = flight_clock_5ms
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc, estimate_time_offset=True))
+    for r in sc.records:
+        ekf.process(r)
+        if r.t_s > 3.0 and ekf._waiting == deque() and not isinstance(r, ImuSample):
+            break
+    nav, td = ekf.x.nav, -4e-3
+    R1, p1, J = ekf._reading_pose(nav, td)
+
+    def tangent(d):
+        pose = nav.pose()
+        R, p = pose.rotation().matrix(), pose.translation()
+        moved = gtsam.NavState(
+            gtsam.Pose3(gtsam.Rot3(R @ so3_exp(d[0:3])), p + R @ d[3:6]), nav.velocity() + d[6:9]
+        )
+        Rd, pd, _ = ekf._reading_pose(moved, td + d[9])
+        return np.r_[so3_log(R1.T @ Rd), R1.T @ (pd - p1)]
+
+    Jn = numerical_jacobian(tangent, np.zeros(10), 1e-7)
+    assert J.shape == (6, 10)
+    assert np.allclose(J, Jn, atol=1e-8 * np.abs(Jn).max())

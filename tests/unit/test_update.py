@@ -9,41 +9,48 @@ from lumenpose.fusion import update
 RNG = np.random.default_rng(5)
 
 
-def _case(k: int):
-    A = RNG.normal(size=(15, 15))
-    P = A @ A.T * 1e-6 + np.eye(15) * 1e-9
-    H6 = RNG.normal(size=(k, 6))
+POSE = np.arange(6)
+POSE_DT = np.r_[np.arange(6), 15]  # the pose and the optical-IMU time offset (16 states)
+
+
+def _case(k: int, cols=POSE):
+    n = 1 + cols.max() if cols.max() >= 15 else 15
+    A = RNG.normal(size=(n, n))
+    P = A @ A.T * 1e-6 + np.eye(n) * 1e-9
+    Hc = RNG.normal(size=(k, len(cols)))
     B = RNG.normal(size=(k, k)) * 1e-4
     R = B @ B.T + np.eye(k) * 1e-8  # correlated rows (a surveyed anchor's error)
     y = RNG.normal(size=k) * 1e-3
-    return P, H6, y, R
+    return P, Hc, y, R
 
 
+@pytest.mark.parametrize("cols", [POSE, POSE_DT], ids=["pose", "pose+dt"])
 @pytest.mark.parametrize("k", [1, 2, 4, 8])
-def test_joseph_update_is_filterpys(k):
-    P, H6, y, R = _case(k)
-    H = np.zeros((k, 15))
-    H[:, :6] = H6
-    x_ref, P_ref = kalman.update(np.zeros(15), P, y, R, H)
-    dx, P_new = update.joseph_update(P, H6, y, R)
+def test_joseph_update_is_filterpys(k, cols):
+    P, Hc, y, R = _case(k, cols)
+    H = np.zeros((k, len(P)))
+    H[:, cols] = Hc
+    x_ref, P_ref = kalman.update(np.zeros(len(P)), P, y, R, H)
+    dx, P_new = update.joseph_update(P, Hc, cols, y, R)
     assert np.allclose(dx, x_ref, rtol=1e-10, atol=1e-12 * np.abs(x_ref).max())
     assert np.allclose(P_new, P_ref, rtol=1e-9, atol=1e-12 * np.abs(P_ref).max())
     assert np.array_equal(P_new, P_new.T)  # symmetric by construction
     assert np.linalg.eigvalsh(P_new).min() > 0
 
 
+@pytest.mark.parametrize("cols", [POSE, POSE_DT], ids=["pose", "pose+dt"])
 @pytest.mark.parametrize("dof", [1, 2])
-def test_block_nis_is_each_blocks_own(dof):
-    P, H6, y, R = _case(4)
-    nis = update.block_nis(P, H6, y, R, dof)
+def test_block_nis_is_each_blocks_own(dof, cols):
+    P, Hc, y, R = _case(4, cols)
+    nis = update.block_nis(P, Hc, cols, y, R, dof)
     assert nis.shape == (4 // dof,)
     for j in range(4 // dof):
         sl = slice(dof * j, dof * j + dof)
-        S = H6[sl] @ P[:6, :6] @ H6[sl].T + R[sl, sl]
+        S = Hc[sl] @ P[np.ix_(cols, cols)] @ Hc[sl].T + R[sl, sl]
         assert nis[j] == pytest.approx(y[sl] @ np.linalg.solve(S, y[sl]), rel=1e-10)
 
 
 def test_joseph_update_refuses_an_indefinite_innovation_covariance():
     P, H6, y, R = _case(2)
     with pytest.raises(np.linalg.LinAlgError):
-        update.joseph_update(P * 0.0, H6, y, -R)
+        update.joseph_update(P * 0.0, H6, POSE, y, -R)
