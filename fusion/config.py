@@ -13,6 +13,7 @@ from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.lighthouse import LighthouseSystem
 from lumenpose.sensors.psd import PsdCamera
 
 
@@ -22,6 +23,7 @@ class FusionConfig:
     imu: ImuSpec
     ccd_sensor: LinearCcdSensor | None = None
     psd_camera: PsdCamera | None = None
+    lighthouse: LighthouseSystem | None = None  # base stations and the deck's photodiodes
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
@@ -106,7 +108,7 @@ class FusionConfig:
         return self.psd_camera
 
     def describe(self) -> str:
-        skip = {"layout", "ccd_sensor", "psd_camera"}
+        skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse"}
         lines = [
             f"{f.name} = {getattr(self, f.name)!r}" for f in fields(self) if f.name not in skip
         ]

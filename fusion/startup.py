@@ -44,7 +44,13 @@ from gtsam.symbol_shorthand import B, V, X
 
 from lumenpose.sensors.frames import so3_log, transform_to
 from lumenpose.sensors.imu import GRAVITY_M_S2
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation, time_order
+from lumenpose.sensors.records import (
+    CcdDetection,
+    ImuSample,
+    LighthouseSweep,
+    PsdObservation,
+    time_order,
+)
 
 from .config import FusionConfig
 from .errors import DegenerateGeometryError
@@ -253,10 +259,13 @@ class GraphInitializer:
         cfg = self.config
         ccd = [r for r in records if isinstance(r, CcdDetection)]
         psd = [r for r in records if isinstance(r, PsdObservation)]
+        sweeps = [r for r in records if isinstance(r, LighthouseSweep)]
         if ccd and cfg.ccd_sensor is not None:
             hyps = self._ccd_hypotheses(ccd, up)
         elif psd and cfg.psd_camera is not None:
             hyps = [self._psd_hypothesis(psd)]
+        elif sweeps and cfg.lighthouse is not None:
+            hyps = [self._lighthouse_hypothesis(sweeps, up)]
         else:
             raise DegenerateGeometryError("no optical records for the configured sensor")
         distinct: list[_Hypothesis] = []
@@ -319,6 +328,20 @@ class GraphInitializer:
         sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
         sol = pnp(E, M, cfg.require_psd(), sigma_m=sigma, full=True)
         return _Hypothesis(sol.R, sol.t, sol.cost, 2 * len(ids), sol.covariance)
+
+    def _lighthouse_hypothesis(self, sweeps: list[LighthouseSweep], up) -> _Hypothesis:
+        """The Gauss-Newton snapshot of the window's sweeps (``lighthouse_sweep.snapshot_pose``),
+        as the sensor (deck) pose."""
+        from .models.lighthouse_sweep import snapshot_pose
+
+        cfg = self.config
+        model = self._models[LighthouseSweep]
+        up_body = None if up is None else cfg.body_R_sensor @ up
+        R_b, t_b, cost, n, cov_b = snapshot_pose(model, sweeps, up_body)
+        body_T_sensor = gtsam.Pose3(gtsam.Rot3(cfg.body_R_sensor), cfg.body_t_sensor_m)
+        Ad_inv = body_T_sensor.inverse().AdjointMap()  # body tangent -> sensor tangent
+        R_s, t_s = R_b @ cfg.body_R_sensor, t_b + R_b @ cfg.body_t_sensor_m
+        return _Hypothesis(R_s, t_s, cost, n, Ad_inv @ cov_b @ Ad_inv.T)
 
     def _graph(self, h: _Hypothesis, t0: float, recs: list, opt: list):
         """``(cost, InitialState)`` of the start-up graph from hypothesis ``h``; the cost

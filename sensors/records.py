@@ -9,6 +9,8 @@ monotonic clock per agent), never the time it was sent. Arrays are numpy, SI uni
   NaN where a unit did not read it: out of range, dead, or saturated) and their 1-sigma.
 - :class:`PsdObservation`: one FDMA integration window of the PSD: the emitters seen, their
   undistorted impact points (m) and 2x2 covariances (m^2).
+- :class:`LighthouseSweep`: one rotation of one Lighthouse base station: the sweep angles
+  (rad, calibration removed) its light planes had at the photodiodes they crossed.
 """
 
 from __future__ import annotations
@@ -106,7 +108,40 @@ class PsdObservation:
         object.__setattr__(self, "covariances_m2", c)
 
 
-Record = ImuSample | CcdDetection | PsdObservation
+@dataclass(frozen=True, eq=False)
+class LighthouseSweep:
+    """One base station's rotation: reading ``k`` is photodiode ``sensors[k]`` crossed by
+    sweep ``sweeps[k]`` (0: the plane tilted -30 deg, 1: +30 deg) at ``angles_rad[k]``,
+    each with 1-sigma ``sigma_rad``."""
+
+    t_s: float
+    base_station: int
+    sensors: np.ndarray  # (K,) int, the deck's photodiodes (lumenpose.sensors.lighthouse)
+    sweeps: np.ndarray  # (K,) int, 0 or 1
+    angles_rad: np.ndarray  # (K,)
+    sigma_rad: float = 5e-4
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _time(self.t_s))
+        s = np.asarray(self.sensors, dtype=np.int64).reshape(-1)
+        w = np.asarray(self.sweeps, dtype=np.int64).reshape(-1)
+        a = np.asarray(self.angles_rad, dtype=float).reshape(-1)
+        if not (len(s) == len(w) == len(a)):
+            raise InputError(f"sweep needs K sensors, sweeps and angles; got {s.shape}, "
+                             f"{w.shape}, {a.shape}")  # fmt: skip
+        if not np.isfinite(a).all() or np.any(np.abs(a) > math.pi):
+            raise InputError(f"sweep angles at t={self.t_s} must be finite, within pi")
+        if np.any((w != 0) & (w != 1)) or np.any(s < 0):
+            raise InputError("sweep numbers must be 0 or 1, sensors non-negative")
+        if not (math.isfinite(self.sigma_rad) and self.sigma_rad > 0):
+            raise InputError(f"sigma_rad must be positive and finite, got {self.sigma_rad!r}")
+        _set(self, "base_station", int(self.base_station))
+        _set(self, "sensors", s)
+        _set(self, "sweeps", w)
+        _set(self, "angles_rad", a)
+
+
+Record = ImuSample | CcdDetection | PsdObservation | LighthouseSweep
 
 
 def time_order(record) -> tuple[float, int]:

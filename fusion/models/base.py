@@ -80,10 +80,11 @@ def check_anchors(ids, positions: dict) -> None:
 def models_for(config) -> dict:
     """``{record type: model}`` for the sensors ``config`` has."""
     from .ccd_reading import CcdReadingModel
+    from .lighthouse_sweep import LighthouseSweepModel
     from .psd_impact import PsdImpactModel
 
     out = {}
-    for cls in (CcdReadingModel, PsdImpactModel):
+    for cls in (CcdReadingModel, PsdImpactModel, LighthouseSweepModel):
         model = cls.of(config)
         if model is not None:
             out[cls.record_type] = model

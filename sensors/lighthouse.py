@@ -1,0 +1,140 @@
+"""Lighthouse V2 base stations and the Crazyflie Lighthouse deck.
+
+A base station spins two light planes about its z axis, tilted by ``t = -30 deg``
+(sweep 0) and ``+30 deg`` (sweep 1). A photodiode at ``s`` in the base station's frame
+(``s = R^T (p - origin)``, ``R`` rotating base-station to world, as ``system-config.yaml``
+gives it) is crossed when the rotor is at
+
+    alpha = atan2(s_y, s_x) + asin(s_z tan(t) / r),   r = hypot(s_x, s_y)          (1)
+
+the ideal angle, which the Crazyflie firmware's ``correctedAngle`` estimates from the raw
+one by removing the station's factory calibration. Per sweep that calibration is
+``phase``, ``tilt`` and the first harmonic ``gibmag``, ``gibphase`` (``curve`` and
+``ogee`` are read and kept; the firmware ignores them for V2):
+
+    raw = phi + asin(s_z tan(t - tilt) / r) - phase + gibmag cos(phi + gibphase),
+    phi = atan2(s_y, s_x)
+
+A sweep is one plane through a known point (the station's origin): the CCD unit's plane
+constraint with emitter and receiver swapped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+#: the light planes' tilts, sweep 0 and sweep 1 (rad)
+SWEEP_TILTS_RAD = (-math.pi / 6.0, math.pi / 6.0)
+
+#: the Lighthouse deck's four photodiodes in the deck (body) frame, m
+DECK_SENSORS_M = np.array(
+    [[-0.015, 0.0075, 0.0], [-0.015, -0.0075, 0.0], [0.015, 0.0075, 0.0], [0.015, -0.0075, 0.0]]
+)
+
+
+@dataclass(frozen=True)
+class SweepCalibration:
+    phase: float = 0.0
+    tilt: float = 0.0
+    curve: float = 0.0
+    gibmag: float = 0.0
+    gibphase: float = 0.0
+    ogeemag: float = 0.0
+    ogeephase: float = 0.0
+
+
+@dataclass(frozen=True)
+class BaseStation:
+    """One station: ``origin_m`` and ``R`` (base-station to world) in the Lighthouse frame,
+    and each sweep's calibration."""
+
+    origin_m: np.ndarray
+    R: np.ndarray
+    calibration: tuple[SweepCalibration, SweepCalibration] = (SweepCalibration(),) * 2
+
+    def in_station(self, p_world: np.ndarray) -> np.ndarray:
+        """``s = R^T (p - origin)`` of points ``p`` (..., 3)."""
+        return (np.asarray(p_world, float) - self.origin_m) @ self.R
+
+    def raw_angle(self, s: np.ndarray, sweep: int) -> np.ndarray:
+        """The raw angle of points ``s`` (station frame) with the calibration applied."""
+        c = self.calibration[sweep]
+        s = np.asarray(s, float)
+        ax = np.arctan2(s[..., 1], s[..., 0])
+        r = np.hypot(s[..., 0], s[..., 1])
+        base = ax + np.arcsin(s[..., 2] * math.tan(SWEEP_TILTS_RAD[sweep] - c.tilt) / r)
+        return base - c.phase + c.gibmag * np.cos(ax + c.gibphase)
+
+
+def sweep_angle(s: np.ndarray, sweep: int) -> np.ndarray:
+    """Eq. (1): the ideal angle of points ``s`` (..., 3) in the station's frame."""
+    s = np.asarray(s, float)
+    r = np.hypot(s[..., 0], s[..., 1])
+    k = math.tan(SWEEP_TILTS_RAD[sweep])
+    return np.arctan2(s[..., 1], s[..., 0]) + np.arcsin(s[..., 2] * k / r)
+
+
+def sweep_angle_jacobian(s: np.ndarray, sweep: int) -> np.ndarray:
+    """``d alpha / d s`` (3,) of Eq. (1) at one point ``s``: with ``u = s_z k / r``,
+
+    d/ds_x = -s_y / r^2 - u s_x / (r^2 sqrt(1 - u^2))
+    d/ds_y =  s_x / r^2 - u s_y / (r^2 sqrt(1 - u^2))
+    d/ds_z =  k / (r sqrt(1 - u^2))"""
+    x, y, z = s
+    k = math.tan(SWEEP_TILTS_RAD[sweep])
+    r2 = x * x + y * y
+    r = math.sqrt(r2)
+    u = z * k / r
+    c = 1.0 / math.sqrt(max(1.0 - u * u, 1e-12))
+    return np.array([-y / r2 - u * x * c / r2, x / r2 - u * y * c / r2, k * c / r])
+
+
+@dataclass(frozen=True)
+class LighthouseSystem:
+    """The base stations by id and the deck's photodiodes (body frame)."""
+
+    stations: dict[int, BaseStation]
+    sensors_m: np.ndarray = field(default_factory=DECK_SENSORS_M.copy)
+
+
+def load_system_config(path: str | Path) -> LighthouseSystem:
+    """A ``system-config.yaml`` (Crazyflie client's Lighthouse export: ``geos`` with
+    ``origin`` and ``rotation``, ``calibs`` with each station's two ``sweeps``);
+    ``InputError`` naming the file and the key if it is not one."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise InputError(f"{path}: not a Lighthouse system config ({exc})") from None
+    try:
+        if doc.get("type") != "lighthouse_system_configuration":
+            raise ValueError(f"type is {doc.get('type')!r}, not lighthouse_system_configuration")
+        stations = {}
+        for bs, g in doc["geos"].items():
+            origin = np.array(g["origin"], dtype=float).reshape(3)
+            R = np.array(g["rotation"], dtype=float).reshape(3, 3)
+            if not (np.isfinite(origin).all() and np.allclose(R @ R.T, np.eye(3), atol=1e-4)):
+                raise ValueError(f"geos.{bs}: origin not finite or rotation not orthonormal")
+            sweeps = doc.get("calibs", {}).get(bs, {}).get("sweeps")
+            cal = (SweepCalibration(), SweepCalibration())
+            if sweeps is not None:
+                names = SweepCalibration.__dataclass_fields__
+                cal = tuple(
+                    SweepCalibration(**{k: float(v) for k, v in sw.items() if k in names})
+                    for sw in sweeps
+                )  # type: ignore[assignment]
+                if len(cal) != 2:
+                    raise ValueError(f"calibs.{bs}: {len(cal)} sweeps, not 2")
+            stations[int(bs)] = BaseStation(origin, R, cal)
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: not a Lighthouse system config ({exc})") from None
+    if not stations:
+        raise InputError(f"{path}: no base stations (geos)")
+    return LighthouseSystem(stations)

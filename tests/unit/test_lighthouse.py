@@ -1,0 +1,152 @@
+"""Lighthouse: the uSD log reader, the LH2 sweep model and its Jacobians, the dataset's
+clock map (the dataset tests skip without ../shared/datasets/bitcraze-lh2)."""
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lumenpose.fusion.models.lighthouse_sweep import predict_sweep
+from lumenpose.fusion.numerical import numerical_pose_jacobian
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import so3_exp
+from lumenpose.sensors.lighthouse import (
+    DECK_SENSORS_M,
+    BaseStation,
+    SweepCalibration,
+    load_system_config,
+    sweep_angle,
+)
+from lumenpose.sensors.usdlog import read_usd_log
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "bitcraze-lh2"
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"no dataset at {DATA}")
+
+
+def _log_bytes(n_imu: int = 5, n_angle: int = 3) -> tuple[bytes, list[int]]:
+    """A version-2 log with two event types; returns the bytes and each record's offset."""
+    head = b"\xbc" + struct.pack("<HH", 2, 2)
+    head += struct.pack("<H", 7) + b"imu\0" + struct.pack("<H", 2) + b"gyro.x(f)\0" + b"acc.z(f)\0"
+    head += struct.pack("<H", 1) + b"lhAngle\0" + struct.pack("<H", 2) + b"sensor(B)\0angle(f)\0"
+    body, offsets = b"", []
+    for k in range(max(n_imu, n_angle)):
+        if k < n_imu:
+            offsets.append(len(head) + len(body))
+            body += struct.pack("<HQff", 7, 1000 * k, 0.5 * k, 1.0)
+        if k < n_angle:
+            offsets.append(len(head) + len(body))
+            body += struct.pack("<HQBf", 1, 1000 * k + 10, k % 4, 0.1 * k)
+    data = head + body
+    return data + struct.pack("<I", zlib.crc32(data)), offsets
+
+
+def test_the_reader_decodes_every_record_and_checks_the_crc(tmp_path):
+    data, _ = _log_bytes()
+    f = tmp_path / "log00"
+    f.write_bytes(data)
+    log = read_usd_log(f)
+    assert log.crc_ok and log.truncated_at is None and log.version == 2
+    imu, ang = log["imu"], log["lhAngle"]
+    assert list(imu["t_us"]) == [0, 1000, 2000, 3000, 4000]
+    assert np.allclose(imu["gyro.x"], [0, 0.5, 1.0, 1.5, 2.0]) and np.all(imu["acc.z"] == 1.0)
+    assert list(ang["sensor"]) == [0, 1, 2] and np.allclose(ang["angle"], [0, 0.1, 0.2])
+    with pytest.raises(InputError, match="no 'gps' events"):
+        log["gps"]
+
+
+def test_a_truncated_or_corrupted_log_keeps_the_records_before_the_damage(tmp_path):
+    data, offsets = _log_bytes()
+    f = tmp_path / "cut"
+    f.write_bytes(data[: offsets[5] + 7])  # cut inside the 6th record
+    log = read_usd_log(f)
+    assert not log.crc_ok and log.truncated_at == offsets[5]
+    assert len(log["imu"]) + len(log["lhAngle"]) == 5
+    bad = bytearray(data)
+    bad[offsets[4]] = 0x55  # the 5th record's type id: unknown
+    f.write_bytes(bytes(bad))
+    log = read_usd_log(f)
+    assert not log.crc_ok and log.truncated_at == offsets[4]
+    assert len(log["imu"]) + len(log["lhAngle"]) == 4
+    for content, says in [
+        (b"\x00" + data[1:], "byte 0 is not 0xBC"),
+        (data[:1] + struct.pack("<H", 9) + data[3:], "version 9 at byte 1"),
+        (data[:20], "header cut at byte"),
+    ]:
+        f.write_bytes(content)
+        with pytest.raises(InputError, match=says):
+            read_usd_log(f)
+
+
+def _station() -> BaseStation:
+    R = so3_exp(np.array([0.3, -0.6, 2.0]))
+    return BaseStation(np.array([-2.0, 0.5, 3.0]), R, (SweepCalibration(), SweepCalibration()))
+
+
+def test_the_sweep_jacobian_is_the_numerical_derivative():
+    st = _station()
+    R, t = so3_exp(np.array([0.1, -0.05, 0.7])), np.array([0.3, -0.2, 0.4])
+    for sensor in range(4):
+        for sweep in (0, 1):
+            d = DECK_SENSORS_M[sensor] + [0.0, 0.0, 0.02]
+            alpha, H = predict_sweep(st, d, sweep, R, t)
+            Hn = numerical_pose_jacobian(
+                lambda R_, t_, d=d, sweep=sweep: np.array([predict_sweep(st, d, sweep, R_, t_)[0]]),
+                R, t,
+            )  # fmt: skip
+            assert np.allclose(H, Hn[0], atol=1e-8)
+            assert alpha == pytest.approx(float(sweep_angle(st.in_station(t + R @ d), sweep)))
+
+
+def test_the_calibration_moves_the_raw_angle_as_the_firmware_model():
+    """With no calibration the raw angle is the ideal one; ``phase`` shifts it, ``tilt``
+    turns the plane, ``gibmag`` adds its harmonic."""
+    s = np.array([2.0, 0.4, -1.1])
+    ideal = BaseStation(np.zeros(3), np.eye(3))
+    assert ideal.raw_angle(s, 0) == pytest.approx(float(sweep_angle(s, 0)), abs=1e-15)
+    cal = SweepCalibration(phase=0.003, tilt=0.01, gibmag=0.002, gibphase=0.5)
+    st = BaseStation(np.zeros(3), np.eye(3), (cal, cal))
+    ax = np.arctan2(s[1], s[0])
+    want = ax + np.arcsin(s[2] * np.tan(np.pi / 6 - 0.01) / np.hypot(*s[:2]))
+    assert st.raw_angle(s, 1) == pytest.approx(want - 0.003 + 0.002 * np.cos(ax + 0.5), abs=1e-12)
+
+
+@needs_data
+def test_the_dataset_log_reads_whole_and_its_angles_fit_the_ideal_planes():
+    """``lh2_kalman_flight/log00``: CRC good, no truncation; its ``correctedAngle``s against
+    Eq. (1) at the on-board position (level, yaw 0) are ~0.3 mrad median, as the dataset's
+    README measured; the LED events' clock map gives the README's scale (1.0110-1.0112,
+    refined there on a +-100 ms grid) to 2e-4: the first and last mocap samples are 3.3 ms
+    apart."""
+    from lumenpose.transport.bitcraze import load_flight
+
+    fl = load_flight(DATA / "lh2_kalman_flight", 0)
+    assert fl.log.crc_ok and fl.log.truncated_at is None
+    assert 1.0109 <= fl.scale <= 1.0113
+    a, ff = fl.log["lhAngle"], fl.log["fixedFrequency"]
+    P = np.c_[ff["stateEstimate.x"], ff["stateEstimate.y"], ff["stateEstimate.z"]]
+    m = (a["t_us"] > 40e6) & (a["t_us"] < 120e6)
+    a = a[m]
+    p = np.array([np.interp(a["t_us"], ff["t_us"], P[:, i]) for i in range(3)]).T
+    p = p + DECK_SENSORS_M[a["sensor"]]
+    res = []
+    for bs, st in fl.system.stations.items():
+        for sweep in (0, 1):
+            k = (a["basestation"] == bs) & (a["sweep"] == sweep)
+            res.append(a["correctedAngle"][k] - sweep_angle(st.in_station(p[k]), sweep))
+    res = np.abs(np.concatenate(res))
+    assert 0.1e-3 < np.median(res) < 0.6e-3
+
+
+@needs_data
+def test_the_system_config_reads_and_a_bad_one_names_itself(tmp_path):
+    system = load_system_config(DATA / "lh2_kalman_flight" / "system-config.yaml")
+    assert sorted(system.stations) == [0, 1]
+    st = system.stations[1]
+    assert np.allclose(st.R @ st.R.T, np.eye(3), atol=1e-5)
+    assert st.calibration[1].phase == pytest.approx(-0.003292083740234375)
+    f = tmp_path / "bad.yaml"
+    f.write_text("type: something_else\n")
+    with pytest.raises(InputError, match="bad.yaml: not a Lighthouse system config"):
+        load_system_config(f)
