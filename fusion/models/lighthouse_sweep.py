@@ -168,35 +168,31 @@ def snapshot_pose(model: LighthouseSweepModel, sweeps, up_body=None, iterations:
     axis = np.cross(up, [0.0, 0.0, 1.0])
     ang = math.atan2(np.linalg.norm(axis), up[2])
     R_level = so3_exp(axis / max(np.linalg.norm(axis), 1e-12) * ang)
-    best = None
-    for yaw in np.arange(8) * (math.pi / 4.0):
-        R, t = so3_exp(np.array([0.0, 0.0, yaw])) @ R_level, p0.copy()
-        for _ in range(iterations):
-            h, H = zip(*(model._predict_all(r, R, t) for r in sweeps), strict=True)
-            y = wrap(z - np.concatenate(h)) * w
-            J = np.vstack(H) * w[:, None]
-            if not (np.isfinite(y).all() and np.isfinite(J).all()):
-                break
-            JtJ = J.T @ J
-            if np.linalg.cond(JtJ) > 1e12:
-                break
-            d = np.linalg.solve(JtJ, J.T @ y)
-            R, t = R @ so3_exp(d[:3]), t + R @ d[3:]
-            if np.abs(d).max() < 1e-9:
-                break
-        else:
-            pass
+
+    def whitened(R, t):  # (y, J, J^T J), or None where the fit is not determined
         h, H = zip(*(model._predict_all(r, R, t) for r in sweeps), strict=True)
         y = wrap(z - np.concatenate(h)) * w
         J = np.vstack(H) * w[:, None]
         if not (np.isfinite(y).all() and np.isfinite(J).all()):
-            continue
+            return None
         JtJ = J.T @ J
-        if np.linalg.cond(JtJ) > 1e12:
-            continue
-        cost = float(y @ y)
-        if best is None or cost < best[2]:
-            best = (R, t, cost, len(z), np.linalg.inv(JtJ))
+        return None if np.linalg.cond(JtJ) > 1e12 else (y, J, JtJ)
+
+    best = None
+    for yaw in np.arange(8) * (math.pi / 4.0):
+        R, t = so3_exp(np.array([0.0, 0.0, yaw])) @ R_level, p0.copy()
+        for _ in range(iterations):
+            fit = whitened(R, t)
+            if fit is None:
+                break
+            y, J, JtJ = fit
+            d = np.linalg.solve(JtJ, J.T @ y)
+            R, t = R @ so3_exp(d[:3]), t + R @ d[3:]
+            if np.abs(d).max() < 1e-9:
+                break
+        fit = whitened(R, t)
+        if fit is not None and (best is None or fit[0] @ fit[0] < best[2]):
+            best = (R, t, float(fit[0] @ fit[0]), len(z), np.linalg.inv(fit[2]))
     if best is None:
         raise DegenerateGeometryError("start-up: no Lighthouse snapshot fits the window")
     return best

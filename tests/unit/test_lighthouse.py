@@ -150,3 +150,34 @@ def test_the_system_config_reads_and_a_bad_one_names_itself(tmp_path):
     f.write_text("type: something_else\n")
     with pytest.raises(InputError, match="bad.yaml: not a Lighthouse system config"):
         load_system_config(f)
+
+
+def test_the_snapshot_finds_the_pose_from_two_stations():
+    """Noise-free sweeps of two stations at a known pose (yawed 100 deg, tilted): the
+    crossing beam and Gauss-Newton give it back (from a level seed at 8 yaws)."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.models.lighthouse_sweep import LighthouseSweepModel, snapshot_pose
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import Layout
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.sensors.records import LighthouseSweep
+
+    a = BaseStation(np.array([-2.7, -0.4, 3.1]), so3_exp(np.array([0.0, 0.62, 0.0])))
+    b = BaseStation(np.array([0.3, -3.2, 3.2]), so3_exp(np.array([-0.6, 0.0, 1.57])))
+    system = LighthouseSystem({0: a, 1: b})
+    layout = Layout(np.array([1, 2]), np.array([a.origin_m, b.origin_m]), np.full(2, np.nan))
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=system)
+    model = LighthouseSweepModel(cfg)
+    R = so3_exp(np.array([0.05, -0.03, 0.0])) @ so3_exp(np.array([0.0, 0.0, np.deg2rad(100)]))
+    t = np.array([-0.8, -0.9, 0.6])
+    sensors, sweeps = np.repeat(np.arange(4), 2), np.tile([0, 1], 4)
+    recs = []
+    for bs, st in system.stations.items():
+        ang = [sweep_angle(st.in_station(t + R @ DECK_SENSORS_M[s]), w)
+               for s, w in zip(sensors, sweeps, strict=True)]  # fmt: skip
+        recs.append(LighthouseSweep(0.0, bs, sensors, sweeps, ang, 5e-4))
+    up_body = R.T @ [0.0, 0.0, 1.0]
+    R_hat, t_hat, cost, n, cov = snapshot_pose(model, recs, up_body)
+    assert n == 16 and cost < 1e-12
+    assert np.allclose(R_hat, R, atol=1e-7) and np.allclose(t_hat, t, atol=1e-7)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
