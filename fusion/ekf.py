@@ -46,7 +46,8 @@ them (:class:`~lumenpose.fusion.imu.ImuCursor`), ``a = R (f - b_a) + g``; its Ja
 model's rows ``H6`` become ``H6 J``, and the one sample's noise is added to ``R``. ``td``
 is a random walk (``time_offset_walk_s_sqrt_s``) from a prior ``N(time_offset_s,
 time_offset_sigma_s^2)``; a restart keeps the estimate, with the prior's sigma. The
-smoothers take ``time_offset_s`` as given (0 by default): no state for it.
+batch smoother moves its records by this filter's ``td``; the fixed-lag smoother takes the
+configured ``time_offset_s`` only.
 
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
@@ -208,7 +209,7 @@ class EkfEstimator:
         else:
             self._cols = _POSE_V_COLS if config.time_offset_s != 0.0 else _POSE_COLS
         self._zero = np.zeros(self._n)
-        self._td_s = config.time_offset_s  # kept across restarts
+        self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
         #: called with a late record and the number of records its replay would re-fuse,
@@ -443,6 +444,7 @@ class EkfEstimator:
         graph (:class:`~lumenpose.fusion.startup.GraphInitializer`)."""
         self.counters.resets += 1
         self.counters.restart_causes[cause] += 1
+        self._td_s = self.x.td_s
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
         self._history.clear()
@@ -674,7 +676,6 @@ class EkfEstimator:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
         self.x.nav, self.x.bias, self.x.td_s = self._retract(dx)
-        self._td_s = self.x.td_s
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.get(key)

@@ -170,8 +170,8 @@ class FixedLagEstimator:
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
-        if self._td_s != 0.0 and not isinstance(record, ImuSample):
-            record = replace(record, t_s=record.t_s + self._td_s)
+        if self._td_s != 0.0:
+            record = at_instant(record, self._td_s)
         if record.t_s < self._t_applied:
             self.late_refused += 1
             raise LateRecordError(
@@ -395,6 +395,12 @@ class FixedLagEstimator:
         )
 
 
+def at_instant(record, td_s: float):
+    """An optical ``record`` moved to ``t + td_s`` (its IMU-clock instant); an IMU sample
+    as it is."""
+    return record if isinstance(record, ImuSample) else replace(record, t_s=record.t_s + td_s)
+
+
 def shifted(records, td_s: float) -> list:
-    """``records`` with each optical one moved to ``t + td_s`` (its IMU-clock instant)."""
-    return [r if isinstance(r, ImuSample) else replace(r, t_s=r.t_s + td_s) for r in records]
+    """:func:`at_instant` of each of ``records``."""
+    return [at_instant(r, td_s) for r in records]

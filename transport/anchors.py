@@ -178,14 +178,20 @@ def mounting_from_doc(doc: dict) -> tuple[np.ndarray, np.ndarray]:
     return quat_wxyz_to_matrix(q), _vector(m["t_m"], 3, "body_T_sensor.t_m", 10.0)
 
 
+#: the largest optical-IMU time offset a map (or a flag) may state, s
+MAX_TIME_OFFSET_S = 0.1
+
+
 def time_offset_from_doc(doc: dict) -> dict:
     """The ``FusionConfig`` fields of a map's ``time_offset`` (none without one)."""
     d = doc.get("time_offset")
     if d is None:
         return {}
     s, estimate = d.get("s", 0.0), d.get("estimate", False)
-    if isinstance(s, bool) or not isinstance(s, (int, float)) or not abs(s) <= 0.1:
-        raise ValueError(f"time_offset.s must be a number of seconds within 0.1, got {s!r}")
+    if isinstance(s, bool) or not isinstance(s, (int, float)) or not abs(s) <= MAX_TIME_OFFSET_S:
+        raise ValueError(
+            f"time_offset.s must be a number of seconds within {MAX_TIME_OFFSET_S:g}, got {s!r}"
+        )
     if not isinstance(estimate, bool):
         raise ValueError(f"time_offset.estimate must be true or false, got {estimate!r}")
     return {"time_offset_s": float(s), "estimate_time_offset": estimate}

@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.imu import GRAVITY_M_S2
 from lumenpose.sensors.lighthouse import LighthouseSystem, load_system_config
-from lumenpose.sensors.records import ImuSample, LighthouseSweep
+from lumenpose.sensors.records import ImuSample, LighthouseSweep, time_order
 from lumenpose.sensors.usdlog import UsdLog, read_usd_log
 
-G0_M_S2 = 9.81
 SWEEP_GROUP_S = 2e-3  # lhAngle events of one station closer than this: one rotation
 
 
@@ -73,7 +73,7 @@ def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4) -> lis
     ff = log["fixedFrequency"]
     t = ff["t_us"] * (1e-6 * scale)
     gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
-    acc = G0_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
+    acc = GRAVITY_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
     recs: list = [ImuSample(t[k], gyro[k], acc[k]) for k in range(len(t))]
     a = log["lhAngle"]
     ta = a["t_us"] * (1e-6 * scale)
@@ -85,7 +85,7 @@ def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4) -> lis
     for i, j in zip(starts, ends, strict=True):
         recs.append(LighthouseSweep(ta[i], bs[i], a["sensor"][i:j], a["sweep"][i:j],
                                     a["correctedAngle"][i:j], sigma_rad))  # fmt: skip
-    recs.sort(key=lambda r: (r.t_s, not isinstance(r, ImuSample)))
+    recs.sort(key=time_order)
     return recs
 
 

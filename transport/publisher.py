@@ -13,7 +13,7 @@ from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
-from .anchors import map_doc, new_session
+from .anchors import MAX_TIME_OFFSET_S, map_doc, new_session
 from .session import reliable_publisher, session_from_args, stop_event
 from .topics import key
 
@@ -50,8 +50,8 @@ def time_offset_from_args(args) -> dict:
     """``map_doc``'s time-offset arguments from ``--time-offset-ms`` and
     ``--estimate-time-offset``."""
     ms = getattr(args, "time_offset_ms", 0.0) or 0.0
-    if abs(ms) > 100.0:
-        raise InputError(f"--time-offset-ms: {ms:g} ms is beyond 100 ms")
+    if abs(ms) > 1e3 * MAX_TIME_OFFSET_S:
+        raise InputError(f"--time-offset-ms: {ms:g} ms is beyond {1e3 * MAX_TIME_OFFSET_S:g} ms")
     return {
         "time_offset_s": ms * 1e-3,
         "estimate_time_offset": bool(getattr(args, "estimate_time_offset", False)),

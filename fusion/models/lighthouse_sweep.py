@@ -89,7 +89,7 @@ class LighthouseSweepModel(MeasurementModel):
         usable = np.isfinite(h) & np.isfinite(H).all(axis=1)
         h = np.where(usable, h, rec.angles_rad)
         H = np.where(usable[:, None], H, 0.0)
-        keys = [(self.kind, rec.base_station * 10 + int(s)) for s in rec.sensors]
+        keys = [(self.kind, rec.base_station)] * n  # the station is the anchor
         Rm = np.eye(n) * rec.sigma_rad**2
         return EkfRows(rec.angles_rad, h, H, Rm, usable, keys, 1, np.arange(n), n, repredict)
 

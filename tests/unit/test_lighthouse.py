@@ -181,3 +181,37 @@ def test_the_snapshot_finds_the_pose_from_two_stations():
     assert n == 16 and cost < 1e-12
     assert np.allclose(R_hat, R, atol=1e-7) and np.allclose(t_hat, t, atol=1e-7)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_a_malformed_sweep_or_an_unknown_station_is_refused_precisely():
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.errors import UnknownAnchorError
+    from lumenpose.fusion.models.lighthouse_sweep import LighthouseSweepModel
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import Layout
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.sensors.records import LighthouseSweep
+
+    for args, says in [
+        ((0.0, 0, [0, 1], [0], [0.1]), "K sensors, sweeps and angles"),
+        ((0.0, 0, [0], [2], [0.1]), "0 or 1"),
+        ((0.0, 0, [0], [0], [np.nan]), "finite, within pi"),
+        ((0.0, 0, [0], [0], [4.0]), "finite, within pi"),
+        ((float("inf"), 0, [0], [0], [0.1]), "t_s must be finite"),
+    ]:
+        with pytest.raises(InputError, match=says):
+            LighthouseSweep(*args)
+    with pytest.raises(InputError, match="sigma_rad must be positive"):
+        LighthouseSweep(0.0, 0, [0], [0], [0.1], sigma_rad=0.0)
+    st = _station()
+    cfg = FusionConfig(
+        layout=Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan)),
+        imu=ImuSpec.bmi088(),
+        lighthouse=LighthouseSystem({0: st}),
+    )
+    model = LighthouseSweepModel(cfg)
+    model.check(LighthouseSweep(0.0, 0, [3], [1], [0.1]))
+    with pytest.raises(UnknownAnchorError, match="base station 5"):
+        model.check(LighthouseSweep(0.0, 5, [0], [0], [0.1]))
+    with pytest.raises(UnknownAnchorError, match="photodiode 4"):
+        model.check(LighthouseSweep(0.0, 0, [4], [0], [0.1]))
