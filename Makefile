@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/psd_precision.py
 	$(BIN)/python benchmarks/transport.py
 	$(BIN)/python benchmarks/faults.py
+	$(BIN)/python benchmarks/lighthouse.py
 
 # the wheel as a user gets it: built, installed into a fresh venv outside the checkout, run
 # from an empty folder (CI runs this after make test)

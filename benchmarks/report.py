@@ -32,6 +32,7 @@ as ratios within one run (the machines are shared and their speed varies by seve
 | `psd_precision.py` | PSD I/Q precision against integration time and distance |
 | `transport.py` | the fusion node on loopback: latency against a relay, agents per node |
 | `faults.py` | the fusion node attacked live: hostile payloads, maps, reboots, floods |
+| `lighthouse.py` | real Lighthouse flights (Bitcraze dataset) vs mocap, and the on-board EKF |
 """
 
 
@@ -135,11 +136,30 @@ def faults(d: dict) -> str:
     )
 
 
+def lighthouse(d: dict) -> str:
+    rows = [
+        [run["log"], name, subset]
+        + [r[subset][k] for k in ("mean_mm", "median_mm", "rmse_mm", "p95_mm", "max_mm")]
+        + [r[subset]["coverage"], r["seconds"]]
+        for run in d["runs"]
+        for name, r in run["estimators"].items()
+        for subset in ("dataset", "all")
+    ]
+    head = ["log", "estimator", "scored on", "mean mm", "median mm", "RMSE mm", "p95 mm",
+            "max mm", "coverage", "run s"]  # fmt: skip
+    return (
+        f"## lighthouse ({d['written']})\n\nScored by one procedure (LED clock map refined "
+        "+-100 ms, rigid fit): `dataset` drops what the dataset's own scoring drops, `all` "
+        "keeps every mocap-valid sample in the estimate's span. Coverage: of the "
+        "mocap-valid samples.\n\n" + _table(head, rows)
+    )
+
+
 def render() -> str:
     parts = [INTRO]
     for name, fn in (("fusion_accuracy", fusion_accuracy), ("robustness", robustness),
                      ("fusion_speed", fusion_speed), ("transport", transport),
-                     ("faults", faults)):  # fmt: skip
+                     ("faults", faults), ("lighthouse", lighthouse)):  # fmt: skip
         d = _load(name)
         if d is not None:
             parts.append(fn(d))

@@ -14,6 +14,7 @@ import gtsam
 import numpy as np
 from numba import njit
 
+from lumenpose.sensors.frames import cross
 from lumenpose.sensors.imu import GRAVITY_M_S2, INSTANTANEOUS, ImuSpec
 
 _FLOOR = 1e-12  # a perfect IMU still needs a positive-definite factor
@@ -134,8 +135,8 @@ def _midpoint_segment(a0, w0, a1, w1, dt: float):
     ``dw = w1 - w0``, ``da = a1 - a0``. Without the terms an instantaneous IMU at 100 Hz on
     a 200 deg/s flight carries ~0.2 m/s^2 of error."""
     dw, da = w1 - w0, a1 - a0
-    w = 0.5 * (w0 + w1) + np.cross(w0, w1) * (dt / 12.0)
-    scull = np.cross(w0, 0.5 * a0 + da / 3.0) + np.cross(dw, a0 / 6.0 + da / 8.0)
+    w = 0.5 * (w0 + w1) + cross(w0, w1) * (dt / 12.0)
+    scull = cross(w0, 0.5 * a0 + da / 3.0) + cross(dw, a0 / 6.0 + da / 8.0)
     return 0.5 * (a0 + a1) + dt * scull, w
 
 

@@ -31,6 +31,15 @@ def skew(w) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of 3-vectors (..., 3), written out: the same numbers as ``np.cross``, to
+    the bit, without its axis handling (~10 us a call, the most of the Lighthouse rows'
+    and the IMU segments' time)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def so3_exp(w) -> np.ndarray:
     """``Exp(w)``: the rotation matrix of the rotation vector ``w`` (rad), Rodrigues'
     formula ``I + sin(t)/t K + (1 - cos t)/t^2 K^2`` with ``K = [w]x``, ``t = |w|``."""

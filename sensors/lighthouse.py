@@ -72,27 +72,34 @@ class BaseStation:
         return base - c.phase + c.gibmag * np.cos(ax + c.gibphase)
 
 
-def sweep_angle(s: np.ndarray, sweep: int) -> np.ndarray:
-    """Eq. (1): the ideal angle of points ``s`` (..., 3) in the station's frame."""
+_TAN_TILTS = np.tan(SWEEP_TILTS_RAD)
+
+
+def sweep_angle(s: np.ndarray, sweep) -> np.ndarray:
+    """Eq. (1): the ideal angle of points ``s`` (..., 3) in the station's frame, each
+    crossed by ``sweep`` (0 or 1, or an array of them); NaN where the plane misses."""
     s = np.asarray(s, float)
     r = np.hypot(s[..., 0], s[..., 1])
-    k = math.tan(SWEEP_TILTS_RAD[sweep])
-    return np.arctan2(s[..., 1], s[..., 0]) + np.arcsin(s[..., 2] * k / r)
+    k = _TAN_TILTS[np.asarray(sweep)]
+    with np.errstate(invalid="ignore"):  # |u| > 1: no crossing, NaN for the caller
+        return np.arctan2(s[..., 1], s[..., 0]) + np.arcsin(s[..., 2] * k / r)
 
 
-def sweep_angle_jacobian(s: np.ndarray, sweep: int) -> np.ndarray:
-    """``d alpha / d s`` (3,) of Eq. (1) at one point ``s``: with ``u = s_z k / r``,
+def sweep_angle_jacobian(s: np.ndarray, sweep) -> np.ndarray:
+    """``d alpha / d s`` (..., 3) of Eq. (1) at points ``s`` (..., 3): with ``k = tan t``
+    and ``u = s_z k / r``,
 
     d/ds_x = -s_y / r^2 - u s_x / (r^2 sqrt(1 - u^2))
     d/ds_y =  s_x / r^2 - u s_y / (r^2 sqrt(1 - u^2))
     d/ds_z =  k / (r sqrt(1 - u^2))"""
-    x, y, z = s
-    k = math.tan(SWEEP_TILTS_RAD[sweep])
+    s = np.asarray(s, float)
+    x, y, z = s[..., 0], s[..., 1], s[..., 2]
+    k = _TAN_TILTS[np.asarray(sweep)]
     r2 = x * x + y * y
-    r = math.sqrt(r2)
+    r = np.sqrt(r2)
     u = z * k / r
-    c = 1.0 / math.sqrt(max(1.0 - u * u, 1e-12))
-    return np.array([-y / r2 - u * x * c / r2, x / r2 - u * y * c / r2, k * c / r])
+    c = 1.0 / np.sqrt(np.maximum(1.0 - u * u, 1e-12))
+    return np.stack([-y / r2 - u * x * c / r2, x / r2 - u * y * c / r2, k * c / r], axis=-1)
 
 
 @dataclass(frozen=True)

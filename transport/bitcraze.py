@@ -7,6 +7,8 @@ lumenpose records, and the dataset's clock map.
   calibration removed on board), the on-board position estimate, the LED events.
 - :func:`read_mocap`: ``mocapNN.npy`` (Qualisys ms, the markers' centroid; NaN rows where
   a marker was not seen).
+- :func:`evaluate` (``lumenpose dataset bitcraze``): the estimators and the on-board
+  estimate, scored by one procedure (:func:`score`), TUM files, a report, a plot.
 - :func:`clock_map`: the Crazyflie clock against the mocap's from the two
   ``activeMarkerModeChanged`` events, which switched the markers on and off: the first and
   the last mocap sample seen. The Crazyflie clock runs ~1.1 % slow: every time the
@@ -15,18 +17,20 @@ lumenpose records, and the dataset's clock map.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import GRAVITY_M_S2
+from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
 from lumenpose.sensors.lighthouse import LighthouseSystem, load_system_config
 from lumenpose.sensors.records import ImuSample, LighthouseSweep, time_order
 from lumenpose.sensors.usdlog import UsdLog, read_usd_log
 
 SWEEP_GROUP_S = 2e-3  # lhAngle events of one station closer than this: one rotation
+LH2_BEAM_PHASE_RAD = math.pi / 3.0  # each plane's rotor phase from the reference
 
 
 @dataclass
@@ -68,8 +72,11 @@ def clock_map(led_log_s: np.ndarray, mocap_t_s: np.ndarray, mocap_p: np.ndarray)
     return float(scale), float(m0 - scale * led_log_s[0])
 
 
-def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4) -> list:
-    """IMU samples and sweeps of ``log``, time-ordered, at ``scale * t_log``."""
+def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4,
+                beam_phase_rad: float = LH2_BEAM_PHASE_RAD) -> list:  # fmt: skip
+    """IMU samples and sweeps of ``log``, time-ordered, at ``scale * t_log``: one
+    :class:`LighthouseSweep` per sweep of a rotation, at the instant its plane crossed the
+    deck (:func:`crossing_offsets_s`)."""
     ff = log["fixedFrequency"]
     t = ff["t_us"] * (1e-6 * scale)
     gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
@@ -82,11 +89,69 @@ def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4) -> lis
     new = np.r_[True, (np.diff(bs) != 0) | (np.diff(ta) > SWEEP_GROUP_S * scale)]
     starts = np.flatnonzero(new)
     ends = np.r_[starts[1:], len(a)]
+    period = rotor_periods_s(ta[starts], bs[starts])
     for i, j in zip(starts, ends, strict=True):
-        recs.append(LighthouseSweep(ta[i], bs[i], a["sensor"][i:j], a["sweep"][i:j],
-                                    a["correctedAngle"][i:j], sigma_rad))  # fmt: skip
+        sw, ang = a["sweep"][i:j], a["correctedAngle"][i:j]
+        for w in (0, 1):
+            k = sw == w
+            if not k.any():
+                continue
+            dt = crossing_offset_s(float(np.mean(ang[k])), w, period[bs[i]], beam_phase_rad)
+            recs.append(LighthouseSweep(ta[i] + dt, bs[i], a["sensor"][i:j][k], sw[k],
+                                        ang[k], sigma_rad))  # fmt: skip
     recs.sort(key=time_order)
     return recs
+
+
+def rotor_periods_s(t_s: np.ndarray, bs: np.ndarray) -> dict[int, float]:
+    """Each station's rotor period: the median interval between its rotations' events
+    (missed rotations, at twice or more, left out)."""
+    out = {}
+    for b in np.unique(bs):
+        d = np.diff(t_s[bs == b])
+        m = float(np.median(d))
+        out[int(b)] = float(np.median(d[d < 1.5 * m]))
+    return out
+
+
+def crossing_offset_s(
+    alpha_rad: float, sweep: int, period_s: float, beam_phase_rad: float
+) -> float:
+    """When sweep ``sweep``'s plane crossed a photodiode at angle ``alpha``, relative to the
+    rotation's other crossings: the rotor is at phase ``alpha + pi -+ beam_phase`` then
+    (the two planes ``beam_phase`` either side of the rotor's reference, as the firmware's
+    LH2 pulse processor decodes them), ``period_s`` per turn. The firmware stamps the
+    whole rotation when it processes it, after the last crossing: the offset is measured
+    back from there, the full turn ``-period_s`` (a constant the time-offset state takes
+    up)."""
+    phase = alpha_rad + math.pi + (beam_phase_rad if sweep else -beam_phase_rad)
+    return (phase / (2.0 * math.pi) - 1.0) * period_s
+
+
+def measured_imu_spec(log: UsdLog, base: ImuSpec | None = None) -> ImuSpec:
+    """``base`` (BMI088-class) with the white noise the log's IMU shows: per axis, the
+    robust (MAD) sigma of second differences, ``var(x_{k+1} - 2 x_k + x_{k-1}) = 6
+    sigma^2``, which smooth motion barely enters at 100 Hz; the largest axis, as a
+    density ``sigma sqrt(dt)``, and never below ``base``'s. A flying Crazyflie's rotors
+    shake its filtered IMU 5-12x the datasheet's noise (lh2_kalman_flight/log00); an EKF
+    told the datasheet's trusts it that much too far."""
+    base = ImuSpec.bmi088() if base is None else base
+    ff = log["fixedFrequency"]
+    dt = float(np.median(np.diff(ff["t_us"]))) * 1e-6
+
+    def density(x: np.ndarray) -> float:
+        d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+        mad = 1.4826 * np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+        return float(np.max(mad) / math.sqrt(6.0) * math.sqrt(dt))
+
+    gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
+    acc = GRAVITY_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
+    return replace(
+        base,
+        gyro_noise_rad_s_rthz=max(base.gyro_noise_rad_s_rthz, density(gyro)),
+        accel_noise_m_s2_rthz=max(base.accel_noise_m_s2_rthz, density(acc)),
+        name=f"{base.name}, noise measured in the log",
+    )
 
 
 def load_flight(directory: str | Path, log_nn: int = 0) -> Flight:
@@ -102,3 +167,194 @@ def load_flight(directory: str | Path, log_nn: int = 0) -> Flight:
         mt - offset, mp, ff["t_us"] * (1e-6 * scale),
         np.c_[ff["stateEstimate.x"], ff["stateEstimate.y"], ff["stateEstimate.z"]],
     )  # fmt: skip
+
+
+# -- evaluation (``lumenpose dataset bitcraze``) ----------------------------------------
+
+GAP_S, AFTER_GAP_S = 0.25, 1.0  # the dataset's rule for Kalman runs: a sweep gap, then 1 s
+CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss distance
+REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
+ESTIMATORS = ("ekf", "batch", "onboard")
+
+
+def flight_config(fl: Flight):
+    """The fusion configuration of a flight: its stations, the deck at the body origin, the
+    IMU as :func:`measured_imu_spec` finds it (instantaneous samples), the time offset
+    estimated (the sweeps' processing latency against the filtered IMU), IMU gaps from
+    0.1 s (the log's stream pauses up to 70 ms on uSD writes)."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.layouts import Layout
+
+    st = fl.system.stations
+    layout = Layout(np.array([k + 1 for k in st]), np.array([s.origin_m for s in st.values()]),
+                    np.full(len(st), np.nan))  # fmt: skip
+    return FusionConfig(
+        layout=layout, imu=measured_imu_spec(fl.log), lighthouse=fl.system,
+        imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=0.1,
+    )  # fmt: skip
+
+
+def onboard_estimate(fl: Flight) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_log_s, p)`` of the Crazyflie's own estimate: its EKF's ``stateEstimate``, or
+    the crossing-beam fixes where the log has them."""
+    cb = fl.log["lhCrossingBeam"]
+    if len(cb):
+        return cb["t_us"] * 1e-6, np.c_[cb["x"], cb["y"], cb["z"]].astype(float)
+    ff = fl.log["fixedFrequency"]
+    return ff["t_us"] * 1e-6, np.c_[ff["stateEstimate.x"], ff["stateEstimate.y"],
+                                     ff["stateEstimate.z"]].astype(float)  # fmt: skip
+
+
+def dataset_mask(fl: Flight, t_log_s: np.ndarray) -> np.ndarray:
+    """The dataset's own scoring set at mocap times ``t_log_s`` (log clock): for a
+    crossing-beam run the samples whose nearest fix has ``delta < 0.1``; for a Kalman run
+    all but those from each gap over 0.25 s in the sweeps until 1 s after it."""
+    cb = fl.log["lhCrossingBeam"]
+    if len(cb):
+        tc = cb["t_us"] * 1e-6
+        k = np.clip(np.searchsorted(tc, t_log_s), 1, len(tc) - 1)
+        k -= (t_log_s - tc[k - 1]) < (tc[k] - t_log_s)
+        return cb["delta"][k] < CROSSING_DELTA_MAX
+    ta = fl.log["lhAngle"]["t_us"] * 1e-6
+    keep = np.ones(len(t_log_s), bool)
+    for i in np.flatnonzero(np.diff(ta) > GAP_S):
+        keep &= ~((t_log_s > ta[i]) & (t_log_s < ta[i + 1] + AFTER_GAP_S))
+    return keep
+
+
+def _kabsch_errors(e: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Distances after the rigid fit (rotation, translation) of ``e`` onto ``m``."""
+    ce, cm = e.mean(axis=0), m.mean(axis=0)
+    U, _, Vt = np.linalg.svd((e - ce).T @ (m - cm))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    return np.linalg.norm((e - ce) @ (Vt.T @ D @ U.T).T + cm - m, axis=1)
+
+
+def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
+    """Errors (mm) of an estimate at the mocap's samples, by the dataset's procedure: the
+    LED events' clock map, its start and end offsets refined on a grid within
+    ``REFINE_S`` (10 ms, then 1 ms steps), then a rigid fit. ``subset``: ``"dataset"``
+    (:func:`dataset_mask`) or ``"all"`` (every mocap-valid sample in the estimate's span).
+    Coverage: the share of the mocap-valid samples scored."""
+    valid = np.isfinite(fl.mocap_p_m).all(axis=1)
+    t_m = fl.mocap_t_s[valid] / fl.scale  # log clock, before the refinement
+    p_m = fl.mocap_p_m[valid]
+    t0, t1 = t_m[0], t_m[-1]
+
+    def errors(d0: float, d1: float) -> tuple[np.ndarray, np.ndarray]:
+        t = t_m + d0 + (d1 - d0) * (t_m - t0) / (t1 - t0)
+        keep = (t >= t_est_log[0]) & (t <= t_est_log[-1])
+        if subset == "dataset":
+            keep &= dataset_mask(fl, t)
+        e = np.c_[[np.interp(t[keep], t_est_log, p_est[:, i]) for i in range(3)]].T
+        return _kabsch_errors(e, p_m[keep]), keep
+
+    best = (np.inf, 0.0, 0.0)
+    for step, half in ((0.01, REFINE_S), (0.001, 0.01)):
+        c0, c1 = best[1], best[2]
+        grid = np.arange(-half, half + step / 2, step)
+        for d0 in c0 + grid:
+            for d1 in c1 + grid:
+                err = errors(d0, d1)[0]
+                if len(err) and err.mean() < best[0]:
+                    best = (float(err.mean()), float(d0), float(d1))
+    err, keep = errors(best[1], best[2])
+    err = err * 1e3
+    return {
+        "mean_mm": float(err.mean()), "median_mm": float(np.median(err)),
+        "rmse_mm": float(np.sqrt(np.mean(err**2))), "p95_mm": float(np.percentile(err, 95)),
+        "max_mm": float(err.max()), "coverage": float(keep.sum() / len(t_m)),
+        "samples": int(keep.sum()), "clock_start_offset_ms": 1e3 * best[1],
+        "clock_end_offset_ms": 1e3 * best[2],
+    }  # fmt: skip
+
+
+def run_estimator(fl: Flight, name: str, config=None):
+    """``(t_log_s, p, R or None)`` of estimator ``name`` on the flight (``"onboard"``: the
+    log's own). Estimates are made on the corrected clock and returned on the log's."""
+    if name == "onboard":
+        t, p = onboard_estimate(fl)
+        return t, p, None
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.fusion.graph import BatchEstimator
+
+    cfg = flight_config(fl) if config is None else config
+    if name == "ekf":
+        tr = EkfEstimator(cfg).run(fl.records)
+    elif name == "batch":
+        tr = BatchEstimator(cfg, covariances=False).run(fl.records)
+    else:
+        raise InputError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})")
+    return np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R)
+
+
+def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:
+    """TUM lines ``t x y z qx qy qz qw``; identity attitude where the estimate has none."""
+    from lumenpose.sensors.frames import quat_wxyz
+
+    q = (
+        np.tile([1.0, 0.0, 0.0, 0.0], (len(t_s), 1))
+        if R is None
+        else np.array([quat_wxyz(r) for r in R])
+    )
+    rows = np.c_[t_s, p, q[:, 1:], q[:, :1]]
+    np.savetxt(path, rows, fmt="%.9f")
+
+
+def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: bool = True) -> dict:
+    """``lumenpose dataset bitcraze``: each estimator on ``DIR/logNN``, scored by one
+    procedure (:func:`score`) on both subsets; ``OUT/<estimator>.tum`` unaligned (the log's
+    own time stamps, the Lighthouse frame), ``OUT/report.json``, ``OUT/errors.png``."""
+    import json
+    import time
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fl = load_flight(directory, log_nn)
+    report: dict = {
+        "log": str(Path(directory) / f"log{log_nn:02d}"),
+        "clock_scale": fl.scale,
+        "imu": measured_imu_spec(fl.log).__dict__,
+        "estimators": {},
+    }
+    curves = {}
+    for name in estimators:
+        t0 = time.perf_counter()
+        t, p, R = run_estimator(fl, name)
+        el = time.perf_counter() - t0
+        write_tum(out / f"{name}.tum", t, p, R)
+        report["estimators"][name] = {
+            "seconds": el,
+            "dataset": score(fl, t, p, "dataset"),
+            "all": score(fl, t, p, "all"),
+        }
+        curves[name] = (t, p)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    if plot:
+        _plot(fl, curves, out / "errors.png")
+    return report
+
+
+def _plot(fl: Flight, curves: dict, path: Path) -> None:
+    """The trajectories (top view) and each estimate's distance to the on-board one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 5))
+    for name, (_, p) in curves.items():
+        a.plot(p[:, 0], p[:, 1], lw=0.6, label=name)
+    a.set_xlabel("x m (Lighthouse frame)"), a.set_ylabel("y m"), a.axis("equal"), a.legend()
+    if "onboard" in curves:
+        to, po = curves["onboard"]
+        for name, (t, p) in curves.items():
+            if name == "onboard":
+                continue
+            q = np.c_[[np.interp(t, to, po[:, i]) for i in range(3)]].T
+            b.plot(t, 1e3 * np.linalg.norm(p - q, axis=1), lw=0.6, label=f"{name} - onboard")
+        b.set_xlabel("log time s"), b.set_ylabel("mm"), b.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,4 +1,4 @@
-"""``lumenpose`` command: demo, simulate, fuse, router, record, replay, smooth, reproduce.
+"""``lumenpose`` command: demo, simulate, fuse, router, record, replay, smooth, dataset, ...
 
 Every process takes the session flags of :mod:`.session` (``--mode/--connect/--listen/
 --discover/--zenoh-config/--prefix``); with none it uses the embedded default (peers on
@@ -358,6 +358,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-id", default="map", help="the parent frame of every pose")
     p.add_argument("--child-frame", default="{agent}/base_link", help="each agent's body frame")
 
+    p = sub.add_parser("dataset", help="run and score the estimators on a public dataset")
+    p.add_argument("name", choices=("bitcraze",), help="bitcraze: the positioning dataset")
+    p.add_argument("dir", help="a folder with logNN, mocapNN.npy and system-config.yaml")
+    p.add_argument("--log", type=_nonneg_int, default=0, help="NN of logNN")
+    p.add_argument("--out", default="out", help="where the TUM files, report and plot go")
+    p.add_argument(
+        "--estimators", nargs="+", default=["ekf", "onboard"],
+        choices=("ekf", "batch", "onboard"),
+        help="ekf, onboard (default); batch: minutes on a 120 s flight (Python factors)",
+    )  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the report")
+    p.add_argument("--no-plot", action="store_true")
+
     p = sub.add_parser("reproduce", help="the papers' tables (CCD and PSD)")
     p.add_argument("paper", choices=("ccd", "psd"))
     p.add_argument("--json", help="also write the tables to this JSON file")
@@ -532,6 +545,22 @@ def _run(argv: list[str]) -> int:
             raise UsageError(f"export: --ros2 {args.ros2} exists (a bag is written new)")
         rep = export_ros2_bag(args.log, args.ros2, args.prefix, args.frame_id, args.child_frame)
         print(json.dumps(rep))
+        return 0
+    if args.cmd == "dataset":
+        import json
+
+        from .bitcraze import evaluate
+
+        rep = evaluate(args.dir, args.log, args.out, args.estimators, plot=not args.no_plot)
+        if args.json:
+            print(json.dumps(rep, indent=1))
+        else:
+            for name, r in rep["estimators"].items():
+                for subset in ("dataset", "all"):
+                    s = r[subset]
+                    print(f"{name:8s} {subset:7s} mean {s['mean_mm']:.1f} mm, median "
+                          f"{s['median_mm']:.1f}, RMSE {s['rmse_mm']:.1f}, p95 {s['p95_mm']:.1f}, "
+                          f"max {s['max_mm']:.1f}; coverage {s['coverage']:.1%}")  # fmt: skip
         return 0
     if args.cmd == "reproduce":
         from importlib import import_module

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from lumenpose.sensors.frames import cross
 from lumenpose.sensors.lighthouse import sweep_angle, sweep_angle_jacobian
 from lumenpose.sensors.records import LighthouseSweep
 
@@ -33,12 +34,12 @@ def wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def predict_sweep(station, d_body, sweep: int, R, t) -> tuple[float, np.ndarray]:
-    """``(alpha, H (6,))`` of one reading at body pose ``(R, t)`` (module docstring)."""
-    s = station.in_station(t + R @ d_body)
-    g = sweep_angle_jacobian(s, sweep)
-    q = R.T @ (station.R @ g)
-    return float(sweep_angle(s, sweep)), np.r_[np.cross(d_body, q), q]
+def predict_sweeps(station, d_body, sweeps, R, t) -> tuple[np.ndarray, np.ndarray]:
+    """``(alpha (K,), H (K, 6))`` of readings at photodiodes ``d_body`` (K, 3) crossed by
+    ``sweeps`` (K,), at body pose ``(R, t)`` (module docstring; ``q`` as rows)."""
+    s = station.in_station(t + d_body @ R.T)
+    q = sweep_angle_jacobian(s, sweeps) @ station.R.T @ R  # rows (R^T R_st g)^T
+    return sweep_angle(s, sweeps), np.hstack([cross(d_body, q), q])
 
 
 class LighthouseSweepModel(MeasurementModel):
@@ -73,10 +74,7 @@ class LighthouseSweepModel(MeasurementModel):
 
     def _predict_all(self, rec: LighthouseSweep, R, t) -> tuple[np.ndarray, np.ndarray]:
         st = self.system.stations[rec.base_station]
-        h, H = np.empty(len(rec.angles_rad)), np.empty((len(rec.angles_rad), 6))
-        for k, (sensor, sweep) in enumerate(zip(rec.sensors, rec.sweeps, strict=True)):
-            h[k], H[k] = predict_sweep(st, self.d_body[sensor], int(sweep), R, t)
-        return h, H
+        return predict_sweeps(st, self.d_body[rec.sensors], rec.sweeps, R, t)
 
     def ekf_rows(self, rec: LighthouseSweep, R: np.ndarray, t: np.ndarray) -> EkfRows:
         n = len(rec.angles_rad)
@@ -109,14 +107,14 @@ class LighthouseSweepModel(MeasurementModel):
         for sensor, sweep, z, ok in zip(rec.sensors, rec.sweeps, rec.angles_rad, use, strict=True):
             if not ok:
                 continue
-            d, sw, z = self.d_body[sensor], int(sweep), float(z)
+            d, sw, z = self.d_body[sensor][None], np.array([sweep]), float(z)
 
             def error(this, values, H, d=d, sw=sw, z=z):
                 pose = values.atPose3(this.keys()[0])
-                h, row = predict_sweep(st, d, sw, pose.rotation().matrix(), pose.translation())
+                h, row = predict_sweeps(st, d, sw, pose.rotation().matrix(), pose.translation())
                 if H is not None:
-                    H[0] = row[None, :]
-                return np.array([wrap(h - z)])
+                    H[0] = row
+                return wrap(h - z)
 
             out.append(gtsam.CustomFactor(noise, [pose_key], error))
         return out

@@ -150,3 +150,12 @@ def test_faults_benchmark_small_one_message_attacks(script):
     # --reorder-ms 0), and the pose published meanwhile is the hold's (12 mm seen once,
     # corrected by the replay when the samples come); the track itself is sub-mm
     assert r["pos_rmse_mm"] < 1.0 and r["pos_max_mm"] < 20.0
+
+
+def test_lighthouse_benchmark_says_where_it_looked(script, tmp_path, capsys):
+    """Without the dataset it names the folder and exits 2; a folder without the logs
+    runs nothing (the dataset is read where it is, never shipped)."""
+    mod = script("benchmarks/lighthouse.py")
+    assert mod.main(["--data", str(tmp_path / "absent"), "--no-write"]) == 2
+    assert "no dataset at" in capsys.readouterr().out
+    assert mod.main(["--data", str(tmp_path), "--no-write", "--out", str(tmp_path)]) == 0

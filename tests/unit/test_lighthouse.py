@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lumenpose.fusion.models.lighthouse_sweep import predict_sweep
+from lumenpose.fusion.models.lighthouse_sweep import predict_sweeps
 from lumenpose.fusion.numerical import numerical_pose_jacobian
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_exp
@@ -87,16 +87,14 @@ def _station() -> BaseStation:
 def test_the_sweep_jacobian_is_the_numerical_derivative():
     st = _station()
     R, t = so3_exp(np.array([0.1, -0.05, 0.7])), np.array([0.3, -0.2, 0.4])
-    for sensor in range(4):
-        for sweep in (0, 1):
-            d = DECK_SENSORS_M[sensor] + [0.0, 0.0, 0.02]
-            alpha, H = predict_sweep(st, d, sweep, R, t)
-            Hn = numerical_pose_jacobian(
-                lambda R_, t_, d=d, sweep=sweep: np.array([predict_sweep(st, d, sweep, R_, t_)[0]]),
-                R, t,
-            )  # fmt: skip
-            assert np.allclose(H, Hn[0], atol=1e-8)
-            assert alpha == pytest.approx(float(sweep_angle(st.in_station(t + R @ d), sweep)))
+    D = np.repeat(DECK_SENSORS_M + [0.0, 0.0, 0.02], 2, axis=0)  # each crossed by both
+    sweeps = np.tile([0, 1], 4)
+    alpha, H = predict_sweeps(st, D, sweeps, R, t)
+    Hn = numerical_pose_jacobian(lambda R_, t_: predict_sweeps(st, D, sweeps, R_, t_)[0], R, t)
+    assert H.shape == (8, 6) and np.allclose(H, Hn, atol=1e-8)
+    for k in range(8):
+        want = float(sweep_angle(st.in_station(t + R @ D[k]), sweeps[k]))
+        assert alpha[k] == pytest.approx(want, abs=1e-15)
 
 
 def test_the_calibration_moves_the_raw_angle_as_the_firmware_model():
@@ -215,3 +213,52 @@ def test_a_malformed_sweep_or_an_unknown_station_is_refused_precisely():
         model.check(LighthouseSweep(0.0, 5, [0], [0], [0.1]))
     with pytest.raises(UnknownAnchorError, match="photodiode 4"):
         model.check(LighthouseSweep(0.0, 0, [4], [0], [0.1]))
+
+
+def _synthetic_flight(scale=1.011, lag_s=0.02):
+    """A flight whose estimate is the truth in another frame: mocap at 300 Hz on a clock
+    ``scale`` times the log's and ``lag_s`` behind the LED events' map; sweeps with one
+    0.5 s gap at 10 s."""
+    from lumenpose.sensors.usdlog import UsdLog
+    from lumenpose.transport.bitcraze import Flight
+
+    def circle(t):
+        return np.c_[np.cos(0.7 * t), np.sin(0.7 * t), 1.0 + 0.2 * np.sin(1.3 * t)]
+
+    t_log = np.arange(1.0, 19.0, 1.0 / 300.0)  # the instants the mocap saw, log clock
+    mocap_p = circle(t_log)
+    mocap_p[:30] = np.nan  # markers not yet seen
+    ta = np.r_[np.arange(0.0, 10.0, 0.01), np.arange(10.5, 20.0, 0.01)]
+    angles = np.zeros(len(ta), [("t_us", "<u8")])
+    angles["t_us"] = np.round(ta * 1e6)
+    beams = np.zeros(0, [("t_us", "<u8"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                         ("delta", "<f4")])  # fmt: skip
+    log = UsdLog("synthetic", 2, {"lhAngle": angles, "lhCrossingBeam": beams})
+    fl = Flight(log, None, [], scale, 0.0, scale * (t_log - lag_s), mocap_p, t_log, mocap_p)
+    R = so3_exp(np.array([0.01, -0.02, 1.2]))
+    t_est = np.arange(0.0, 20.0, 0.005)
+    return fl, t_est, circle(t_est) @ R.T + [0.5, -1.0, 0.1]
+
+
+def test_the_score_finds_the_clock_and_the_frame_and_applies_the_datasets_subset():
+    from lumenpose.transport.bitcraze import score
+
+    fl, t_est, p_est = _synthetic_flight()
+    everything = score(fl, t_est, p_est, "all")
+    assert everything["mean_mm"] < 0.05 and everything["max_mm"] < 0.2
+    assert everything["clock_start_offset_ms"] == pytest.approx(20.0, abs=1.0)
+    assert everything["clock_end_offset_ms"] == pytest.approx(20.0, abs=1.0)
+    assert everything["coverage"] == 1.0
+    subset = score(fl, t_est, p_est, "dataset")  # no samples from 10.0 s to 11.5 s
+    assert subset["coverage"] == pytest.approx(1.0 - 1.5 / 17.9, abs=0.01)
+    assert subset["mean_mm"] < 0.05
+    bent = p_est + np.c_[np.zeros((len(t_est), 2)), 0.01 * np.sin(3.0 * t_est)]  # 10 mm in z
+    assert 4.0 < score(fl, t_est, bent, "all")["mean_mm"] < 8.0  # mean |10 sin| = 6.4
+
+
+def test_the_dataset_command_names_a_missing_folder(tmp_path, capsys):
+    from lumenpose.transport.cli import main
+
+    assert main(["dataset", "bitcraze", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere" in err[0]
