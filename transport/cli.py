@@ -366,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--estimators", nargs="+", default=["ekf", "onboard"],
         choices=("ekf", "batch", "onboard"),
-        help="ekf, onboard (default); batch: minutes on a 120 s flight (Python factors)",
+        help="ekf, onboard (default); batch: slow (Python sweep factors, ~3 s per s of flight)",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")
