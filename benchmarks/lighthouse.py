@@ -4,10 +4,9 @@ Bitcraze positioning dataset, scored by one procedure (``lumenpose.transport.bit
     python benchmarks/lighthouse.py [--data DIR] [--estimators ekf onboard batch]
 
 ``DIR`` (default ``../shared/datasets/bitcraze-lh2``, beside the checkout) holds the
-dataset's folders; each of ``lh2_kalman_flight/log00`` and ``lh2_crossingBeam_move/log00,
-log01`` there is run. Per log and estimator: mean, median, RMSE, p95, max (mm) and
-coverage on the dataset's own subset and on every mocap-valid sample, and the run time
-against the flight's duration. The dataset is not ours to redistribute: it is read from
+dataset's folders; the logs of ``LOGS`` there are run. Per log and estimator: mean,
+median, RMSE, p95, max (mm) and coverage on the dataset's own subset and on every
+mocap-valid sample, and the run time. The dataset is not ours to redistribute: it is read from
 where it is, never copied. Results: benchmarks/results/lighthouse.json.
 """
 
@@ -25,7 +24,10 @@ except ModuleNotFoundError:  # run as a script
 from lumenpose.transport.bitcraze import evaluate
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "bitcraze-lh2"
-LOGS = (("lh2_kalman_flight", 0), ("lh2_crossingBeam_move", 0), ("lh2_crossingBeam_move", 1))
+#: the hand-held crossing-beam logs are left out until their scoring reproduces the
+#: dataset's own figure for the on-board estimate (24-27 mm): it gives 596-754 mm today,
+#: so something in reading those logs (the fixes, their subset, or the clock) is wrong
+LOGS = (("lh2_kalman_flight", 0),)
 
 
 def main(argv=None) -> int:
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         rep = evaluate(data / folder, nn, Path(args.out) / f"{folder}_{nn:02d}",
                        args.estimators, plot=False)  # fmt: skip
-        runs.append({"log": f"{folder}/log{nn:02d}", **rep})
+        runs.append({**rep, "log": f"{folder}/log{nn:02d}"})
         rows = [
             [name, subset] + [r[subset][k] for k in ("mean_mm", "median_mm", "rmse_mm",
                                                       "p95_mm", "max_mm", "coverage")]
