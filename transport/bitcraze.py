@@ -225,10 +225,10 @@ def dataset_mask(fl: Flight, t_log_s: np.ndarray) -> np.ndarray:
 
 def _kabsch_errors(e: np.ndarray, m: np.ndarray) -> np.ndarray:
     """Distances after the rigid fit (rotation, translation) of ``e`` onto ``m``."""
-    ce, cm = e.mean(axis=0), m.mean(axis=0)
-    U, _, Vt = np.linalg.svd((e - ce).T @ (m - cm))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    return np.linalg.norm((e - ce) @ (Vt.T @ D @ U.T).T + cm - m, axis=1)
+    from lumenpose.fusion.snapshot import svd_transform
+
+    R, t = svd_transform(m, e)  # m = R e + t
+    return np.linalg.norm(e @ R.T + t - m, axis=1)
 
 
 def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
