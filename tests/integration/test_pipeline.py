@@ -166,7 +166,9 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     wait_until(lambda: len(replayed) >= n_logged, "every replayed message")  # as the recorder
     s.close()
     rec2.send_signal(signal.SIGTERM)
-    assert wait_done(rec2, 10) == 0
+    # it writes what it has queued before it exits: a replay at 4x can leave a backlog on a
+    # loaded machine (seen: > 10 s beside `make demo`); its exit, not a deadline, is the test
+    assert wait_done(rec2, DEADLINE_S) == 0
     b = records_from_log(log2, other)["a1"]
     assert len(b["records"]) == len(a["records"])
     assert [r.t_s for r in b["records"]] == [r.t_s for r in a["records"]]
