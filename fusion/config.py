@@ -5,7 +5,7 @@ Defaults live here and nowhere else; ``FusionConfig.describe()`` prints them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -24,6 +24,8 @@ class FusionConfig:
     ccd_sensor: LinearCcdSensor | None = None
     psd_camera: PsdCamera | None = None
     lighthouse: LighthouseSystem | None = None  # base stations and the deck's photodiodes
+    station_sigma_m: float = 0.0  # the batch refines each station's pose about its config
+    station_sigma_rad: float = 0.0  # ... with these prior sigmas (0, 0: taken as exact)
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
@@ -106,6 +108,11 @@ class FusionConfig:
         if self.psd_camera is None:
             raise InputError("a PSD observation, but no psd_camera is configured")
         return self.psd_camera
+
+    def with_stations_fixed(self) -> FusionConfig:
+        """This configuration with the Lighthouse stations taken as exact: refining them
+        takes the whole flight (the batch); the start-up and the fixed-lag graphs do not."""
+        return replace(self, station_sigma_m=0.0, station_sigma_rad=0.0)
 
     def describe(self) -> str:
         skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse"}

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, V, X
 
 from lumenpose.sensors.records import CcdDetection, ImuSample
 
@@ -40,8 +40,6 @@ class Factors:
         self.models = models_for(config)
         if custom_ccd and CcdDetection in self.models:  # Python CustomFactors (benchmarks)
             self.models[CcdDetection] = CcdReadingModel(config, custom_factors=True)
-        s = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
-        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, s)
 
     def priors(self, nav: gtsam.NavState, bias, P: np.ndarray, k: int = 0) -> list:
         """Priors on state ``k``: ``nav``, ``bias`` with the (15, 15) covariance ``P``'s
@@ -73,18 +71,17 @@ class Factors:
             cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
         return f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(cov, False))
 
-    def optical(self, record, pose_key: int, anchor_key, accepted=None, scales=None) -> list:
-        """Factors of one optical record, by its model; ``anchor_key(anchor_id) -> key``;
+    def optical(self, record, pose_key: int, anchor_key, accepted=None, scales=None,
+                at=None) -> list:  # fmt: skip
+        """Factors of one optical record, by its model; ``anchor_key(model, anchor_id) ->
+        key`` (the graph adds the model's anchor variable the first time);
         ``accepted``: the readings to use (None: all); ``scales``: each sensor kind's
-        noise scale (:mod:`lumenpose.fusion.adaptive`; None: as stated)."""
+        noise scale (:mod:`lumenpose.fusion.adaptive`; None: as stated); ``at``: the body
+        pose ``(R, t)`` of the state's initial value (a model may weigh by it)."""
         model = self.models[type(record)]
         scale = 1.0 if scales is None else scales.get(model.kind, 1.0)
-        return model.factors(record, pose_key, anchor_key, accepted, scale)
-
-    def anchor_prior(self, key: int, anchor_id: int):
-        return gtsam.PriorFactorPoint3(
-            key, self.config.layout.position(anchor_id), self.anchor_noise
-        )
+        keys = None if anchor_key is None else (lambda aid: anchor_key(model, aid))
+        return model.factors(record, pose_key, keys, accepted, scale, at=at)
 
 
 class EpochImu:
@@ -173,14 +170,13 @@ def build_batch_graph(
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
         values.insert(V(k), tr.v_m_s[k])
         values.insert(B(k), gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:]))
-    anchors: set[int] = set()
 
-    def key(aid: int) -> int:
-        if aid not in anchors:
-            anchors.add(aid)
-            values.insert(L(aid), config.layout.position(aid))
-            graph.add(F.anchor_prior(L(aid), aid))
-        return L(aid)
+    def key(model, aid: int) -> int:
+        k = model.anchor_symbol(aid)
+        if not values.exists(k):
+            values.insert(k, model.anchor_value(aid))
+            graph.add(model.anchor_prior(k, aid))
+        return k
 
     k, last = 0, None
     for r in recs:  # the newest IMU sample before the start is held into the first epoch
@@ -198,7 +194,7 @@ def build_batch_graph(
             k += 1
             graph.add(F.imu(k, *imu.pim_to(r.t_s, bias, closing)))
             acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
-            for f in F.optical(r, X(k), key, acc, scales):
+            for f in F.optical(r, X(k), key, acc, scales, at=(tr.R[k], tr.p_m[k])):
                 graph.add(f)
         waiting.clear()
 

@@ -85,6 +85,10 @@ class BatchEstimator:
         stage("lm")
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.max_iterations)
+        if max(self.config.station_sigma_m, self.config.station_sigma_rad) > 0.0:
+            # refined stations: only the IMU fixes the frame's scale (weakly in a hover), so
+            # the normal equations are near-singular and Cholesky calls them indeterminant
+            params.setLinearSolverType("MULTIFRONTAL_QR")
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         self.error_initial = graph.error(values)
         self.result = opt.optimize()
@@ -148,7 +152,7 @@ class FixedLagEstimator:
         record_online: bool = False,
     ):
         self.config = config
-        self.F = Factors(config)
+        self.F = Factors(config.with_stations_fixed())
         self.covariance_every = covariance_every  # pose marginal of every N-th state; 0: none
         self.record_online = record_online
         self._first_unharvested = 0
@@ -278,7 +282,7 @@ class FixedLagEstimator:
         self._bias_i = bias
         self._record_online(k, t)
 
-    def _anchor_key(self, aid: int, t: float, graph, values, stamps) -> int:
+    def _anchor_key(self, model, aid: int, t: float, graph, values, stamps) -> int:
         if self.config.anchor_sigma_m > 0:  # surveyed anchors: one shared key per anchor
             prev = self._anchor_keys.get(aid)
             new = prev is None or t - prev[1] > 0.5 * self.config.lag_s
@@ -291,8 +295,8 @@ class FixedLagEstimator:
             self._generation += 1
             key, new = L(self._generation * 1000 + aid), True
         if new:
-            values.insert(key, self.config.layout.position(aid))
-            graph.add(self.F.anchor_prior(key, aid))
+            values.insert(key, model.anchor_value(aid))
+            graph.add(model.anchor_prior(key, aid))
         self._anchor_keys[aid] = (key, t)
         stamps[key] = self._stamp(t)
         return key
@@ -323,8 +327,9 @@ class FixedLagEstimator:
         values.insert(V(k), nav.velocity())
         values.insert(B(k), bias)
         stamps.update(dict.fromkeys((X(k), V(k), B(k)), self._stamp(t)))
+        at = (nav.pose().rotation().matrix(), nav.pose().translation())
         for f in self.F.optical(  # every reading: the robust kernel judges them
-            r, X(k), lambda a: self._anchor_key(a, t, graph, values, stamps), None, scales
+            r, X(k), lambda m, a: self._anchor_key(m, a, t, graph, values, stamps), None, scales, at
         ):
             graph.add(f)
         self._harvest(stamps[X(k)])

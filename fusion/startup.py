@@ -106,7 +106,7 @@ class GraphInitializer:
         (``restart_window_s``) and wide velocity and motion sigmas; else the first
         start's (``init_*``: a snapshot over 0.2 s of a 2 m/s, 200 deg/s flight is 0.4 m
         and 40 degrees off, and its graphs cost seconds to fail)."""
-        self.config = config
+        self.config = config = config.with_stations_fixed()
         self._models = models_for(config)
         self.moving = False
         self._params(restart)

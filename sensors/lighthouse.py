@@ -102,6 +102,19 @@ def sweep_angle_jacobian(s: np.ndarray, sweep) -> np.ndarray:
     return np.stack([-y / r2 - u * x * c / r2, x / r2 - u * y * c / r2, k * c / r], axis=-1)
 
 
+def light_plane_normal(alpha, sweep) -> np.ndarray:
+    """The normal ``n`` (..., 3), station frame, of ``sweep``'s light plane at rotor angle
+    ``alpha``: Eq. (1) solved for ``s`` (``s_z tan t = r sin(alpha - phi)``) is the plane
+    through the station's origin
+
+        n . s = sin(alpha) s_x - cos(alpha) s_y - tan(t) s_z = 0
+
+    so a reading is exactly one plane through a known point (not normalised)."""
+    a = np.asarray(alpha, float)
+    k = np.broadcast_to(_TAN_TILTS[np.asarray(sweep)], a.shape)
+    return np.stack([np.sin(a), -np.cos(a), -k], axis=-1)
+
+
 @dataclass(frozen=True)
 class LighthouseSystem:
     """The base stations by id and the deck's photodiodes (body frame)."""

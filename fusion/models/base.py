@@ -6,7 +6,11 @@ owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
 - ``check(record)``: the record against the config (``InputError``, ``UnknownAnchorError``);
 - ``anchor_ids(record)``: the anchors it observes; ``readings(record)``: its scalar readings;
 - ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``;
-- ``factors(record, pose_key, anchor_key, accepted, noise_scale)``: its GTSAM factors.
+- ``factors(record, pose_key, anchor_key, accepted, noise_scale, at)``: its GTSAM factors
+  (``at``: the body pose of the initial value, for a model whose weight depends on it;
+  ``anchor_key(anchor_id) -> key`` of the anchor's variable);
+- ``anchor_symbol(anchor_id)``, ``anchor_value(anchor_id)``, ``anchor_prior(key, anchor_id)``:
+  that variable (a CCD or PSD anchor: a ``Point3``; a Lighthouse station: a ``Pose3``).
 
 The EKF and the graphs look the model up by record type (:func:`models_for`) and know
 nothing else of the sensor: a new sensor is a model module, a record type and a wire type.
@@ -61,6 +65,24 @@ class MeasurementModel:
         self.t_bs = np.asarray(config.body_t_sensor_m, float)
         self.body_P_sensor = gtsam.Pose3(gtsam.Rot3(self.R_bs), self.t_bs)
         self.robust_k = config.robust_k
+        sigma = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
+        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+
+    # -- the anchor's variable in the graphs: a Point3 pinned by its survey sigma --------
+    def anchor_symbol(self, anchor_id: int) -> int:
+        from gtsam.symbol_shorthand import L
+
+        return L(anchor_id)
+
+    def anchor_value(self, anchor_id: int):
+        return self.positions[anchor_id]
+
+    def anchor_prior(self, key: int, anchor_id: int):
+        """``PriorFactorPoint3`` at the surveyed position, sigma ``max(anchor_sigma_m,
+        anchor_sigma_floor_m)``."""
+        import gtsam
+
+        return gtsam.PriorFactorPoint3(key, self.positions[anchor_id], self.anchor_noise)
 
 
 def anchor_covariance(H_anchor: np.ndarray, sigma_m: float) -> np.ndarray:

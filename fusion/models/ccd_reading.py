@@ -242,7 +242,13 @@ class CcdReadingModel(MeasurementModel):
         )
 
     def factors(
-        self, det: CcdDetection, pose_key: int, anchor_key, accepted=None, noise_scale=1.0
+        self,
+        det: CcdDetection,
+        pose_key: int,
+        anchor_key,
+        accepted=None,
+        noise_scale=1.0,
+        at=None,
     ) -> list:
         """A factor per reading (``accepted``: the readings to use; None: every valid
         one); ``anchor_key(anchor_id) -> key`` of the anchor's ``Point3``; the stated

@@ -10,8 +10,32 @@ body pose's tangent ``[omega, v]`` is
     H = [(d x q)^T, q^T]
 
 (full attitude: the four photodiodes' lever arms make the yaw, roll and pitch observable
-from one station). The graphs take each reading as a Python ``CustomFactor`` on the pose:
-GTSAM has no built-in factor with this angle.
+from one station).
+
+The graphs take a reading as the plane it is: the photodiode's world point ``t + R d`` lies
+on the light plane through ``o`` of normal ``n = R_st n_s(alpha)``
+(:func:`~lumenpose.sensors.lighthouse.light_plane_normal`). GTSAM's built-in
+``GPSFactorArm`` has the residual ``e = t + R d - o`` with the exact pose Jacobian; a
+rank-one square-root information ``|g| n^T / sigma`` (``g = d alpha / d s`` at the initial
+value, normal to the plane) keeps only the distance to the plane, in units of the
+reading's sigma:
+
+    r = |g| n . (t + R d - o) / sigma  =  (alpha(t, R) - alpha_measured) / sigma + O(delta^2)
+
+The plane is exact; only the weight ``|g|`` (``~ 1 / range``) is frozen at the initial value,
+a relative 1e-3 for 1 mm of motion at 1 m. A Python ``CustomFactor`` on the angle costs
+~50x more per evaluation (the start-up graphs spent seconds in it).
+
+**Station refinement** (``station_sigma_m`` / ``station_sigma_rad`` > 0): each station is a
+``Pose3`` variable ``S(bs)`` with that prior about ``system-config.yaml``, and a record's
+readings are one Python ``CustomFactor`` on ``(X, S)`` (no built-in factor takes the plane's
+point from a second pose). With ``S`` perturbed as ``(R_st Exp(dth), o + R_st do)``,
+``s`` moves by ``[s]x dth - do``, so the row in the station's tangent is
+
+    H_S = [(g x s)^T, -g^T]                        (g = d alpha / d s, station frame)
+
+The IMU's gravity and metric scale then decide what a station's pose error would otherwise
+hide: the sweeps alone are consistent with a whole family of distorted frames.
 """
 
 from __future__ import annotations
@@ -21,7 +45,12 @@ import math
 import numpy as np
 
 from lumenpose.sensors.frames import cross
-from lumenpose.sensors.lighthouse import sweep_angle, sweep_angle_jacobian
+from lumenpose.sensors.lighthouse import (
+    BaseStation,
+    light_plane_normal,
+    sweep_angle,
+    sweep_angle_jacobian,
+)
 from lumenpose.sensors.records import LighthouseSweep
 
 from ..errors import UnknownAnchorError
@@ -55,6 +84,28 @@ class LighthouseSweepModel(MeasurementModel):
         self.system = config.lighthouse
         # the photodiodes in the body frame: the deck through its mounting
         self.d_body = self.t_bs + self.system.sensors_m @ self.R_bs.T
+        sig = (config.station_sigma_rad,) * 3 + (config.station_sigma_m,) * 3
+        self.refine = max(sig) > 0.0
+        self.station_sigmas = np.maximum(sig, config.anchor_sigma_floor_m)
+
+    # -- a station as the graphs' anchor variable: a Pose3 -------------------------------
+    def anchor_symbol(self, bs: int) -> int:
+        import gtsam
+
+        return gtsam.symbol("s", bs)
+
+    def anchor_value(self, bs: int):
+        import gtsam
+
+        st = self.system.stations[bs]
+        return gtsam.Pose3(gtsam.Rot3(st.R), st.origin_m)
+
+    def anchor_prior(self, key: int, bs: int):
+        """``PriorFactorPose3`` at ``system-config.yaml``'s pose, ``[rad]*3 + [m]*3``."""
+        import gtsam
+
+        noise = gtsam.noiseModel.Diagonal.Sigmas(self.station_sigmas)
+        return gtsam.PriorFactorPose3(key, self.anchor_value(bs), noise)
 
     @classmethod
     def of(cls, config) -> LighthouseSweepModel | None:
@@ -92,32 +143,66 @@ class LighthouseSweepModel(MeasurementModel):
         return EkfRows(rec.angles_rad, h, H, Rm, usable, keys, 1, np.arange(n), n, repredict)
 
     def factors(self, rec: LighthouseSweep, pose_key: int, anchor_key, accepted=None,
-                noise_scale=1.0) -> list:  # fmt: skip
-        """A ``CustomFactor`` per reading (``accepted``: which; None: all), the stated
-        sigma times ``sqrt(noise_scale)``."""
+                noise_scale=1.0, at=None) -> list:  # fmt: skip
+        """A plane factor per reading (``accepted``: which; None: all), the stated sigma
+        times ``sqrt(noise_scale)``; ``at``: the body pose ``(R, t)`` it is built at (the
+        graph's initial value). See :func:`plane_factor`."""
         import gtsam
 
+        if self.refine and anchor_key is not None:
+            return self._refining_factors(rec, pose_key, anchor_key(rec.base_station),
+                                          accepted, noise_scale)  # fmt: skip
         st = self.system.stations[rec.base_station]
+        R, t = at
+        d = self.d_body[rec.sensors]
+        g = sweep_angle_jacobian(st.in_station(t + d @ R.T), rec.sweeps)
+        n = light_plane_normal(rec.angles_rad, rec.sweeps) @ st.R.T  # world frame
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        # |d alpha / d distance| at the guess: alpha's gradient is normal to its level set
+        gain = np.linalg.norm(g, axis=1) / (rec.sigma_rad * math.sqrt(noise_scale))
+        use = np.ones(len(rec.angles_rad), bool) if accepted is None else accepted
+        use = use & np.isfinite(gain)
+        out = []
+        for i in np.flatnonzero(use):
+            sqrt_info = np.zeros((3, 3))
+            sqrt_info[0] = gain[i] * n[i]
+            noise = gtsam.noiseModel.Gaussian.SqrtInformation(sqrt_info, False)
+            noise = robust_noise(noise, self.robust_k)
+            out.append(gtsam.GPSFactorArm(pose_key, st.origin_m, d[i], noise))
+        return out
+
+    def _refining_factors(self, rec, pose_key, station_key, accepted, noise_scale) -> list:
+        """One ``CustomFactor`` of the record's readings on ``(X, S)`` (module docstring),
+        the Cauchy kernel on the record's whitened residual."""
+        import gtsam
+
+        use = np.ones(len(rec.angles_rad), bool) if accepted is None else accepted
+        if not use.any():
+            return []
+        d, sw, z = self.d_body[rec.sensors[use]], rec.sweeps[use], rec.angles_rad[use]
         noise = robust_noise(
-            gtsam.noiseModel.Isotropic.Sigma(1, rec.sigma_rad * math.sqrt(noise_scale)),
+            gtsam.noiseModel.Isotropic.Sigma(len(z), rec.sigma_rad * math.sqrt(noise_scale)),
             self.robust_k,
         )
-        out = []
-        use = np.ones(len(rec.angles_rad), bool) if accepted is None else accepted
-        for sensor, sweep, z, ok in zip(rec.sensors, rec.sweeps, rec.angles_rad, use, strict=True):
-            if not ok:
-                continue
-            d, sw, z = self.d_body[sensor][None], np.array([sweep]), float(z)
 
-            def error(this, values, H, d=d, sw=sw, z=z):
-                pose = values.atPose3(this.keys()[0])
-                h, row = predict_sweeps(st, d, sw, pose.rotation().matrix(), pose.translation())
-                if H is not None:
-                    H[0] = row
-                return wrap(h - z)
+        def error(this, values, H):
+            keys = this.keys()
+            pose, sp = values.atPose3(keys[0]), values.atPose3(keys[1])
+            st = BaseStation(sp.translation(), sp.rotation().matrix())
+            R = pose.rotation().matrix()
+            s = st.in_station(pose.translation() + d @ R.T)
+            g = sweep_angle_jacobian(s, sw)
+            r = wrap(sweep_angle(s, sw) - z)
+            missed = ~np.isfinite(r)  # the plane misses the point: no information
+            if missed.any():
+                r[missed], g[missed] = 0.0, 0.0
+            if H is not None:
+                q = g @ st.R.T @ R
+                H[0] = np.hstack([cross(d, q), q])
+                H[1] = np.hstack([cross(g, s), -g])
+            return r
 
-            out.append(gtsam.CustomFactor(noise, [pose_key], error))
-        return out
+        return [gtsam.CustomFactor(noise, [pose_key, station_key], error)]
 
 
 def crossing_beam_position(system, sweeps) -> np.ndarray:
@@ -159,16 +244,26 @@ def snapshot_pose(model: LighthouseSweepModel, sweeps, up_body=None, iterations:
     from ..errors import DegenerateGeometryError
 
     p0 = crossing_beam_position(model.system, sweeps)
-    z = np.concatenate([r.angles_rad for r in sweeps])
-    w = np.concatenate([np.full(len(r.angles_rad), 1.0 / r.sigma_rad) for r in sweeps])
     up = np.array([0.0, 0.0, 1.0]) if up_body is None else up_body / np.linalg.norm(up_body)
     # the rotation taking the body's up to the world's z, then yaw about z
     axis = np.cross(up, [0.0, 0.0, 1.0])
     ang = math.atan2(np.linalg.norm(axis), up[2])
     R_level = so3_exp(axis / max(np.linalg.norm(axis), 1e-12) * ang)
+    groups = []  # per station: (station, photodiodes (K, 3), sweeps, angles, 1 / sigma)
+    for bs in sorted({r.base_station for r in sweeps}):
+        mine = [r for r in sweeps if r.base_station == bs]
+        groups.append((
+            model.system.stations[bs],
+            np.concatenate([model.d_body[r.sensors] for r in mine]),
+            np.concatenate([r.sweeps for r in mine]),
+            np.concatenate([r.angles_rad for r in mine]),
+            np.concatenate([np.full(len(r.angles_rad), 1.0 / r.sigma_rad) for r in mine]),
+        ))  # fmt: skip
+    z = np.concatenate([g[3] for g in groups])
+    w = np.concatenate([g[4] for g in groups])
 
     def whitened(R, t):  # (y, J, J^T J), or None where the fit is not determined
-        h, H = zip(*(model._predict_all(r, R, t) for r in sweeps), strict=True)
+        h, H = zip(*(predict_sweeps(st, d, sw, R, t) for st, d, sw, _, _ in groups), strict=True)
         y = wrap(z - np.concatenate(h)) * w
         J = np.vstack(H) * w[:, None]
         if not (np.isfinite(y).all() and np.isfinite(J).all()):

@@ -144,7 +144,13 @@ class PsdImpactModel(MeasurementModel):
         )
 
     def factors(
-        self, obs: PsdObservation, pose_key: int, anchor_key, accepted=None, noise_scale=1.0
+        self,
+        obs: PsdObservation,
+        pose_key: int,
+        anchor_key,
+        accepted=None,
+        noise_scale=1.0,
+        at=None,
     ) -> list:
         """A factor per emitter (``accepted``: the emitters to use; None: all); the stated
         covariance times ``noise_scale``."""

@@ -97,6 +97,92 @@ def test_the_sweep_jacobian_is_the_numerical_derivative():
         assert alpha[k] == pytest.approx(want, abs=1e-15)
 
 
+def test_the_plane_factor_is_the_angle_residual_in_sigmas():
+    """GTSAM's ``GPSFactorArm`` with the light plane's rank-one weight, built 1 mm and
+    2 mrad off the true pose: zero on the plane (exact); its whitened Jacobian is the angle
+    model's ``H / sigma`` to 1e-3 (the weight frozen where it was built), and off the plane
+    its whitened residual is ``(alpha - z) / sigma`` to 1e-3 sigma."""
+    import gtsam
+
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.models.lighthouse_sweep import LighthouseSweepModel, wrap
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import Layout
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.sensors.records import LighthouseSweep
+
+    st = _station()
+    layout = Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan))
+    system = LighthouseSystem({0: st})
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=system, robust_k=None)
+    model = LighthouseSweepModel(cfg)
+    R, t = so3_exp(np.array([0.1, -0.05, 0.7])), st.origin_m + st.R @ [2.0, 0.3, -0.4]
+    sensors, sweeps, sigma = np.repeat(np.arange(4), 2), np.tile([0, 1], 4), 5e-4
+    z = predict_sweeps(st, model.d_body[sensors], sweeps, R, t)[0]
+    rec = LighthouseSweep(0.0, 0, sensors, sweeps, z, sigma)
+    R1, t1 = R @ so3_exp(np.array([0.002, -0.001, 0.002])), t + np.array([1e-3, -5e-4, 7e-4])
+    factors = model.factors(rec, 0, None, at=(R1, t1))
+    assert len(factors) == 8
+    for pose, tol in (((R, t), 1e-9), ((R1, t1), 1e-3)):
+        v = gtsam.Values()
+        v.insert(0, gtsam.Pose3(gtsam.Rot3(pose[0]), pose[1]))
+        h, H = predict_sweeps(st, model.d_body[sensors], sweeps, *pose)
+        for k, f in enumerate(factors):
+            A, b = f.linearize(v).jacobian()
+            sign = np.sign(A[0] @ H[k])
+            assert -b[0] * sign == pytest.approx(wrap(h[k] - z[k]) / sigma, abs=tol)
+            assert np.allclose(A[0] * sign, H[k] / sigma, atol=1e-3 * np.abs(H[k]).max() / sigma)
+            assert not A[1:].any()
+
+
+def test_the_station_refining_factor_has_the_numerical_jacobians():
+    """With ``station_sigma_*`` > 0 a record is one CustomFactor on the body pose and the
+    station's pose: its residual is the angle model's, its Jacobians in both poses the
+    central differences of it (GTSAM's retraction)."""
+    import gtsam
+
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.models.lighthouse_sweep import LighthouseSweepModel
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import Layout
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.sensors.records import LighthouseSweep
+
+    st = _station()
+    layout = Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan))
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=LighthouseSystem({0: st}),
+                       robust_k=None, station_sigma_m=0.01, station_sigma_rad=0.01)  # fmt: skip
+    model = LighthouseSweepModel(cfg)
+    R, t = so3_exp(np.array([0.1, -0.05, 0.7])), st.origin_m + st.R @ [2.0, 0.3, -0.4]
+    sensors, sweeps = np.repeat(np.arange(4), 2), np.tile([0, 1], 4)
+    z = predict_sweeps(st, model.d_body[sensors], sweeps, R, t)[0] + 1e-4
+    rec = LighthouseSweep(0.0, 0, sensors, sweeps, z, 5e-4)
+    (f,) = model.factors(rec, 0, lambda bs: model.anchor_symbol(bs))
+    X0, S0 = gtsam.Pose3(gtsam.Rot3(R), t), model.anchor_value(0)
+
+    def residual(X, S):
+        v = gtsam.Values()
+        v.insert(0, X)
+        v.insert(model.anchor_symbol(0), S)
+        return f.unwhitenedError(v)
+
+    assert np.allclose(residual(X0, S0), -1e-4, atol=1e-12)
+    v = gtsam.Values()
+    v.insert(0, X0)
+    v.insert(model.anchor_symbol(0), S0)
+    A, _ = f.linearize(v).jacobian()  # whitened: 1 / sigma
+    e = 1e-6
+    for block, pose in ((0, 0), (6, 1)):
+        num = np.empty((8, 6))
+        for j in range(6):
+            dx = np.zeros(6)
+            dx[j] = e
+            plus = [X0.retract(dx), S0] if pose == 0 else [X0, S0.retract(dx)]
+            minus = [X0.retract(-dx), S0] if pose == 0 else [X0, S0.retract(-dx)]
+            num[:, j] = (residual(*plus) - residual(*minus)) / (2 * e)
+        assert np.allclose(A[:, block : block + 6] * 5e-4, num, atol=1e-7)
+
+
 def test_the_calibration_moves_the_raw_angle_as_the_firmware_model():
     """With no calibration the raw angle is the ideal one; ``phase`` shifts it, ``tilt``
     turns the plane, ``gibmag`` adds its harmonic."""
