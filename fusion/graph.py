@@ -83,16 +83,19 @@ class BatchEstimator:
             self.config, recs, init_traj, gated=self.gated, scales=ekf.noise_scales
         )
         stage("lm")
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.max_iterations)
-        if max(self.config.station_sigma_m, self.config.station_sigma_rad) > 0.0:
-            # refined stations: only the IMU fixes the frame's scale (weakly in a hover), so
-            # the normal equations are near-singular and Cholesky calls them indeterminant
-            params.setLinearSolverType("MULTIFRONTAL_QR")
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         self.error_initial = graph.error(values)
-        self.result = opt.optimize()
-        self.iterations = opt.iterations()
+        if max(self.config.station_sigma_m, self.config.station_sigma_rad) > 0.0:
+            # the stations' Pose3 (LighthouseSweepModel.anchor_symbol: "s") eliminated last
+            stations = [k for k in values.keys() if gtsam.symbolChr(k) == ord("s")]
+            self.result, self.iterations = gauss_newton(
+                graph, values, self.max_iterations, last=stations
+            )
+        else:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.max_iterations)
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            self.result = opt.optimize()
+            self.iterations = opt.iterations()
         self.error_final = graph.error(self.result)
         self.graph = graph
         traj = EstimatedTrajectory()
@@ -398,6 +401,39 @@ class FixedLagEstimator:
             np.full(6, np.nan),
             np.full((15, 15), np.nan),
         )
+
+
+def gauss_newton(graph, values, max_iterations: int, last=(), rel_tol: float = 1e-6):
+    """``(values, iterations)``: Gauss-Newton written out (linearise, solve by QR, retract),
+    the step halved while it raises the error, until the error falls by less than
+    ``rel_tol``; the keys ``last`` eliminated last (COLAMD constrained).
+
+    For the graphs with refined Lighthouse stations: two ``Pose3`` joined to every state
+    by Python factors. In that graph GTSAM's own optimizers took 14x this loop's time
+    for the same iterations and result (30 s of flight: 20.8 s against 1.5 s; cause not
+    traced); Cholesky called the system indeterminant (the stations are weakly
+    determined: only the IMU fixes the frame's scale), QR solves it."""
+    ordering = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
+        graph, gtsam.KeyVector(list(last))
+    )
+    error = graph.error(values)
+    it = 0
+    while it < max_iterations:
+        it += 1
+        step = graph.linearize(values).optimize(ordering, gtsam.EliminateQR)
+        for _ in range(8):
+            trial = values.retract(step)
+            new = graph.error(trial)
+            if new <= error:
+                break
+            step = step.scale(0.5)
+        else:
+            break  # no step lowers the error: at the minimum
+        values, done = trial, error - new <= rel_tol * error
+        error = new
+        if done:
+            break
+    return values, it
 
 
 def at_instant(record, td_s: float):

@@ -174,7 +174,10 @@ def load_flight(directory: str | Path, log_nn: int = 0) -> Flight:
 GAP_S, AFTER_GAP_S = 0.25, 1.0  # the dataset's rule for Kalman runs: a sweep gap, then 1 s
 CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss distance
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
-ESTIMATORS = ("ekf", "batch", "onboard")
+ESTIMATORS = ("ekf", "batch", "batch_stations", "onboard")
+#: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
+#: with these prior sigmas (loose: the corrections found on log00 are up to 26 mm, 6 mrad)
+STATION_SIGMA_M, STATION_SIGMA_RAD = 0.05, 0.02
 
 
 def flight_config(fl: Flight):
@@ -271,22 +274,47 @@ def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> 
 
 
 def run_estimator(fl: Flight, name: str, config=None):
-    """``(t_log_s, p, R or None)`` of estimator ``name`` on the flight (``"onboard"``: the
-    log's own). Estimates are made on the corrected clock and returned on the log's."""
+    """``(t_log_s, p, R or None, extra)`` of estimator ``name`` on the flight
+    (``"onboard"``: the log's own). Estimates are made on the corrected clock and returned
+    on the log's; ``extra``: what the report adds (``batch_stations``: each station's
+    correction)."""
     if name == "onboard":
         t, p = onboard_estimate(fl)
-        return t, p, None
+        return t, p, None, {}
     from lumenpose.fusion.ekf import EkfEstimator
     from lumenpose.fusion.graph import BatchEstimator
 
     cfg = flight_config(fl) if config is None else config
+    extra: dict = {}
     if name == "ekf":
         tr = EkfEstimator(cfg).run(fl.records)
-    elif name == "batch":
-        tr = BatchEstimator(cfg, covariances=False).run(fl.records)
+    elif name in ("batch", "batch_stations"):
+        if name == "batch_stations":
+            cfg = replace(cfg, station_sigma_m=STATION_SIGMA_M, station_sigma_rad=STATION_SIGMA_RAD)
+        batch = BatchEstimator(cfg, covariances=False)
+        tr = batch.run(fl.records)
+        if name == "batch_stations":
+            extra["stations"] = station_corrections(batch.result, fl.system)
     else:
         raise InputError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})")
-    return np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R)
+    return np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R), extra
+
+
+def station_corrections(values, system) -> dict:
+    """Each refined station's pose against system-config.yaml: ``dtheta_mrad`` (rotation,
+    station axes) and ``do_mm`` (origin, world axes)."""
+    import gtsam
+
+    out = {}
+    for bs, st in system.stations.items():
+        key = gtsam.symbol("s", bs)  # LighthouseSweepModel.anchor_symbol
+        if not values.exists(key):
+            continue
+        pose = values.atPose3(key)
+        dth = gtsam.Rot3.Logmap(gtsam.Rot3(st.R).between(pose.rotation()))
+        out[str(bs)] = {"dtheta_mrad": (1e3 * dth).tolist(),
+                        "do_mm": (1e3 * (pose.translation() - st.origin_m)).tolist()}  # fmt: skip
+    return out
 
 
 def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:
@@ -321,13 +349,14 @@ def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: b
     curves = {}
     for name in estimators:
         t0 = time.perf_counter()
-        t, p, R = run_estimator(fl, name)
+        t, p, R, extra = run_estimator(fl, name)
         el = time.perf_counter() - t0
         write_tum(out / f"{name}.tum", t, p, R)
         report["estimators"][name] = {
             "seconds": el,
             "dataset": score(fl, t, p, "dataset"),
             "all": score(fl, t, p, "all"),
+            **extra,
         }
         curves[name] = (t, p)
     (out / "report.json").write_text(json.dumps(report, indent=1))

@@ -365,8 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out", help="where the TUM files, report and plot go")
     p.add_argument(
         "--estimators", nargs="+", default=["ekf", "onboard"],
-        choices=("ekf", "batch", "onboard"),
-        help="ekf, onboard (default); batch: slow (Python sweep factors, ~3 s per s of flight)",
+        choices=("ekf", "batch", "batch_stations", "onboard"),
+        help="ekf, onboard (default); batch; batch_stations: the batch refining the stations",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")
