@@ -348,3 +348,77 @@ def test_the_dataset_command_names_a_missing_folder(tmp_path, capsys):
     assert main(["dataset", "bitcraze", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere" in err[0]
+
+
+def _simulated_flight(system, duration_s: float, seed: int):
+    """A 1 m/s figure-eight seen by ``system``'s stations (each sweep at 50 Hz, the two
+    stations interleaved, angle noise 1e-4 rad) and a 100 Hz instantaneous BMI088-class
+    IMU: ``(records, trajectory)``."""
+    from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec, synthesize_imu
+    from lumenpose.sensors.records import LighthouseSweep, time_order
+    from lumenpose.sensors.trajectory import figure_eight
+
+    rng = np.random.default_rng(seed)
+    traj = figure_eight([0.0, 0.0, 1.0], 1.0, duration_s=duration_s + 1.0)
+    imu = synthesize_imu(traj, ImuSpec.bmi088(), 100.0, duration_s, rng, semantics=INSTANTANEOUS)
+    recs = list(imu.samples)
+    for k, t in enumerate(np.arange(0.0015, duration_s, 0.005)):
+        bs, sweep = (k // 2) % 2, k % 2
+        R, p = traj.pose(t)
+        st = system.stations[bs]
+        ang = sweep_angle(st.in_station(p + DECK_SENSORS_M @ R.T), sweep)
+        ang = ang + rng.normal(0.0, 1e-4, 4)
+        recs.append(LighthouseSweep(float(t), bs, np.arange(4), np.full(4, sweep), ang, 1e-4))
+    return sorted(recs, key=time_order), traj
+
+
+def test_the_batch_refines_a_misplaced_station():
+    """Station 0 given 30 mm and 10 mrad off its true pose: the batch that takes it as
+    given is distorted by it (> 4 mm after a rigid fit), the batch that refines the
+    stations (prior 5 cm, 20 mrad) puts the two stations' relative pose back within 10 mm
+    and 3 mrad (given: 30 mm, 10 mrad) and the trajectory under 1 mm. Fails without the
+    station variables or their Jacobian."""
+    import dataclasses
+
+    import gtsam
+
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.fusion.snapshot import svd_transform
+    from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
+    from lumenpose.sensors.layouts import Layout
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.transport.bitcraze import station_corrections
+
+    a = BaseStation(np.array([-2.0, -1.5, 2.6]), so3_exp(np.array([0.0, 0.5, 0.6])))
+    b = BaseStation(np.array([2.0, -1.8, 2.6]), so3_exp(np.array([0.0, 0.5, 2.4])))
+    true = LighthouseSystem({0: a, 1: b})
+    recs, traj = _simulated_flight(true, 8.0, seed=3)
+    wrong_a = BaseStation(a.origin_m + [0.03, 0.0, 0.0], a.R @ so3_exp(np.array([0.0, 0.0, 0.01])))
+    given = LighthouseSystem({0: wrong_a, 1: b})
+    layout = Layout(np.array([1, 2]), np.array([a.origin_m, b.origin_m]), np.full(2, np.nan))
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=given,
+                       imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
+
+    def rigid_error_mm(tr) -> float:
+        t = np.asarray(tr.t_s)
+        keep = t > 2.0
+        truth = np.array([traj.pose(x)[1] for x in t[keep]])
+        R, c = svd_transform(truth, tr.positions[keep])
+        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
+
+    fixed = BatchEstimator(cfg, covariances=False).run(recs)
+    refining = dataclasses.replace(cfg, station_sigma_m=0.05, station_sigma_rad=0.02)
+    batch = BatchEstimator(refining, covariances=False)
+    refined = batch.run(recs)
+    assert set(station_corrections(batch.result, given)) == {"0", "1"}
+    assert rigid_error_mm(fixed) > 4.0
+    assert rigid_error_mm(refined) < 1.0
+    # the stations' relative pose (the frame itself is only held by their priors)
+    S0, S1 = (batch.result.atPose3(gtsam.symbol("s", k)) for k in (0, 1))
+    rel = S1.between(S0)
+    true_rel = gtsam.Pose3(gtsam.Rot3(b.R.T @ a.R), b.R.T @ (a.origin_m - b.origin_m))
+    given_err = np.linalg.norm(b.R.T @ (wrong_a.origin_m - a.origin_m))
+    assert given_err == pytest.approx(0.03)
+    assert np.linalg.norm(rel.translation() - true_rel.translation()) < 0.01  # given: 0.03
+    assert np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation().between(true_rel.rotation()))) < 3e-3
