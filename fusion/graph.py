@@ -59,6 +59,8 @@ class BatchEstimator:
         self.graph: gtsam.NonlinearFactorGraph | None = None
         self.iterations = 0
         self.error_initial = self.error_final = float("nan")
+        #: refined Lighthouse stations: key -> (6, 6) marginal, tangent [rotation, origin]
+        self.station_covariances: dict[int, np.ndarray] = {}
 
     def process(self, record) -> None:
         self.records.append(record)
@@ -90,6 +92,11 @@ class BatchEstimator:
             self.result, self.iterations = gauss_newton(
                 graph, values, self.max_iterations, last=stations
             )
+            # their marginals: the root of the same elimination, at the solution
+            tree = graph.linearize(self.result).eliminateMultifrontal(
+                _ordering_last(graph, stations), gtsam.EliminateQR
+            )
+            self.station_covariances = {k: tree.marginalCovariance(k) for k in stations}
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.max_iterations)
@@ -413,9 +420,7 @@ def gauss_newton(graph, values, max_iterations: int, last=(), rel_tol: float = 1
     for the same iterations and result (30 s of flight: 20.8 s against 1.5 s; cause not
     traced); Cholesky called the system indeterminant (the stations are weakly
     determined: only the IMU fixes the frame's scale), QR solves it."""
-    ordering = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
-        graph, gtsam.KeyVector(list(last))
-    )
+    ordering = _ordering_last(graph, last)
     error = graph.error(values)
     it = 0
     while it < max_iterations:
@@ -434,6 +439,12 @@ def gauss_newton(graph, values, max_iterations: int, last=(), rel_tol: float = 1
         if done:
             break
     return values, it
+
+
+def _ordering_last(graph, keys) -> gtsam.Ordering:
+    return gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
+        graph, gtsam.KeyVector(list(keys))
+    )
 
 
 def at_instant(record, td_s: float):

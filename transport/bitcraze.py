@@ -294,15 +294,18 @@ def run_estimator(fl: Flight, name: str, config=None):
         batch = BatchEstimator(cfg, covariances=False)
         tr = batch.run(fl.records)
         if name == "batch_stations":
-            extra["stations"] = station_corrections(batch.result, fl.system)
+            extra["stations"] = station_corrections(
+                batch.result, fl.system, batch.station_covariances
+            )
     else:
         raise InputError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})")
     return np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R), extra
 
 
-def station_corrections(values, system) -> dict:
-    """Each refined station's pose against system-config.yaml: ``dtheta_mrad`` (rotation,
-    station axes) and ``do_mm`` (origin, world axes)."""
+def station_corrections(values, system, covariances=None) -> dict:
+    """Each refined station's pose against system-config.yaml, in the station's own axes:
+    ``dtheta_mrad`` (rotation) and ``do_mm`` (origin), with their marginal sigmas where
+    ``covariances`` (``BatchEstimator.station_covariances``) has them."""
     import gtsam
 
     out = {}
@@ -310,10 +313,12 @@ def station_corrections(values, system) -> dict:
         key = gtsam.symbol("s", bs)  # LighthouseSweepModel.anchor_symbol
         if not values.exists(key):
             continue
-        pose = values.atPose3(key)
-        dth = gtsam.Rot3.Logmap(gtsam.Rot3(st.R).between(pose.rotation()))
-        out[str(bs)] = {"dtheta_mrad": (1e3 * dth).tolist(),
-                        "do_mm": (1e3 * (pose.translation() - st.origin_m)).tolist()}  # fmt: skip
+        d = gtsam.Pose3(gtsam.Rot3(st.R), st.origin_m).localCoordinates(values.atPose3(key))
+        out[str(bs)] = {"dtheta_mrad": (1e3 * d[:3]).tolist(), "do_mm": (1e3 * d[3:]).tolist()}
+        if covariances and key in covariances:
+            sig = np.sqrt(np.diag(covariances[key]))
+            out[str(bs)].update(dtheta_sigma_mrad=(1e3 * sig[:3]).tolist(),
+                                do_sigma_mm=(1e3 * sig[3:]).tolist())  # fmt: skip
     return out
 
 

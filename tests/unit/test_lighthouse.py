@@ -411,7 +411,11 @@ def test_the_batch_refines_a_misplaced_station():
     refining = dataclasses.replace(cfg, station_sigma_m=0.05, station_sigma_rad=0.02)
     batch = BatchEstimator(refining, covariances=False)
     refined = batch.run(recs)
-    assert set(station_corrections(batch.result, given)) == {"0", "1"}
+    corr = station_corrections(batch.result, given, batch.station_covariances)
+    assert set(corr) == {"0", "1"}
+    sig = np.array(corr["0"]["do_sigma_mm"])
+    # below the 5 cm prior in every axis (the frame as a whole is held by the priors alone)
+    assert np.all((sig > 0.01) & (sig < 50.0))
     assert rigid_error_mm(fixed) > 4.0
     assert rigid_error_mm(refined) < 1.0
     # the stations' relative pose (the frame itself is only held by their priors)
