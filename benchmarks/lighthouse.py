@@ -33,7 +33,9 @@ LOGS = (("lh2_kalman_flight", 0),)
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DEFAULT_DATA))
-    ap.add_argument("--estimators", nargs="+", default=["ekf", "batch", "batch_stations", "onboard"])
+    ap.add_argument(
+        "--estimators", nargs="+", default=["ekf", "batch", "batch_stations", "onboard"]
+    )
     ap.add_argument("--out", default="out/lighthouse")
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args(argv)
