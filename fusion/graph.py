@@ -34,8 +34,8 @@ class BatchEstimator:
 
     An optical-IMU time offset the EKF estimated (or was given: ``time_offset_s``) moves
     every optical record to ``t + td`` before the graph is built: the states are at the
-    instants the readings were taken (and the EKF runs again on them, to initialise those
-    states)."""
+    instants the readings were taken, initialised by the EKF's epochs moved by ``td``
+    (:func:`_moved_by`)."""
 
     def __init__(
         self,
@@ -75,11 +75,10 @@ class BatchEstimator:
         stage("ekf")
         ekf = self._ekf_pass(self.config, recs)
         td_s = ekf.time_offset_s[0]
+        init_traj = ekf.trajectory()
         if td_s != 0.0:
             recs = sorted(shifted(recs, td_s), key=time_order)
-            ekf = self._ekf_pass(replace(self.config, time_offset_s=0.0,
-                                         estimate_time_offset=False), recs)  # fmt: skip
-        init_traj = ekf.trajectory()
+            init_traj = _moved_by(init_traj, td_s)
         stage("graph")
         graph, values, times = build_batch_graph(
             self.config, recs, init_traj, gated=self.gated, scales=ekf.noise_scales
@@ -439,6 +438,17 @@ def gauss_newton(graph, values, max_iterations: int, last=(), rel_tol: float = 1
         if done:
             break
     return values, it
+
+
+def _moved_by(tr: EstimatedTrajectory, td_s: float) -> EstimatedTrajectory:
+    """The EKF's epochs as initial values of states ``td_s`` later (at the readings'
+    instants): positions moved on by ``v td`` (first order), the rest as they are; the
+    graph's iterations remove what that leaves (``|omega| td`` of attitude)."""
+    out = EstimatedTrajectory()
+    for k in range(len(tr)):
+        out.append(tr.t_s[k] + td_s, tr.R[k], tr.p_m[k] + tr.v_m_s[k] * td_s, tr.v_m_s[k],
+                   tr.bias[k], tr.cov[k], tr.accepted[k])  # fmt: skip
+    return out
 
 
 def _ordering_last(graph, keys) -> gtsam.Ordering:
