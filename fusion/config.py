@@ -109,6 +109,11 @@ class FusionConfig:
             raise InputError("a PSD observation, but no psd_camera is configured")
         return self.psd_camera
 
+    @property
+    def refines_stations(self) -> bool:
+        """The batch refines the Lighthouse stations (a station sigma above zero)."""
+        return max(self.station_sigma_m, self.station_sigma_rad) > 0.0
+
     def with_stations_fixed(self) -> FusionConfig:
         """This configuration with the Lighthouse stations taken as exact: refining them
         takes the whole flight (the batch); the start-up and the fixed-lag graphs do not."""

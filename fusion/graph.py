@@ -24,6 +24,7 @@ from .continuous import poses_at
 from .ekf import EkfEstimator
 from .errors import LateRecordError
 from .factors import EpochImu, Factors, append_state, build_batch_graph, state_marginals
+from .models.lighthouse_sweep import STATION_SYMBOL
 from .ordering import ReorderWindow
 from .results import EstimatedTrajectory
 from .startup import InitialState
@@ -85,9 +86,8 @@ class BatchEstimator:
         )
         stage("lm")
         self.error_initial = graph.error(values)
-        if max(self.config.station_sigma_m, self.config.station_sigma_rad) > 0.0:
-            # the stations' Pose3 (LighthouseSweepModel.anchor_symbol: "s") eliminated last
-            stations = [k for k in values.keys() if gtsam.symbolChr(k) == ord("s")]
+        if self.config.refines_stations:  # the stations' Pose3 eliminated last
+            stations = [k for k in values.keys() if gtsam.symbolChr(k) == ord(STATION_SYMBOL)]
             self.result, self.iterations = gauss_newton(
                 graph, values, self.max_iterations, last=stations
             )

@@ -176,7 +176,8 @@ CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss dist
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
 ESTIMATORS = ("ekf", "batch", "batch_stations", "onboard")
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
-#: with these prior sigmas (loose: the corrections found on log00 are up to 26 mm, 6 mrad)
+#: with these prior sigmas (loose: the corrections found on log00 are up to 50 mm, 17 mrad,
+#: and priors four times looser give the same score)
 STATION_SIGMA_M, STATION_SIGMA_RAD = 0.05, 0.02
 
 
@@ -308,9 +309,11 @@ def station_corrections(values, system, covariances=None) -> dict:
     ``covariances`` (``BatchEstimator.station_covariances``) has them."""
     import gtsam
 
+    from lumenpose.fusion.models.lighthouse_sweep import station_key
+
     out = {}
     for bs, st in system.stations.items():
-        key = gtsam.symbol("s", bs)  # LighthouseSweepModel.anchor_symbol
+        key = station_key(bs)
         if not values.exists(key):
             continue
         d = gtsam.Pose3(gtsam.Rot3(st.R), st.origin_m).localCoordinates(values.atPose3(key))

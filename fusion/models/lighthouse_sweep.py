@@ -63,12 +63,30 @@ def wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+#: the graphs' symbol of a station's Pose3 (``station_key``)
+STATION_SYMBOL = "s"
+
+
+def station_key(bs: int) -> int:
+    """The graphs' key of base station ``bs``'s ``Pose3``."""
+    import gtsam
+
+    return gtsam.symbol(STATION_SYMBOL, bs)
+
+
 def predict_sweeps(station, d_body, sweeps, R, t) -> tuple[np.ndarray, np.ndarray]:
     """``(alpha (K,), H (K, 6))`` of readings at photodiodes ``d_body`` (K, 3) crossed by
     ``sweeps`` (K,), at body pose ``(R, t)`` (module docstring; ``q`` as rows)."""
+    return _sweep_rows(station, d_body, sweeps, R, t)[2:]
+
+
+def _sweep_rows(station, d_body, sweeps, R, t):
+    """``(s, g, alpha, H)``: the photodiodes in the station frame, ``d alpha / d s`` (rows),
+    the angles and their rows in the body pose."""
     s = station.in_station(t + d_body @ R.T)
-    q = sweep_angle_jacobian(s, sweeps) @ station.R.T @ R  # rows (R^T R_st g)^T
-    return sweep_angle(s, sweeps), np.hstack([cross(d_body, q), q])
+    g = sweep_angle_jacobian(s, sweeps)
+    q = g @ station.R.T @ R  # rows (R^T R_st g)^T
+    return s, g, sweep_angle(s, sweeps), np.hstack([cross(d_body, q), q])
 
 
 class LighthouseSweepModel(MeasurementModel):
@@ -85,14 +103,12 @@ class LighthouseSweepModel(MeasurementModel):
         # the photodiodes in the body frame: the deck through its mounting
         self.d_body = self.t_bs + self.system.sensors_m @ self.R_bs.T
         sig = (config.station_sigma_rad,) * 3 + (config.station_sigma_m,) * 3
-        self.refine = max(sig) > 0.0
+        self.refine = config.refines_stations
         self.station_sigmas = np.maximum(sig, config.anchor_sigma_floor_m)
 
     # -- a station as the graphs' anchor variable: a Pose3 -------------------------------
     def anchor_symbol(self, bs: int) -> int:
-        import gtsam
-
-        return gtsam.symbol("s", bs)
+        return station_key(bs)
 
     def anchor_value(self, bs: int):
         import gtsam
@@ -146,7 +162,8 @@ class LighthouseSweepModel(MeasurementModel):
                 noise_scale=1.0, at=None) -> list:  # fmt: skip
         """A plane factor per reading (``accepted``: which; None: all), the stated sigma
         times ``sqrt(noise_scale)``; ``at``: the body pose ``(R, t)`` it is built at (the
-        graph's initial value). See :func:`plane_factor`."""
+        graph's initial value). The plane factor of the module docstring; with the stations
+        refined (and an ``anchor_key``), :meth:`_refining_factors`."""
         import gtsam
 
         if self.refine and anchor_key is not None:
@@ -189,16 +206,13 @@ class LighthouseSweepModel(MeasurementModel):
             keys = this.keys()
             pose, sp = values.atPose3(keys[0]), values.atPose3(keys[1])
             st = BaseStation(sp.translation(), sp.rotation().matrix())
-            R = pose.rotation().matrix()
-            s = st.in_station(pose.translation() + d @ R.T)
-            g = sweep_angle_jacobian(s, sw)
-            r = wrap(sweep_angle(s, sw) - z)
+            s, g, h, H_pose = _sweep_rows(st, d, sw, pose.rotation().matrix(), pose.translation())
+            r = wrap(h - z)
             missed = ~np.isfinite(r)  # the plane misses the point: no information
             if missed.any():
-                r[missed], g[missed] = 0.0, 0.0
+                r[missed], g[missed], H_pose[missed] = 0.0, 0.0, 0.0
             if H is not None:
-                q = g @ st.R.T @ R
-                H[0] = np.hstack([cross(d, q), q])
+                H[0] = H_pose
                 H[1] = np.hstack([cross(g, s), -g])
             return r
 

@@ -384,6 +384,7 @@ def test_the_batch_refines_a_misplaced_station():
 
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.fusion.models.lighthouse_sweep import station_key
     from lumenpose.fusion.snapshot import svd_transform
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.layouts import Layout
@@ -419,7 +420,7 @@ def test_the_batch_refines_a_misplaced_station():
     assert rigid_error_mm(fixed) > 4.0
     assert rigid_error_mm(refined) < 1.0
     # the stations' relative pose (the frame itself is only held by their priors)
-    S0, S1 = (batch.result.atPose3(gtsam.symbol("s", k)) for k in (0, 1))
+    S0, S1 = (batch.result.atPose3(station_key(k)) for k in (0, 1))
     rel = S1.between(S0)
     true_rel = gtsam.Pose3(gtsam.Rot3(b.R.T @ a.R), b.R.T @ (a.origin_m - b.origin_m))
     given_err = np.linalg.norm(b.R.T @ (wrong_a.origin_m - a.origin_m))
