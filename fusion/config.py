@@ -81,6 +81,10 @@ class FusionConfig:
                 f"imu_semantics must be one of {', '.join(IMU_SEMANTICS)}, "
                 f"got {self.imu_semantics!r}"
             )
+        for name in ("station_sigma_m", "station_sigma_rad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0.0):
+                raise InputError(f"{name} must be finite and >= 0, got {v!r}")
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:

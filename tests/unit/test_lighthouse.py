@@ -135,6 +135,19 @@ def test_the_plane_factor_is_the_angle_residual_in_sigmas():
             assert not A[1:].any()
 
 
+def test_a_station_sigma_that_is_negative_or_not_finite_is_refused():
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.sensors.imu import ImuSpec
+    from lumenpose.sensors.layouts import Layout
+
+    layout = Layout(np.array([1]), np.zeros((1, 3)), np.full(1, np.nan))
+    for bad in ({"station_sigma_m": -0.01}, {"station_sigma_rad": float("nan")}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            FusionConfig(layout=layout, imu=ImuSpec.bmi088(), **bad)
+    ok = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), station_sigma_rad=0.02)
+    assert ok.refines_stations and not ok.with_stations_fixed().refines_stations
+
+
 def test_the_station_refining_factor_has_the_numerical_jacobians():
     """With ``station_sigma_*`` > 0 a record is one CustomFactor on the body pose and the
     station's pose: its residual is the angle model's, its Jacobians in both poses the
