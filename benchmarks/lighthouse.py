@@ -1,8 +1,16 @@
-"""Lighthouse on real flights: lumenpose's estimators and the Crazyflie's own on the
-Bitcraze positioning dataset, scored by one procedure (``lumenpose.transport.bitcraze``).
+"""Lighthouse: a simulated agent against the bounds, and real flights: lumenpose's
+estimators and the Crazyflie's own on the Bitcraze positioning dataset, scored by one
+procedure (``lumenpose.transport.bitcraze``).
 
     python benchmarks/lighthouse.py [--data DIR] [--estimators ekf onboard batch]
+                                    [--parts simulated real] [--duration 60]
 
+Simulated (``preset(name, "lighthouse")``: two stations 1.6 m above the flight's centre,
+sweep noise 1e-4 rad, 2 % of the sweeps occluded, a 1 kHz BMI088-class IMU): hover, walk
+and flight, EKF / fixed-lag / batch as in ``fusion_accuracy.py``: RMSE after 4 s, its ratio
+to the smoothing bound (CRB) and to the filtering bound, NEES, times real time.
+
+Real:
 ``DIR`` (default ``../shared/datasets/bitcraze-lh2``, beside the checkout) holds the
 dataset's folders; the logs of ``LOGS`` there are run. Per log and estimator: mean,
 median, RMSE, p95, max (mm) and coverage on the dataset's own subset and on every
@@ -18,8 +26,10 @@ from pathlib import Path
 
 try:
     from benchmarks._common import fmt_table, write_results
+    from benchmarks.fusion_accuracy import run_scenario
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
+    from fusion_accuracy import run_scenario
 
 from lumenpose.transport.bitcraze import evaluate
 
@@ -30,21 +40,44 @@ DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "bi
 LOGS = (("lh2_kalman_flight", 0),)
 
 
+def run_simulated(duration_s: float) -> list[dict]:
+    """The simulated agent's three scenarios (module docstring)."""
+    out = []
+    for name in ("hover", "walk", "flight"):
+        s = run_scenario(name, "lighthouse", duration_s, estimators=("ekf", "fixed_lag", "batch"))
+        out.append(s)
+        rows = [[r["estimator"], r["pos_rmse_mm"], r["att_rmse_deg"], r["pos_ratio_crb"],
+                 r["pos_ratio_filter_bound"], r["nees"], r["realtime_factor"]]
+                for r in s["rows"]]  # fmt: skip
+        head = ["estimator", "pos RMSE mm", "att RMSE deg", "pos/CRB", "pos/filt bound", "NEES",
+                "x real time"]  # fmt: skip
+        print(f"{s['scenario']} ({duration_s:g} s): CRB {s['crb_pos_mm']:.4f} mm, filtering "
+              f"bound {s['filter_bound_pos_mm']:.4f} mm\n" + fmt_table(head, rows) + "\n",
+              flush=True)  # fmt: skip
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DEFAULT_DATA))
     ap.add_argument(
-        "--estimators", nargs="+", default=["ekf", "batch", "batch_stations", "onboard"]
+        "--estimators",
+        nargs="+",
+        default=["ekf", "fixed_lag", "batch", "batch_stations", "onboard"],
     )
     ap.add_argument("--out", default="out/lighthouse")
+    ap.add_argument("--parts", nargs="+", choices=("simulated", "real"),
+                    default=["simulated", "real"])  # fmt: skip
+    ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args(argv)
     data = Path(args.data)
-    if not data.is_dir():
-        print(f"lighthouse: no dataset at {data} (--data DIR)")
+    if "real" in args.parts and not data.is_dir():
+        print(f"lighthouse: no dataset at {data} (--data DIR, or --parts simulated)")
         return 2
+    simulated = run_simulated(args.duration) if "simulated" in args.parts else []
     runs = []
-    for folder, nn in LOGS:
+    for folder, nn in LOGS if "real" in args.parts else ():
         if not (data / folder / f"log{nn:02d}").exists():
             continue
         t0 = time.perf_counter()
@@ -63,7 +96,7 @@ def main(argv=None) -> int:
         print(f"{folder}/log{nn:02d}\n" + fmt_table(head, rows),
               f"\n({time.perf_counter() - t0:.0f} s)\n", flush=True)  # fmt: skip
     if not args.no_write:
-        write_results("lighthouse", {"runs": runs})
+        write_results("lighthouse", {"simulated": simulated, "runs": runs})
     return 0
 
 

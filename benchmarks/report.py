@@ -32,7 +32,7 @@ as ratios within one run (the machines are shared and their speed varies by seve
 | `psd_precision.py` | PSD I/Q precision against integration time and distance |
 | `transport.py` | the fusion node on loopback: latency against a relay, agents per node |
 | `faults.py` | the fusion node attacked live: hostile payloads, maps, reboots, floods |
-| `lighthouse.py` | real Lighthouse flights (Bitcraze dataset) vs mocap, and the on-board EKF |
+| `lighthouse.py` | a simulated Lighthouse agent vs the bounds; real flights vs mocap |
 """
 
 
@@ -147,8 +147,20 @@ def lighthouse(d: dict) -> str:
     ]
     head = ["log", "estimator", "scored on", "mean mm", "median mm", "RMSE mm", "p95 mm",
             "max mm", "coverage", "run s"]  # fmt: skip
+    sim = [[s["scenario"], r["estimator"], r["pos_rmse_mm"], r["pos_ratio_crb"],
+            r["pos_ratio_filter_bound"], r["nees"], r["realtime_factor"]]
+           for s in d.get("simulated", []) for r in s["rows"]]  # fmt: skip
+    sim_head = ["scenario", "estimator", "pos RMSE mm", "pos/CRB", "pos/filtering bound",
+                "NEES", "x real time"]  # fmt: skip
     return (
-        f"## lighthouse ({d['written']})\n\nScored by one procedure (LED clock map refined "
+        f"## lighthouse ({d['written']})\n\n"
+        + (
+            "A simulated agent (two stations, 1e-4 rad sweeps), RMSE after 4 s against the "
+            "smoothing (CRB) and filtering bounds.\n\n" + _table(sim_head, sim) + "\n\n"
+            if sim
+            else ""
+        )
+        + "Real flights, scored by one procedure (LED clock map refined "
         "+-100 ms, rigid fit): `dataset` drops what the dataset's own scoring drops, `all` "
         "keeps every mocap-valid sample in the estimate's span. Coverage: of the "
         "mocap-valid samples.\n\n" + _table(head, rows)

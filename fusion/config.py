@@ -95,6 +95,7 @@ class FusionConfig:
             "imu": c.imu,
             "ccd_sensor": scenario.ccd_sensor,
             "psd_camera": scenario.psd_camera,
+            "lighthouse": scenario.lighthouse,
             "body_R_sensor": c.body_R_sensor,
             "body_t_sensor_m": c.body_t_sensor_m,
             "imu_semantics": c.imu_semantics,

@@ -184,10 +184,14 @@ class EkfEstimator:
         initial: InitialState | None = None,
         record_imu_rate: bool = False,
         on_epoch=None,
+        record_innovations: bool = False,
     ):
         """``on_epoch``, if given, is called with ``(record, index)`` for each epoch as it is
         made (not in replays): the optical record (None: the filter started there) and its
-        index in :meth:`trajectory`."""
+        index in :meth:`trajectory`. ``record_innovations``: :attr:`innovations` gets
+        ``(t_s, key, innovation, test_ratio)`` of every usable block gated (not in replays):
+        ``key`` its ``(sensor, anchor)``, the innovation ``z - h`` (a 1-row block) or its
+        norm, the ratio of its NIS to the gate's threshold (> 1: rejected)."""
         self.config = config
         self._on_epoch = on_epoch
         self.params = preintegration_params(config.imu, config.integration_sigma)
@@ -196,6 +200,7 @@ class EkfEstimator:
         self._mask: np.ndarray | None = None  # readings of the current epoch that passed
         self.refused: list[tuple[object, Exception]] = []
         self.status: dict[tuple[str, int], AnchorStatus] = {}
+        self.innovations: list[tuple] | None = [] if record_innovations else None
         self.traj = EstimatedTrajectory()
         self.imu_rate: list[tuple[float, gtsam.NavState]] | None = [] if record_imu_rate else None
         self._gate = {
@@ -595,6 +600,10 @@ class EkfEstimator:
         ratios = nis / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
+        if self.innovations is not None and not self._replaying:
+            signed = y if dof == 1 else innov
+            blocks_all = zip(rows.keys, signed, ratios, rows.usable, strict=True)
+            self.innovations.extend((t_s, k, float(v), float(r)) for k, v, r, u in blocks_all if u)
         blocks = zip(
             rows.keys, rows.usable.tolist(), ok.tolist(), innov.tolist(), ratios.tolist(),
             strict=True,

@@ -159,7 +159,12 @@ def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> Estimat
     that uses only past records. :func:`cramer_rao` (the batch graph) is the smoothing
     bound, which a filter cannot reach: the EKF's RMSE is judged against this one."""
     from lumenpose.sensors.imu import ImuSpec
-    from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+    from lumenpose.sensors.records import (
+        CcdDetection,
+        ImuSample,
+        LighthouseSweep,
+        PsdObservation,
+    )
     from lumenpose.sensors.scenario import sensor_pose, simulate
 
     from .ekf import EkfEstimator
@@ -185,6 +190,10 @@ def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> Estimat
             assert sc.psd_camera is not None  # the scenario made PSD observations
             m = sc.psd_camera.project(transform_to(R, p, E))
             exact.append(PsdObservation(r.t_s, r.emitter_ids, m, r.covariances_m2))
+        elif isinstance(r, LighthouseSweep):
+            assert sc.lighthouse is not None  # the scenario made sweeps
+            a = sc.lighthouse.angles(r.base_station, R, p, r.sensors, r.sweeps)
+            exact.append(replace(r, angles_rad=a))
     t0 = next(r.t_s for r in exact if not isinstance(r, ImuSample))
     st = scenario_config.trajectory.state(t0)
     c = config

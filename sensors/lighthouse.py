@@ -17,6 +17,13 @@ one by removing the station's factory calibration. Per sweep that calibration is
 
 A sweep is one plane through a known point (the station's origin): the CCD unit's plane
 constraint with emitter and receiver swapped.
+
+Timing (V2): a station's rotor turns at its channel's rate (:data:`LH2_ROTOR_HZ`, ~50 Hz);
+sweep ``w``'s plane crosses rotor angle ``alpha`` when the rotor's phase is
+:func:`crossing_phase_rad` ``= alpha + pi -+ beam_phase`` (the two planes ``beam_phase``
+either side of the rotor's reference, as the firmware's LH2 pulse processor decodes them).
+A station sees what lies within its field of view about its ``x`` axis; the deck's
+photodiodes, facing up, see a station above the deck's plane.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .layouts import Layout
 
 #: the light planes' tilts, sweep 0 and sweep 1 (rad)
 SWEEP_TILTS_RAD = (-math.pi / 6.0, math.pi / 6.0)
@@ -36,6 +44,24 @@ SWEEP_TILTS_RAD = (-math.pi / 6.0, math.pi / 6.0)
 DECK_SENSORS_M = np.array(
     [[-0.015, 0.0075, 0.0], [-0.015, -0.0075, 0.0], [0.015, 0.0075, 0.0], [0.015, -0.0075, 0.0]]
 )
+
+
+#: the V2 rotor rate of channels 1..16, Hz (each channel's own period; libsurvive's table).
+#: The Crazyflie numbers a station by its channel less one.
+LH2_ROTOR_HZ = (50.0521, 50.1567, 50.3673, 50.5796, 50.6864, 50.9014, 51.0096, 51.1182,
+                51.2273, 51.6685, 52.2307, 52.6894, 52.9217, 53.2741, 53.7514, 54.1150)  # fmt: skip
+#: each light plane's rotor phase either side of the rotor's reference
+LH2_BEAM_PHASE_RAD = math.pi / 3.0
+#: a station's field of view about its x axis: 150 deg in azimuth, 110 deg in elevation
+FOV_AZIMUTH_RAD, FOV_ELEVATION_RAD = math.radians(75.0), math.radians(55.0)
+#: the deck's photodiodes see a station at least this far above the deck's plane
+DECK_MIN_ELEVATION_RAD = math.radians(10.0)
+
+
+def crossing_phase_rad(alpha, sweep: int, beam_phase_rad: float = LH2_BEAM_PHASE_RAD):
+    """The rotor phase (rad, from its reference) at which sweep ``sweep``'s plane crosses
+    rotor angle ``alpha``: ``alpha + pi -+ beam_phase``."""
+    return np.asarray(alpha) + math.pi + (beam_phase_rad if sweep else -beam_phase_rad)
 
 
 @dataclass(frozen=True)
@@ -61,6 +87,27 @@ class BaseStation:
     def in_station(self, p_world: np.ndarray) -> np.ndarray:
         """``s = R^T (p - origin)`` of points ``p`` (..., 3)."""
         return (np.asarray(p_world, float) - self.origin_m) @ self.R
+
+    @classmethod
+    def looking_at(cls, origin_m, target_m) -> BaseStation:
+        """A station at ``origin_m`` with its x axis toward ``target_m`` and its y axis
+        horizontal (no calibration)."""
+        o = np.asarray(origin_m, float)
+        x = np.asarray(target_m, float) - o
+        x /= np.linalg.norm(x)
+        y = np.cross([0.0, 0.0, 1.0], x)
+        if np.linalg.norm(y) < 1e-6:
+            raise InputError("a station cannot look straight up or down")
+        y /= np.linalg.norm(y)
+        return cls(o, np.c_[x, y, np.cross(x, y)])
+
+    def sees(self, s: np.ndarray) -> np.ndarray:
+        """Which points ``s`` (..., 3, station frame) lie in the field of view."""
+        s = np.asarray(s, float)
+        r = np.hypot(s[..., 0], s[..., 1])
+        az = np.abs(np.arctan2(s[..., 1], s[..., 0]))
+        el = np.abs(np.arctan2(s[..., 2], r))
+        return (s[..., 0] > 0) & (az < FOV_AZIMUTH_RAD) & (el < FOV_ELEVATION_RAD)
 
     def raw_angle(self, s: np.ndarray, sweep: int) -> np.ndarray:
         """The raw angle of points ``s`` (station frame) with the calibration applied."""
@@ -121,6 +168,42 @@ class LighthouseSystem:
 
     stations: dict[int, BaseStation]
     sensors_m: np.ndarray = field(default_factory=DECK_SENSORS_M.copy)
+
+    @classmethod
+    def two_stations(cls, center_m, half_span_m: float = 2.0, height_m: float = 1.6):
+        """Stations 0 and 1 at opposite corners of a ``2 half_span_m`` square about
+        ``center_m``, ``height_m`` above it, each looking at the center (the usual
+        two-station room)."""
+        c = np.asarray(center_m, float)
+        corner = np.array([half_span_m, half_span_m, height_m])
+        return cls({0: BaseStation.looking_at(c + corner * [-1, -1, 1], c),
+                    1: BaseStation.looking_at(c + corner, c)})  # fmt: skip
+
+    def layout(self) -> Layout:
+        """The stations' origins as anchors (ids: station + 1)."""
+        ids = sorted(self.stations)
+        return Layout(np.array([k + 1 for k in ids]),
+                      np.array([self.stations[k].origin_m for k in ids]),
+                      np.full(len(ids), np.nan))  # fmt: skip
+
+    def deck_points(self, R: np.ndarray, p: np.ndarray, sensors=None) -> np.ndarray:
+        """The photodiodes ``sensors`` (all by default) in the world, deck pose ``(R, p)``."""
+        d = self.sensors_m if sensors is None else self.sensors_m[np.asarray(sensors)]
+        return np.asarray(p, float) + d @ np.asarray(R, float).T
+
+    def angles(self, bs: int, R, p, sensors, sweeps) -> np.ndarray:
+        """Eq. (1): the ideal angles at photodiodes ``sensors`` crossed by ``sweeps`` of
+        station ``bs``, deck pose ``(R, p)``."""
+        return sweep_angle(self.stations[bs].in_station(self.deck_points(R, p, sensors)), sweeps)
+
+    def visible(self, bs: int, R, p) -> np.ndarray:
+        """Which photodiodes see station ``bs`` (its field of view, and above the deck's
+        plane) at deck pose ``(R, p)``."""
+        st = self.stations[bs]
+        pts = self.deck_points(R, p)
+        to_st = st.origin_m - np.asarray(p, float)
+        up = float(to_st @ np.asarray(R, float)[:, 2]) / np.linalg.norm(to_st)
+        return st.sees(st.in_station(pts)) & (up > math.sin(DECK_MIN_ELEVATION_RAD))
 
 
 def load_system_config(path: str | Path) -> LighthouseSystem:

@@ -11,6 +11,10 @@ LED schedules (one place for both sensors):
   one emitter per window in turn (``mode="sequential"``). Impact noise is ``sigma_10ms_m``
   at 10 ms and the reference distance, scaled by sqrt(10 ms / window) and by
   (distance / 2.478 m)^2 (seed 001 Sec. 5.2: precision falls with the square of distance).
+- Lighthouse: each base station's rotor turns at its channel's rate; every turn each of
+  its two planes sweeps the deck at the instant :func:`~.lighthouse.crossing_phase_rad`
+  gives, and yields one :class:`~lumenpose.sensors.records.LighthouseSweep` of the
+  photodiodes that see the station, unless the turn is occluded (``occlusion``, a share).
 
 Model mismatch (all zero by default; the estimators' model has none of it): readings whose
 true noise is ``true_sigma_factor`` times the stated one; anchors whose true positions are
@@ -31,8 +35,9 @@ from .frames import so3_exp, transform_to
 from .imu import INTERVAL_AVERAGE, ImuErrors, ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
 from .lccd import LinearCcdSensor
+from .lighthouse import LH2_ROTOR_HZ, LighthouseSystem, crossing_phase_rad, sweep_angle
 from .psd import PsdCamera
-from .records import CcdDetection, ImuSample, PsdObservation, Record, time_order
+from .records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation, Record, time_order
 from .trajectory import Trajectory, aggressive_flight, figure_eight, hover
 
 PSD_REFERENCE_DISTANCE_M = 2.478
@@ -56,9 +61,18 @@ class PsdSchedule:
 
 
 @dataclass(frozen=True)
+class LighthouseSchedule:
+    sigma_rad: float = 1e-4  # sweep-angle noise, 1-sigma, as stated in each sweep
+    occlusion: float = 0.02  # the share of a station's sweeps lost (a blade, a hand)
+    true_sigma_factor: float = 1.0  # the angles' true noise / the stated sigma_rad
+    #: the stations (None: LighthouseSystem.two_stations about the trajectory's start)
+    system: LighthouseSystem | None = None
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     trajectory: Trajectory
-    sensor: str  # "ccd" or "psd"
+    sensor: str  # "ccd", "psd" or "lighthouse"
     duration_s: float = 60.0
     imu: ImuSpec = field(default_factory=ImuSpec.bmi088)
     imu_rate_hz: float = 1000.0
@@ -66,6 +80,7 @@ class ScenarioConfig:
     imu_errors: ImuErrors | None = None
     ccd: CcdSchedule = field(default_factory=CcdSchedule)
     psd: PsdSchedule = field(default_factory=PsdSchedule)
+    lighthouse: LighthouseSchedule = field(default_factory=LighthouseSchedule)
     layout: Layout | None = None
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -85,6 +100,7 @@ class Scenario:
     ccd_sensor: LinearCcdSensor | None
     psd_camera: PsdCamera | None
     true_layout: Layout | None = None  # where the anchors are (None: as published)
+    lighthouse: LighthouseSystem | None = None  # the base stations (a Lighthouse agent)
 
     @property
     def trajectory(self) -> Trajectory:
@@ -185,6 +201,49 @@ def psd_observations(
     return out
 
 
+def lighthouse_sweeps(
+    config: ScenarioConfig,
+    system: LighthouseSystem,
+    rng: np.random.Generator,
+    mrng: np.random.Generator | None = None,
+) -> list[LighthouseSweep]:
+    """Each station's sweeps (module docstring): station ``bs`` on channel ``bs + 1``, its
+    rotor's phase at t = 0 drawn from ``rng``; each sweep stamped when its plane crossed the
+    deck's origin (found by two fixed-point steps from the rotor's phase), its angles those
+    of the pose at that instant (perturbed by ``mrng``'s pose jitter)."""
+    sch = config.lighthouse
+    out = []
+    for bs in sorted(system.stations):
+        st, f = system.stations[bs], LH2_ROTOR_HZ[bs % len(LH2_ROTOR_HZ)]
+        t0 = float(rng.uniform(0.0, 1.0 / f))
+        for k in range(int(config.duration_s * f) + 1):
+            for w in (0, 1):
+                t, alpha = np.nan, 0.0
+                for _ in range(2):  # the plane's crossing of the deck: t(alpha(t))
+                    t = t0 + (k + float(crossing_phase_rad(alpha, w)) / (2 * np.pi)) / f
+                    alpha = float(sweep_angle_at(config, st, t, w))
+                    if not np.isfinite(alpha):
+                        break
+                if not (np.isfinite(alpha) and 0.0 <= t < config.duration_s):
+                    continue
+                R, p = sensor_pose(config, t, mrng)
+                seen = np.flatnonzero(system.visible(bs, R, p))
+                if not len(seen) or rng.random() < sch.occlusion:
+                    continue
+                sweeps = np.full(len(seen), w)
+                ang = system.angles(bs, R, p, seen, sweeps)
+                ang = ang + rng.normal(0.0, sch.sigma_rad * sch.true_sigma_factor, len(seen))
+                out.append(LighthouseSweep(t + config.clock_offset_s, bs, seen, sweeps, ang,
+                                           sch.sigma_rad))  # fmt: skip
+    return out
+
+
+def sweep_angle_at(config: ScenarioConfig, station, t_s: float, sweep: int) -> float:
+    """The angle of the deck's origin in ``sweep`` of ``station`` at ``t_s``."""
+    _, p = sensor_pose(config, t_s)
+    return float(sweep_angle(station.in_station(p), sweep))
+
+
 def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
     """Run the simulator: IMU + optical records, merged and sorted by time."""
     rng = np.random.default_rng(seed)
@@ -198,33 +257,42 @@ def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
         errors=config.imu_errors,
     )
     mrng = _mismatch_rng(rng)
+    sensor, camera, system = None, None, None
+    optical: list[Record]
     if config.sensor == "ccd":
         layout = config.layout or ccd_paper_layout()
         true = _true_layout(config, layout, mrng)
-        sensor, camera = LinearCcdSensor.paper(), None
-        optical: list[CcdDetection] | list[PsdObservation] = ccd_detections(
-            config, sensor, true, rng, mrng
-        )
+        sensor = LinearCcdSensor.paper()
+        optical = list(ccd_detections(config, sensor, true, rng, mrng))
     elif config.sensor == "psd":
         layout = config.layout or psd_paper_layout()
         true = _true_layout(config, layout, mrng)
-        sensor, camera = None, PsdCamera.paper()
-        optical = psd_observations(config, camera, true, rng, mrng)
+        camera = PsdCamera.paper()
+        optical = list(psd_observations(config, camera, true, rng, mrng))
+    elif config.sensor == "lighthouse":
+        start = config.trajectory.pose(0.0)[1]
+        system = config.lighthouse.system or LighthouseSystem.two_stations(start)
+        layout = true = system.layout()
+        optical = list(lighthouse_sweeps(config, system, rng, mrng))
     else:
-        raise ValueError(f"sensor must be 'ccd' or 'psd', got {config.sensor!r}")
+        raise ValueError(f"sensor must be 'ccd', 'psd' or 'lighthouse', got {config.sensor!r}")
     records: list[Record] = sorted([*imu.samples, *optical], key=time_order)
-    return Scenario(config, records, imu, layout, sensor, camera, true)
+    return Scenario(config, records, imu, layout, sensor, camera, true, system)
 
 
 # -- presets ---------------------------------------------------------------------------------
 CCD_CENTER_M = (2.5, 2.5, 1.0)  # seed 000's room, 2 m below the anchors
 PSD_CENTER_M = (3.73, 4.87, 2.274 - 2.0)  # under seed 001's emitters, 2 m below
+LIGHTHOUSE_CENTER_M = (0.0, 0.0, 1.0)  # a two-station room, the stations 1.6 m above
+_CENTERS = {"ccd": CCD_CENTER_M, "psd": PSD_CENTER_M, "lighthouse": LIGHTHOUSE_CENTER_M}
 
 
 def preset(name: str, sensor: str = "ccd", duration_s: float = 60.0, **overrides) -> ScenarioConfig:
     """``hover``, ``walk`` (figure-eight at 0.5 m/s) or ``flight`` (2 m/s, 200 deg/s)."""
-    c = CCD_CENTER_M if sensor == "ccd" else PSD_CENTER_M
-    s = 1.0 if sensor == "ccd" else 0.45  # the PSD emitters cover a smaller area
+    if sensor not in _CENTERS:
+        raise ValueError(f"sensor must be one of {', '.join(_CENTERS)}, got {sensor!r}")
+    c = _CENTERS[sensor]
+    s = 0.45 if sensor == "psd" else 1.0  # the PSD emitters cover a smaller area
     if name == "hover":
         traj = hover(c, duration_s)
     elif name == "walk":

@@ -1,11 +1,11 @@
 """Crazyflie uSD-card event logs (crazyflie-firmware's uSD deck, event-based logging).
 
-Format (version 2; the firmware's format description): byte ``0xBC``, ``uint16`` version,
+Format (the firmware's format description): byte ``0xBC``, ``uint16`` version,
 ``uint16`` number of event types; per type ``uint16`` id, a NUL-terminated name, ``uint16``
 field count and NUL-terminated field specs ``name(c)``, ``c`` a ``struct`` code; then
-records of ``uint16`` type id, ``uint64`` timestamp (us, the Crazyflie's clock) and the
-packed little-endian fields of that type; the last 4 bytes are a CRC-32 of everything
-before them.
+records of ``uint16`` type id, the timestamp (the Crazyflie's clock; version 2: ``uint64``
+us, version 1: ``uint32`` ms) and the packed little-endian fields of that type; the last 4
+bytes are a CRC-32 of everything before them. Both versions read to ``t_us``.
 
 :func:`read_usd_log` reads a whole file at once: one pass over the record headers finds
 each record's type and offset (records have a fixed size per type), then each type's
@@ -13,6 +13,7 @@ records are decoded together as a NumPy structured array. A file whose CRC does 
 or whose last record is cut, still gives every record before the damage, with
 :attr:`UsdLog.truncated_at` / :attr:`UsdLog.crc_ok` saying so; a file that is no such log
 raises :class:`~lumenpose.sensors.errors.InputError` naming the offset.
+:func:`write_usd_log` writes one (the tests' logs, a simulated flight as a Crazyflie log).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ import numpy as np
 from .errors import InputError
 
 MAGIC = 0xBC
-VERSIONS = (2,)
-_HEADER = 2 + 8  # type id, timestamp
+VERSIONS = (1, 2)
+_STAMP = {1: ("t_ms", "<u4"), 2: ("t_us", "<u8")}  # each version's timestamp
 
 
 @dataclass
@@ -69,14 +70,14 @@ def _parse_header(data: bytes, path: str) -> tuple[int, dict[int, tuple[str, np.
         raise InputError(f"{path}: not a Crazyflie uSD log (byte 0 is not 0xBC)")
     version, n_types = struct.unpack_from("<HH", data, 1)
     if version not in VERSIONS:
-        raise InputError(f"{path}: uSD log format version {version} at byte 1 (read: 2)")
+        raise InputError(f"{path}: uSD log format version {version} at byte 1 (read: 1, 2)")
     off, types = 5, {}
     for _ in range(n_types):
         tid = _u16(data, off, path)
         name, off = _cstr(data, off + 2, path)
         n_fields = _u16(data, off, path)
         off += 2
-        cols: list[tuple[str, object]] = [("id", "<u2"), ("t_us", "<u8")]
+        cols: list[tuple[str, object]] = [("id", "<u2"), _STAMP[version]]
         for _ in range(n_fields):
             spec, at = _cstr(data, off, path)
             if not (spec.endswith(")") and "(" in spec):
@@ -126,5 +127,43 @@ def read_usd_log(path: str | Path) -> UsdLog:
     for tid, (name, dt) in types.items():
         o = np.asarray(offsets[tid], dtype=np.int64)
         rows = buf[o[:, None] + np.arange(dt.itemsize)] if len(o) else np.empty((0, dt.itemsize))
-        log.events[name] = np.ascontiguousarray(rows, dtype=np.uint8).view(dt).reshape(-1)
+        events = np.ascontiguousarray(rows, dtype=np.uint8).view(dt).reshape(-1)
+        if version == 1:  # ms stamps as us, as version 2 has them
+            us = np.dtype([("id", "<u2"), ("t_us", "<u8"), *dt.descr[2:]])
+            out = np.empty(len(events), us)
+            for f in dt.names or ():
+                out["t_us" if f == "t_ms" else f] = events[f]
+            out["t_us"] *= 1000
+            events = out
+        log.events[name] = events
     return log
+
+
+def write_usd_log(path: str | Path, events: dict[str, dict], version: int = 2) -> None:
+    """A uSD event log of ``events``: name to columns (``t_us`` and each field, equal
+    lengths; a field's ``struct`` code is its array's dtype), its records in time order,
+    the CRC at the end (module docstring)."""
+    if version not in VERSIONS:
+        raise ValueError(f"version must be one of {VERSIONS}, got {version}")
+    head = struct.pack("<BHH", MAGIC, version, len(events))
+    stamp = np.dtype(_STAMP[version][1])
+    merged = []
+    for tid, (name, cols) in enumerate(events.items(), start=1):
+        fields = {k: np.asarray(v) for k, v in cols.items() if k != "t_us"}
+        head += struct.pack("<H", tid) + name.encode() + b"\0" + struct.pack("<H", len(fields))
+        head += b"".join(f"{k}({v.dtype.char})".encode() + b"\0" for k, v in fields.items())
+        t_us = np.asarray(cols["t_us"], np.uint64)
+        dt = np.dtype(
+            [("id", "<u2"), ("t", stamp)]
+            + [(k, v.dtype.newbyteorder("<")) for k, v in fields.items()]
+        )
+        rec = np.empty(len(t_us), dt)
+        rec["id"], rec["t"] = tid, t_us if version == 2 else t_us // 1000
+        for k, v in fields.items():
+            rec[k] = v
+        merged += [
+            (int(t), tid, k, r.tobytes()) for k, (t, r) in enumerate(zip(t_us, rec, strict=True))
+        ]
+    merged.sort()
+    data = head + b"".join(m[3] for m in merged)
+    Path(path).write_bytes(data + struct.pack("<I", zlib.crc32(data)))

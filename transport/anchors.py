@@ -1,12 +1,14 @@
 """The anchor map message: layout + sensor kind and model + its mounting + IMU spec, so a
 node starts from the network.
 
-    {"sensor": "ccd" | "psd", "imu": {ImuSpec fields}, "imu_semantics": ...,
+    {"sensor": "ccd" | "psd" | "lighthouse", "imu": {ImuSpec fields}, "imu_semantics": ...,
      "anchors": [{"id", "x", "y", "z", "freq_hz"?}, ...],
      "body_T_sensor": {"q_wxyz": [4], "t_m": [3]},          optional: identity
      "ccd": {"units": [{"ccd_in_m", "ccd_out_m", "lens_a_m", "lens_b_m": [3],
                         "pixel_pitch_m": float | null}, ...]},   optional: the paper's
      "psd_camera": {PsdCamera fields},                        optional: the paper's
+     "lighthouse": {"stations": [{"id", "origin_m": [3], "rotation": [[3] x 3]}, ...],
+                    "photodiodes_m": [[3], ...]},   a Lighthouse agent's (required)
      "time_offset": {"s": float, "estimate": bool},           optional: 0, not estimated
      "session": "..."}
 
@@ -15,6 +17,10 @@ node starts from the network.
 (``FusionConfig.estimate_time_offset``). ``|s| <= 0.1``.
 
 The same ``ccd`` / ``psd_camera`` objects make a sensor-model file (``--sensor-model FILE``).
+A Lighthouse agent's ``anchors`` are its stations' origins (ids: station + 1); its sweeps
+arrive with the stations' calibration removed (the Crazyflie's ``correctedAngle``), so the
+map carries only their poses (``rotation``: station to world, rows) and the deck's
+photodiodes in the sensor frame.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from lumenpose.sensors.frames import quat_wxyz, quat_wxyz_to_matrix
 from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor, Odiu
+from lumenpose.sensors.lighthouse import BaseStation, LighthouseSystem
 from lumenpose.sensors.psd import PsdCamera
 
 from .codec import DecodeError
@@ -48,13 +55,15 @@ def map_doc(
     body_t_sensor_m=None,
     time_offset_s: float = 0.0,
     estimate_time_offset: bool = False,
+    lighthouse: LighthouseSystem | None = None,
 ) -> dict:
     """The map a publisher serves: its anchors, its optical sensor (and ``model``, if not the
     paper's), where it sits on the body (``body_R_sensor``, ``body_t_sensor_m``, if not the
     identity), its optical-IMU time offset (if not 0 or estimated), its IMU's noise and what
     its IMU samples mean (``interval_average`` or ``instantaneous``); ``session``: an id
     new on every start of the publisher (and every reboot of its device), so that a node
-    knows when the agent's clock started again (:func:`new_session`)."""
+    knows when the agent's clock started again (:func:`new_session`); ``lighthouse``: a
+    Lighthouse agent's stations and deck."""
     doc = {
         "sensor": sensor,
         "imu": asdict(imu),
@@ -63,6 +72,8 @@ def map_doc(
     }
     if model is not None:
         doc.update(sensor_model_doc(model))
+    if lighthouse is not None:
+        doc["lighthouse"] = lighthouse_doc(lighthouse)
     if body_R_sensor is not None or body_t_sensor_m is not None:
         R = np.eye(3) if body_R_sensor is None else np.asarray(body_R_sensor, float)
         t = np.zeros(3) if body_t_sensor_m is None else np.asarray(body_t_sensor_m, float)
@@ -85,6 +96,37 @@ def sensor_model_doc(model: LinearCcdSensor | PsdCamera) -> dict:
         for u in model.units
     ]  # fmt: skip
     return {"ccd": {"units": units}}
+
+
+def lighthouse_doc(system: LighthouseSystem) -> dict:
+    """``{"stations": ..., "photodiodes_m": ...}`` (module docstring)."""
+    stations = [{"id": int(k), "origin_m": st.origin_m.tolist(), "rotation": st.R.tolist()}
+                for k, st in sorted(system.stations.items())]  # fmt: skip
+    return {"stations": stations, "photodiodes_m": np.asarray(system.sensors_m).tolist()}
+
+
+def lighthouse_from_doc(d) -> LighthouseSystem:
+    """The :class:`LighthouseSystem` of a map's ``lighthouse`` object; ``ValueError`` /
+    ``TypeError`` / ``KeyError`` on a malformed one (ids 0..15, origins within 100 m,
+    rotations orthonormal to 1e-6, 1..32 photodiodes within 1 m)."""
+    if not isinstance(d, dict):
+        raise ValueError("a lighthouse agent needs a 'lighthouse' object (stations, photodiodes)")
+    stations = {}
+    for e in d["stations"]:
+        i = e["id"]
+        if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i <= 15 or i in stations:
+            raise ValueError(f"station id {i!r} is not a new integer in 0..15")
+        rows = e["rotation"]
+        if not isinstance(rows, list) or len(rows) != 3:
+            raise ValueError(f"station {i}: rotation must be 3 rows of 3 numbers")
+        R = np.array([_vector(r, 3, f"station {i} rotation", 1.0 + 1e-6) for r in rows])
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError(f"station {i}: rotation is not a rotation")
+        stations[i] = BaseStation(_vector(e["origin_m"], 3, f"station {i} origin_m", 100.0), R)
+    pd = d["photodiodes_m"]
+    if not stations or not isinstance(pd, list) or not 1 <= len(pd) <= 32:
+        raise ValueError("lighthouse: 1..16 stations and 1..32 photodiodes")
+    return LighthouseSystem(stations, np.array([_vector(x, 3, "photodiode", 1.0) for x in pd]))
 
 
 def _vector(v, n: int, what: str, limit: float) -> np.ndarray:
@@ -255,9 +297,10 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
             np.array([[e["x"], e["y"], e["z"]] for e in a], dtype=float),
             np.array([e.get("freq_hz", np.nan) for e in a], dtype=float),
         )
-        if sensor not in ("ccd", "psd"):
+        if sensor not in ("ccd", "psd", "lighthouse"):
             raise ValueError(f"unknown sensor {sensor!r}")
-        model = sensor_from_doc(doc, sensor)
+        model = sensor_from_doc(doc, sensor) if sensor != "lighthouse" else None
+        system = lighthouse_from_doc(doc.get("lighthouse")) if sensor == "lighthouse" else None
         R_bs, t_bs = mounting_from_doc(doc)
         offset = time_offset_from_doc(doc)
     except (KeyError, TypeError, ValueError, GeometryError) as exc:
@@ -267,6 +310,7 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
         imu=imu,
         ccd_sensor=model if sensor == "ccd" else None,
         psd_camera=model if sensor == "psd" else None,
+        lighthouse=system,
         imu_semantics=semantics,
         body_R_sensor=R_bs,
         body_t_sensor_m=t_bs,

@@ -18,19 +18,24 @@ lumenpose records, and the dataset's clock map.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
-from lumenpose.sensors.lighthouse import LighthouseSystem, load_system_config
+from lumenpose.sensors.lighthouse import (
+    LH2_BEAM_PHASE_RAD,
+    LH2_ROTOR_HZ,
+    LighthouseSystem,
+    crossing_phase_rad,
+    load_system_config,
+)
 from lumenpose.sensors.records import ImuSample, LighthouseSweep, time_order
 from lumenpose.sensors.usdlog import UsdLog, read_usd_log
 
 SWEEP_GROUP_S = 2e-3  # lhAngle events of one station closer than this: one rotation
-LH2_BEAM_PHASE_RAD = math.pi / 3.0  # each plane's rotor phase from the reference
 
 
 @dataclass
@@ -118,13 +123,12 @@ def crossing_offset_s(
     alpha_rad: float, sweep: int, period_s: float, beam_phase_rad: float
 ) -> float:
     """When sweep ``sweep``'s plane crossed a photodiode at angle ``alpha``, relative to the
-    rotation's other crossings: the rotor is at phase ``alpha + pi -+ beam_phase`` then
-    (the two planes ``beam_phase`` either side of the rotor's reference, as the firmware's
-    LH2 pulse processor decodes them), ``period_s`` per turn. The firmware stamps the
+    rotation's other crossings: the rotor is at :func:`crossing_phase_rad` then,
+    ``period_s`` per turn. The firmware stamps the
     whole rotation when it processes it, after the last crossing: the offset is measured
     back from there, the full turn ``-period_s`` (a constant the time-offset state takes
     up)."""
-    phase = alpha_rad + math.pi + (beam_phase_rad if sweep else -beam_phase_rad)
+    phase = float(crossing_phase_rad(alpha_rad, sweep, beam_phase_rad))
     return (phase / (2.0 * math.pi) - 1.0) * period_s
 
 
@@ -169,12 +173,79 @@ def load_flight(directory: str | Path, log_nn: int = 0) -> Flight:
     )  # fmt: skip
 
 
+def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 1.011,
+                           led_s: tuple[float, float] = (0.5, 0.5)) -> None:  # fmt: skip
+    """A simulated Lighthouse flight as a dataset folder: ``logNN`` (the IMU in deg/s and g
+    as ``fixedFrequency`` with the truth as ``stateEstimate``, each station's rotation as
+    ``lhAngle`` events stamped at its end as the firmware stamps them, the LED events
+    ``led_s`` after the start and before the end), ``mocapNN.npy`` (300 Hz truth between
+    the LED events) and ``system-config.yaml``; the Crazyflie clock runs ``scale`` times
+    slow (``t_log = t / scale``). :func:`load_flight` reads it back."""
+    import yaml
+
+    from lumenpose.sensors.usdlog import write_usd_log
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    system, traj = scenario.lighthouse, scenario.trajectory
+    imu = [r for r in scenario.records if isinstance(r, ImuSample)]
+    t = np.array([r.t_s for r in imu])
+    gyro = np.rad2deg([r.gyro_rad_s for r in imu])
+    acc = np.array([r.accel_m_s2 for r in imu]) / GRAVITY_M_S2
+    truth = np.array([traj.pose(x)[1] for x in t])
+    f4 = np.float32
+    ff = {"t_us": np.round(t / scale * 1e6)}
+    for i, ax in enumerate("xyz"):
+        ff |= {f"gyro.{ax}": gyro[:, i].astype(f4), f"acc.{ax}": acc[:, i].astype(f4),
+               f"stateEstimate.{ax}": truth[:, i].astype(f4)}  # fmt: skip
+    rows = []  # (t_stamp, station, sweep, sensor, angle): a rotation's events share its end
+    for r in scenario.records:
+        if isinstance(r, LighthouseSweep):
+            f = LH2_ROTOR_HZ[r.base_station]
+            phase = float(crossing_phase_rad(np.mean(r.angles_rad), int(r.sweeps[0])))
+            end = r.t_s - (phase / (2 * math.pi) - 1.0) / f
+            rows += [
+                (end, r.base_station, w, k, a)
+                for k, w, a in zip(r.sensors, r.sweeps, r.angles_rad, strict=True)
+            ]
+    rows.sort(key=lambda x: (round(x[0], 5), x[1], x[2], x[3]))
+    a = np.array(rows)
+    t_end = t[-1]
+    led = np.array([led_s[0], t_end - led_s[1]])
+    write_usd_log(d / f"log{log_nn:02d}", {
+        "fixedFrequency": ff,
+        "lhAngle": {"t_us": np.round(a[:, 0] / scale * 1e6),
+                    "basestation": a[:, 1].astype(np.uint8), "sweep": a[:, 2].astype(np.uint8),
+                    "sensor": a[:, 3].astype(np.uint8), "correctedAngle": a[:, 4].astype(f4)},
+        "activeMarkerModeChanged": {"t_us": np.round(led / scale * 1e6),
+                                    "mode": np.array([1, 0], np.uint8)},
+        "lhCrossingBeam": {"t_us": np.zeros(0), **{k: np.zeros(0, f4)
+                                                    for k in ("x", "y", "z", "delta")}},
+    })  # fmt: skip
+    tm = np.arange(0.0, t_end, 1.0 / 300.0)
+    pm = np.array([traj.pose(x)[1] for x in tm])
+    pm[(tm < led[0]) | (tm > led[1])] = np.nan
+    np.save(d / f"mocap{log_nn:02d}.npy", np.c_[1e3 * tm, pm])
+    cal = {k: 0.0 for k in ("phase", "tilt", "curve", "gibmag", "gibphase", "ogeemag",
+                             "ogeephase")}  # fmt: skip
+    doc = {
+        "type": "lighthouse_system_configuration",
+        "version": "1",
+        "geos": {
+            bs: {"origin": st.origin_m.tolist(), "rotation": st.R.tolist(), "valid": True}
+            for bs, st in system.stations.items()
+        },
+        "calibs": {bs: {"sweeps": [cal, cal], "valid": True} for bs in system.stations},
+    }
+    (d / "system-config.yaml").write_text(yaml.safe_dump(doc), encoding="utf-8")
+
+
 # -- evaluation (``lumenpose dataset bitcraze``) ----------------------------------------
 
 GAP_S, AFTER_GAP_S = 0.25, 1.0  # the dataset's rule for Kalman runs: a sweep gap, then 1 s
 CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss distance
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
-ESTIMATORS = ("ekf", "batch", "batch_stations", "onboard")
+ESTIMATORS = ("ekf", "fixed_lag", "batch", "batch_stations", "onboard")
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
 #: with these prior sigmas (loose: the corrections found on log00 are up to 50 mm, 17 mrad,
 #: and priors four times looser give the same score)
@@ -188,13 +259,9 @@ def flight_config(fl: Flight):
     0.1 s (the log's stream pauses up to 70 ms on uSD writes)."""
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.sensors.imu import INSTANTANEOUS
-    from lumenpose.sensors.layouts import Layout
 
-    st = fl.system.stations
-    layout = Layout(np.array([k + 1 for k in st]), np.array([s.origin_m for s in st.values()]),
-                    np.full(len(st), np.nan))  # fmt: skip
     return FusionConfig(
-        layout=layout, imu=measured_imu_spec(fl.log), lighthouse=fl.system,
+        layout=fl.system.layout(), imu=measured_imu_spec(fl.log), lighthouse=fl.system,
         imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=0.1,
     )  # fmt: skip
 
@@ -235,12 +302,12 @@ def _kabsch_errors(e: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.linalg.norm(e @ R.T + t - m, axis=1)
 
 
-def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
-    """Errors (mm) of an estimate at the mocap's samples, by the dataset's procedure: the
-    LED events' clock map, its start and end offsets refined on a grid within
-    ``REFINE_S`` (10 ms, then 1 ms steps), then a rigid fit. ``subset``: ``"dataset"``
-    (:func:`dataset_mask`) or ``"all"`` (every mocap-valid sample in the estimate's span).
-    Coverage: the share of the mocap-valid samples scored."""
+def aligned_errors(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str):
+    """``(t_log_s, errors_m, d0_s, d1_s)`` of an estimate at the mocap's samples, by the
+    dataset's procedure: the LED events' clock map, its start and end offsets ``d0``,
+    ``d1`` refined on a grid within ``REFINE_S`` (10 ms, then 1 ms steps), then a rigid
+    fit. ``subset``: ``"dataset"`` (:func:`dataset_mask`) or ``"all"`` (every mocap-valid
+    sample in the estimate's span); ``t_log_s``: the samples scored, on the log's clock."""
     valid = np.isfinite(fl.mocap_p_m).all(axis=1)
     t_m = fl.mocap_t_s[valid] / fl.scale  # log clock, before the refinement
     p_m = fl.mocap_p_m[valid]
@@ -252,7 +319,7 @@ def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> 
         if subset == "dataset":
             keep &= dataset_mask(fl, t)
         e = np.c_[[np.interp(t[keep], t_est_log, p_est[:, i]) for i in range(3)]].T
-        return _kabsch_errors(e, p_m[keep]), keep
+        return _kabsch_errors(e, p_m[keep]), t[keep]
 
     best = (np.inf, 0.0, 0.0)
     for step, half in ((0.01, REFINE_S), (0.001, 0.01)):
@@ -263,32 +330,57 @@ def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> 
                 err = errors(d0, d1)[0]
                 if len(err) and err.mean() < best[0]:
                     best = (float(err.mean()), float(d0), float(d1))
-    err, keep = errors(best[1], best[2])
+    err, t = errors(best[1], best[2])
+    return t, err, best[1], best[2]
+
+
+def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
+    """The errors of :func:`aligned_errors` (mm): mean, median, RMSE, p95, max; coverage:
+    the share of the mocap-valid samples scored."""
+    t, err, d0, d1 = aligned_errors(fl, t_est_log, p_est, subset)
     err = err * 1e3
+    n_valid = int(np.isfinite(fl.mocap_p_m).all(axis=1).sum())
     return {
         "mean_mm": float(err.mean()), "median_mm": float(np.median(err)),
         "rmse_mm": float(np.sqrt(np.mean(err**2))), "p95_mm": float(np.percentile(err, 95)),
-        "max_mm": float(err.max()), "coverage": float(keep.sum() / len(t_m)),
-        "samples": int(keep.sum()), "clock_start_offset_ms": 1e3 * best[1],
-        "clock_end_offset_ms": 1e3 * best[2],
+        "max_mm": float(err.max()), "coverage": float(len(t) / n_valid),
+        "samples": len(t), "clock_start_offset_ms": 1e3 * d0, "clock_end_offset_ms": 1e3 * d1,
     }  # fmt: skip
 
 
-def run_estimator(fl: Flight, name: str, config=None):
-    """``(t_log_s, p, R or None, extra)`` of estimator ``name`` on the flight
-    (``"onboard"``: the log's own). Estimates are made on the corrected clock and returned
-    on the log's; ``extra``: what the report adds (``batch_stations``: each station's
-    correction)."""
+@dataclass
+class EstimatorRun:
+    """One estimator on a flight: its estimate on the log's clock, what the report adds
+    (``batch_stations``: each station's correction; ``ekf``: its innovations per station)
+    and the EKF's innovations (:attr:`EkfEstimator.innovations`, corrected clock)."""
+
+    t_log_s: np.ndarray
+    p_m: np.ndarray
+    R: np.ndarray | None
+    report: dict = field(default_factory=dict)
+    innovations: list | None = None
+
+
+def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
+    """Estimator ``name`` on the flight (``"onboard"``: the log's own). Estimates are made
+    on the corrected clock and returned on the log's; the fixed-lag smoother takes the
+    stations as given (and no time offset: the EKF alone estimates it)."""
     if name == "onboard":
         t, p = onboard_estimate(fl)
-        return t, p, None, {}
+        return EstimatorRun(t, p, None)
     from lumenpose.fusion.ekf import EkfEstimator
-    from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 
     cfg = flight_config(fl) if config is None else config
     extra: dict = {}
+    innovations = None
     if name == "ekf":
-        tr = EkfEstimator(cfg).run(fl.records)
+        ekf = EkfEstimator(cfg, record_innovations=True)
+        tr = ekf.run(fl.records)
+        innovations = ekf.innovations
+        extra["innovations"] = innovation_summary(innovations)
+    elif name == "fixed_lag":
+        tr = FixedLagEstimator(cfg.with_stations_fixed()).run(fl.records)
     elif name in ("batch", "batch_stations"):
         if name == "batch_stations":
             cfg = replace(cfg, station_sigma_m=STATION_SIGMA_M, station_sigma_rad=STATION_SIGMA_RAD)
@@ -300,7 +392,21 @@ def run_estimator(fl: Flight, name: str, config=None):
             )
     else:
         raise InputError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})")
-    return np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R), extra
+    return EstimatorRun(np.asarray(tr.t_s) / fl.scale, tr.positions, np.asarray(tr.R), extra,
+                        innovations)  # fmt: skip
+
+
+def innovation_summary(innovations) -> dict:
+    """Per base station: the EKF's sweep innovations' mean and RMS (mrad), and the share
+    its gate rejected."""
+    out = {}
+    for bs in sorted({k[1] for _, k, _, _ in innovations}):
+        y = np.array([v for _, k, v, _ in innovations if k[1] == bs])
+        r = np.array([q for _, k, _, q in innovations if k[1] == bs])
+        out[str(bs)] = {"mean_mrad": 1e3 * float(y.mean()),
+                        "rms_mrad": 1e3 * float(np.sqrt(np.mean(y**2))),
+                        "rejected": float(np.mean(r > 1.0)), "readings": len(y)}  # fmt: skip
+    return out
 
 
 def station_corrections(values, system, covariances=None) -> dict:
@@ -341,7 +447,8 @@ def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:
 def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: bool = True) -> dict:
     """``lumenpose dataset bitcraze``: each estimator on ``DIR/logNN``, scored by one
     procedure (:func:`score`) on both subsets; ``OUT/<estimator>.tum`` unaligned (the log's
-    own time stamps, the Lighthouse frame), ``OUT/report.json``, ``OUT/errors.png``."""
+    own time stamps, the Lighthouse frame), ``OUT/report.json``, and the plots of
+    :func:`~lumenpose.transport.plots.lighthouse_plots`."""
     import json
     import time
 
@@ -354,44 +461,21 @@ def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: b
         "imu": measured_imu_spec(fl.log).__dict__,
         "estimators": {},
     }
-    curves = {}
+    runs = {}
     for name in estimators:
         t0 = time.perf_counter()
-        t, p, R, extra = run_estimator(fl, name)
+        run = runs[name] = run_estimator(fl, name)
         el = time.perf_counter() - t0
-        write_tum(out / f"{name}.tum", t, p, R)
+        write_tum(out / f"{name}.tum", run.t_log_s, run.p_m, run.R)
         report["estimators"][name] = {
             "seconds": el,
-            "dataset": score(fl, t, p, "dataset"),
-            "all": score(fl, t, p, "all"),
-            **extra,
+            "dataset": score(fl, run.t_log_s, run.p_m, "dataset"),
+            "all": score(fl, run.t_log_s, run.p_m, "all"),
+            **run.report,
         }
-        curves[name] = (t, p)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     if plot:
-        _plot(fl, curves, out / "errors.png")
+        from .plots import lighthouse_plots
+
+        lighthouse_plots(fl, runs, out)
     return report
-
-
-def _plot(fl: Flight, curves: dict, path: Path) -> None:
-    """The trajectories (top view) and each estimate's distance to the on-board one."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 5))
-    for name, (_, p) in curves.items():
-        a.plot(p[:, 0], p[:, 1], lw=0.6, label=name)
-    a.set_xlabel("x m (Lighthouse frame)"), a.set_ylabel("y m"), a.axis("equal"), a.legend()
-    if "onboard" in curves:
-        to, po = curves["onboard"]
-        for name, (t, p) in curves.items():
-            if name == "onboard":
-                continue
-            q = np.c_[[np.interp(t, to, po[:, i]) for i in range(3)]].T
-            b.plot(t, 1e3 * np.linalg.norm(p - q, axis=1), lw=0.6, label=f"{name} - onboard")
-        b.set_xlabel("log time s"), b.set_ylabel("mm"), b.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)

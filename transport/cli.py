@@ -177,7 +177,7 @@ def _global_flags(argv: list[str]) -> tuple[list[str], str | None, bool]:
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", type=_agent_name, default="agent1")
-    p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
+    p.add_argument("--sensor", choices=("ccd", "psd", "lighthouse"), default="ccd")
     p.add_argument("--scenario", choices=("hover", "walk", "flight"), default="flight")
     p.add_argument("--psd-mode", choices=("fdma", "sequential"), default="fdma")
     p.add_argument("--duration", type=_positive, default=30.0, help="simulated seconds")
@@ -364,9 +364,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=_nonneg_int, default=0, help="NN of logNN")
     p.add_argument("--out", default="out", help="where the TUM files, report and plot go")
     p.add_argument(
-        "--estimators", nargs="+", default=["ekf", "onboard"],
-        choices=("ekf", "batch", "batch_stations", "onboard"),
-        help="ekf, onboard (default); batch; batch_stations: the batch refining the stations",
+        "--estimators", nargs="+", default=["ekf", "fixed_lag", "batch", "onboard"],
+        choices=("ekf", "fixed_lag", "batch", "batch_stations", "onboard"),
+        help="ekf, fixed_lag, batch, onboard (default); batch_stations: the batch refining "
+        "the stations",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")

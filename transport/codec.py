@@ -14,6 +14,8 @@ then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
     8 ANCHORS  UTF-8 JSON: {"sensor": "ccd"|"psd", "imu": name, "anchors": [{id,x,y,z,..}]}
     9 IMUBATCH n u2 | n x IMU body (time-ordered samples)                          2+56n
    10 POSEBATCH n u2 | n x POSE body                                             2+257n
+   11 SWEEP    t f8 | station u1 | sigma_rad f8 | k u1 |
+               k x (photodiode u1 | sweep u1 | angle f8 (rad))                   18+10k
 
 Batches carry exactly the single messages' bodies: a publisher may send its IMU in batches
 (``--imu-batch N``) to cut the per-message cost on the network and in the node, and the
@@ -35,11 +37,11 @@ from math import isfinite
 import numpy as np
 
 from lumenpose.sensors.errors import LumenposeError
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 
 MAGIC = b"LP"
 VERSION = 1
-IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS, IMUBATCH, POSEBATCH = range(1, 11)
+IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS, IMUBATCH, POSEBATCH, SWEEP = range(1, 12)
 TYPE_NAMES = {
     IMU: "imu",
     CCD: "ccd",
@@ -51,6 +53,7 @@ TYPE_NAMES = {
     ANCHORS: "anchors",
     IMUBATCH: "imubatch",
     POSEBATCH: "posebatch",
+    SWEEP: "sweep",
 }
 _HDR = struct.Struct("<2sBB")
 _IMU = struct.Struct("<d3d3d")
@@ -61,6 +64,8 @@ _POSE = struct.Struct("<d3d4d3d21dB")
 _RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
 _COUNT = struct.Struct("<H")
+_SWEEP_HEAD = struct.Struct("<dBdB")
+_SWEEP_ITEM = np.dtype([("sensor", "u1"), ("sweep", "u1"), ("angle", "<f8")])
 _IU = np.triu_indices(6)
 _IU_FLAT = np.ravel_multi_index(_IU, (6, 6))  # the upper triangle, row-major
 
@@ -163,6 +168,14 @@ def encode(msg) -> bytes:
         for i, m, c in zip(msg.emitter_ids, msg.impacts_m, msg.covariances_m2, strict=True):
             out.append(_PSD_ITEM.pack(int(i), m[0], m[1], c[0, 0], c[0, 1], c[1, 1]))
         return b"".join(out)
+    if isinstance(msg, LighthouseSweep):
+        k = len(msg.angles_rad)
+        if not 1 <= k <= 255 or msg.base_station > 255 or np.any(msg.sensors > 255):
+            raise ValueError("sweep: 1 to 255 readings, station and photodiodes below 256")
+        items = np.empty(k, _SWEEP_ITEM)
+        items["sensor"], items["sweep"], items["angle"] = msg.sensors, msg.sweeps, msg.angles_rad
+        head = _SWEEP_HEAD.pack(msg.t_s, msg.base_station, msg.sigma_rad, k)
+        return _hdr(SWEEP) + head + items.tobytes()
     if isinstance(msg, PoseMsg):
         return _POSE_HDR + _pose_body(msg)
     if isinstance(msg, ImuBatch):
@@ -293,6 +306,16 @@ def decode(payload) -> object:
                 np.array(m).reshape(-1, 2),
                 np.array(c).reshape(-1, 2, 2),
             )
+        if t == SWEEP:
+            if len(body) < _SWEEP_HEAD.size:
+                raise DecodeError("sweep: truncated header")
+            ts, bs, sigma, k = _SWEEP_HEAD.unpack_from(body)
+            _size("sweep", len(body), _SWEEP_HEAD.size + k * _SWEEP_ITEM.itemsize)
+            if k == 0:
+                raise DecodeError("sweep: no readings")
+            _finite("sweep", ts, sigma)
+            a = np.frombuffer(body, _SWEEP_ITEM, k, _SWEEP_HEAD.size)
+            return LighthouseSweep(ts, bs, a["sensor"], a["sweep"], a["angle"], sigma)
         if t == POSE:
             _size("pose", len(body), _POSE.size)
             return _pose(_POSE.unpack(body))

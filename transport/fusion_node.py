@@ -29,7 +29,7 @@ from lumenpose.fusion.graph import FixedLagEstimator
 from lumenpose.fusion.ordering import ReorderWindow
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.sensors.scenario import preset, simulate
 
 from . import codec
@@ -74,6 +74,7 @@ _ACCEPTS = {
     "imu": (ImuSample, codec.ImuBatch),
     "ccd": (CcdDetection,),
     "psd": (PsdObservation,),
+    "lighthouse": (LighthouseSweep,),
 }
 MAX_LEAD_S = 10.0  # a record this far ahead of the agent's newest is refused (a bad clock)
 MAX_BACK_S = 2.0  # ... or this far behind (no estimator takes it: the EKF's history is 0.5 s)
@@ -528,7 +529,7 @@ class FusionNode:
         """The agent's status document (and the rates since the last one); ``latency_ms``:
         the node's latency statistics (:meth:`_latency_ms`), the same for every agent."""
         c = a.ekf.counters
-        counts = (a.received, c.imu, c.ccd + c.psd)  # rates: received, IMU, optical
+        counts = (a.received, c.imu, sum(c.optical.values()))  # rates: received, IMU, optical
         t_prev, prev = a.rate_base or (now, counts)
         dt = now - t_prev
         rates = [(x - y) / dt if dt > 0 else None for x, y in zip(counts, prev, strict=True)]
@@ -551,6 +552,7 @@ class FusionNode:
             "imu": c.imu,
             "ccd": c.ccd,
             "psd": c.psd,
+            "lighthouse": c.optical["lighthouse"],
             "readings_fused": c.readings_fused,
             "gate_rejects": c.gate_rejects,
             "replays": c.replays,

@@ -52,7 +52,7 @@ ANCHOR_MAP_SCHEMA = {
     "type": "object",
     "required": ["sensor", "imu", "imu_semantics", "anchors"],
     "properties": {
-        "sensor": {"type": "string", "enum": ["ccd", "psd"]},
+        "sensor": {"type": "string", "enum": ["ccd", "psd", "lighthouse"]},
         "imu": {"type": "object"},
         "imu_semantics": {"type": "string"},
         "session": {"type": "string"},

@@ -9,6 +9,11 @@ estimator reads, every error against its own 3-sigma band.
     biases                   the batch's gyro (deg/s) and accelerometer (m/s^2) biases
     NEES                     the batch's pose NEES (6 dof) and its 95 % band
     anchors                  accepted / rejected readings per anchor (the node's gate)
+
+and the plots ``lumenpose dataset bitcraze`` writes per flight (:func:`lighthouse_plots`):
+``trajectory.png`` (each estimate and the mocap, top view and height), ``errors.png`` (each
+estimate's distance to the mocap over time, aligned as it is scored), ``innovations.png``
+(the EKF's sweep innovations per base station, its gate's rejects marked).
 """
 
 from __future__ import annotations
@@ -153,3 +158,54 @@ def _against_truth(ax, batch: EstimatedTrajectory, truth, span, live: dict) -> d
         "nees_mean": float(np.nanmean(nees)) if ok.any() else None,
         "nees_in_band_95": inside,
     }
+
+
+def lighthouse_plots(fl, runs: dict, out: Path) -> None:
+    """The three plots of a scored flight (module docstring); ``runs``: name to
+    :class:`~lumenpose.transport.bitcraze.EstimatorRun`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .bitcraze import aligned_errors
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 5))
+    seen = np.isfinite(fl.mocap_p_m).all(axis=1)
+    a.plot(*fl.mocap_p_m[seen, :2].T, "k", lw=0.5, label="mocap (its own frame)")
+    b.plot(fl.mocap_t_s[seen] / fl.scale, fl.mocap_p_m[seen, 2], "k", lw=0.5, label="mocap")
+    for name, r in runs.items():
+        a.plot(r.p_m[:, 0], r.p_m[:, 1], lw=0.6, label=name)
+        b.plot(r.t_log_s, r.p_m[:, 2], lw=0.6, label=name)
+    a.set_xlabel("x m (Lighthouse frame)"), a.set_ylabel("y m"), a.axis("equal"), a.legend()
+    b.set_xlabel("log time s"), b.set_ylabel("z m"), b.legend()
+    fig.tight_layout()
+    fig.savefig(out / "trajectory.png", dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(12, 4))
+    for name, r in runs.items():
+        t, err, _, _ = aligned_errors(fl, r.t_log_s, r.p_m, "all")
+        ax.plot(t, 1e3 * err, lw=0.6, label=f"{name} (mean {1e3 * err.mean():.1f} mm)")
+    ax.set_xlabel("log time s"), ax.set_ylabel("error mm (after the rigid fit)"), ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "errors.png", dpi=90)
+    plt.close(fig)
+
+    inn = next((r.innovations for r in runs.values() if r.innovations), None)
+    if inn is None:
+        return
+    stations = sorted({k[1] for _, k, _, _ in inn})
+    fig, axes = plt.subplots(len(stations), 1, figsize=(12, 2.5 * len(stations)), sharex=True,
+                             squeeze=False)  # fmt: skip
+    for ax, bs in zip(axes[:, 0], stations, strict=True):
+        t, y, q = (np.array(c) for c in zip(*[(t, v, r) for t, k, v, r in inn if k[1] == bs],
+                                             strict=True))  # fmt: skip
+        ok = q <= 1.0
+        ax.plot(t[ok] / fl.scale, 1e3 * y[ok], ".", ms=1, label="accepted")
+        ax.plot(t[~ok] / fl.scale, 1e3 * y[~ok], "r.", ms=2, label="rejected by the gate")
+        ax.set_ylabel(f"station {bs}: mrad"), ax.legend(loc="upper right")
+    axes[-1, 0].set_xlabel("log time s")
+    fig.tight_layout()
+    fig.savefig(out / "innovations.png", dpi=90)
+    plt.close(fig)

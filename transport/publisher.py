@@ -9,7 +9,7 @@ import numpy as np
 
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import quat_wxyz
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
@@ -17,17 +17,20 @@ from .anchors import MAX_TIME_OFFSET_S, map_doc, new_session
 from .session import reliable_publisher, session_from_args, stop_event
 from .topics import key
 
-_KIND = {ImuSample: "imu", CcdDetection: "ccd", PsdObservation: "psd"}
+_KIND = {ImuSample: "imu", CcdDetection: "ccd", PsdObservation: "psd",
+         LighthouseSweep: "lighthouse"}  # fmt: skip
 _ZERO6 = np.zeros((6, 6))
 
 
 def agent_publishers(
     session, prefix: str, agent: str, anchors, extra: dict[str, int] | None = None
 ) -> dict:
-    """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``anchors`` and the ``extra``
+    """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``lighthouse``, ``anchors``
+    and the ``extra``
     kinds with their message types), and its anchor map served as a queryable: ``anchors``
     is the map's payload, or a function giving the current one (a new session's)."""
-    kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "anchors": codec.ANCHORS}
+    kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "lighthouse": codec.SWEEP,
+             "anchors": codec.ANCHORS}  # fmt: skip
     kinds.update(extra or {})
     pubs = {k: reliable_publisher(session, key(prefix, agent, k), t) for k, t in kinds.items()}
     k_map = key(prefix, agent, "anchors")
@@ -71,9 +74,10 @@ def scenario_map(sc, session: str, **time_offset) -> dict:
     """The anchor map of a simulated agent: its layout, sensor model and mounting, IMU;
     ``time_offset``: :func:`time_offset_from_args`'s."""
     c = sc.config
-    model = sc.ccd_sensor if c.sensor == "ccd" else sc.psd_camera
+    model = {"ccd": sc.ccd_sensor, "psd": sc.psd_camera}.get(c.sensor)
     return map_doc(sc.layout, c.sensor, c.imu, c.imu_semantics, session, model,
-                   c.body_R_sensor, c.body_t_sensor_m, **time_offset)  # fmt: skip
+                   c.body_R_sensor, c.body_t_sensor_m, **time_offset,
+                   lighthouse=sc.lighthouse)  # fmt: skip
 
 
 def run_simulated_publisher(args) -> int:

@@ -1,6 +1,7 @@
 """Key expressions: everything under one prefix, per agent.
 
-    <prefix>/<agent>/imu | ccd | psd | raw/ccd | raw/psd   sensor records (publishers)
+    <prefix>/<agent>/imu | ccd | psd | lighthouse          sensor records (publishers)
+    <prefix>/<agent>/raw/ccd | raw/psd                     raw sensor data
     <prefix>/<agent>/pose                                  EKF pose at IMU rate (fusion node)
     <prefix>/<agent>/pose/smoothed                         fixed-lag smoother's pose
     <prefix>/<agent>/status                                agent status, once a second (JSON)
@@ -20,8 +21,8 @@ standard channels (:mod:`.log_channels`) and ``--ros2`` puts rmw_zenoh keys
 from __future__ import annotations
 
 DEFAULT_PREFIX = "lumenpose"
-SENSOR_KINDS = ("imu", "ccd", "psd", "raw/ccd", "raw/psd")
-RECORD_KINDS = ("imu", "ccd", "psd")  # the keys whose records the fusion node fuses
+SENSOR_KINDS = ("imu", "ccd", "psd", "lighthouse", "raw/ccd", "raw/psd")
+RECORD_KINDS = ("imu", "ccd", "psd", "lighthouse")  # the keys whose records the fusion node fuses
 
 
 def key(prefix: str, agent: str, kind: str) -> str:

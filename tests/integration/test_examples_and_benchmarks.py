@@ -158,4 +158,5 @@ def test_lighthouse_benchmark_says_where_it_looked(script, tmp_path, capsys):
     mod = script("benchmarks/lighthouse.py")
     assert mod.main(["--data", str(tmp_path / "absent"), "--no-write"]) == 2
     assert "no dataset at" in capsys.readouterr().out
-    assert mod.main(["--data", str(tmp_path), "--no-write", "--out", str(tmp_path)]) == 0
+    real = ["--parts", "real", "--no-write", "--out", str(tmp_path)]
+    assert mod.main(["--data", str(tmp_path), *real]) == 0

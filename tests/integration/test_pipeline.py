@@ -706,3 +706,46 @@ def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
     e = json.loads((tmp_path / "o" / "demo_report.json").read_text())["agents"]["psd1"]
     rmse_mm = evo_ape_rmse_m(e["truth_tum"], e["tum"]) * 1e3
     assert rmse_mm == pytest.approx(e["batch_continuous"]["pos_rmse_mm"], rel=1e-6)
+
+
+def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
+    """A simulated Lighthouse agent through the wire: its map (stations, photodiodes) and
+    its sweeps (the SWEEP type on ``<agent>/lighthouse``) decoded by the node, which fuses
+    what the offline EKF fuses (the same counters) and publishes poses on the truth at IMU
+    rate; a sweep on the CCD key is refused."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.sensors.records import ImuSample, LighthouseSweep
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.fusion_node import FusionNode
+    from lumenpose.transport.publisher import _KIND, scenario_map
+
+    sc = simulate(preset("walk", "lighthouse", 3.0), seed=2)
+    doc = scenario_map(sc, "s1")
+    assert doc["sensor"] == "lighthouse" and len(doc["lighthouse"]["stations"]) == 2
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    offline = ekf.run(sc.records)
+    assert ekf.counters.optical["lighthouse"] > 500
+    prefix = "l" + os.urandom(4).hex()
+    got = []
+    t_last = max(r.t_s for r in sc.records if isinstance(r, ImuSample))
+    with open_session(listen=[OWN_PORT]) as s:
+        s.declare_subscriber(f"{prefix}/a/pose", lambda m: got.append(m.payload.to_bytes()))
+        node = FusionNode(s, prefix, reorder_s=0.02)
+        node.q.put((f"{prefix}/a/anchors", codec.encode_json(codec.ANCHORS, doc), None))
+        sweep = next(r for r in sc.records if isinstance(r, LighthouseSweep))
+        node.q.put((f"{prefix}/a/ccd", codec.encode(sweep), None))  # the wrong key
+        for r in sc.records:
+            node.q.put((f"{prefix}/a/{_KIND[type(r)]}", codec.encode(r), None))
+        while node.step(0.0):
+            pass
+        node.flush()
+        wait_until(lambda: got and codec.decode(got[-1]).t_s == t_last, "the last pose delivered")
+        assert node.agents["a"].ekf.counters == ekf.counters
+        assert node.agents["a"].refused_payloads == 1
+    # the same records fused the same way, and poses on the truth at IMU rate
+    poses = [codec.decode(p) for p in got]
+    late = [p for p in poses if p.t_s > 1.0]
+    assert len(late) > 1500
+    err = [np.linalg.norm(p.p_m - sc.trajectory.pose(p.t_s)[1]) for p in late]
+    assert max(err) < 2e-3
+    assert np.linalg.norm(poses[-1].p_m - offline.p_m[-1]) < 1e-3

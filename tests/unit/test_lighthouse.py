@@ -440,3 +440,87 @@ def test_the_batch_refines_a_misplaced_station():
     assert given_err == pytest.approx(0.03)
     assert np.linalg.norm(rel.translation() - true_rel.translation()) < 0.01  # given: 0.03
     assert np.linalg.norm(gtsam.Rot3.Logmap(rel.rotation().between(true_rel.rotation()))) < 3e-3
+
+
+def test_the_simulated_lighthouse_agent_sweeps_each_station_at_its_rotor_rate():
+    """Every turn of a station's rotor gives each plane's sweep (less the occluded share)
+    stamped at the plane's crossing of the deck (the phase ``crossing_phase_rad`` gives),
+    with the stated noise about Eq. (1) at the true pose; a deck turned over sees nothing."""
+    from lumenpose.sensors.lighthouse import LH2_ROTOR_HZ, crossing_phase_rad
+    from lumenpose.sensors.records import LighthouseSweep
+    from lumenpose.sensors.scenario import preset, sensor_pose, simulate
+
+    sc = simulate(preset("hover", "lighthouse", 4.0), seed=0)
+    sweeps = [r for r in sc.records if isinstance(r, LighthouseSweep)]
+    system = sc.lighthouse
+    for bs, f in ((0, LH2_ROTOR_HZ[0]), (1, LH2_ROTOR_HZ[1])):
+        mine = [r for r in sweeps if r.base_station == bs]
+        assert len(mine) == pytest.approx(2 * f * 4.0 * 0.98, rel=0.05)
+        # the rotor's phase at each crossing: whole turns apart, at this station's rate
+        turns = [r.t_s * f - crossing_phase_rad(np.mean(r.angles_rad), r.sweeps[0]) / (2 * np.pi)
+                 for r in mine]  # fmt: skip
+        frac = (np.array(turns) - turns[0] + 0.5) % 1.0 - 0.5
+        assert np.abs(frac).max() < 0.01
+    res = np.concatenate([
+        r.angles_rad - system.angles(r.base_station, *sensor_pose(sc.config, r.t_s),
+                                     r.sensors, r.sweeps) for r in sweeps
+    ])  # fmt: skip
+    assert np.std(res) == pytest.approx(sweeps[0].sigma_rad, rel=0.05)
+    R, p = sensor_pose(sc.config, 1.0)
+    assert system.visible(0, R, p).all()
+    assert not system.visible(0, R @ so3_exp(np.array([np.pi, 0.0, 0.0])), p).any()
+
+
+def test_both_log_versions_read_to_the_same_records(tmp_path):
+    """Version 1 stamps in ms (uint32), version 2 in us (uint64): both read to ``t_us``."""
+    from lumenpose.sensors.usdlog import write_usd_log
+
+    gyro = np.array([1.0, 2.0, 3.0], np.float32)
+    events = {
+        "imu": {"t_us": np.array([0, 2000, 4000]), "gyro.x": gyro},
+        "lhAngle": {"t_us": np.array([1000, 3000]), "sensor": np.array([2, 3], np.uint8)},
+    }
+    for version in (1, 2):
+        write_usd_log(tmp_path / f"v{version}", events, version)
+        log = read_usd_log(tmp_path / f"v{version}")
+        assert log.version == version and log.crc_ok and log.truncated_at is None
+        assert list(log["imu"]["t_us"]) == [0, 2000, 4000] and list(log["imu"]["gyro.x"]) == [
+            1,
+            2,
+            3,
+        ]
+        assert list(log["lhAngle"]["t_us"]) == [1000, 3000] and list(log["lhAngle"]["sensor"]) == [
+            2,
+            3,
+        ]
+    assert (tmp_path / "v1").stat().st_size < (tmp_path / "v2").stat().st_size  # 4-byte stamps
+
+
+def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
+    """A simulated Lighthouse flight written as a dataset folder (a 100 Hz instantaneous
+    IMU, the Crazyflie clock 1.1 % slow, the truth as the on-board estimate): the clock map
+    finds the scale, the on-board estimate scores ~0, the EKF under 1 mm on every sample,
+    its TUM file is on the log's own clock, and the report and the plots are written."""
+    import json
+
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.bitcraze import evaluate, write_simulated_flight
+
+    cfg = preset("walk", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS)
+    write_simulated_flight(simulate(cfg, 4), tmp_path / "d", scale=1.011)
+    rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("ekf", "onboard"))
+    assert rep["clock_scale"] == pytest.approx(1.011, abs=1e-3)  # a 300 Hz sample in 7 s
+    onboard, ekf = rep["estimators"]["onboard"], rep["estimators"]["ekf"]
+    assert onboard["all"]["mean_mm"] < 0.2  # the truth, at 100 Hz in float32
+    for subset in ("dataset", "all"):
+        assert ekf[subset]["mean_mm"] < 1.0 and ekf[subset]["coverage"] > 0.98
+    assert set(ekf["innovations"]) == {"0", "1"}
+    assert all(
+        abs(s["mean_mrad"]) < 0.02 and s["rms_mrad"] < 0.15 for s in ekf["innovations"].values()
+    )
+    tum = np.loadtxt(tmp_path / "out" / "ekf.tum")
+    assert tum[0, 0] < 0.5 and tum[-1, 0] == pytest.approx(8.0 / 1.011, abs=0.02)
+    assert json.loads((tmp_path / "out" / "report.json").read_text()) == json.loads(json.dumps(rep))
+    for png in ("trajectory.png", "errors.png", "innovations.png"):
+        assert (tmp_path / "out" / png).stat().st_size > 10_000
