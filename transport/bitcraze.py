@@ -240,6 +240,62 @@ def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 
     (d / "system-config.yaml").write_text(yaml.safe_dump(doc), encoding="utf-8")
 
 
+def run_log_publisher(args) -> int:
+    """``lumenpose publish-device --source usdlog:PATH``: a Crazyflie uSD log published as
+    if live, on the log's clock, at ``--speed`` (0: at once): its IMU on ``imu``, its
+    sweeps on ``lighthouse``, a map with the stations of ``--system-config`` (default: the
+    ``system-config.yaml`` beside the log), the IMU's noise as measured in the log and the
+    time offset to be estimated; a JSON line of counts at the end."""
+    import json
+    import sys
+    import time
+
+    from lumenpose.sensors.imu import INSTANTANEOUS
+
+    from . import codec
+    from .anchors import map_doc, new_session
+    from .publisher import _KIND, agent_publishers, paced
+    from .session import announce_ready, session_from_args, stop_event
+
+    path = Path(args.source.removeprefix("usdlog:"))
+    try:
+        log = read_usd_log(path)
+        system = load_system_config(args.system_config or path.parent / "system-config.yaml")
+    except InputError as exc:
+        print(f"publish-device: {exc}", file=sys.stderr)
+        return 2
+    records = log_records(log)
+    doc = map_doc(system.layout(), "lighthouse", measured_imu_spec(log), INSTANTANEOUS,
+                  new_session(), estimate_time_offset=True, lighthouse=system)  # fmt: skip
+    anchors = codec.encode_json(codec.ANCHORS, doc)
+    counts = {"imu": 0, "lighthouse": 0}
+    stop = stop_event()
+    t_end = time.monotonic() + args.max_s if args.max_s else np.inf
+    with session_from_args(args) as s:
+        pubs = agent_publishers(
+            s, args.prefix, args.agent, anchors, {"device/status": codec.STATUS}
+        )
+        time.sleep(args.startup_s)
+        pubs["anchors"].put(anchors)
+        token = announce_ready(s, args.prefix, "device")  # noqa: F841 - publishing from now on
+        next_map = time.monotonic() + 1.0
+        for r in paced(records, args.speed, stop):
+            kind = _KIND[type(r)]
+            pubs[kind].put(codec.encode(r))
+            counts[kind] += 1
+            if time.monotonic() >= next_map:
+                pubs["anchors"].put(anchors)
+                next_map += 1.0
+            if time.monotonic() >= t_end:
+                break
+        final = {"agent": args.agent, "source": args.source, "final": True, "published": counts,
+                 "crc_ok": log.crc_ok, "truncated_at": log.truncated_at}  # fmt: skip
+        pubs["device/status"].put(codec.encode_json(codec.STATUS, final))
+        print(json.dumps(final), flush=True)
+        time.sleep(0.2)
+    return 0
+
+
 # -- evaluation (``lumenpose dataset bitcraze``) ----------------------------------------
 
 GAP_S, AFTER_GAP_S = 0.25, 1.0  # the dataset's rule for Kalman runs: a sweep gap, then 1 s
@@ -253,15 +309,20 @@ STATION_SIGMA_M, STATION_SIGMA_RAD = 0.05, 0.02
 
 
 def flight_config(fl: Flight):
-    """The fusion configuration of a flight: its stations, the deck at the body origin, the
-    IMU as :func:`measured_imu_spec` finds it (instantaneous samples), the time offset
+    """The fusion configuration of a flight (:func:`log_config`)."""
+    return log_config(fl.log, fl.system)
+
+
+def log_config(log: UsdLog, system: LighthouseSystem):
+    """The fusion configuration of a uSD log: its stations, the deck at the body origin,
+    the IMU as :func:`measured_imu_spec` finds it (instantaneous samples), the time offset
     estimated (the sweeps' processing latency against the filtered IMU), IMU gaps from
     0.1 s (the log's stream pauses up to 70 ms on uSD writes)."""
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.sensors.imu import INSTANTANEOUS
 
     return FusionConfig(
-        layout=fl.system.layout(), imu=measured_imu_spec(fl.log), lighthouse=fl.system,
+        layout=system.layout(), imu=measured_imu_spec(log), lighthouse=system,
         imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=0.1,
     )  # fmt: skip
 

@@ -234,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also run the fixed-lag smoother process (pose/smoothed)",
     )
+    p.add_argument(
+        "--lighthouse", action="store_true",
+        help="also fly a simulated Lighthouse agent (lh1: two base stations)",
+    )  # fmt: skip
 
     p = sub.add_parser("simulate", help="publish a simulated agent's sensor records")
     add_session_args(p)
@@ -331,7 +335,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--startup-s", type=_nonneg, default=0.5)
 
     p = sub.add_parser("smooth", help="batch-smooth a log: TUM, JSON report, PNG plot")
-    p.add_argument("log")
+    p.add_argument("log", help="a lumenpose MCAP log, or a Crazyflie uSD log")
+    p.add_argument(
+        "--system-config", default=None, metavar="YAML",
+        help="a uSD log's Lighthouse stations (default: system-config.yaml beside it)",
+    )  # fmt: skip
     p.add_argument("--out", default="out")
     p.add_argument("--prefix", default=None, help="the agents' prefix (default: the log's)")
     p.add_argument("--no-plot", action="store_true")
@@ -388,8 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_session_args(p)
     p.add_argument(  # not argparse-required: a --config TOML may give it
-        "--source", help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT (required)"
+        "--source",
+        help="file:PATH | serial:PORT[@BAUD] | udp:HOST:PORT (required); "
+        "usdlog:PATH, a Crazyflie uSD log (IMU and Lighthouse sweeps) as if live",
     )
+    p.add_argument(
+        "--system-config", metavar="YAML",
+        help="usdlog: the Lighthouse stations (default: system-config.yaml beside the log)",
+    )  # fmt: skip
     p.add_argument("--agent", type=_agent_name, default="device1")
     p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
     p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
@@ -507,8 +521,19 @@ def _run(argv: list[str]) -> int:
                 time.sleep(0.1)
         return 0
     if args.cmd == "smooth":
-        from .smooth import smooth_log
+        from .smooth import is_usd_log, smooth_log, smooth_usd_log
 
+        if is_usd_log(args.log):
+            rep = smooth_usd_log(args.log, args.out, args.system_config, not args.no_plot,
+                                 args.rate)  # fmt: skip
+            if rep["truncated_at"] is not None or not rep["crc_ok"]:
+                print(f"{args.log}: damaged at byte {rep['truncated_at']} (CRC "
+                      f"{'ok' if rep['crc_ok'] else 'wrong'}): the records before it were "
+                      "read", file=sys.stderr)  # fmt: skip
+            import json
+
+            print(json.dumps(rep, indent=1))
+            return 0
         rep = smooth_log(args.log, args.out, args.prefix, plot=not args.no_plot, rate_hz=args.rate)
         if rep["read"]["truncated"]:
             print(

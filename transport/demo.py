@@ -1,7 +1,8 @@
 """``lumenpose demo``: the main job, as separate processes on the embedded default.
 
 Starts a recorder, the fusion node, a simulated CCD agent (``ccd1``) and a simulated PSD
-agent (``psd1``, one emitter at a time) flying a 2 m/s, 200 deg/s figure-eight; prints a
+agent (``psd1``, one emitter at a time) (with ``--lighthouse``, also a simulated Lighthouse
+agent ``lh1``: two base stations) flying a 2 m/s, 200 deg/s figure-eight; prints a
 live line per second from the published poses and status; then stops every process, smooths
 the MCAP log offline and prints the accuracy table against ground truth. Leaves the log, TUM
 trajectories, a JSON report and PNG plots in ``--out``.
@@ -32,6 +33,7 @@ from .session import LOOPBACK, session_flags, session_from_args, stop_event, wai
 from .smooth import poses_to_traj, records_from_log, smooth_log, truth_at, truth_fn
 
 AGENTS = (("ccd1", "ccd", "fdma"), ("psd1", "psd", "sequential"))
+LIGHTHOUSE_AGENT = ("lh1", "lighthouse", "fdma")
 NODES_READY_TIMEOUT_S = 300.0
 INTERRUPTED = 130  # the exit status after SIGINT / SIGTERM (128 + SIGINT, as shells report)
 
@@ -106,6 +108,7 @@ def run_demo(args) -> int:
                     file=sys.stderr,
                 )
                 return 1
+            agents = AGENTS + ((LIGHTHOUSE_AGENT,) if getattr(args, "lighthouse", False) else ())
             pubs = [
                 _spawn(
                     [
@@ -125,12 +128,12 @@ def run_demo(args) -> int:
                         *flags,
                     ]
                 )
-                for a, sen, mode in AGENTS
+                for a, sen, mode in agents
             ]
             procs += pubs
             print(
                 f"lumenpose demo: {args.duration:g} s flight at x{args.speed:g}, agents "
-                f"{', '.join(a for a, _, _ in AGENTS)}; prefix {args.prefix}; log {log_path}",
+                f"{', '.join(a for a, _, _ in agents)}; prefix {args.prefix}; log {log_path}",
                 flush=True,
             )
             last: dict[str, codec.PoseMsg] = {}
@@ -157,7 +160,7 @@ def run_demo(args) -> int:
                 if time.monotonic() >= t_next:
                     t_next += 1.0
                     parts = []
-                    for a, _, _ in AGENTS:
+                    for a, _, _ in agents:
                         m, st = last.get(a), status.get(a, {})
                         if m is None:
                             parts.append(f"{a}: waiting")
@@ -207,7 +210,9 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
         e = rep["agents"][agent]
         tf, t_truth = truth_fn(a["truth"])
         span = (t_truth[0] + 3.0, t_truth[-1])  # after the 3 s ramp, while there is truth
-        snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, *span)
+        snap = None  # the papers' snapshot: CCD and PSD only
+        if a["anchors"]["sensor"] != "lighthouse":
+            snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, *span)
         live = poses_to_traj(a["pose"])
         live.to_tum(out / f"demo_{agent}_live_ekf.tum")
         truth_at(tf, live.times, span).to_tum(out / f"demo_{agent}_live_ekf_truth.tum")

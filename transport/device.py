@@ -451,6 +451,10 @@ def run_device_publisher(args) -> int:
     from .publisher import agent_publishers, mounting_from_args, time_offset_from_args
     from .session import announce_ready, session_from_args, stop_event
 
+    if args.source.startswith("usdlog:"):
+        from .bitcraze import run_log_publisher
+
+        return run_log_publisher(args)
     stop = stop_event()
     if args.layout:
         layout = load_layout(args.layout)

@@ -80,6 +80,23 @@ def scenario_map(sc, session: str, **time_offset) -> dict:
                    lighthouse=sc.lighthouse)  # fmt: skip
 
 
+def paced(records, speed: float, stop, start_s: float | None = None):
+    """``records`` from ``start_s`` on (None: from the first), each when its time comes at
+    ``speed`` x real time counted from ``start_s`` (0: at once); stops when ``stop`` is set."""
+    t0 = time.monotonic()
+    for r in records:
+        if stop.is_set():
+            return
+        if start_s is None:
+            start_s = r.t_s
+        if r.t_s < start_s:
+            continue
+        wait = t0 + (r.t_s - start_s) / speed - time.monotonic() if speed > 0 else 0.0
+        if wait > 0:
+            time.sleep(wait)
+        yield r
+
+
 def run_simulated_publisher(args) -> int:
     """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
     stop = stop_event()
@@ -90,17 +107,9 @@ def run_simulated_publisher(args) -> int:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})
         time.sleep(args.startup_s)  # let subscribers discover us
         pubs["anchors"].put(anchors_payload)
-        t0 = time.monotonic()
         next_truth, next_map = 0.0, 1.0
         batcher = codec.ImuBatcher(getattr(args, "imu_batch", 1))
-        for r in sc.records:
-            if stop.is_set():
-                break
-            if r.t_s < args.start_s:
-                continue
-            wait = t0 + (r.t_s - args.start_s) / args.speed - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
+        for r in paced(sc.records, args.speed, stop, args.start_s):
             for m in batcher.add(r):
                 pubs["imu" if isinstance(m, codec.ImuBatch) else _KIND[type(m)]].put(
                     codec.encode(m)

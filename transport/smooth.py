@@ -1,4 +1,8 @@
-"""Offline smoothing of a log: ``lumenpose smooth LOG.mcap`` -> TUM, JSON report, PNG plot."""
+"""Offline smoothing of a log: ``lumenpose smooth LOG`` -> TUM, JSON report, PNG plot.
+
+``LOG`` is a lumenpose MCAP log (:func:`smooth_log`: every agent in it) or a Crazyflie uSD
+event log (:func:`smooth_usd_log`: its IMU and Lighthouse sweeps, the stations from a
+``system-config.yaml``)."""
 
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.results import EstimatedTrajectory
 from lumenpose.sensors.frames import quat_wxyz_to_matrix
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 
 from . import codec
 from .anchors import config_from_doc
@@ -64,7 +68,7 @@ def records_from_log(log, prefix: str | None = None):
             a["status"] = msg
         elif isinstance(msg, codec.ImuBatch):
             a["records"].extend(msg.samples)
-        elif isinstance(msg, ImuSample | CcdDetection | PsdObservation):
+        elif isinstance(msg, ImuSample | CcdDetection | PsdObservation | LighthouseSweep):
             a["records"].append(msg)
     return dict(agents)
 
@@ -199,4 +203,52 @@ def smooth_log(
         report["agents"][agent] = entry
     bar.close()
     (out_dir / f"{Path(path).stem}_report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def is_usd_log(path) -> bool:
+    """A Crazyflie uSD event log (its first byte ``0xBC``), not an MCAP file."""
+    from lumenpose.sensors.usdlog import MAGIC
+
+    try:
+        with open(path, "rb") as f:
+            return f.read(1) == bytes([MAGIC])
+    except OSError:
+        return False
+
+
+def smooth_usd_log(
+    path, out_dir, system_config=None, plot: bool = True, rate_hz: float = 200.0
+) -> dict:
+    """Batch-smooth a Crazyflie uSD log (``system_config``: its ``system-config.yaml``,
+    default the one beside it): in ``out_dir`` ``<log>_batch.tum`` (the pose at ``rate_hz``
+    between the states; 0: the states only), ``<log>_batch_states.tum``, ``<log>.png`` and
+    ``<log>_report.json``. Times are the log's own (us stamps / 1e6), positions in the
+    Lighthouse frame; the report says what the reader found (CRC, truncation)."""
+    from lumenpose.sensors.lighthouse import load_system_config
+    from lumenpose.sensors.usdlog import read_usd_log
+
+    from .bitcraze import log_config, log_records
+
+    path = Path(path)
+    log = read_usd_log(path)
+    system = load_system_config(system_config or path.parent / "system-config.yaml")
+    records = log_records(log)
+    batch = BatchEstimator(log_config(log, system), covariances=True)
+    traj = batch.run(records)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = path.stem
+    traj.to_tum(out_dir / f"{stem}_batch_states.tum")
+    out = traj if rate_hz <= 0 else batch.poses_at(np.arange(traj.t_s[0], traj.t_s[-1],
+                                                             1.0 / rate_hz))  # fmt: skip
+    out.to_tum(out_dir / f"{stem}_batch.tum")
+    report = {
+        "log": str(path), "crc_ok": log.crc_ok, "truncated_at": log.truncated_at,
+        "records": len(records), "sweeps": sum(isinstance(r, LighthouseSweep) for r in records),
+        "states": len(traj), "rate_hz": rate_hz, "tum": str(out_dir / f"{stem}_batch.tum"),
+    }  # fmt: skip
+    if plot:
+        report.update(plot_agent(out_dir / f"{stem}.png", stem, out))
+    (out_dir / f"{stem}_report.json").write_text(json.dumps(report, indent=1))
     return report

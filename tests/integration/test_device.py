@@ -310,3 +310,41 @@ def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path
     assert "needs --source" in capsys.readouterr().err
     assert main(["fuse", "--nice", "-5"]) == 2  # a process can lower its priority, not raise it
     assert "--nice: 0 or more" in capsys.readouterr().err
+
+
+def test_publish_device_reads_a_crazyflie_log_as_if_live(net, tmp_path):
+    """``--source usdlog:PATH``: a Crazyflie log (a simulated flight written as one) is
+    published to its end, every IMU sample and sweep on its key, with a map whose stations
+    and IMU make an EKF of the received records land on the truth."""
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.records import LighthouseSweep
+    from lumenpose.transport.anchors import config_from_doc
+    from lumenpose.transport.bitcraze import write_simulated_flight
+
+    sc = simulate(preset("walk", "lighthouse", 5.0, imu_rate_hz=100.0,
+                         imu_semantics=INSTANTANEOUS), 6)  # fmt: skip
+    write_simulated_flight(sc, tmp_path, scale=1.0)
+    p = net.spawn(
+        "publish-device", "--source", f"usdlog:{tmp_path / 'log00'}", "--agent", "cf1",
+        "--speed", "0", *net.flags(listen=True), "--startup-s", "2", "--max-s", "60",
+    )  # fmt: skip
+    net.listening()
+    s, got = _collect(net, "cf1")
+    got["lighthouse"], got["anchors"] = [], []
+    for kind in ("lighthouse", "anchors"):
+        s.declare_subscriber(f"{net.prefix}/cf1/{kind}",
+                             lambda smp, box=got[kind]: box.append(bytes(smp.payload)))  # fmt: skip
+    try:
+        assert wait_done(p, DEADLINE_S) == 0
+        final = _wait_final(got)
+    finally:
+        s.close()
+    n_sweeps = sum(isinstance(r, LighthouseSweep) for r in sc.records)
+    assert final["published"] == {"imu": len(got["imu"]), "lighthouse": len(got["lighthouse"])}
+    assert len(got["imu"]) == 500 and 0.9 * n_sweeps < len(got["lighthouse"]) <= n_sweeps
+    cfg = config_from_doc(codec.decode(got["anchors"][-1]))
+    recs = sorted(map(codec.decode, got["imu"] + got["lighthouse"]), key=lambda r: r.t_s)
+    tr = EkfEstimator(cfg).run(recs)
+    late = [k for k, t in enumerate(tr.t_s) if t > 1.0]
+    err = [np.linalg.norm(tr.p_m[k] - sc.trajectory.pose(tr.t_s[k])[1]) for k in late]
+    assert len(late) > 600 and np.sqrt(np.mean(np.square(err))) < 3e-3  # 1.2 mm seen

@@ -524,3 +524,34 @@ def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
     assert json.loads((tmp_path / "out" / "report.json").read_text()) == json.loads(json.dumps(rep))
     for png in ("trajectory.png", "errors.png", "innovations.png"):
         assert (tmp_path / "out" / png).stat().st_size > 10_000
+
+
+def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, capsys):
+    """``lumenpose smooth LOG`` on a Crazyflie log (a simulated flight written as one): the
+    batch's TUM file on the log's clock is on the truth; cut short, the log still smooths,
+    and one line on stderr names the byte where it was cut."""
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.bitcraze import write_simulated_flight
+    from lumenpose.transport.cli import main
+
+    sc = simulate(preset("walk", "lighthouse", 6.0, imu_rate_hz=100.0,
+                         imu_semantics=INSTANTANEOUS), 5)  # fmt: skip
+    write_simulated_flight(sc, tmp_path, scale=1.0)
+    assert main(["smooth", str(tmp_path / "log00"), "--out", str(tmp_path / "o"), "--no-plot"]) == 0
+    tum = np.loadtxt(tmp_path / "o" / "log00_batch.tum")
+    late = tum[tum[:, 0] > 1.0]
+    err = [
+        np.linalg.norm(p - sc.trajectory.pose(t)[1])
+        for t, p in zip(late[:, 0], late[:, 1:4], strict=True)
+    ]
+    assert len(late) > 800 and max(err) < 1e-3
+    data = (tmp_path / "log00").read_bytes()
+    (tmp_path / "cut").write_bytes(data[: len(data) // 2 + 3])
+    capsys.readouterr()
+    args = ["smooth", str(tmp_path / "cut"), "--out", str(tmp_path / "o2"), "--no-plot",
+            "--system-config", str(tmp_path / "system-config.yaml")]  # fmt: skip
+    assert main(args) == 0
+    err_lines = capsys.readouterr().err.strip().splitlines()
+    assert len(err_lines) == 1 and "cut: damaged at byte" in err_lines[0]
+    assert np.loadtxt(tmp_path / "o2" / "cut_batch.tum")[-1, 0] > 2.0
