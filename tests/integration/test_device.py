@@ -158,7 +158,7 @@ def test_device_records_fuse_like_the_simulated_ones(ccd_walk, psd_walk):
 
 def _collect(net, agent: str):
     """Subscribe to an agent's records; returns (session, received lists by kind)."""
-    got = {"imu": [], "ccd": [], "psd": [], "device/status": []}
+    got = {k: [] for k in ("imu", "ccd", "psd", "lighthouse", "anchors", "device/status")}
     s = net.session()
     for kind, box in got.items():
         s.declare_subscriber(
@@ -330,10 +330,6 @@ def test_publish_device_reads_a_crazyflie_log_as_if_live(net, tmp_path):
     )  # fmt: skip
     net.listening()
     s, got = _collect(net, "cf1")
-    got["lighthouse"], got["anchors"] = [], []
-    for kind in ("lighthouse", "anchors"):
-        s.declare_subscriber(f"{net.prefix}/cf1/{kind}",
-                             lambda smp, box=got[kind]: box.append(bytes(smp.payload)))  # fmt: skip
     try:
         assert wait_done(p, DEADLINE_S) == 0
         final = _wait_final(got)
