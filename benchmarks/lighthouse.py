@@ -34,10 +34,8 @@ except ModuleNotFoundError:  # run as a script
 from lumenpose.transport.bitcraze import evaluate
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "bitcraze-lh2"
-#: the hand-held crossing-beam logs are left out until their scoring reproduces the
-#: dataset's own figure for the on-board estimate (24-27 mm): it gives 596-754 mm today,
-#: so something in reading those logs (the fixes, their subset, or the clock) is wrong
-LOGS = (("lh2_kalman_flight", 0),)
+#: the flight and the two hand-held crossing-beam moves (scored at the fixes: bitcraze.dataset_mask)
+LOGS = (("lh2_kalman_flight", 0), ("lh2_crossingBeam_move", 0), ("lh2_crossingBeam_move", 1))
 
 
 def run_simulated(duration_s: float) -> list[dict]:

@@ -299,7 +299,10 @@ def run_log_publisher(args) -> int:
 # -- evaluation (``lumenpose dataset bitcraze``) ----------------------------------------
 
 GAP_S, AFTER_GAP_S = 0.25, 1.0  # the dataset's rule for Kalman runs: a sweep gap, then 1 s
-CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss distance
+CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss distance,
+#: and the mocap samples scored: those this close to a fix (with it, the on-board fixes
+#: score 27.0 / 23.8 mm on lh2_crossingBeam_move/log00 / log01, the dataset's own figures)
+CROSSING_NEAR_S = 0.005
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
 ESTIMATORS = ("ekf", "fixed_lag", "batch", "batch_stations", "onboard")
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
@@ -340,14 +343,17 @@ def onboard_estimate(fl: Flight) -> tuple[np.ndarray, np.ndarray]:
 
 def dataset_mask(fl: Flight, t_log_s: np.ndarray) -> np.ndarray:
     """The dataset's own scoring set at mocap times ``t_log_s`` (log clock): for a
-    crossing-beam run the samples whose nearest fix has ``delta < 0.1``; for a Kalman run
-    all but those from each gap over 0.25 s in the sweeps until 1 s after it."""
+    crossing-beam run the samples within ``CROSSING_NEAR_S`` of a fix with ``delta < 0.1``
+    (each fix against the mocap at its time: the fixes come ~50 Hz with gaps up to 0.5 s,
+    hand-held at ~3 m/s, so an estimate interpolated across a gap is not the fix's); for a
+    Kalman run all but those from each gap over 0.25 s in the sweeps until 1 s after it."""
     cb = fl.log["lhCrossingBeam"]
     if len(cb):
         tc = cb["t_us"] * 1e-6
         k = np.clip(np.searchsorted(tc, t_log_s), 1, len(tc) - 1)
         k -= (t_log_s - tc[k - 1]) < (tc[k] - t_log_s)
-        return cb["delta"][k] < CROSSING_DELTA_MAX
+        near = np.abs(tc[k] - t_log_s) < CROSSING_NEAR_S
+        return near & (cb["delta"][k] < CROSSING_DELTA_MAX)
     ta = fl.log["lhAngle"]["t_us"] * 1e-6
     keep = np.ones(len(t_log_s), bool)
     for i in np.flatnonzero(np.diff(ta) > GAP_S):

@@ -555,3 +555,29 @@ def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, caps
     err_lines = capsys.readouterr().err.strip().splitlines()
     assert len(err_lines) == 1 and "cut: damaged at byte" in err_lines[0]
     assert np.loadtxt(tmp_path / "o2" / "cut_batch.tum")[-1, 0] > 2.0
+
+
+def test_a_crossing_beam_run_is_scored_at_its_fixes():
+    """The dataset's subset of a crossing-beam run: the mocap samples within 5 ms of a fix
+    whose beams missed by less than 0.1 - not an estimate interpolated across the gaps."""
+    from lumenpose.transport.bitcraze import dataset_mask
+
+    fl, _, _ = _synthetic_flight()
+    beams = np.zeros(3, [("t_us", "<u8"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                         ("delta", "<f4")])  # fmt: skip
+    beams["t_us"], beams["delta"] = [2_000_000, 2_100_000, 3_000_000], [0.01, 0.5, 0.02]
+    fl.log.events["lhCrossingBeam"] = beams
+    t = np.array([1.5, 1.996, 2.004, 2.006, 2.1, 2.5, 2.999, 3.2])
+    assert list(dataset_mask(fl, t)) == [False, True, True, False, False, False, True, False]
+
+
+@needs_data
+def test_the_on_board_crossing_beam_fixes_score_the_datasets_own_figures():
+    """The dataset's procedure reproduced on its crossing-beam runs: 27.0 and 23.8 mm."""
+    from lumenpose.transport.bitcraze import load_flight, onboard_estimate, score
+
+    for nn, mean_mm in ((0, 27.0), (1, 23.8)):
+        fl = load_flight(DATA / "lh2_crossingBeam_move", nn)
+        assert score(fl, *onboard_estimate(fl), "dataset")["mean_mm"] == pytest.approx(
+            mean_mm, abs=0.3
+        )
