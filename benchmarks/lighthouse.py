@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--estimators",
         nargs="+",
-        default=["ekf", "fixed_lag", "batch", "batch_stations", "onboard"],
+        default=["ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "onboard"],
     )
     ap.add_argument("--out", default="out/lighthouse")
     ap.add_argument("--parts", nargs="+", choices=("simulated", "real"),

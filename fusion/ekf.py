@@ -49,6 +49,14 @@ time_offset_sigma_s^2)``; a restart keeps the estimate, with the prior's sigma. 
 batch smoother moves its records by this filter's ``td``; the fixed-lag smoother takes the
 configured ``time_offset_s`` only.
 
+Lighthouse stations (``FusionConfig.station_sigma_m`` / ``station_sigma_rad`` > 0, as the
+batch refines them). Each station's pose is 6 more error states ``[dtheta, do]`` after the
+others, the station perturbed as ``(R_st Exp(dtheta), o + R_st do)``, from a prior of those
+sigmas about the configured pose; constant (no process noise); a sweep's rows gain
+``H_S = [(g x s)^T, -g^T]`` (:mod:`lumenpose.fusion.models.lighthouse_sweep`). A restart
+keeps the stations' estimate and its covariance (their correlation with the rest dropped).
+An iterated update relinearises the body pose only (``H_S`` from the first linearisation).
+
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
 sigma too small costs accuracy in proportion, not divergence.
@@ -72,7 +80,7 @@ from __future__ import annotations
 import math
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gtsam
@@ -165,12 +173,14 @@ class FilterState:
     consecutive_rejects: int = 0
     t_first_reject_s: float = math.inf  # the run of rejects began here
     td_s: float = 0.0  # the optical-IMU time offset (the 16th state, when estimated)
+    #: the Lighthouse stations' estimates, by id (when refined: their 6 states each)
+    stations: dict = field(default_factory=dict)
 
     def copy(self) -> FilterState:
         return FilterState(
             self.t_s, self.nav, self.bias, self.P, self.imu.copy(),
             {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
-            self.consecutive_rejects, self.t_first_reject_s, self.td_s,
+            self.consecutive_rejects, self.t_first_reject_s, self.td_s, dict(self.stations),
         )  # fmt: skip
 
 
@@ -208,7 +218,16 @@ class EkfEstimator:
             2: chi2.ppf(config.gate_probability, 2),
         }
         self._models = models_for(config)  # record type -> its measurement model
-        self._n = 16 if config.estimate_time_offset else 15  # error-state dimension
+        self._td = config.estimate_time_offset  # the 16th state
+        n_nav = 16 if self._td else 15
+        refined = sorted(config.lighthouse.stations) if (
+            config.lighthouse is not None and config.refines_stations) else []  # fmt: skip
+        #: each refined station's 6 error-state columns, after the others
+        self._st_cols = {bs: np.arange(n_nav + 6 * i, n_nav + 6 * i + 6)
+                         for i, bs in enumerate(refined)}  # fmt: skip
+        self._n = n_nav + 6 * len(refined)  # error-state dimension
+        #: the stations' estimate and covariance a restart keeps (None: the configured)
+        self._stations_kept: tuple[dict, np.ndarray] | None = None
         if config.estimate_time_offset:
             self._cols = _POSE_DT_COLS
         else:
@@ -326,10 +345,20 @@ class EkfEstimator:
             m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
             for m in self._models.values()
         }
-        P = np.array(init.P, dtype=float)
-        if self._n == 16:
-            P = _embed(P, self.config.time_offset_sigma_s**2)
-        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t, td_s=self._td_s)
+        c = self.config
+        k = 1 if self._td else 0  # the stations' columns start after td
+        block = np.zeros((self._n - 15, self._n - 15))
+        if self._td:
+            block[0, 0] = c.time_offset_sigma_s**2
+        system = c.lighthouse
+        stations = {} if system is None else {bs: system.stations[bs] for bs in self._st_cols}
+        prior = np.array([c.station_sigma_rad] * 3 + [c.station_sigma_m] * 3) ** 2
+        block[k:, k:] = np.diag(np.tile(prior, len(stations)))
+        if self._stations_kept is not None:  # a restart: the stations as refined so far
+            stations, block[k:, k:] = self._stations_kept
+        P = _embed(np.array(init.P, dtype=float), block)
+        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t, td_s=self._td_s,
+                             stations=stations)  # fmt: skip
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
         self._t_last = t
         self._diverged: str | None = None  # the cause, once there is evidence
@@ -350,7 +379,7 @@ class EkfEstimator:
     def time_offset_s(self) -> tuple[float, float]:
         """``(td, sigma)``: the optical-IMU time offset estimate and its sigma, s (``(the
         configured td, 0)`` when it is not estimated)."""
-        if self._n == 15 or not self.initialized:
+        if not self._td or not self.initialized:
             return self._td_s, 0.0
         return self.x.td_s, math.sqrt(self.x.P[15, 15])
 
@@ -450,6 +479,9 @@ class EkfEstimator:
         self.counters.resets += 1
         self.counters.restart_causes[cause] += 1
         self._td_s = self.x.td_s
+        if self._st_cols:
+            first = min(c[0] for c in self._st_cols.values())
+            self._stations_kept = (dict(self.x.stations), self.x.P[first:, first:].copy())
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
         self._history.clear()
@@ -501,9 +533,11 @@ class EkfEstimator:
             held = min(1.0, gap_s / self._pim.deltaTij())
             F[0:9, 9:15] *= 1.0 - held
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
-        if self._n == 16:  # td: a random walk, not moved by the IMU
+        if self._n > 15:  # td: a random walk, the stations constant; neither moved by the IMU
             walk = c.time_offset_walk_s_sqrt_s
-            F, Q = _embed(F, 1.0), _embed(Q, walk * walk * self._pim.deltaTij())
+            q = [walk * walk * self._pim.deltaTij()] if self._td else []
+            q += [0.0] * (self._n - 15 - len(q))
+            F, Q = _embed(F, np.eye(self._n - 15)), _embed(Q, np.diag(q))
         _, self.x.P = kalman.predict(self._zero, self.x.P, F, Q)  # filterpy: F P F^T + Q
         self.x.nav = nav_j
         self.x.t_s = t_s
@@ -568,11 +602,21 @@ class EkfEstimator:
         block gated on its own, the blocks that pass in one Joseph update, ``R`` times the
         sensor's noise ``scale``. Sets the epoch's accepted mask."""
         R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
-        rows = model.ekf_rows(record, R1, p1)
+        st_cols = self._st_cols.get(getattr(record, "base_station", -1))
+        if st_cols is None or model.kind != "lighthouse":
+            st_cols, station = None, None
+            rows = model.ekf_rows(record, R1, p1)
+        else:
+            station = self.x.stations[record.base_station]
+            rows = model.ekf_rows(record, R1, p1, station)
         if J is not None:
             td = self.x.td_s
             rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
             rows.H = rows.H @ J
+        cols, H_extra = self._cols, None
+        if st_cols is not None:
+            H_extra = model.station_rows(record, R1, p1, station)
+            cols = np.r_[self._cols, st_cols]
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -580,9 +624,10 @@ class EkfEstimator:
             if not usable:  # behind the sensor, or not finite
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, record.t_s)
-        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scale)
+        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scale, cols, H_extra)
 
-    def _gate_and_update(self, rows: EkfRows, t_s: float, scale: NoiseScale | None) -> np.ndarray:
+    def _gate_and_update(self, rows: EkfRows, t_s: float, scale: NoiseScale | None,
+                         cols: np.ndarray, H_extra: np.ndarray | None) -> np.ndarray:  # fmt: skip
         """Gate, then update; returns which blocks were accepted.
 
         Gate: each block of ``dof`` rows on its own, ``y^T S^-1 y <= chi2(dof, p)`` with
@@ -591,12 +636,14 @@ class EkfEstimator:
         lasting ``divergence_s`` after the start's hold-off declares divergence. Update:
         the blocks that pass, in one Joseph form
         (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
-        columns ``self._cols``: optical readings measure the pose, and the time offset)."""
+        columns ``cols``: optical readings measure the pose, and the time offset; with
+        ``H_extra``, the rows in a refined station's columns, after them)."""
         dof = rows.dof
         y = rows.z - rows.h
         lam = 1.0 if scale is None else scale.value
         Rm = rows.R if lam == 1.0 else lam * rows.R
-        nis = update.block_nis(self.x.P, rows.H, self._cols, y, Rm, dof)
+        H = rows.H if H_extra is None else np.hstack([rows.H, H_extra])
+        nis = update.block_nis(self.x.P, H, cols, y, Rm, dof)
         ratios = nis / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
@@ -637,12 +684,13 @@ class EkfEstimator:
         if n_ok == 0:
             return ok
         idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
-        self._inject(self._joseph_iterated(rows, idx, Rm))
+        self._inject(self._joseph_iterated(rows, idx, Rm, cols, H_extra))
         if not self._replaying:
             self.counters.readings_fused += n_ok
         return ok
 
-    def _joseph_iterated(self, rows: EkfRows, idx, R: np.ndarray) -> np.ndarray:
+    def _joseph_iterated(self, rows: EkfRows, idx, R: np.ndarray, cols: np.ndarray,
+                         H_extra: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """The error state of the Joseph update with the rows ``idx`` (None: all) and
         noise ``R``; sets P.
 
@@ -652,18 +700,23 @@ class EkfEstimator:
         the prior kept, ``h <- h(x_i) - H_i dx_i``."""
         pick = (lambda a: a) if idx is None else (lambda a: a[idx])
         z, h, H = pick(rows.z), pick(rows.h), pick(rows.H)
+        E = None if H_extra is None else pick(H_extra)
+
+        def full(H):  # the pose rows with the station's, if refined
+            return H if E is None else np.hstack([H, E])
+
         Rm = R if idx is None else R[np.ix_(idx, idx)]
         iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
-        P0, cols = self.x.P, self._cols
-        dx, self.x.P = update.joseph_update(P0, H, cols, z - h, Rm)
+        P0 = self.x.P
+        dx, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
         for _ in range(1, self.config.iterations_max if iterate else 1):
-            nav, _, td = self._retract(dx)
+            nav, _, td, _ = self._retract(dx)
             R1, p1, J = self._reading_pose(nav, td)
-            h, H = map(pick, rows.repredict(R1, p1))
+            h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if J is not None:
                 H = H @ J
-            h = h - H @ dx[cols]  # the prediction at the prior mean, linearised at dx
-            new, self.x.P = update.joseph_update(P0, H, cols, z - h, Rm)
+            h = h - H @ dx[self._cols]  # the prediction at the prior mean, linearised at dx
+            new, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
             step, dx = new - dx, new
             if np.abs(step[0:6]).max() < 1e-7:
                 break
@@ -675,16 +728,32 @@ class EkfEstimator:
         return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
 
     def _retract(self, dx: np.ndarray):
-        """``(nav, bias, td) = x [+] dx``."""
+        """``(nav, bias, td, stations) = x [+] dx``."""
         pose = self.x.nav.pose().retract(dx[0:6])
         nav = gtsam.NavState(pose, self.x.nav.velocity() + dx[6:9])
-        td = self.x.td_s + dx[15] if self._n == 16 else self.x.td_s
-        return nav, self.x.bias.retract(dx[9:15]), td
+        td = self.x.td_s + dx[15] if self._td else self.x.td_s
+        stations = self.x.stations
+        if self._st_cols:
+            stations = dict(stations)
+            for bs, c in self._st_cols.items():
+                st, d = stations[bs], dx[c]
+                R = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
+                stations[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R)
+        return nav, self.x.bias.retract(dx[9:15]), td, stations
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
-        self.x.nav, self.x.bias, self.x.td_s = self._retract(dx)
+        self.x.nav, self.x.bias, self.x.td_s, self.x.stations = self._retract(dx)
+
+    @property
+    def stations(self) -> dict:
+        """The refined Lighthouse stations: id to ``(BaseStation, 6x6 covariance in
+        [dtheta, do])``; empty when they are not refined."""
+        if not self.initialized:
+            return {}
+        return {bs: (self.x.stations[bs], self.x.P[np.ix_(c, c)].copy())
+                for bs, c in self._st_cols.items()}  # fmt: skip
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.get(key)
@@ -764,10 +833,11 @@ class EkfEstimator:
             self._replaying = replaying
 
 
-def _embed(A: np.ndarray, td_entry: float) -> np.ndarray:
-    """The (15, 15) ``A`` as the (16, 16) matrix of the state with the time offset, whose
-    diagonal entry is ``td_entry`` (uncorrelated with the rest)."""
-    out = np.zeros((16, 16))
+def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """The (15, 15) ``A`` with the block ``extra`` of the states after the 15 (the time
+    offset, the stations) on the diagonal, uncorrelated with the rest."""
+    k = len(extra)
+    out = np.zeros((15 + k, 15 + k))
     out[:15, :15] = A
-    out[15, 15] = td_entry
+    out[15:, 15:] = extra
     return out

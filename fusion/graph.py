@@ -91,11 +91,16 @@ class BatchEstimator:
             self.result, self.iterations = gauss_newton(
                 graph, values, self.max_iterations, last=stations
             )
-            # their marginals: the root of the same elimination, at the solution
+            # their marginals: the root of the same elimination, at the solution; none
+            # where GTSAM finds the system indeterminate there (seen on a hand-held log
+            # with 0.5 s optical gaps: a bias barely determined), the solution kept
             tree = graph.linearize(self.result).eliminateMultifrontal(
                 _ordering_last(graph, stations), gtsam.EliminateQR
             )
-            self.station_covariances = {k: tree.marginalCovariance(k) for k in stations}
+            try:
+                self.station_covariances = {k: tree.marginalCovariance(k) for k in stations}
+            except RuntimeError:
+                self.station_covariances = {}
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.max_iterations)

@@ -304,7 +304,7 @@ CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss dist
 #: score 27.0 / 23.8 mm on lh2_crossingBeam_move/log00 / log01, the dataset's own figures)
 CROSSING_NEAR_S = 0.005
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
-ESTIMATORS = ("ekf", "fixed_lag", "batch", "batch_stations", "onboard")
+ESTIMATORS = ("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "onboard")
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
 #: with these prior sigmas (loose: the corrections found on log00 are up to 50 mm, 17 mrad,
 #: and priors four times looser give the same score)
@@ -441,17 +441,18 @@ def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
     cfg = flight_config(fl) if config is None else config
     extra: dict = {}
     innovations = None
-    if name == "ekf":
-        ekf = EkfEstimator(cfg, record_innovations=True)
+    refined = replace(cfg, station_sigma_m=STATION_SIGMA_M, station_sigma_rad=STATION_SIGMA_RAD)
+    if name in ("ekf", "ekf_stations"):
+        ekf = EkfEstimator(refined if name == "ekf_stations" else cfg, record_innovations=True)
         tr = ekf.run(fl.records)
         innovations = ekf.innovations
         extra["innovations"] = innovation_summary(innovations)
+        if name == "ekf_stations":
+            extra["stations"] = ekf_station_corrections(ekf, fl.system)
     elif name == "fixed_lag":
         tr = FixedLagEstimator(cfg.with_stations_fixed()).run(fl.records)
     elif name in ("batch", "batch_stations"):
-        if name == "batch_stations":
-            cfg = replace(cfg, station_sigma_m=STATION_SIGMA_M, station_sigma_rad=STATION_SIGMA_RAD)
-        batch = BatchEstimator(cfg, covariances=False)
+        batch = BatchEstimator(refined if name == "batch_stations" else cfg, covariances=False)
         tr = batch.run(fl.records)
         if name == "batch_stations":
             extra["stations"] = station_corrections(
@@ -496,6 +497,20 @@ def station_corrections(values, system, covariances=None) -> dict:
             out[str(bs)].update(dtheta_sigma_mrad=(1e3 * sig[:3]).tolist(),
                                 do_sigma_mm=(1e3 * sig[3:]).tolist())  # fmt: skip
     return out
+
+
+def ekf_station_corrections(ekf, system) -> dict:
+    """:func:`station_corrections` of an EKF that refines the stations (its final
+    estimate and sigmas)."""
+    import gtsam
+
+    from lumenpose.fusion.models.lighthouse_sweep import station_key
+
+    values, cov = gtsam.Values(), {}
+    for bs, (st, P) in ekf.stations.items():
+        values.insert(station_key(bs), gtsam.Pose3(gtsam.Rot3(st.R), st.origin_m))
+        cov[station_key(bs)] = P
+    return station_corrections(values, system, cov)
 
 
 def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:

@@ -373,9 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out", help="where the TUM files, report and plot go")
     p.add_argument(
         "--estimators", nargs="+", default=["ekf", "fixed_lag", "batch", "onboard"],
-        choices=("ekf", "fixed_lag", "batch", "batch_stations", "onboard"),
-        help="ekf, fixed_lag, batch, onboard (default); batch_stations: the batch refining "
-        "the stations",
+        choices=("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "onboard"),
+        help="ekf, fixed_lag, batch, onboard (default); ekf_stations, batch_stations: the "
+        "EKF, the batch refining the stations",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")

@@ -139,15 +139,25 @@ class LighthouseSweepModel(MeasurementModel):
     def readings(self, rec: LighthouseSweep) -> int:
         return len(rec.angles_rad)
 
-    def _predict_all(self, rec: LighthouseSweep, R, t) -> tuple[np.ndarray, np.ndarray]:
-        st = self.system.stations[rec.base_station]
+    def _predict_all(self, rec: LighthouseSweep, R, t, station=None):
+        st = self.system.stations[rec.base_station] if station is None else station
         return predict_sweeps(st, self.d_body[rec.sensors], rec.sweeps, R, t)
 
-    def ekf_rows(self, rec: LighthouseSweep, R: np.ndarray, t: np.ndarray) -> EkfRows:
+    def station_rows(self, rec: LighthouseSweep, R, t, station: BaseStation) -> np.ndarray:
+        """``H_S`` (K, 6): the readings' rows in the station's tangent ``[dtheta, do]``
+        (module docstring), at body pose ``(R, t)``; zero where the plane misses."""
+        s, g, h, _ = _sweep_rows(station, self.d_body[rec.sensors], rec.sweeps, R, t)
+        H = np.hstack([cross(g, s), -g])
+        return np.where(np.isfinite(h)[:, None] & np.isfinite(H), H, 0.0)
+
+    def ekf_rows(self, rec: LighthouseSweep, R: np.ndarray, t: np.ndarray,
+                 station: BaseStation | None = None) -> EkfRows:  # fmt: skip
+        """The rows at body pose ``(R, t)``, the station at ``station`` (None: as
+        configured; the EKF's estimate when it refines the stations)."""
         n = len(rec.angles_rad)
 
         def repredict(R, t):
-            h, H = self._predict_all(rec, R, t)
+            h, H = self._predict_all(rec, R, t, station)
             return rec.angles_rad - wrap(rec.angles_rad - h), H  # z - h wrapped
 
         h, H = repredict(R, t)

@@ -581,3 +581,41 @@ def test_the_on_board_crossing_beam_fixes_score_the_datasets_own_figures():
         assert score(fl, *onboard_estimate(fl), "dataset")["mean_mm"] == pytest.approx(
             mean_mm, abs=0.3
         )
+
+
+def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
+    """Station 0 given 30 mm and 10 mrad off: the EKF taking it as given is distorted
+    (> 4 mm after a rigid fit), the EKF with the stations' 12 states (prior 5 cm, 20 mrad)
+    is under 1.5 mm, and reports each station with its covariance. Fails without the
+    station columns or their rows."""
+    import dataclasses
+
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.fusion.snapshot import svd_transform
+    from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+
+    a = BaseStation(np.array([-2.0, -1.5, 2.6]), so3_exp(np.array([0.0, 0.5, 0.6])))
+    b = BaseStation(np.array([2.0, -1.8, 2.6]), so3_exp(np.array([0.0, 0.5, 2.4])))
+    recs, traj = _simulated_flight(LighthouseSystem({0: a, 1: b}), 8.0, seed=3)
+    wrong_a = BaseStation(a.origin_m + [0.03, 0.0, 0.0], a.R @ so3_exp(np.array([0.0, 0.0, 0.01])))
+    given = LighthouseSystem({0: wrong_a, 1: b})
+    cfg = FusionConfig(layout=given.layout(), imu=ImuSpec.bmi088(), lighthouse=given,
+                       imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
+
+    def rigid_error_mm(tr) -> float:
+        keep = np.asarray(tr.t_s) > 2.0
+        truth = np.array([traj.pose(x)[1] for x in np.asarray(tr.t_s)[keep]])
+        R, c = svd_transform(truth, tr.positions[keep])
+        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
+
+    fixed = EkfEstimator(cfg)
+    assert rigid_error_mm(fixed.run(recs)) > 4.0 and fixed.stations == {}
+    ekf = EkfEstimator(dataclasses.replace(cfg, station_sigma_m=0.05, station_sigma_rad=0.02))
+    assert rigid_error_mm(ekf.run(recs)) < 1.5
+    assert set(ekf.stations) == {0, 1} and ekf.P.shape == (27, 27)
+    st, P = ekf.stations[0]
+    sig = np.sqrt(np.diag(P))
+    assert np.all(sig[:3] < 0.02) and np.all(sig[3:] < 0.05)  # below the priors
+    assert np.linalg.norm(st.origin_m - wrong_a.origin_m) > 0.005  # it moved
