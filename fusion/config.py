@@ -26,6 +26,9 @@ class FusionConfig:
     lighthouse: LighthouseSystem | None = None  # base stations and the deck's photodiodes
     station_sigma_m: float = 0.0  # the batch refines each station's pose about its config
     station_sigma_rad: float = 0.0  # ... with these prior sigmas (0, 0: taken as exact)
+    #: > 0: the batch refining the stations also refines, per station and sweep, a phase
+    #: and a tilt correction of the light plane, with this prior sigma
+    sweep_sigma_rad: float = 0.0
     body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
@@ -81,10 +84,12 @@ class FusionConfig:
                 f"imu_semantics must be one of {', '.join(IMU_SEMANTICS)}, "
                 f"got {self.imu_semantics!r}"
             )
-        for name in ("station_sigma_m", "station_sigma_rad"):
+        for name in ("station_sigma_m", "station_sigma_rad", "sweep_sigma_rad"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise InputError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.sweep_sigma_rad > 0 and not self.refines_stations:
+            raise InputError("sweep_sigma_rad > 0 needs the stations refined (station_sigma_*)")
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:
@@ -122,7 +127,7 @@ class FusionConfig:
     def with_stations_fixed(self) -> FusionConfig:
         """This configuration with the Lighthouse stations taken as exact: refining them
         takes the whole flight (the batch); the start-up and the fixed-lag graphs do not."""
-        return replace(self, station_sigma_m=0.0, station_sigma_rad=0.0)
+        return replace(self, station_sigma_m=0.0, station_sigma_rad=0.0, sweep_sigma_rad=0.0)
 
     def describe(self) -> str:
         skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse"}

@@ -176,6 +176,9 @@ def build_batch_graph(
         if not values.exists(k):
             values.insert(k, model.anchor_value(aid))
             graph.add(model.anchor_prior(k, aid))
+            for key_x, value, prior in model.anchor_extras(aid):
+                values.insert(key_x, value)
+                graph.add(prior)
         return k
 
     k, last = 0, None

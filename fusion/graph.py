@@ -24,7 +24,7 @@ from .continuous import poses_at
 from .ekf import EkfEstimator
 from .errors import LateRecordError
 from .factors import EpochImu, Factors, append_state, build_batch_graph, state_marginals
-from .models.lighthouse_sweep import STATION_SYMBOL
+from .models.lighthouse_sweep import CALIBRATION_SYMBOL, STATION_SYMBOL
 from .ordering import ReorderWindow
 from .results import EstimatedTrajectory
 from .startup import InitialState
@@ -87,20 +87,12 @@ class BatchEstimator:
         stage("lm")
         self.error_initial = graph.error(values)
         if self.config.refines_stations:  # the stations' Pose3 eliminated last
-            stations = [k for k in values.keys() if gtsam.symbolChr(k) == ord(STATION_SYMBOL)]
+            last = (ord(STATION_SYMBOL), ord(CALIBRATION_SYMBOL))  # and their calibration
+            stations = [k for k in values.keys() if gtsam.symbolChr(k) in last]
             self.result, self.iterations = gauss_newton(
                 graph, values, self.max_iterations, last=stations
             )
-            # their marginals: the root of the same elimination, at the solution; none
-            # where GTSAM finds the system indeterminate there (seen on a hand-held log
-            # with 0.5 s optical gaps: a bias barely determined), the solution kept
-            tree = graph.linearize(self.result).eliminateMultifrontal(
-                _ordering_last(graph, stations), gtsam.EliminateQR
-            )
-            try:
-                self.station_covariances = {k: tree.marginalCovariance(k) for k in stations}
-            except RuntimeError:
-                self.station_covariances = {}
+            self.station_covariances = root_marginals(graph, self.result, stations)
         else:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.max_iterations)
@@ -454,6 +446,45 @@ def _moved_by(tr: EstimatedTrajectory, td_s: float) -> EstimatedTrajectory:
         out.append(tr.t_s[k] + td_s, tr.R[k], tr.p_m[k] + tr.v_m_s[k] * td_s, tr.v_m_s[k],
                    tr.bias[k], tr.cov[k], tr.accepted[k])  # fmt: skip
     return out
+
+
+def root_marginals(graph, values, keys) -> dict:
+    """The marginal covariance of each of ``keys`` at ``values``: QR elimination with them
+    last (COLAMD constrained), then ``(R^T R)^-1`` of the root clique's ``R`` - the joint
+    information of the root's variables (``keys`` and whatever COLAMD put beside them),
+    every other one eliminated. (GTSAM's ``marginalCovariance`` on the same tree calls it
+    indeterminate with the sweep calibration, and on a hand-held log with 0.5 s optical
+    gaps.) Empty if ``keys`` are not all in the root."""
+    tree = graph.linearize(values).eliminateMultifrontal(
+        _ordering_last(graph, keys), gtsam.EliminateQR
+    )
+    roots = tree.roots()
+    if len(roots) != 1:
+        return {}
+    cond = roots[0].conditional()  # the root: no parents, every key a frontal one
+    frontals = list(cond.keys())
+    if not set(keys) <= set(frontals):
+        return {}
+    Rinv = np.linalg.inv(cond.R())
+    C = Rinv @ Rinv.T
+    out, at = {}, 0
+    for k in frontals:
+        d = _dim(values, k)
+        if k in keys:
+            out[k] = C[at : at + d, at : at + d]
+        at += d
+    return out
+
+
+def _dim(values, key) -> int:
+    """The tangent dimension of a Pose3, a ConstantBias or a vector in ``values``."""
+    for get, dim in ((values.atPose3, 6), (values.atConstantBias, 6)):
+        try:
+            get(key)
+            return dim
+        except RuntimeError:
+            pass
+    return values.atVector(key).size
 
 
 def _ordering_last(graph, keys) -> gtsam.Ordering:

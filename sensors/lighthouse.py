@@ -122,17 +122,26 @@ class BaseStation:
 _TAN_TILTS = np.tan(SWEEP_TILTS_RAD)
 
 
-def sweep_angle(s: np.ndarray, sweep) -> np.ndarray:
+def _tan_tilt(sweep, tilt_offset_rad):
+    """``tan(t + dt)`` of each sweep's plane, its tilt ``t`` moved by ``tilt_offset_rad``."""
+    t = np.asarray(SWEEP_TILTS_RAD)[np.asarray(sweep)]
+    return _TAN_TILTS[np.asarray(sweep)] if np.all(tilt_offset_rad == 0) else np.tan(
+        t + tilt_offset_rad)  # fmt: skip
+
+
+def sweep_angle(s: np.ndarray, sweep, tilt_offset_rad=0.0) -> np.ndarray:
     """Eq. (1): the ideal angle of points ``s`` (..., 3) in the station's frame, each
-    crossed by ``sweep`` (0 or 1, or an array of them); NaN where the plane misses."""
+    crossed by ``sweep`` (0 or 1, or an array of them), its plane's tilt moved by
+    ``tilt_offset_rad`` (a calibration's correction; 0: the nominal -+30 deg); NaN where
+    the plane misses."""
     s = np.asarray(s, float)
     r = np.hypot(s[..., 0], s[..., 1])
-    k = _TAN_TILTS[np.asarray(sweep)]
+    k = _tan_tilt(sweep, tilt_offset_rad)
     with np.errstate(invalid="ignore"):  # |u| > 1: no crossing, NaN for the caller
         return np.arctan2(s[..., 1], s[..., 0]) + np.arcsin(s[..., 2] * k / r)
 
 
-def sweep_angle_jacobian(s: np.ndarray, sweep) -> np.ndarray:
+def sweep_angle_jacobian(s: np.ndarray, sweep, tilt_offset_rad=0.0) -> np.ndarray:
     """``d alpha / d s`` (..., 3) of Eq. (1) at points ``s`` (..., 3): with ``k = tan t``
     and ``u = s_z k / r``,
 
@@ -141,12 +150,21 @@ def sweep_angle_jacobian(s: np.ndarray, sweep) -> np.ndarray:
     d/ds_z =  k / (r sqrt(1 - u^2))"""
     s = np.asarray(s, float)
     x, y, z = s[..., 0], s[..., 1], s[..., 2]
-    k = _TAN_TILTS[np.asarray(sweep)]
+    k = _tan_tilt(sweep, tilt_offset_rad)
     r2 = x * x + y * y
     r = np.sqrt(r2)
     u = z * k / r
     c = 1.0 / np.sqrt(np.maximum(1.0 - u * u, 1e-12))
     return np.stack([-y / r2 - u * x * c / r2, x / r2 - u * y * c / r2, k * c / r], axis=-1)
+
+
+def sweep_angle_tilt_derivative(s: np.ndarray, sweep, tilt_offset_rad=0.0) -> np.ndarray:
+    """``d alpha / d t`` (...,) of Eq. (1): ``(s_z / r) (1 + k^2) / sqrt(1 - u^2)``."""
+    s = np.asarray(s, float)
+    r = np.hypot(s[..., 0], s[..., 1])
+    k = _tan_tilt(sweep, tilt_offset_rad)
+    u = s[..., 2] * k / r
+    return (s[..., 2] / r) * (1.0 + k * k) / np.sqrt(np.maximum(1.0 - u * u, 1e-12))
 
 
 def light_plane_normal(alpha, sweep) -> np.ndarray:

@@ -483,7 +483,7 @@ def station_corrections(values, system, covariances=None) -> dict:
     ``covariances`` (``BatchEstimator.station_covariances``) has them."""
     import gtsam
 
-    from lumenpose.fusion.models.lighthouse_sweep import station_key
+    from lumenpose.fusion.models.lighthouse_sweep import calibration_key, station_key
 
     out = {}
     for bs, st in system.stations.items():
@@ -496,6 +496,14 @@ def station_corrections(values, system, covariances=None) -> dict:
             sig = np.sqrt(np.diag(covariances[key]))
             out[str(bs)].update(dtheta_sigma_mrad=(1e3 * sig[:3]).tolist(),
                                 do_sigma_mm=(1e3 * sig[3:]).tolist())  # fmt: skip
+        ck = calibration_key(bs)
+        if values.exists(ck):  # [phase, tilt] of sweeps 0 and 1
+            c = 1e3 * values.atVector(ck)
+            out[str(bs)].update(dphase_mrad=c[0::2].tolist(), dtilt_mrad=c[1::2].tolist())
+            if covariances and ck in covariances:
+                sig = 1e3 * np.sqrt(np.diag(covariances[ck]))
+                out[str(bs)].update(dphase_sigma_mrad=sig[0::2].tolist(),
+                                    dtilt_sigma_mrad=sig[1::2].tolist())  # fmt: skip
     return out
 
 

@@ -77,6 +77,11 @@ class MeasurementModel:
     def anchor_value(self, anchor_id: int):
         return self.positions[anchor_id]
 
+    def anchor_extras(self, anchor_id: int) -> list:
+        """``(key, value, prior factor)`` of the variables an anchor brings beside its own
+        (a Lighthouse station's sweep calibration); none by default."""
+        return []
+
     def anchor_prior(self, key: int, anchor_id: int):
         """``PriorFactorPoint3`` at the surveyed position, sigma ``max(anchor_sigma_m,
         anchor_sigma_floor_m)``."""

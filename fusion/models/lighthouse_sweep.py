@@ -36,6 +36,17 @@ point from a second pose). With ``S`` perturbed as ``(R_st Exp(dth), o + R_st do
 
 The IMU's gravity and metric scale then decide what a station's pose error would otherwise
 hide: the sweeps alone are consistent with a whole family of distorted frames.
+
+**Sweep calibration** (``sweep_sigma_rad`` > 0, with the stations): per station a
+``Vector4`` ``C(bs) = [psi_0, tau_0, psi_1, tau_1]``, each sweep's phase and tilt
+correction (prior ``N(0, sweep_sigma_rad^2)``): the reading is predicted as
+
+    alpha = atan2(s_y, s_x) + asin(s_z tan(t_w + tau_w) / r) + psi_w
+
+(the residual of the factory calibration ``correctedAngle`` removed), so its rows in ``C``
+are ``1`` (phase) and ``d alpha / d t`` (tilt, ``sweep_angle_tilt_derivative``). A phase
+common to both sweeps is a rotation of the station about its z axis: the station's prior
+and the IMU, not the sweeps, tell them apart.
 """
 
 from __future__ import annotations
@@ -50,6 +61,7 @@ from lumenpose.sensors.lighthouse import (
     light_plane_normal,
     sweep_angle,
     sweep_angle_jacobian,
+    sweep_angle_tilt_derivative,
 )
 from lumenpose.sensors.records import LighthouseSweep
 
@@ -74,19 +86,31 @@ def station_key(bs: int) -> int:
     return gtsam.symbol(STATION_SYMBOL, bs)
 
 
+#: the graphs' symbol of a station's sweep calibration (``calibration_key``)
+CALIBRATION_SYMBOL = "c"
+
+
+def calibration_key(bs: int) -> int:
+    """The graphs' key of base station ``bs``'s ``Vector4`` sweep calibration."""
+    import gtsam
+
+    return gtsam.symbol(CALIBRATION_SYMBOL, bs)
+
+
 def predict_sweeps(station, d_body, sweeps, R, t) -> tuple[np.ndarray, np.ndarray]:
     """``(alpha (K,), H (K, 6))`` of readings at photodiodes ``d_body`` (K, 3) crossed by
     ``sweeps`` (K,), at body pose ``(R, t)`` (module docstring; ``q`` as rows)."""
     return _sweep_rows(station, d_body, sweeps, R, t)[2:]
 
 
-def _sweep_rows(station, d_body, sweeps, R, t):
+def _sweep_rows(station, d_body, sweeps, R, t, tilt_offset_rad=0.0):
     """``(s, g, alpha, H)``: the photodiodes in the station frame, ``d alpha / d s`` (rows),
-    the angles and their rows in the body pose."""
+    the angles and their rows in the body pose (each plane's tilt moved by
+    ``tilt_offset_rad``)."""
     s = station.in_station(t + d_body @ R.T)
-    g = sweep_angle_jacobian(s, sweeps)
+    g = sweep_angle_jacobian(s, sweeps, tilt_offset_rad)
     q = g @ station.R.T @ R  # rows (R^T R_st g)^T
-    return s, g, sweep_angle(s, sweeps), np.hstack([cross(d_body, q), q])
+    return s, g, sweep_angle(s, sweeps, tilt_offset_rad), np.hstack([cross(d_body, q), q])
 
 
 class LighthouseSweepModel(MeasurementModel):
@@ -105,6 +129,7 @@ class LighthouseSweepModel(MeasurementModel):
         sig = (config.station_sigma_rad,) * 3 + (config.station_sigma_m,) * 3
         self.refine = config.refines_stations
         self.station_sigmas = np.maximum(sig, config.anchor_sigma_floor_m)
+        self.sweep_sigma_rad = config.sweep_sigma_rad  # > 0: the sweep calibration refined
 
     # -- a station as the graphs' anchor variable: a Pose3 -------------------------------
     def anchor_symbol(self, bs: int) -> int:
@@ -122,6 +147,16 @@ class LighthouseSweepModel(MeasurementModel):
 
         noise = gtsam.noiseModel.Diagonal.Sigmas(self.station_sigmas)
         return gtsam.PriorFactorPose3(key, self.anchor_value(bs), noise)
+
+    def anchor_extras(self, bs: int) -> list:
+        """The station's sweep calibration ``C(bs)`` (module docstring), when refined."""
+        if self.sweep_sigma_rad <= 0:
+            return []
+        import gtsam
+
+        k = calibration_key(bs)
+        noise = gtsam.noiseModel.Isotropic.Sigma(4, self.sweep_sigma_rad)
+        return [(k, np.zeros(4), gtsam.PriorFactorVector(k, np.zeros(4), noise))]
 
     @classmethod
     def of(cls, config) -> LighthouseSweepModel | None:
@@ -212,21 +247,35 @@ class LighthouseSweepModel(MeasurementModel):
             self.robust_k,
         )
 
+        keys = [pose_key, station_key]
+        if self.sweep_sigma_rad > 0:
+            keys.append(calibration_key(rec.base_station))
+        rows = np.arange(len(z))
+
         def error(this, values, H):
             keys = this.keys()
             pose, sp = values.atPose3(keys[0]), values.atPose3(keys[1])
             st = BaseStation(sp.translation(), sp.rotation().matrix())
-            s, g, h, H_pose = _sweep_rows(st, d, sw, pose.rotation().matrix(), pose.translation())
-            r = wrap(h - z)
+            c = values.atVector(keys[2]) if len(keys) == 3 else np.zeros(4)
+            psi, tau = c[2 * sw], c[2 * sw + 1]  # each reading's sweep's phase and tilt
+            R, t = pose.rotation().matrix(), pose.translation()
+            s, g, h, H_pose = _sweep_rows(st, d, sw, R, t, tau)
+            r = wrap(h + psi - z)
             missed = ~np.isfinite(r)  # the plane misses the point: no information
             if missed.any():
                 r[missed], g[missed], H_pose[missed] = 0.0, 0.0, 0.0
             if H is not None:
                 H[0] = H_pose
                 H[1] = np.hstack([cross(g, s), -g])
+                if len(keys) == 3:
+                    Hc = np.zeros((len(z), 4))
+                    Hc[rows, 2 * sw] = 1.0
+                    Hc[rows, 2 * sw + 1] = sweep_angle_tilt_derivative(s, sw, tau)
+                    Hc[missed] = 0.0
+                    H[2] = Hc
             return r
 
-        return [gtsam.CustomFactor(noise, [pose_key, station_key], error)]
+        return [gtsam.CustomFactor(noise, keys, error)]
 
 
 def crossing_beam_position(system, sweeps) -> np.ndarray:

@@ -619,3 +619,49 @@ def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
     sig = np.sqrt(np.diag(P))
     assert np.all(sig[:3] < 0.02) and np.all(sig[3:] < 0.05)  # below the priors
     assert np.linalg.norm(st.origin_m - wrong_a.origin_m) > 0.005  # it moved
+
+
+def test_the_batch_refines_a_sweeps_tilt_and_phase():
+    """Station 0's sweep 1 plane tilted 4 mrad and its phase 3 mrad off what the readings
+    are corrected for: the batch refining the stations alone is bent by it (> 0.5 mm after
+    a rigid fit), with each sweep's phase and tilt refined too (prior 10 mrad) it finds
+    them within 1 mrad, reports them with sigmas, and the trajectory is under 0.3 mm."""
+    import dataclasses
+
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.fusion.snapshot import svd_transform
+    from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
+    from lumenpose.sensors.lighthouse import LighthouseSystem
+    from lumenpose.sensors.records import LighthouseSweep
+    from lumenpose.transport.bitcraze import station_corrections
+
+    a = BaseStation(np.array([-2.0, -1.5, 2.6]), so3_exp(np.array([0.0, 0.5, 0.6])))
+    b = BaseStation(np.array([2.0, -1.8, 2.6]), so3_exp(np.array([0.0, 0.5, 2.4])))
+    system = LighthouseSystem({0: a, 1: b})
+    recs, traj = _simulated_flight(system, 8.0, seed=4)
+    rng = np.random.default_rng(5)
+    for i, r in enumerate(recs):  # station 0, sweep 1: the plane as it truly is
+        if isinstance(r, LighthouseSweep) and r.base_station == 0 and r.sweeps[0] == 1:
+            R, p = traj.pose(r.t_s)
+            s = a.in_station(p + DECK_SENSORS_M[r.sensors] @ R.T)
+            ang = sweep_angle(s, r.sweeps, 0.004) + 0.003 + rng.normal(0.0, 1e-4, len(s))
+            recs[i] = dataclasses.replace(r, angles_rad=ang)
+    cfg = FusionConfig(layout=system.layout(), imu=ImuSpec.bmi088(), lighthouse=system,
+                       imu_semantics=INSTANTANEOUS, imu_gap_s=0.1, station_sigma_m=0.05,
+                       station_sigma_rad=0.02)  # fmt: skip
+
+    def rigid_error_mm(tr) -> float:
+        keep = np.asarray(tr.t_s) > 2.0
+        truth = np.array([traj.pose(x)[1] for x in np.asarray(tr.t_s)[keep]])
+        R, c = svd_transform(truth, tr.positions[keep])
+        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
+
+    assert rigid_error_mm(BatchEstimator(cfg, covariances=False).run(recs)) > 0.5
+    batch = BatchEstimator(dataclasses.replace(cfg, sweep_sigma_rad=0.01), covariances=False)
+    assert rigid_error_mm(batch.run(recs)) < 0.3
+    corr = station_corrections(batch.result, system, batch.station_covariances)["0"]
+    # a phase common to both sweeps is the station's yaw: the difference is what is seen
+    assert corr["dphase_mrad"][1] - corr["dphase_mrad"][0] == pytest.approx(3.0, abs=1.0)
+    assert corr["dtilt_mrad"][1] - corr["dtilt_mrad"][0] == pytest.approx(4.0, abs=1.0)
+    assert all(0.0 < s < 10.0 for s in corr["dtilt_sigma_mrad"] + corr["dphase_sigma_mrad"])
