@@ -74,6 +74,9 @@ class BatchEstimator:
             self.records.extend(records)
         recs = sorted(self.records, key=time_order)
         stage("ekf")
+        # the initial guess and the noise scales: the EKF on the same configuration (with
+        # the stations refined as well: taken as given, their error inflates the scales it
+        # hands over - a seeded test's sweep calibration ends 1.3 mm off instead of 0.3)
         ekf = self._ekf_pass(self.config, recs)
         td_s = ekf.time_offset_s[0]
         init_traj = ekf.trajectory()

@@ -174,13 +174,15 @@ def load_flight(directory: str | Path, log_nn: int = 0) -> Flight:
 
 
 def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 1.011,
-                           led_s: tuple[float, float] = (0.5, 0.5)) -> None:  # fmt: skip
+                           led_s: tuple[float, float] = (0.5, 0.5),
+                           markers_m=(0.0, 0.0, 0.0)) -> None:  # fmt: skip
     """A simulated Lighthouse flight as a dataset folder: ``logNN`` (the IMU in deg/s and g
     as ``fixedFrequency`` with the truth as ``stateEstimate``, each station's rotation as
     ``lhAngle`` events stamped at its end as the firmware stamps them, the LED events
     ``led_s`` after the start and before the end), ``mocapNN.npy`` (300 Hz truth between
-    the LED events) and ``system-config.yaml``; the Crazyflie clock runs ``scale`` times
-    slow (``t_log = t / scale``). :func:`load_flight` reads it back."""
+    the LED events, at ``markers_m`` in the body frame) and ``system-config.yaml``; the
+    Crazyflie clock runs ``scale`` times slow (``t_log = t / scale``). :func:`load_flight`
+    reads it back."""
     import yaml
 
     from lumenpose.sensors.usdlog import write_usd_log
@@ -223,7 +225,7 @@ def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 
                                                     for k in ("x", "y", "z", "delta")}},
     })  # fmt: skip
     tm = np.arange(0.0, t_end, 1.0 / 300.0)
-    pm = np.array([traj.pose(x)[1] for x in tm])
+    pm = np.array([p + R @ np.asarray(markers_m, float) for R, p in map(traj.pose, tm)])
     pm[(tm < led[0]) | (tm > led[1])] = np.nan
     np.save(d / f"mocap{log_nn:02d}.npy", np.c_[1e3 * tm, pm])
     cal = {k: 0.0 for k in ("phase", "tilt", "curve", "gibmag", "gibphase", "ogeemag",
@@ -369,24 +371,32 @@ def _kabsch_errors(e: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.linalg.norm(e @ R.T + t - m, axis=1)
 
 
+def _matched(fl: Flight, t_est_log: np.ndarray, subset: str, d0: float, d1: float):
+    """``(t_log_s, mocap_p)``: the mocap-valid samples of ``subset`` in the estimate's span,
+    their times mapped to the log clock with the start and end offsets ``d0``, ``d1``."""
+    valid = np.isfinite(fl.mocap_p_m).all(axis=1)
+    t_m = fl.mocap_t_s[valid] / fl.scale  # log clock, before the refinement
+    t = t_m + d0 + (d1 - d0) * (t_m - t_m[0]) / (t_m[-1] - t_m[0])
+    keep = (t >= t_est_log[0]) & (t <= t_est_log[-1])
+    if subset == "dataset":
+        keep &= dataset_mask(fl, t)
+    return t[keep], fl.mocap_p_m[valid][keep]
+
+
+def _at(t_s: np.ndarray, t_est: np.ndarray, p_est: np.ndarray) -> np.ndarray:
+    return np.c_[[np.interp(t_s, t_est, p_est[:, i]) for i in range(3)]].T
+
+
 def aligned_errors(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str):
     """``(t_log_s, errors_m, d0_s, d1_s)`` of an estimate at the mocap's samples, by the
     dataset's procedure: the LED events' clock map, its start and end offsets ``d0``,
     ``d1`` refined on a grid within ``REFINE_S`` (10 ms, then 1 ms steps), then a rigid
     fit. ``subset``: ``"dataset"`` (:func:`dataset_mask`) or ``"all"`` (every mocap-valid
     sample in the estimate's span); ``t_log_s``: the samples scored, on the log's clock."""
-    valid = np.isfinite(fl.mocap_p_m).all(axis=1)
-    t_m = fl.mocap_t_s[valid] / fl.scale  # log clock, before the refinement
-    p_m = fl.mocap_p_m[valid]
-    t0, t1 = t_m[0], t_m[-1]
 
     def errors(d0: float, d1: float) -> tuple[np.ndarray, np.ndarray]:
-        t = t_m + d0 + (d1 - d0) * (t_m - t0) / (t1 - t0)
-        keep = (t >= t_est_log[0]) & (t <= t_est_log[-1])
-        if subset == "dataset":
-            keep &= dataset_mask(fl, t)
-        e = np.c_[[np.interp(t[keep], t_est_log, p_est[:, i]) for i in range(3)]].T
-        return _kabsch_errors(e, p_m[keep]), t[keep]
+        t, m = _matched(fl, t_est_log, subset, d0, d1)
+        return _kabsch_errors(_at(t, t_est_log, p_est), m), t
 
     best = (np.inf, 0.0, 0.0)
     for step, half in ((0.01, REFINE_S), (0.001, 0.01)):
@@ -399,6 +409,44 @@ def aligned_errors(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset:
                     best = (float(err.mean()), float(d0), float(d1))
     err, t = errors(best[1], best[2])
     return t, err, best[1], best[2]
+
+
+LEVER_BLOCK_S = 1.0  # the lever arm's sigma: its errors taken as correlated over this long
+
+
+def lever_arm(fl: Flight, t_est_log, p_est, R_est, subset: str = "all") -> dict:
+    """The lever arm ``l`` (body frame) from the estimate's deck to the mocap's marker
+    centroid, with the rigid fit: ``m = Rf (p + R l) + tf`` on the samples and clock
+    offsets of :func:`aligned_errors` (``R`` the estimate's nearest attitude), alternately
+    ``Rf`` by Kabsch and ``(tf, l)`` by joint least squares (``l``'s height is nearly the
+    translation's where the attitude barely tilts: solved apart, they converge slowly).
+    Its sigma: the least squares' with the residual variance, times the root of the
+    samples per ``LEVER_BLOCK_S`` (the errors are correlated over seconds). Also the
+    errors' mean after the fit with it."""
+    from lumenpose.fusion.snapshot import svd_transform
+
+    t_log = np.asarray(t_est_log)
+    _, _, d0, d1 = aligned_errors(fl, t_log, p_est, subset)
+    t, m = _matched(fl, t_log, subset, d0, d1)
+    p = _at(t, t_log, p_est)
+    R = np.asarray(R_est)[np.clip(np.searchsorted(t_log, t), 0, len(t_log) - 1)]
+    lever, n = np.zeros(3), len(t)
+    for _ in range(20):
+        Rf, _ = svd_transform(m, p + np.einsum("nij,j->ni", R, lever))
+        A = np.concatenate([np.tile(np.eye(3), (n, 1, 1)), np.einsum("ij,njk->nik", Rf, R)], 2)
+        b = m - p @ Rf.T
+        N = np.einsum("nki,nkj->ij", A, A)
+        x = np.linalg.solve(N, np.einsum("nki,nk->i", A, b))
+        lever = x[3:]  # x[:3]: the fit's translation
+    res = b - np.einsum("nij,j->ni", A, x)
+    per_block = n / max(1.0, (t[-1] - t[0]) / LEVER_BLOCK_S)
+    cov = np.linalg.inv(N) * (np.sum(res**2) / (3 * n - 6)) * per_block
+    return {
+        "l_mm": (1e3 * lever).tolist(),
+        "sigma_mm": (1e3 * np.sqrt(np.diag(cov)[3:])).tolist(),
+        "mean_mm": 1e3 * float(np.linalg.norm(res, axis=1).mean()),
+        "subset": subset,
+    }
 
 
 def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
@@ -534,11 +582,13 @@ def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:
     np.savetxt(path, rows, fmt="%.9f")
 
 
-def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: bool = True) -> dict:
+def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: bool = True,
+             lever: bool = False) -> dict:  # fmt: skip
     """``lumenpose dataset bitcraze``: each estimator on ``DIR/logNN``, scored by one
     procedure (:func:`score`) on both subsets; ``OUT/<estimator>.tum`` unaligned (the log's
     own time stamps, the Lighthouse frame), ``OUT/report.json``, and the plots of
-    :func:`~lumenpose.transport.plots.lighthouse_plots`."""
+    :func:`~lumenpose.transport.plots.lighthouse_plots`; ``lever``: each estimate with an
+    attitude also gets its :func:`lever_arm` fit (the scores stay without it)."""
     import json
     import time
 
@@ -563,6 +613,8 @@ def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: b
             "all": score(fl, run.t_log_s, run.p_m, "all"),
             **run.report,
         }
+        if lever and run.R is not None:  # the deck-to-markers lever arm, fitted
+            report["estimators"][name]["lever_arm"] = lever_arm(fl, run.t_log_s, run.p_m, run.R)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     if plot:
         from .plots import lighthouse_plots

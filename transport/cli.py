@@ -379,6 +379,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument(
+        "--lever-arm", action="store_true",
+        help="also fit the lever arm from the deck to the mocap markers (report, with sigma)",
+    )  # fmt: skip
 
     p = sub.add_parser("reproduce", help="the papers' tables (CCD and PSD)")
     p.add_argument("paper", choices=("ccd", "psd"))
@@ -577,7 +581,14 @@ def _run(argv: list[str]) -> int:
 
         from .bitcraze import evaluate
 
-        rep = evaluate(args.dir, args.log, args.out, args.estimators, plot=not args.no_plot)
+        rep = evaluate(
+            args.dir,
+            args.log,
+            args.out,
+            args.estimators,
+            plot=not args.no_plot,
+            lever=args.lever_arm,
+        )
         if args.json:
             print(json.dumps(rep, indent=1))
         else:

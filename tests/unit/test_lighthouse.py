@@ -665,3 +665,22 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
     assert corr["dphase_mrad"][1] - corr["dphase_mrad"][0] == pytest.approx(3.0, abs=1.0)
     assert corr["dtilt_mrad"][1] - corr["dtilt_mrad"][0] == pytest.approx(4.0, abs=1.0)
     assert all(0.0 < s < 10.0 for s in corr["dtilt_sigma_mrad"] + corr["dphase_sigma_mrad"])
+
+
+def test_the_lever_arm_to_the_markers_is_fitted_with_its_sigma(tmp_path):
+    """Mocap markers 10, -20, 30 mm off the deck (body frame): the EKF's lever-arm fit
+    finds them within 2 mm (and within 3 of its sigmas), each sigma under 2 mm, and its
+    errors after the fit are under half the rigid fit's (10.8 mm: the markers swing)."""
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.bitcraze import evaluate, write_simulated_flight
+
+    cfg = preset("flight", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS)
+    write_simulated_flight(simulate(cfg, 7), tmp_path / "d", markers_m=(0.01, -0.02, 0.03))
+    rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("ekf",), plot=False, lever=True)
+    ekf = rep["estimators"]["ekf"]
+    lever = ekf["lever_arm"]
+    off = np.abs(np.array(lever["l_mm"]) - [10.0, -20.0, 30.0])
+    assert np.all(off < 2.0) and np.all(off < 3.0 * np.array(lever["sigma_mm"]))
+    assert all(0.0 < s < 2.0 for s in lever["sigma_mm"])
+    assert lever["mean_mm"] < 0.5 * ekf["all"]["mean_mm"]
