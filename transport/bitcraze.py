@@ -80,42 +80,65 @@ def clock_map(led_log_s: np.ndarray, mocap_t_s: np.ndarray, mocap_p: np.ndarray)
 def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4,
                 beam_phase_rad: float = LH2_BEAM_PHASE_RAD) -> list:  # fmt: skip
     """IMU samples and sweeps of ``log``, time-ordered, at ``scale * t_log``: one
-    :class:`LighthouseSweep` per sweep of a rotation, at the instant its plane crossed the
-    deck (:func:`crossing_offsets_s`)."""
+    :class:`LighthouseSweep` per sweep of a station's rotation, at the instant its plane
+    crossed the deck (:func:`crossing_offsets_s`).
+
+    A burst of ``lhAngle`` events (closer than ``SWEEP_GROUP_S``) holds one or both
+    stations' rotations (crossing-beam runs log both, interleaved, whenever either is
+    processed): its events are grouped by station. A station's rotation whose every
+    angle repeats its previous one exactly is the firmware's stale copy, logged again
+    later (12 ms on a stick moving 3 m/s is 36 mm): dropped, counted in the returned
+    list's ``stale`` attribute."""
     ff = log["fixedFrequency"]
     t = ff["t_us"] * (1e-6 * scale)
     gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
     acc = GRAVITY_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
-    recs: list = [ImuSample(t[k], gyro[k], acc[k]) for k in range(len(t))]
+    recs = _Records(ImuSample(t[k], gyro[k], acc[k]) for k in range(len(t)))
     a = log["lhAngle"]
     ta = a["t_us"] * (1e-6 * scale)
     bs = a["basestation"].astype(int)
-    # a new rotation where the station changes or the events are apart
-    new = np.r_[True, (np.diff(bs) != 0) | (np.diff(ta) > SWEEP_GROUP_S * scale)]
-    starts = np.flatnonzero(new)
+    burst = np.cumsum(np.r_[True, np.diff(ta) > SWEEP_GROUP_S * scale])
+    # each (burst, station): one rotation, its events in log order
+    order = np.lexsort((np.arange(len(a)), bs, burst))
+    key = burst[order] * 64 + bs[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(key) != 0])
     ends = np.r_[starts[1:], len(a)]
-    period = rotor_periods_s(ta[starts], bs[starts])
+    period = rotor_periods_s(ta[order[starts]], bs[order[starts]])
+    last: dict[int, tuple] = {}
     for i, j in zip(starts, ends, strict=True):
-        sw, ang = a["sweep"][i:j], a["correctedAngle"][i:j]
+        idx = order[i:j]
+        b, sw, ang, sen = bs[idx[0]], a["sweep"][idx], a["correctedAngle"][idx], a["sensor"][idx]
+        seen = (tuple(sen), tuple(sw), tuple(ang))
+        if last.get(b) == seen:
+            recs.stale += 1
+            continue
+        last[b] = seen
         for w in (0, 1):
             k = sw == w
             if not k.any():
                 continue
-            dt = crossing_offset_s(float(np.mean(ang[k])), w, period[bs[i]], beam_phase_rad)
-            recs.append(LighthouseSweep(ta[i] + dt, bs[i], a["sensor"][i:j][k], sw[k],
-                                        ang[k], sigma_rad))  # fmt: skip
+            dt = crossing_offset_s(float(np.mean(ang[k])), w, period[b], beam_phase_rad)
+            recs.append(LighthouseSweep(ta[idx[0]] + dt, b, sen[k], sw[k], ang[k], sigma_rad))
     recs.sort(key=time_order)
     return recs
 
 
+class _Records(list):
+    """:func:`log_records`' list, with the stale rotations it dropped."""
+
+    stale = 0
+
+
 def rotor_periods_s(t_s: np.ndarray, bs: np.ndarray) -> dict[int, float]:
     """Each station's rotor period: the median interval between its rotations' events
-    (missed rotations, at twice or more, left out)."""
+    (missed rotations, at twice or more, left out); its channel's nominal one
+    (:data:`LH2_ROTOR_HZ`) where the log has too few rotations to tell."""
     out = {}
     for b in np.unique(bs):
         d = np.diff(t_s[bs == b])
-        m = float(np.median(d))
-        out[int(b)] = float(np.median(d[d < 1.5 * m]))
+        nominal = 1.0 / LH2_ROTOR_HZ[int(b) % len(LH2_ROTOR_HZ)]
+        d = d[(d > 0.5 * nominal) & (d < 1.5 * nominal)]
+        out[int(b)] = float(np.median(d)) if len(d) >= 3 else nominal
     return out
 
 

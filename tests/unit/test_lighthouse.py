@@ -19,6 +19,7 @@ from lumenpose.sensors.lighthouse import (
     load_system_config,
     sweep_angle,
 )
+from lumenpose.sensors.records import LighthouseSweep
 from lumenpose.sensors.usdlog import read_usd_log
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "bitcraze-lh2"
@@ -684,3 +685,35 @@ def test_the_lever_arm_to_the_markers_is_fitted_with_its_sigma(tmp_path):
     assert np.all(off < 2.0) and np.all(off < 3.0 * np.array(lever["sigma_mm"]))
     assert all(0.0 < s < 2.0 for s in lever["sigma_mm"])
     assert lever["mean_mm"] < 0.5 * ekf["all"]["mean_mm"]
+
+
+def test_log_records_group_a_burst_by_station_and_drop_stale_repeats():
+    """A crossing-beam run logs both stations' angles in one interleaved burst whenever
+    either is processed, the other's again as it was: each station's rotation is one
+    record per sweep, and a rotation repeating its station's previous one is dropped."""
+    from lumenpose.sensors.usdlog import UsdLog
+    from lumenpose.transport.bitcraze import log_records
+
+    ff = np.zeros(3, [("t_us", "<u8")] + [(f"{q}.{ax}", "<f4") for q in ("gyro", "acc")
+                                            for ax in "xyz"])  # fmt: skip
+    ff["t_us"], ff["acc.z"] = [0, 10_000, 20_000], 1.0
+    ev = np.zeros(16, [("t_us", "<u8"), ("sensor", "u1"), ("basestation", "u1"),
+                       ("sweep", "u1"), ("correctedAngle", "<f4")])  # fmt: skip
+    # burst 1 (t = 1 ms): station 0 alone; burst 2 (t = 21 ms): station 0 again as it was,
+    # interleaved with station 1's new rotation
+    rows = [
+        (1000, 0, 0, 0, 0.1), (1009, 0, 0, 1, -0.2), (1018, 1, 0, 0, 0.11), (1027, 1, 0, 1, -0.21),
+        (21000, 0, 0, 0, 0.1), (21009, 0, 0, 1, -0.2), (21018, 0, 1, 0, 0.3),
+        (21027, 0, 1, 1, 0.05),
+        (21036, 1, 0, 0, 0.11), (21045, 1, 0, 1, -0.21), (21054, 1, 1, 0, 0.31),
+        (21063, 1, 1, 1, 0.06), (41000, 0, 0, 0, 0.12), (41009, 0, 0, 1, -0.19),
+        (41018, 1, 0, 0, 0.13), (41027, 1, 0, 1, -0.18),
+    ]  # fmt: skip
+    for k, r in enumerate(rows):
+        ev[k] = r
+    recs = log_records(UsdLog("x", 2, {"fixedFrequency": ff, "lhAngle": ev}))
+    sweeps = [r for r in recs if isinstance(r, LighthouseSweep)]
+    assert recs.stale == 1
+    # station 0: bursts 1 and 3 (burst 2's copy dropped); station 1: burst 2; 2 sweeps each
+    assert sorted((r.base_station, len(r.sensors)) for r in sweeps) == [(0, 2)] * 4 + [(1, 2)] * 2
+    assert all(set(r.sensors) == {0, 1} for r in sweeps)
