@@ -386,6 +386,17 @@ def _simulated_flight(system, duration_s: float, seed: int):
     return sorted(recs, key=time_order), traj
 
 
+def _rigid_error_mm(traj, tr, after_s: float = 2.0) -> float:
+    """RMS position error (mm) of estimate ``tr`` after ``after_s``, after the rigid fit
+    onto the truth ``traj`` (the frame itself is only held by the stations' priors)."""
+    from lumenpose.fusion.snapshot import svd_transform
+
+    keep = np.asarray(tr.t_s) > after_s
+    truth = np.array([traj.pose(x)[1] for x in np.asarray(tr.t_s)[keep]])
+    R, c = svd_transform(truth, tr.positions[keep])
+    return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
+
+
 def test_the_batch_refines_a_misplaced_station():
     """Station 0 given 30 mm and 10 mrad off its true pose: the batch that takes it as
     given is distorted by it (> 4 mm after a rigid fit), the batch that refines the
@@ -399,7 +410,6 @@ def test_the_batch_refines_a_misplaced_station():
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.fusion.graph import BatchEstimator
     from lumenpose.fusion.models.lighthouse_sweep import station_key
-    from lumenpose.fusion.snapshot import svd_transform
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.layouts import Layout
     from lumenpose.sensors.lighthouse import LighthouseSystem
@@ -415,13 +425,6 @@ def test_the_batch_refines_a_misplaced_station():
     cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=given,
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
 
-    def rigid_error_mm(tr) -> float:
-        t = np.asarray(tr.t_s)
-        keep = t > 2.0
-        truth = np.array([traj.pose(x)[1] for x in t[keep]])
-        R, c = svd_transform(truth, tr.positions[keep])
-        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
-
     fixed = BatchEstimator(cfg, covariances=False).run(recs)
     refining = dataclasses.replace(cfg, station_sigma_m=0.05, station_sigma_rad=0.02)
     batch = BatchEstimator(refining, covariances=False)
@@ -431,8 +434,8 @@ def test_the_batch_refines_a_misplaced_station():
     sig = np.array(corr["0"]["do_sigma_mm"])
     # below the 5 cm prior in every axis (the frame as a whole is held by the priors alone)
     assert np.all((sig > 0.01) & (sig < 50.0))
-    assert rigid_error_mm(fixed) > 4.0
-    assert rigid_error_mm(refined) < 1.0
+    assert _rigid_error_mm(traj, fixed) > 4.0
+    assert _rigid_error_mm(traj, refined) < 1.0
     # the stations' relative pose (the frame itself is only held by their priors)
     S0, S1 = (batch.result.atPose3(station_key(k)) for k in (0, 1))
     rel = S1.between(S0)
@@ -593,7 +596,6 @@ def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
 
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.fusion.ekf import EkfEstimator
-    from lumenpose.fusion.snapshot import svd_transform
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.lighthouse import LighthouseSystem
 
@@ -605,16 +607,10 @@ def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
     cfg = FusionConfig(layout=given.layout(), imu=ImuSpec.bmi088(), lighthouse=given,
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
 
-    def rigid_error_mm(tr) -> float:
-        keep = np.asarray(tr.t_s) > 2.0
-        truth = np.array([traj.pose(x)[1] for x in np.asarray(tr.t_s)[keep]])
-        R, c = svd_transform(truth, tr.positions[keep])
-        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
-
     fixed = EkfEstimator(cfg)
-    assert rigid_error_mm(fixed.run(recs)) > 4.0 and fixed.stations == {}
+    assert _rigid_error_mm(traj, fixed.run(recs)) > 4.0 and fixed.stations == {}
     ekf = EkfEstimator(dataclasses.replace(cfg, station_sigma_m=0.05, station_sigma_rad=0.02))
-    assert rigid_error_mm(ekf.run(recs)) < 1.5
+    assert _rigid_error_mm(traj, ekf.run(recs)) < 1.5
     assert set(ekf.stations) == {0, 1} and ekf.P.shape == (27, 27)
     st, P = ekf.stations[0]
     sig = np.sqrt(np.diag(P))
@@ -631,7 +627,6 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
 
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.fusion.graph import BatchEstimator
-    from lumenpose.fusion.snapshot import svd_transform
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.lighthouse import LighthouseSystem
     from lumenpose.sensors.records import LighthouseSweep
@@ -652,15 +647,9 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1, station_sigma_m=0.05,
                        station_sigma_rad=0.02)  # fmt: skip
 
-    def rigid_error_mm(tr) -> float:
-        keep = np.asarray(tr.t_s) > 2.0
-        truth = np.array([traj.pose(x)[1] for x in np.asarray(tr.t_s)[keep]])
-        R, c = svd_transform(truth, tr.positions[keep])
-        return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
-
-    assert rigid_error_mm(BatchEstimator(cfg, covariances=False).run(recs)) > 0.5
+    assert _rigid_error_mm(traj, BatchEstimator(cfg, covariances=False).run(recs)) > 0.5
     batch = BatchEstimator(dataclasses.replace(cfg, sweep_sigma_rad=0.01), covariances=False)
-    assert rigid_error_mm(batch.run(recs)) < 0.3
+    assert _rigid_error_mm(traj, batch.run(recs)) < 0.3
     corr = station_corrections(batch.result, system, batch.station_covariances)["0"]
     # a phase common to both sweeps is the station's yaw: the difference is what is seen
     assert corr["dphase_mrad"][1] - corr["dphase_mrad"][0] == pytest.approx(3.0, abs=1.0)
