@@ -602,21 +602,20 @@ class EkfEstimator:
         block gated on its own, the blocks that pass in one Joseph update, ``R`` times the
         sensor's noise ``scale``. Sets the epoch's accepted mask."""
         R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
-        st_cols = self._st_cols.get(getattr(record, "base_station", -1))
-        if st_cols is None or model.kind != "lighthouse":
-            st_cols, station = None, None
-            rows = model.ekf_rows(record, R1, p1)
-        else:
+        refined = model.kind == "lighthouse" and record.base_station in self._st_cols
+        if refined:
             station = self.x.stations[record.base_station]
             rows = model.ekf_rows(record, R1, p1, station)
+        else:
+            rows = model.ekf_rows(record, R1, p1)
         if J is not None:
             td = self.x.td_s
             rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
             rows.H = rows.H @ J
         cols, H_extra = self._cols, None
-        if st_cols is not None:
+        if refined:
             H_extra = model.station_rows(record, R1, p1, station)
-            cols = np.r_[self._cols, st_cols]
+            cols = np.r_[self._cols, self._st_cols[record.base_station]]
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return

@@ -470,24 +470,13 @@ def root_marginals(graph, values, keys) -> dict:
         return {}
     Rinv = np.linalg.inv(cond.R())
     C = Rinv @ Rinv.T
+    dims = values.dims()  # each key's tangent dimension
     out, at = {}, 0
     for k in frontals:
-        d = _dim(values, k)
         if k in keys:
-            out[k] = C[at : at + d, at : at + d]
-        at += d
+            out[k] = C[at : at + dims[k], at : at + dims[k]]
+        at += dims[k]
     return out
-
-
-def _dim(values, key) -> int:
-    """The tangent dimension of a Pose3, a ConstantBias or a vector in ``values``."""
-    for get, dim in ((values.atPose3, 6), (values.atConstantBias, 6)):
-        try:
-            get(key)
-            return dim
-        except RuntimeError:
-            pass
-    return values.atVector(key).size
 
 
 def _ordering_last(graph, keys) -> gtsam.Ordering:

@@ -50,6 +50,13 @@ DECK_SENSORS_M = np.array(
 #: The Crazyflie numbers a station by its channel less one.
 LH2_ROTOR_HZ = (50.0521, 50.1567, 50.3673, 50.5796, 50.6864, 50.9014, 51.0096, 51.1182,
                 51.2273, 51.6685, 52.2307, 52.6894, 52.9217, 53.2741, 53.7514, 54.1150)  # fmt: skip
+
+
+def rotor_hz(bs: int) -> float:
+    """Station ``bs``'s nominal rotor rate: its channel's, ``bs + 1``."""
+    return LH2_ROTOR_HZ[int(bs) % len(LH2_ROTOR_HZ)]
+
+
 #: each light plane's rotor phase either side of the rotor's reference
 LH2_BEAM_PHASE_RAD = math.pi / 3.0
 #: a station's field of view about its x axis: 150 deg in azimuth, 110 deg in elevation

@@ -35,7 +35,7 @@ from .frames import so3_exp, transform_to
 from .imu import INTERVAL_AVERAGE, ImuErrors, ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
 from .lccd import LinearCcdSensor
-from .lighthouse import LH2_ROTOR_HZ, LighthouseSystem, crossing_phase_rad, sweep_angle
+from .lighthouse import LighthouseSystem, crossing_phase_rad, rotor_hz, sweep_angle
 from .psd import PsdCamera
 from .records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation, Record, time_order
 from .trajectory import Trajectory, aggressive_flight, figure_eight, hover
@@ -214,7 +214,7 @@ def lighthouse_sweeps(
     sch = config.lighthouse
     out = []
     for bs in sorted(system.stations):
-        st, f = system.stations[bs], LH2_ROTOR_HZ[bs % len(LH2_ROTOR_HZ)]
+        st, f = system.stations[bs], rotor_hz(bs)
         t0 = float(rng.uniform(0.0, 1.0 / f))
         for k in range(int(config.duration_s * f) + 1):
             for w in (0, 1):

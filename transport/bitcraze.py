@@ -27,10 +27,10 @@ from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
 from lumenpose.sensors.lighthouse import (
     LH2_BEAM_PHASE_RAD,
-    LH2_ROTOR_HZ,
     LighthouseSystem,
     crossing_phase_rad,
     load_system_config,
+    rotor_hz,
 )
 from lumenpose.sensors.records import ImuSample, LighthouseSweep, time_order
 from lumenpose.sensors.usdlog import UsdLog, read_usd_log
@@ -132,11 +132,12 @@ class _Records(list):
 def rotor_periods_s(t_s: np.ndarray, bs: np.ndarray) -> dict[int, float]:
     """Each station's rotor period: the median interval between its rotations' events
     (missed rotations, at twice or more, left out); its channel's nominal one
-    (:data:`LH2_ROTOR_HZ`) where the log has too few rotations to tell."""
+    (:func:`~lumenpose.sensors.lighthouse.rotor_hz`) where the log has too few rotations
+    to tell."""
     out = {}
     for b in np.unique(bs):
         d = np.diff(t_s[bs == b])
-        nominal = 1.0 / LH2_ROTOR_HZ[int(b) % len(LH2_ROTOR_HZ)]
+        nominal = 1.0 / rotor_hz(b)
         d = d[(d > 0.5 * nominal) & (d < 1.5 * nominal)]
         out[int(b)] = float(np.median(d)) if len(d) >= 3 else nominal
     return out
@@ -226,9 +227,12 @@ def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 
     rows = []  # (t_stamp, station, sweep, sensor, angle): a rotation's events share its end
     for r in scenario.records:
         if isinstance(r, LighthouseSweep):
-            f = LH2_ROTOR_HZ[r.base_station]
-            phase = float(crossing_phase_rad(np.mean(r.angles_rad), int(r.sweeps[0])))
-            end = r.t_s - (phase / (2 * math.pi) - 1.0) / f
+            end = r.t_s - crossing_offset_s(
+                float(np.mean(r.angles_rad)),
+                int(r.sweeps[0]),
+                1.0 / rotor_hz(r.base_station),
+                LH2_BEAM_PHASE_RAD,
+            )
             rows += [
                 (end, r.base_station, w, k, a)
                 for k, w, a in zip(r.sensors, r.sweeps, r.angles_rad, strict=True)
@@ -437,7 +441,7 @@ def aligned_errors(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset:
 LEVER_BLOCK_S = 1.0  # the lever arm's sigma: its errors taken as correlated over this long
 
 
-def lever_arm(fl: Flight, t_est_log, p_est, R_est, subset: str = "all") -> dict:
+def lever_arm(fl: Flight, t_est_log, p_est, R_est, subset: str = "all", offsets=None) -> dict:
     """The lever arm ``l`` (body frame) from the estimate's deck to the mocap's marker
     centroid, with the rigid fit: ``m = Rf (p + R l) + tf`` on the samples and clock
     offsets of :func:`aligned_errors` (``R`` the estimate's nearest attitude), alternately
@@ -445,11 +449,12 @@ def lever_arm(fl: Flight, t_est_log, p_est, R_est, subset: str = "all") -> dict:
     translation's where the attitude barely tilts: solved apart, they converge slowly).
     Its sigma: the least squares' with the residual variance, times the root of the
     samples per ``LEVER_BLOCK_S`` (the errors are correlated over seconds). Also the
-    errors' mean after the fit with it."""
+    errors' mean after the fit with it. ``offsets``: ``(d0, d1)`` of an alignment already
+    made (None: made here)."""
     from lumenpose.fusion.snapshot import svd_transform
 
     t_log = np.asarray(t_est_log)
-    _, _, d0, d1 = aligned_errors(fl, t_log, p_est, subset)
+    d0, d1 = aligned_errors(fl, t_log, p_est, subset)[2:] if offsets is None else offsets
     t, m = _matched(fl, t_log, subset, d0, d1)
     p = _at(t, t_log, p_est)
     R = np.asarray(R_est)[np.clip(np.searchsorted(t_log, t), 0, len(t_log) - 1)]
@@ -475,7 +480,11 @@ def lever_arm(fl: Flight, t_est_log, p_est, R_est, subset: str = "all") -> dict:
 def score(fl: Flight, t_est_log: np.ndarray, p_est: np.ndarray, subset: str) -> dict:
     """The errors of :func:`aligned_errors` (mm): mean, median, RMSE, p95, max; coverage:
     the share of the mocap-valid samples scored."""
-    t, err, d0, d1 = aligned_errors(fl, t_est_log, p_est, subset)
+    return _scores(fl, *aligned_errors(fl, t_est_log, p_est, subset))
+
+
+def _scores(fl: Flight, t, err, d0: float, d1: float) -> dict:
+    """:func:`score` of an alignment's ``(t_log_s, errors_m, d0_s, d1_s)``."""
     err = err * 1e3
     n_valid = int(np.isfinite(fl.mocap_p_m).all(axis=1).sum())
     return {
@@ -497,6 +506,8 @@ class EstimatorRun:
     R: np.ndarray | None
     report: dict = field(default_factory=dict)
     innovations: list | None = None
+    #: subset -> :func:`aligned_errors` of the estimate (made by :func:`evaluate`)
+    aligned: dict = field(default_factory=dict)
 
 
 def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
@@ -630,14 +641,15 @@ def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: b
         run = runs[name] = run_estimator(fl, name)
         el = time.perf_counter() - t0
         write_tum(out / f"{name}.tum", run.t_log_s, run.p_m, run.R)
-        report["estimators"][name] = {
+        run.aligned = {s: aligned_errors(fl, run.t_log_s, run.p_m, s) for s in ("dataset", "all")}
+        entry = report["estimators"][name] = {
             "seconds": el,
-            "dataset": score(fl, run.t_log_s, run.p_m, "dataset"),
-            "all": score(fl, run.t_log_s, run.p_m, "all"),
+            **{s: _scores(fl, *a) for s, a in run.aligned.items()},
             **run.report,
         }
         if lever and run.R is not None:  # the deck-to-markers lever arm, fitted
-            report["estimators"][name]["lever_arm"] = lever_arm(fl, run.t_log_s, run.p_m, run.R)
+            offsets = run.aligned["all"][2:]
+            entry["lever_arm"] = lever_arm(fl, run.t_log_s, run.p_m, run.R, offsets=offsets)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     if plot:
         from .plots import lighthouse_plots

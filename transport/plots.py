@@ -162,13 +162,11 @@ def _against_truth(ax, batch: EstimatedTrajectory, truth, span, live: dict) -> d
 
 def lighthouse_plots(fl, runs: dict, out: Path) -> None:
     """The three plots of a scored flight (module docstring); ``runs``: name to
-    :class:`~lumenpose.transport.bitcraze.EstimatorRun`."""
+    :class:`~lumenpose.transport.bitcraze.EstimatorRun`, aligned (its ``aligned["all"]``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .bitcraze import aligned_errors
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 5))
     seen = np.isfinite(fl.mocap_p_m).all(axis=1)
@@ -185,7 +183,7 @@ def lighthouse_plots(fl, runs: dict, out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(12, 4))
     for name, r in runs.items():
-        t, err, _, _ = aligned_errors(fl, r.t_log_s, r.p_m, "all")
+        t, err, _, _ = r.aligned["all"]
         ax.plot(t, 1e3 * err, lw=0.6, label=f"{name} (mean {1e3 * err.mean():.1f} mm)")
     ax.set_xlabel("log time s"), ax.set_ylabel("error mm (after the rigid fit)"), ax.legend()
     fig.tight_layout()

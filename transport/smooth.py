@@ -137,6 +137,19 @@ def poses_to_traj(msgs) -> EstimatedTrajectory:
     return tr
 
 
+def _write_batch(batch: BatchEstimator, traj: EstimatedTrajectory, stem: Path, rate_hz: float):
+    """``(out, tum, states_tum)``: the batch's states as ``<stem>_batch_states.tum`` and
+    the pose at ``rate_hz`` between them (0: the states) as ``<stem>_batch.tum``."""
+    states_tum = stem.with_name(f"{stem.name}_batch_states.tum")
+    traj.to_tum(states_tum)
+    out = traj
+    if rate_hz > 0:
+        out = batch.poses_at(np.arange(traj.t_s[0], traj.t_s[-1], 1.0 / rate_hz))
+    tum = stem.with_name(f"{stem.name}_batch.tum")
+    out.to_tum(tum)
+    return out, tum, states_tum
+
+
 def smooth_log(
     path, out_dir, prefix: str | None = None, plot: bool = True, rate_hz: float = 200.0
 ) -> dict:
@@ -165,13 +178,7 @@ def smooth_log(
         batch = BatchEstimator(cfg, covariances=True)
         traj = batch.run(a["records"], stage=stage)
         stem = Path(path).stem
-        states_tum = out_dir / f"{stem}_{agent}_batch_states.tum"
-        traj.to_tum(states_tum)
-        out = traj
-        if rate_hz > 0:
-            out = batch.poses_at(np.arange(traj.t_s[0], traj.t_s[-1], 1.0 / rate_hz))
-        tum = out_dir / f"{stem}_{agent}_batch.tum"
-        out.to_tum(tum)
+        out, tum, states_tum = _write_batch(batch, traj, out_dir / f"{stem}_{agent}", rate_hz)
         entry = {
             "records": len(a["records"]),
             "refused_payloads": a["refused"],
@@ -239,14 +246,11 @@ def smooth_usd_log(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = path.stem
-    traj.to_tum(out_dir / f"{stem}_batch_states.tum")
-    out = traj if rate_hz <= 0 else batch.poses_at(np.arange(traj.t_s[0], traj.t_s[-1],
-                                                             1.0 / rate_hz))  # fmt: skip
-    out.to_tum(out_dir / f"{stem}_batch.tum")
+    out, tum, _ = _write_batch(batch, traj, out_dir / stem, rate_hz)
     report = {
         "log": str(path), "crc_ok": log.crc_ok, "truncated_at": log.truncated_at,
         "records": len(records), "sweeps": sum(isinstance(r, LighthouseSweep) for r in records),
-        "states": len(traj), "rate_hz": rate_hz, "tum": str(out_dir / f"{stem}_batch.tum"),
+        "states": len(traj), "rate_hz": rate_hz, "tum": str(tum),
     }  # fmt: skip
     if plot:
         report.update(plot_agent(out_dir / f"{stem}.png", stem, out))
