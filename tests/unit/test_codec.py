@@ -1,5 +1,6 @@
 """Wire format: round trips and precise refusals (no zenoh needed)."""
 
+import json
 import struct
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 
 from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE, ImuSpec
 from lumenpose.sensors.layouts import ccd_paper_layout
-from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
+from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import config_from_doc, map_doc
 
@@ -49,9 +50,19 @@ def test_every_record_round_trips_exactly():
     assert _round(blk).samples_v.shape == (500, 4)
     doc = {"agent": "a", "n": 3}
     assert codec.decode(codec.encode_json(codec.STATUS, doc)) == doc
+    sweep = LighthouseSweep(7.0, 1, [0, 3], [1, 0], [0.125, -0.5], 2e-4)
+    back = _round(sweep)
+    assert (back.t_s, back.base_station, back.sigma_rad) == (7.0, 1, 2e-4)
+    assert back.sensors.tolist() == [0, 3] and back.sweeps.tolist() == [1, 0]
+    assert np.array_equal(back.angles_rad, sweep.angles_rad) and len(codec.encode(sweep)) == 4 + 38
 
 
 GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
+SWEEP = codec.encode(LighthouseSweep(1.0, 0, [0, 1], [0, 1], [0.1, -0.2]))
+
+
+def _sweep(k: int, items: bytes, sigma: float = 5e-4) -> bytes:
+    return SWEEP[:4] + struct.pack("<dBdB", 1.0, 0, sigma, k) + items
 
 
 @pytest.mark.parametrize(
@@ -88,6 +99,12 @@ GOOD = codec.encode(ImuSample(1.0, np.zeros(3), np.array([0, 0, 9.81])))
             + struct.pack("<Iddddd", 1, 0, 0, 1e-12, 2e-12, 1e-12),
             "not positive definite",
         ),
+        (SWEEP[:-1], "sweep: body is 37 bytes, expected 38"),
+        (SWEEP[:10], "sweep: truncated header"),
+        (_sweep(0, b""), "sweep: no readings"),
+        (_sweep(1, struct.pack("<BBd", 0, 0, np.nan)), "sweep: sweep angles .* finite"),
+        (_sweep(1, struct.pack("<BBd", 0, 2, 0.1)), "sweep: sweep numbers must be 0 or 1"),
+        (_sweep(1, struct.pack("<BBd", 0, 0, 0.1), sigma=0.0), "sweep: sigma_rad must be"),
         (codec.encode_json(codec.STATUS, {})[:4] + b"{not json", "invalid JSON"),
         (codec.encode_json(codec.STATUS, {})[:4] + b"[1, 2]", "expected a JSON object"),
     ],
@@ -103,6 +120,7 @@ def test_fuzzed_payloads_never_crash_the_decoder():
         GOOD,
         codec.encode(CcdDetection(1.0, 3, np.array([0.07, np.nan, 0.08, 0.07]))),
         codec.encode(PsdObservation(1.0, [1], [[0, 0]], [np.eye(2) * 1e-12])),
+        SWEEP,
     ]
     n_ok = 0
     for _ in range(3000):
@@ -203,3 +221,35 @@ def test_the_anchor_map_carries_the_imu_semantics_and_refuses_an_unknown_one():
         doc["imu_semantics"] = bad
         with pytest.raises(codec.DecodeError, match="imu_semantics"):
             config_from_doc(doc)
+
+
+def test_a_lighthouse_map_round_trips_and_a_malformed_one_is_refused_naming_what():
+    """A Lighthouse agent's map carries its stations and photodiodes into the fusion
+    configuration; a missing object, a station id beyond 0..15 or repeated, a rotation
+    that is not one, no photodiodes: a DecodeError saying which."""
+    from lumenpose.sensors.frames import so3_exp
+    from lumenpose.sensors.lighthouse import BaseStation, LighthouseSystem
+
+    a = BaseStation(np.array([-2.0, -2, 2.6]), so3_exp([0, 0.5, 0.8]))
+    b = BaseStation(np.array([2.0, 2, 2.6]), so3_exp([0, 0.5, -2.3]))
+    system = LighthouseSystem({0: a, 3: b})
+    doc = map_doc(system.layout(), "lighthouse", ImuSpec.bmi088(), INSTANTANEOUS, lighthouse=system)
+    got = config_from_doc(doc).lighthouse
+    assert sorted(got.stations) == [0, 3]
+    assert np.allclose(got.stations[3].R, system.stations[3].R, atol=1e-15)
+    assert np.array_equal(got.stations[0].origin_m, system.stations[0].origin_m)
+    assert np.array_equal(got.sensors_m, system.sensors_m)
+
+    def bad(edit, match):
+        d = json.loads(json.dumps(doc))
+        edit(d)
+        with pytest.raises(codec.DecodeError, match=match):
+            config_from_doc(d)
+
+    bad(lambda d: d.pop("lighthouse"), "needs a 'lighthouse' object")
+    bad(lambda d: d["lighthouse"]["stations"][1].update(id=16), "station id 16")
+    bad(lambda d: d["lighthouse"]["stations"][1].update(id=0), "station id 0 is not a new")
+    bad(lambda d: d["lighthouse"]["stations"][0]["rotation"][0].__setitem__(0, 0.5),
+        "station 0: rotation is not a rotation")  # fmt: skip
+    bad(lambda d: d["lighthouse"].update(photodiodes_m=[]), "1..32 photodiodes")
+    bad(lambda d: d["lighthouse"]["stations"][0].update(origin_m=[0, 0, 1e3]), "within 100")
