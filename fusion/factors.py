@@ -182,9 +182,9 @@ def build_batch_graph(
         return k
 
     k, last = 0, None
-    for r in recs:  # the newest IMU sample before the start is held into the first epoch
-        if r.t_s >= times[0]:
-            break
+    for r in recs:  # the newest IMU sample at or before the start is held into the first
+        if r.t_s > times[0]:  # epoch, as the EKF holds it (an instantaneous IMU's rate
+            break  # at the start is that sample's)
         if isinstance(r, ImuSample):
             last = r
     imu = EpochImu(F, times[0], last)

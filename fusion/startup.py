@@ -16,9 +16,12 @@ of them, it tries:
    the first state (``init_motion_sigma_*``, ``init_velocity_sigma_m_s``, the IMU's
    turn-on bias sigmas), initial values dead-reckoned from it. Levenberg-Marquardt
    without a robust kernel first (far from the solution a redescending kernel mutes every
-   reading), then the readings' noise scale from the residuals (``2 E / n`` over the
-   ``n`` scalar readings: the graph's degrees of freedom) and a second solve with it and
-   the Cauchy kernel (``robust_k``).
+   reading; Marquardt's diagonal damping, and a solve that does not converge starts
+   nothing), then the readings' noise scale from their own residuals (their factors'
+   ``2 E / (n - 6)`` over the ``n`` scalar readings; the prior's residual is no evidence of
+   it) and a second solve with it, the Cauchy kernel (``robust_k``) and the prior centred
+   on the first solve's first state. Where the ML snapshot is singular (a few anchors,
+   none read by three units), a gravity-levelled seed is itself a hypothesis.
 3. **Acceptance**: the best graph beats every other hypothesis by ``AMBIGUITY_CHI2`` (in
    units of its noise scale), and the last state's marginal covariance is within
    ``init_max_sigma_m``, ``init_max_sigma_rad`` and ``init_max_sigma_m_s`` (the data, not
@@ -290,7 +293,8 @@ class GraphInitializer:
             try:
                 out.append(self._robust_ccd(X, U, sig, seed))
             except (DegenerateGeometryError, np.linalg.LinAlgError):
-                continue
+                if seed is not None:  # the readings leave the snapshot singular, but
+                    out.append(self._seed_hypothesis(X, U, sig, *seed))  # not the graph
         if not out:
             raise DegenerateGeometryError("start-up: no CCD snapshot fits the window")
         return out
@@ -314,6 +318,16 @@ class GraphInitializer:
                 return _Hypothesis(sol.R, sol.t, sol.cost, n, sol.covariance)
             keep &= ~bad
         raise DegenerateGeometryError("start-up snapshot: too many outliers")
+
+    def _seed_hypothesis(self, X, U, sig, R, t) -> _Hypothesis:
+        """A levelled seed as it is, where the ML snapshot is singular (two or three
+        anchors, none read by three units): gravity fixes the tilt, and the IMU in the
+        graph the rest. Its covariance is the start-up prior's motion sigmas."""
+        sensor = self.config.require_ccd()
+        r = (U - sensor.project_raw(transform_to(R, t, X))) / sig
+        ok = np.isfinite(r)
+        cov = np.diag(np.repeat(np.square(self.motion_sigmas), 3))
+        return _Hypothesis(R, t, float(np.sum(r[ok] ** 2)), int(ok.sum()), cov)
 
     def _psd_hypothesis(self, psd: list[PsdObservation]) -> _Hypothesis:
         """PnP on each emitter's mean impact point over the window."""
@@ -345,33 +359,60 @@ class GraphInitializer:
 
     def _graph(self, h: _Hypothesis, t0: float, recs: list, opt: list):
         """``(cost, InitialState)`` of the start-up graph from hypothesis ``h``; the cost
-        is the first (Gaussian, unscaled) solve's ``2 E``, comparable across hypotheses."""
+        is the first (Gaussian, unscaled) solve's ``2 E``, comparable across hypotheses.
+
+        The noise scale is the readings' own: their factors' ``2 E`` over ``n - 6`` (the
+        pose they determine). The prior's residual is left out of it: a snapshot of a
+        moving agent is off by up to speed x window (0.4 m at 2 m/s over 30 ms of
+        records, 8 prior sigmas), which says nothing about the readings' noise. For the
+        same reason the second solve centres the pose and velocity prior on the first
+        solve's first state, so the snapshot's error does not pull the start."""
         c = self.config
         R_b, p_b = self._body_pose(h.R, h.t)
-        tr = EstimatedTrajectory()
-        nan = np.full((15, 15), np.nan)
-        for k, t in enumerate([t0] + [r.t_s for r in opt]):
-            tr.append(t, R_b, p_b, np.zeros(3), np.zeros(6), self._prior() if k == 0 else nan)
+        times = [t0] + [r.t_s for r in opt]
         gauss = replace(c, robust_k=None)
-        graph, values, times = build_batch_graph(gauss, recs, tr, gated=False)
+        graph, values, times = build_batch_graph(
+            gauss, recs, self._seed(times, R_b, p_b, np.zeros(3)), gated=False
+        )
         if len(times) < 2:
             raise DegenerateGeometryError("start-up: no optical record after the first state")
         values = self._optimise(graph, _dead_reckoned(graph, values))
         cost = 2.0 * graph.error(values)
         kind = self._kind(opt[0])
         n = sum(self._models[type(r)].readings(r) for r in opt if r.t_s <= times[-1])
-        scale = max(1.0, cost / max(n, 1)) if c.adapt_noise else 1.0
-        graph, _, times = build_batch_graph(c, recs, tr, gated=False, scales={kind: scale})
+        scale = max(1.0, _readings_cost(graph, values) / max(n - 6, 1)) if c.adapt_noise else 1.0
+        x0 = values.atPose3(X(0))
+        seed = self._seed(times, x0.rotation().matrix(), x0.translation(), values.atVector(V(0)))
+        graph, _, times = build_batch_graph(c, recs, seed, gated=False, scales={kind: scale})
         values = self._optimise(graph, values)
         k = len(times) - 1
         P = state_marginals(graph, values, k + 1)[k]
         nav = gtsam.NavState(values.atPose3(X(k)), values.atVector(V(k)))
         return cost, InitialState(times[-1], nav, values.atConstantBias(B(k)), P, {kind: scale})
 
+    def _seed(self, times: list[float], R_b, p_b, v) -> EstimatedTrajectory:
+        """A state per time at one pose and velocity, the first with the start-up prior."""
+        tr = EstimatedTrajectory()
+        nan = np.full((15, 15), np.nan)
+        for k, t in enumerate(times):
+            tr.append(t, R_b, p_b, v, np.zeros(6), self._prior() if k == 0 else nan)
+        return tr
+
     def _optimise(self, graph, values) -> gtsam.Values:
+        """Levenberg-Marquardt with Marquardt's diagonal damping (the states mix radians,
+        metres, m/s and biases over a few milliseconds: without it 100 iterations often
+        stop short of the minimum). A solve that has not converged in ``LM_ITERATIONS``
+        does not start the filter."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.LM_ITERATIONS)
-        return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        params.setDiagonalDamping(True)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        out = optimizer.optimize()
+        if optimizer.iterations() >= self.LM_ITERATIONS:
+            raise DegenerateGeometryError(
+                f"start-up: the graph did not converge in {self.LM_ITERATIONS} iterations"
+            )
+        return out
 
     def _check_determined(self, P: np.ndarray) -> None:
         """The last state's marginal within the thresholds: the data determine it."""
@@ -430,6 +471,16 @@ def _same_pose(a: _Hypothesis, b: _Hypothesis) -> bool:
     """Within 1 deg and 1 cm: the same local minimum."""
     angle = float(np.linalg.norm(so3_log(a.R.T @ b.R)))
     return angle < np.deg2rad(1.0) and float(np.linalg.norm(a.t - b.t)) < 0.01
+
+
+def _readings_cost(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
+    """``2 E`` of the optical factors alone: every factor but the priors and the IMU's."""
+    total = 0.0
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if not (isinstance(f, gtsam.CombinedImuFactor) or type(f).__name__.startswith("Prior")):
+            total += 2.0 * f.error(values)
+    return total
 
 
 def _dead_reckoned(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:

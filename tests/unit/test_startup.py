@@ -107,6 +107,46 @@ def test_a_restart_waits_for_a_window_that_determines_the_state():
     assert np.linalg.norm(init.nav.velocity() - s.v_m_s) < 0.05
 
 
+@pytest.mark.parametrize(
+    "case, t0_s",
+    [
+        # an instantaneous IMU at 100 Hz: the first state's rate is its own sample's
+        # (the graph held the one before it: 1.3 mrad off, NEES ~100)
+        ("flight 100 Hz instantaneous", 3.1),
+        # a snapshot 0.4 m off its 5 cm prior: the noise scale is the readings' own, the
+        # second solve's prior on the first's solution (it was: scale 18, NEES 138)
+        ("flight 1 kHz", 7.16),
+        # 3-4 anchors on two units each: the levelled seed stands where the ML snapshot
+        # is singular (only the 160 deg mirror was left: 1 m off, NEES 1e9)
+        ("sparse walk 200 Hz", 5.7),
+    ],
+)
+def test_a_late_start_hands_over_a_covariance_that_covers_its_error(case, t0_s):
+    """A node that joins in flight: the start-up graph's last state, handed to the
+    filter, is within its covariance (attitude, position, velocity: chi2(9) at 99.9 %) on
+    two seeds, and its noise scale says the readings are as stated."""
+    kw = {
+        "flight 100 Hz instantaneous": ("flight", {"imu_rate_hz": 100.0,
+                                                   "imu_semantics": INSTANTANEOUS}),
+        "flight 1 kHz": ("flight", {}),
+        "sparse walk 200 Hz": ("walk", {"layout": sparse_room(), **INST200}),
+    }[case]  # fmt: skip
+    for seed in (0, 1):
+        sc = simulate(preset(kw[0], "ccd", t0_s + 1.5, **kw[1]), seed)
+        g = GraphInitializer(FusionConfig.from_scenario(sc))
+        init = None
+        for r in (r for r in sc.records if r.t_s >= t0_s):
+            if (init := g.add(r)) is not None:
+                break
+        assert init is not None
+        R, p, v = sc.truth_at(init.t_s)[:3]
+        pose = init.nav.pose()
+        e = np.r_[so3_log(R.T @ pose.rotation().matrix()), R.T @ (pose.translation() - p),
+                  init.nav.velocity() - v]  # fmt: skip
+        assert e @ np.linalg.solve(init.P[:9, :9], e) < 27.9, (seed, e)
+        assert max(init.noise_scales.values()) < 1.5
+
+
 def test_without_imu_the_start_is_the_snapshot_at_rest():
     """No IMU sample in the window: the paper's snapshot starts the filter at rest, with
     the motion sigmas in its covariance."""
