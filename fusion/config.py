@@ -33,6 +33,9 @@ class FusionConfig:
     body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
     anchor_sigma_floor_m: float = 1e-6  # graphs: prior sigma of a perfectly known anchor
+    #: the EKF refines each anchor's position (3 states each, prior anchor_sigma_m) instead
+    #: of widening R by the survey error; O((15 + 3 N)^2) per update: tens of anchors
+    estimate_anchors: bool = False
     gate_probability: float = 0.999  # chi-square innovation gate
     history_s: float = 0.5  # late records within this horizon are fused at their own time
     imu_semantics: str = "interval_average"  # or "instantaneous": what a sample means
@@ -90,6 +93,12 @@ class FusionConfig:
                 raise InputError(f"{name} must be finite and >= 0, got {v!r}")
         if self.sweep_sigma_rad > 0 and not self.refines_stations:
             raise InputError("sweep_sigma_rad > 0 needs the stations refined (station_sigma_*)")
+        if self.estimate_anchors and not (np.isfinite(self.anchor_sigma_m) and self.anchor_sigma_m > 0):
+            raise InputError(
+                f"estimate_anchors needs anchor_sigma_m > 0 (their prior), got {self.anchor_sigma_m!r}"
+            )
+        if self.estimate_anchors and self.ccd_sensor is None and self.psd_camera is None:
+            raise InputError("estimate_anchors: no CCD or PSD sensor has anchors to refine")
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:

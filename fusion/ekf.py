@@ -57,6 +57,14 @@ sigmas about the configured pose; constant (no process noise); a sweep's rows ga
 keeps the stations' estimate and its covariance (their correlation with the rest dropped).
 An iterated update relinearises the body pose only (``H_S`` from the first linearisation).
 
+Anchors (``FusionConfig.estimate_anchors``, with ``anchor_sigma_m > 0``). Each anchor's
+world position is 3 more error states after the stations', from a prior of
+``anchor_sigma_m`` about its surveyed position; constant. A reading's rows gain its
+model's ``H_anchor`` in its anchor's columns, and ``R`` no longer carries the survey error
+(without the states it does: ``sigma^2 H_a H_a^T``). The states turn a survey error, a
+bias per anchor, into something the filter learns, as the smoothers' anchor variables do;
+the cost is ``O((15 + 3 N)^2)`` per update. A restart keeps them as it keeps the stations.
+
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
 sigma too small costs accuracy in proportion, not divergence.
@@ -175,12 +183,15 @@ class FilterState:
     td_s: float = 0.0  # the optical-IMU time offset (the 16th state, when estimated)
     #: the Lighthouse stations' estimates, by id (when refined: their 6 states each)
     stations: dict = field(default_factory=dict)
+    #: the anchors' positions, by id (when refined: their 3 states each)
+    anchors: dict = field(default_factory=dict)
 
     def copy(self) -> FilterState:
         return FilterState(
             self.t_s, self.nav, self.bias, self.P, self.imu.copy(),
             {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
             self.consecutive_rejects, self.t_first_reject_s, self.td_s, dict(self.stations),
+            dict(self.anchors),
         )  # fmt: skip
 
 
@@ -225,14 +236,22 @@ class EkfEstimator:
         #: each refined station's 6 error-state columns, after the others
         self._st_cols = {bs: np.arange(n_nav + 6 * i, n_nav + 6 * i + 6)
                          for i, bs in enumerate(refined)}  # fmt: skip
-        self._n = n_nav + 6 * len(refined)  # error-state dimension
-        #: the stations' estimate and covariance a restart keeps (None: the configured)
-        self._stations_kept: tuple[dict, np.ndarray] | None = None
+        first = n_nav + 6 * len(refined)
+        self._positions = config.layout.positions_by_id()
+        #: each refined anchor's 3 error-state columns (world position), after the stations
+        self._an_cols = {a: np.arange(first + 3 * i, first + 3 * i + 3)
+                         for i, a in enumerate(sorted(self._positions))
+                         if config.estimate_anchors}  # fmt: skip
+        self._n_nav = n_nav
+        self._n = first + 3 * len(self._an_cols)  # error-state dimension
+        #: the stations' and anchors' estimates and their covariance block that a restart
+        #: keeps (None: as configured)
+        self._extras_kept: tuple[dict, dict, np.ndarray] | None = None
         if config.estimate_time_offset:
             self._cols = _POSE_DT_COLS
         else:
             self._cols = _POSE_V_COLS if config.time_offset_s != 0.0 else _POSE_COLS
-        self._zero = np.zeros(self._n)
+        self._zero15 = np.zeros(15)
         self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
@@ -353,12 +372,14 @@ class EkfEstimator:
         system = c.lighthouse
         stations = {} if system is None else {bs: system.stations[bs] for bs in self._st_cols}
         prior = np.array([c.station_sigma_rad] * 3 + [c.station_sigma_m] * 3) ** 2
-        block[k:, k:] = np.diag(np.tile(prior, len(stations)))
-        if self._stations_kept is not None:  # a restart: the stations as refined so far
-            stations, block[k:, k:] = self._stations_kept
+        prior_an = np.full(3 * len(self._an_cols), c.anchor_sigma_m**2)
+        block[k:, k:] = np.diag(np.r_[np.tile(prior, len(stations)), prior_an])
+        anchors = {a: self._positions[a] for a in self._an_cols}
+        if self._extras_kept is not None:  # a restart: stations and anchors as refined so far
+            stations, anchors, block[k:, k:] = self._extras_kept
         P = _embed(np.array(init.P, dtype=float), block)
         self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t, td_s=self._td_s,
-                             stations=stations)  # fmt: skip
+                             stations=stations, anchors=anchors)  # fmt: skip
         self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
         self._t_last = t
         self._diverged: str | None = None  # the cause, once there is evidence
@@ -479,9 +500,10 @@ class EkfEstimator:
         self.counters.resets += 1
         self.counters.restart_causes[cause] += 1
         self._td_s = self.x.td_s
-        if self._st_cols:
-            first = min(c[0] for c in self._st_cols.values())
-            self._stations_kept = (dict(self.x.stations), self.x.P[first:, first:].copy())
+        if self._n > self._n_nav:
+            first = self._n_nav
+            extras = self.x.P[first:, first:].copy()
+            self._extras_kept = (dict(self.x.stations), dict(self.x.anchors), extras)
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
         self._history.clear()
@@ -533,12 +555,21 @@ class EkfEstimator:
             held = min(1.0, gap_s / self._pim.deltaTij())
             F[0:9, 9:15] *= 1.0 - held
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
-        if self._n > 15:  # td: a random walk, the stations constant; neither moved by the IMU
-            walk = c.time_offset_walk_s_sqrt_s
-            q = [walk * walk * self._pim.deltaTij()] if self._td else []
-            q += [0.0] * (self._n - 15 - len(q))
-            F, Q = _embed(F, np.eye(self._n - 15)), _embed(Q, np.diag(q))
-        _, self.x.P = kalman.predict(self._zero, self.x.P, F, Q)  # filterpy: F P F^T + Q
+        P = self.x.P
+        _, P15 = kalman.predict(self._zero15, P[:15, :15], F, Q)  # filterpy: F P F^T + Q
+        if self._n > 15:
+            # td a random walk, stations and anchors constant: none is moved by the IMU, so
+            # with F = diag(F15, I) only the cross-covariance moves, F15 P[15, rest]
+            P = P.copy()
+            P[:15, :15] = P15
+            P[:15, 15:] = F @ P[:15, 15:]
+            P[15:, :15] = P[:15, 15:].T
+            if self._td:
+                walk = c.time_offset_walk_s_sqrt_s
+                P[15, 15] += walk * walk * self._pim.deltaTij()
+            self.x.P = P
+        else:
+            self.x.P = P15
         self.x.nav = nav_j
         self.x.t_s = t_s
         self._pim.resetIntegrationAndSetBias(self.x.bias)
@@ -603,9 +634,12 @@ class EkfEstimator:
         sensor's noise ``scale``. Sets the epoch's accepted mask."""
         R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
         refined = model.kind == "lighthouse" and record.base_station in self._st_cols
+        anchored = bool(self._an_cols) and model.kind != "lighthouse"
         if refined:
             station = self.x.stations[record.base_station]
             rows = model.ekf_rows(record, R1, p1, station)
+        elif anchored:
+            rows = model.ekf_rows(record, R1, p1, anchors=self.x.anchors)
         else:
             rows = model.ekf_rows(record, R1, p1)
         if J is not None:
@@ -616,6 +650,9 @@ class EkfEstimator:
         if refined:
             H_extra = model.station_rows(record, R1, p1, station)
             cols = np.r_[self._cols, self._st_cols[record.base_station]]
+        elif anchored:
+            H_extra, anchor_cols = self._anchor_rows(rows)
+            cols = np.r_[self._cols, anchor_cols]
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -624,6 +661,17 @@ class EkfEstimator:
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, record.t_s)
         self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scale, cols, H_extra)
+
+    def _anchor_rows(self, rows: EkfRows) -> tuple[np.ndarray, np.ndarray]:
+        """``(H_A, cols)``: the rows in the error-state columns of their anchors (each
+        block's ``H_anchor`` in its own anchor's three), and those columns."""
+        ids = list(dict.fromkeys(key[1] for key in rows.keys))
+        where = {a: 3 * j for j, a in enumerate(ids)}
+        H_A = np.zeros((len(rows.z), 3 * len(ids)))
+        for b, key in enumerate(rows.keys):
+            r, j = slice(b * rows.dof, (b + 1) * rows.dof), where[key[1]]
+            H_A[r, j : j + 3] = rows.H_anchor[r]
+        return H_A, np.concatenate([self._an_cols[a] for a in ids])
 
     def _gate_and_update(self, rows: EkfRows, t_s: float, scale: NoiseScale | None,
                          cols: np.ndarray, H_extra: np.ndarray | None) -> np.ndarray:  # fmt: skip
@@ -709,7 +757,7 @@ class EkfEstimator:
         P0 = self.x.P
         dx, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
         for _ in range(1, self.config.iterations_max if iterate else 1):
-            nav, _, td, _ = self._retract(dx)
+            nav, _, td, _, _ = self._retract(dx)
             R1, p1, J = self._reading_pose(nav, td)
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if J is not None:
@@ -727,7 +775,7 @@ class EkfEstimator:
         return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
 
     def _retract(self, dx: np.ndarray):
-        """``(nav, bias, td, stations) = x [+] dx``."""
+        """``(nav, bias, td, stations, anchors) = x [+] dx``."""
         pose = self.x.nav.pose().retract(dx[0:6])
         nav = gtsam.NavState(pose, self.x.nav.velocity() + dx[6:9])
         td = self.x.td_s + dx[15] if self._td else self.x.td_s
@@ -738,12 +786,15 @@ class EkfEstimator:
                 st, d = stations[bs], dx[c]
                 R = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
                 stations[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R)
-        return nav, self.x.bias.retract(dx[9:15]), td, stations
+        anchors = self.x.anchors
+        if self._an_cols:
+            anchors = {a: x + dx[self._an_cols[a]] for a, x in anchors.items()}
+        return nav, self.x.bias.retract(dx[9:15]), td, stations, anchors
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
-        self.x.nav, self.x.bias, self.x.td_s, self.x.stations = self._retract(dx)
+        self.x.nav, self.x.bias, self.x.td_s, self.x.stations, self.x.anchors = self._retract(dx)
 
     @property
     def stations(self) -> dict:
@@ -753,6 +804,15 @@ class EkfEstimator:
             return {}
         return {bs: (self.x.stations[bs], self.x.P[np.ix_(c, c)].copy())
                 for bs, c in self._st_cols.items()}  # fmt: skip
+
+    @property
+    def anchors(self) -> dict:
+        """The refined anchors: id to ``(position (3,), 3x3 covariance)``, world frame, m;
+        empty when they are not refined (``FusionConfig.estimate_anchors``)."""
+        if not self.initialized:
+            return {}
+        return {a: (self.x.anchors[a], self.x.P[np.ix_(c, c)].copy())
+                for a, c in self._an_cols.items()}  # fmt: skip
 
     def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
         st = self.status.get(key)
@@ -834,7 +894,7 @@ class EkfEstimator:
 
 def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:
     """The (15, 15) ``A`` with the block ``extra`` of the states after the 15 (the time
-    offset, the stations) on the diagonal, uncorrelated with the rest."""
+    offset, the stations, the anchors) on the diagonal, uncorrelated with the rest."""
     k = len(extra)
     out = np.zeros((15 + k, 15 + k))
     out[:15, :15] = A

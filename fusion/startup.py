@@ -96,7 +96,7 @@ class GraphInitializer:
     OUTLIER_SIGMA = 8.0  # snapshot: a detection this far off the robust scale is dropped
     AMBIGUITY_CHI2 = 25.0  # the best hypothesis must beat the next by this (x noise scale)
     MAX_HYPOTHESES = 3
-    LM_ITERATIONS = 100
+    LM_ITERATIONS = 300
 
     #: an IMU sample beyond these says the agent moves (a first start then takes the
     #: restart's parameters): rotation rate, and specific force off gravity

@@ -5,7 +5,8 @@ owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
 
 - ``check(record)``: the record against the config (``InputError``, ``UnknownAnchorError``);
 - ``anchor_ids(record)``: the anchors it observes; ``readings(record)``: its scalar readings;
-- ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``;
+- ``ekf_rows(record, R, t)``: the EKF's rows :class:`EkfRows` at body pose ``(R, t)``
+  (a CCD or PSD model takes ``anchors``, the positions as the EKF refines them);
 - ``factors(record, pose_key, anchor_key, accepted, noise_scale, at)``: its GTSAM factors
   (``at``: the body pose of the initial value, for a model whose weight depends on it;
   ``anchor_key(anchor_id) -> key`` of the anchor's variable);
@@ -45,6 +46,9 @@ class EkfRows:
     n_items: int
     #: ``(R, t) -> (h, H)``: the same rows predicted at another pose (iterated update)
     repredict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+    #: (m, 3) each row's derivative by its block's anchor position (world; the anchor is
+    #: ``keys[b][1]``): the rows in the anchor's states, when the EKF refines them
+    H_anchor: np.ndarray | None = None
 
 
 class MeasurementModel:

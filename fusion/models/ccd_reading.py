@@ -222,24 +222,28 @@ class CcdReadingModel(MeasurementModel):
         """The detection's scalar readings: its valid units."""
         return int(det.valid.sum())
 
-    def ekf_rows(self, det: CcdDetection, R: np.ndarray, t: np.ndarray) -> EkfRows:
+    def ekf_rows(self, det: CcdDetection, R: np.ndarray, t: np.ndarray,
+                 anchors: dict | None = None) -> EkfRows:  # fmt: skip
+        """The rows at body pose ``(R, t)``; ``anchors``: the anchors' positions as the
+        EKF refines them (their survey error is then in its state, not in ``R``)."""
         valid = det.valid
         every = bool(valid.all())
         units = self.all_units if every else np.flatnonzero(valid)
-        X = self.positions[det.anchor_id]
+        X = (self.positions if anchors is None else anchors)[det.anchor_id]
 
         def repredict(R, t):
             z_hat, H, _, _ = predict_stack(self.stack, units, R, t, self.R_bs, self.t_bs, X)
             return z_hat, H
 
         z_hat, H, H_anchor, front = predict_stack(self.stack, units, R, t, self.R_bs, self.t_bs, X)
-        Rm = anchor_covariance(H_anchor, self.anchor_sigma_m)
+        Rm = anchor_covariance(H_anchor, 0.0 if anchors is not None else self.anchor_sigma_m)
         Rm.flat[:: units.size + 1] += det.sigma_m**2
         z = det.readings_m if every else det.readings_m[units]
         key = (self.kind, det.anchor_id)
         return EkfRows(
-            z, z_hat, H, Rm, front, [key] * units.size, 1, units, det.readings_m.size, repredict
-        )
+            z, z_hat, H, Rm, front, [key] * units.size, 1, units, det.readings_m.size,
+            repredict, H_anchor,
+        )  # fmt: skip
 
     def factors(
         self,

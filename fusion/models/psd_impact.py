@@ -125,23 +125,28 @@ class PsdImpactModel(MeasurementModel):
         """The window's scalar readings: two per emitter's impact point."""
         return 2 * len(obs.emitter_ids)
 
-    def ekf_rows(self, obs: PsdObservation, R: np.ndarray, t: np.ndarray) -> EkfRows:
+    def ekf_rows(self, obs: PsdObservation, R: np.ndarray, t: np.ndarray,
+                 anchors: dict | None = None) -> EkfRows:  # fmt: skip
+        """The rows at body pose ``(R, t)``; ``anchors``: the emitters' positions as the
+        EKF refines them (their survey error is then in its state, not in ``R``)."""
         ids = self.anchor_ids(obs)
-        X = np.array([self.positions[i] for i in ids]).reshape(-1, 3)
+        where = self.positions if anchors is None else anchors
+        X = np.array([where[i] for i in ids]).reshape(-1, 3)
 
         def repredict(R, t):
             z_hat, H, _, _ = predict_stack(self.camera, R, t, self.R_bs, self.t_bs, X)
             return z_hat, H
 
         z_hat, H, H_anchor, front = predict_stack(self.camera, R, t, self.R_bs, self.t_bs, X)
-        Rm = anchor_covariance(H_anchor, self.anchor_sigma_m)
+        Rm = anchor_covariance(H_anchor, 0.0 if anchors is not None else self.anchor_sigma_m)
         for j in range(len(ids)):
             Rm[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] += obs.covariances_m2[j]
         keys = [(self.kind, i) for i in ids]
         n = len(ids)
         return EkfRows(
-            obs.impacts_m.ravel(), z_hat, H, Rm, front, keys, 2, np.arange(n), n, repredict
-        )
+            obs.impacts_m.ravel(), z_hat, H, Rm, front, keys, 2, np.arange(n), n, repredict,
+            H_anchor,
+        )  # fmt: skip
 
     def factors(
         self,
