@@ -93,10 +93,9 @@ class FusionConfig:
                 raise InputError(f"{name} must be finite and >= 0, got {v!r}")
         if self.sweep_sigma_rad > 0 and not self.refines_stations:
             raise InputError("sweep_sigma_rad > 0 needs the stations refined (station_sigma_*)")
-        if self.estimate_anchors and not (np.isfinite(self.anchor_sigma_m) and self.anchor_sigma_m > 0):
-            raise InputError(
-                f"estimate_anchors needs anchor_sigma_m > 0 (their prior), got {self.anchor_sigma_m!r}"
-            )
+        sigma = self.anchor_sigma_m
+        if self.estimate_anchors and not (np.isfinite(sigma) and sigma > 0):
+            raise InputError(f"estimate_anchors needs anchor_sigma_m > 0 (a prior), got {sigma!r}")
         if self.estimate_anchors and self.ccd_sensor is None and self.psd_camera is None:
             raise InputError("estimate_anchors: no CCD or PSD sensor has anchors to refine")
 

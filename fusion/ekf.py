@@ -665,6 +665,7 @@ class EkfEstimator:
     def _anchor_rows(self, rows: EkfRows) -> tuple[np.ndarray, np.ndarray]:
         """``(H_A, cols)``: the rows in the error-state columns of their anchors (each
         block's ``H_anchor`` in its own anchor's three), and those columns."""
+        assert rows.H_anchor is not None, "a CCD or PSD model gives H_anchor"
         ids = list(dict.fromkeys(key[1] for key in rows.keys))
         where = {a: 3 * j for j, a in enumerate(ids)}
         H_A = np.zeros((len(rows.z), 3 * len(ids)))

@@ -14,6 +14,7 @@ from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.numerical import numerical_jacobian
 from lumenpose.sensors import faults
+from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_exp, so3_log
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
 from lumenpose.sensors.layouts import ceiling_grid
@@ -150,3 +151,38 @@ def test_the_time_offset_jacobian_is_the_numerical_derivative(flight_clock_5ms):
     Jn = numerical_jacobian(tangent, np.zeros(10), 1e-7)
     assert J.shape == (6, 10)
     assert np.allclose(J, Jn, atol=1e-8 * np.abs(Jn).max())
+
+
+def test_the_anchor_states_learn_a_2_mm_survey_error():
+    """Every anchor 2 mm (per coordinate, the stated sigma) off its surveyed position: the
+    EKF that widens ``R`` by the survey error takes a constant bias per anchor as white
+    noise (over 1 mm, NEES over 12); with the anchor states it learns them (under 0.6 mm,
+    NEES within its 95 % range), the anchors to under half their survey error, each
+    within its covariance."""
+    cfg = preset(
+        "flight", "ccd", 10.0, imu_rate_hz=200.0, imu_semantics=INSTANTANEOUS,
+        anchor_error_m=2e-3,
+    )  # fmt: skip
+    sc = simulate(cfg, seed=1)
+    widened = FusionConfig.from_scenario(sc, anchor_sigma_m=2e-3)
+    plain = ate(EkfEstimator(widened).run(sc.records), sc.truth_at, 4.0, 9.9)
+    assert plain.pos_rmse_m > 1e-3 and plain.nees_mean > 12.0
+    ekf = EkfEstimator(replace(widened, estimate_anchors=True))
+    acc = ate(ekf.run(sc.records), sc.truth_at, 4.0, 9.9)
+    assert ekf.counters.resets == 0
+    assert acc.pos_rmse_m < 0.6e-3 and 3.0 < acc.nees_mean < 9.0
+    surveyed, true = sc.layout.positions_by_id(), sc.true_layout.positions_by_id()
+    seen = [a for a, (x, _) in ekf.anchors.items() if np.any(x != surveyed[a])]
+    assert len(seen) >= 20
+    err = np.array([np.linalg.norm(ekf.anchors[a][0] - true[a]) for a in seen])
+    was = np.array([np.linalg.norm(surveyed[a] - true[a]) for a in seen])
+    assert err.mean() < 0.5 * was.mean()
+    nees = [(ekf.anchors[a][0] - true[a]) @ np.linalg.solve(ekf.anchors[a][1],
+            ekf.anchors[a][0] - true[a]) for a in seen]  # fmt: skip
+    assert np.mean(nees) < 3.0 * 1.5
+
+
+def test_anchor_states_need_a_survey_sigma():
+    sc = simulate(preset("hover", "ccd", 0.2), seed=1)
+    with pytest.raises(InputError, match="anchor_sigma_m > 0"):
+        FusionConfig.from_scenario(sc, estimate_anchors=True)
