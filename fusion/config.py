@@ -61,6 +61,7 @@ class FusionConfig:
     time_offset_walk_s_sqrt_s: float = 1e-5  # ... and its random walk
     adapt_noise: bool = True  # each sensor's noise scale follows its innovations
     noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
+    noise_scale_per_anchor: bool = False  # a scale per (sensor, anchor), not per sensor
     noise_scale_max: float = 1e6  # of the variance: a sigma up to 1000x the stated one
     lost_sigma_m: float = 0.1  # prior position sigma at an update above which: re-start
     restart_window_s: float = 0.03  # a restart's first window (the agent may be moving)

@@ -67,7 +67,11 @@ the cost is ``O((15 + 3 N)^2)`` per update. A restart keeps them as it keeps the
 
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
-sigma too small costs accuracy in proportion, not divergence.
+sigma too small costs accuracy in proportion, not divergence. With
+``FusionConfig.noise_scale_per_anchor`` each (sensor, anchor) has its own, from its own
+blocks (a quarter of ``noise_window``: it sees a share of them), seeded by the sensor's
+start-up scale: one dim or reflected anchor is then weighted down alone. The sensor's
+scale is then the median of its anchors' (the bound test below acts on it).
 
 Restarts, only on evidence that persists and never in the ``restart_holdoff_s`` after a
 (re)start: a run of at least ``reset_after_rejects`` gate rejects lasting ``divergence_s``
@@ -176,7 +180,8 @@ class FilterState:
     bias: gtsam.imuBias.ConstantBias
     P: np.ndarray
     imu: ImuCursor
-    scales: dict[str, NoiseScale]  # per sensor kind (:mod:`lumenpose.fusion.adaptive`)
+    #: per sensor kind (:mod:`lumenpose.fusion.adaptive`), and per (kind, anchor) id
+    scales: dict[str | tuple[str, int], NoiseScale]
     t_started_s: float  # the (re)start's time: no divergence is declared in its hold-off
     consecutive_rejects: int = 0
     t_first_reject_s: float = math.inf  # the run of rejects began here
@@ -389,9 +394,9 @@ class EkfEstimator:
         if self._on_epoch is not None and not self._replaying:
             self._on_epoch((None, len(self.traj) - 1))
 
-    def _new_scale(self, model, value: float) -> NoiseScale:
+    def _new_scale(self, model, value: float, window: int | None = None) -> NoiseScale:
         c = self.config
-        scale = NoiseScale(model.dof, c.noise_window, lambda_max=c.noise_scale_max)
+        scale = NoiseScale(model.dof, window or c.noise_window, lambda_max=c.noise_scale_max)
         if c.adapt_noise:
             scale.value = min(max(1.0, value), c.noise_scale_max)
         return scale
@@ -406,8 +411,38 @@ class EkfEstimator:
 
     @property
     def noise_scales(self) -> dict[str, float]:
-        """Each sensor kind's current noise scale (``R_eff = scale * R``)."""
-        return {k: v.value for k, v in self.x.scales.items()} if self.initialized else {}
+        """Each sensor kind's current noise scale (``R_eff = scale * R``; with a scale per
+        anchor, the median of its anchors')."""
+        if not self.initialized:
+            return {}
+        return {m.kind: self._sensor_scale(m.kind) for m in self._models.values()}
+
+    @property
+    def anchor_noise_scales(self) -> dict[tuple[str, int], float]:
+        """``(sensor, anchor) -> scale``, with ``FusionConfig.noise_scale_per_anchor``."""
+        if not self.initialized:
+            return {}
+        return {k: v.value for k, v in self.x.scales.items() if isinstance(k, tuple)}
+
+    def _sensor_scale(self, kind: str) -> float:
+        scales = self.x.scales
+        if self.config.noise_scale_per_anchor:
+            own = [v.value for k, v in scales.items() if isinstance(k, tuple) and k[0] == kind]
+            if own:
+                return float(np.median(own))
+        return scales[kind].value
+
+    def _block_scales(self, model, keys: list) -> list[NoiseScale]:
+        """Each block's noise scale: its sensor's, or (``noise_scale_per_anchor``) its
+        anchor's, which starts at its sensor's start-up scale the first time it is seen."""
+        scales = self.x.scales
+        if not self.config.noise_scale_per_anchor:
+            return [scales[model.kind]] * len(keys)
+        for key in keys:
+            if key not in scales:
+                w = self.config.noise_window // 4  # an anchor has a share of the blocks
+                scales[key] = self._new_scale(model, scales[model.kind].value, w)
+        return [scales[key] for key in keys]
 
     # -- validation ----------------------------------------------------------------------
     def _check_range(self, s: ImuSample) -> None:
@@ -484,7 +519,7 @@ class EkfEstimator:
         model = self._models[type(record)]
         if not self._replaying:
             self.counters.optical[model.kind] += 1
-        self._update(model, record, self.x.scales.get(model.kind))
+        self._update(model, record)
         self._pim.resetIntegrationAndSetBias(self.x.bias)  # empty, with the updated bias
         if self._diverged:  # in a replay too: the rest of it starts the new filter
             self._restart(self._diverged)
@@ -628,10 +663,10 @@ class EkfEstimator:
         var_pos = (0.5 * td_s * td_s * imu.accel_noise_m_s2_rthz) ** 2 / dt
         return np.diag([var_rot] * 3 + [var_pos] * 3)
 
-    def _update(self, model, record, scale: NoiseScale | None) -> None:
+    def _update(self, model, record) -> None:
         """The record's rows (its model's :meth:`ekf_rows`, at the reading's pose): each
-        block gated on its own, the blocks that pass in one Joseph update, ``R`` times the
-        sensor's noise ``scale``. Sets the epoch's accepted mask."""
+        block gated on its own, the blocks that pass in one Joseph update, each block's
+        ``R`` times its noise scale. Sets the epoch's accepted mask."""
         R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
         refined = model.kind == "lighthouse" and record.base_station in self._st_cols
         anchored = bool(self._an_cols) and model.kind != "lighthouse"
@@ -660,7 +695,8 @@ class EkfEstimator:
             if not usable:  # behind the sensor, or not finite
                 self.counters.behind_sensor += 1
                 self._status(key, False, np.nan, np.inf, record.t_s)
-        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scale, cols, H_extra)
+        scales = self._block_scales(model, rows.keys)
+        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra)
 
     def _anchor_rows(self, rows: EkfRows) -> tuple[np.ndarray, np.ndarray]:
         """``(H_A, cols)``: the rows in the error-state columns of their anchors (each
@@ -674,22 +710,27 @@ class EkfEstimator:
             H_A[r, j : j + 3] = rows.H_anchor[r]
         return H_A, np.concatenate([self._an_cols[a] for a in ids])
 
-    def _gate_and_update(self, rows: EkfRows, t_s: float, scale: NoiseScale | None,
+    def _gate_and_update(self, rows: EkfRows, t_s: float, scales: list[NoiseScale],
                          cols: np.ndarray, H_extra: np.ndarray | None) -> np.ndarray:  # fmt: skip
         """Gate, then update; returns which blocks were accepted.
 
         Gate: each block of ``dof`` rows on its own, ``y^T S^-1 y <= chi2(dof, p)`` with
-        its marginal ``S = H P H^T + lambda R`` (``lambda``: the sensor's noise scale,
-        which every block's NIS then updates); rejects are counted, and a run of them
-        lasting ``divergence_s`` after the start's hold-off declares divergence. Update:
-        the blocks that pass, in one Joseph form
+        its marginal ``S = H P H^T + lambda R`` (``lambda``: the block's noise scale, its
+        sensor's or its anchor's, which its NIS then updates); rejects are counted, and a
+        run of them lasting ``divergence_s`` after the start's hold-off declares
+        divergence. Update: the blocks that pass, in one Joseph form
         (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
         columns ``cols``: optical readings measure the pose, and the time offset; with
-        ``H_extra``, the rows in a refined station's columns, after them)."""
+        ``H_extra``, the rows in a refined station's or in the anchors' columns, after
+        them)."""
         dof = rows.dof
         y = rows.z - rows.h
-        lam = 1.0 if scale is None else scale.value
-        Rm = rows.R if lam == 1.0 else lam * rows.R
+        one = scales[0] if all(s is scales[0] for s in scales) else None  # a sensor's
+        if one is not None:
+            Rm = rows.R if one.value == 1.0 else one.value * rows.R
+        else:  # blocks of different anchors: D R D, D = diag(sqrt(lambda)) per row
+            d = np.sqrt(np.repeat([s.value for s in scales], dof))
+            Rm = rows.R * np.outer(d, d)
         H = rows.H if H_extra is None else np.hstack([rows.H, H_extra])
         nis = update.block_nis(self.x.P, H, cols, y, Rm, dof)
         ratios = nis / self._gate[dof]
@@ -720,12 +761,18 @@ class EkfEstimator:
             persisted = t_s - x.t_first_reject_s >= c.divergence_s
             if persisted and t_s - x.t_started_s >= c.restart_holdoff_s:
                 self._diverged = "diverged"
-        if scale is not None and self.config.adapt_noise:
-            scale.observe(nis[rows.usable].tolist())
+        if self.config.adapt_noise:
+            if one is not None:
+                one.observe(nis[rows.usable].tolist())
+            else:
+                for scale in dict.fromkeys(scales):  # each scale once, its blocks' NIS
+                    mine = rows.usable & np.array([s is scale for s in scales])
+                    scale.observe(nis[mine].tolist())
             # a scale at its bound: no noise level explains these innovations, the state
             # is wrong (a confident start on a wrong hypothesis grows it there in ~1 s,
-            # while the readings it still accepts keep the run of rejects short)
-            at_bound = scale.value >= self.config.noise_scale_max
+            # while the readings it still accepts keep the run of rejects short); with a
+            # scale per anchor, the sensor's median (one anchor's readings can be wrong)
+            at_bound = self._sensor_scale(rows.keys[0][0]) >= self.config.noise_scale_max
             if at_bound and t_s - x.t_started_s >= self.config.restart_holdoff_s:
                 self._diverged = "unexplained"
         n_ok = int(np.count_nonzero(ok))

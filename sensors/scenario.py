@@ -50,6 +50,9 @@ class CcdSchedule:
     sigma_m: float = 1e-6  # reading noise, 1-sigma, as stated in each detection
     dead_units: tuple[int, ...] = ()  # 0-based units that never read
     true_sigma_factor: float = 1.0  # the readings' true noise / the stated sigma_m
+    #: ``(anchor id, factor)``: anchors whose readings are this much noisier still (a
+    #: dim or far LED, a reflection)
+    noisy_anchors: tuple[tuple[int, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,7 @@ def ccd_detections(
     """``layout``: where the anchors truly are; ``mrng``: the mismatch's stream (pose jitter)."""
     sch = config.ccd
     order = list(layout.ids) if sch.order is None else list(sch.order)
+    noisier = dict(sch.noisy_anchors)
     out = []
     n_slots = int(config.duration_s / sch.slot_s)
     for k in range(n_slots):
@@ -159,7 +163,8 @@ def ccd_detections(
         valid[list(sch.dead_units)] = False
         if not valid.any():
             continue
-        noisy = r + rng.normal(0.0, sch.sigma_m * sch.true_sigma_factor, r.shape)
+        true_sigma = sch.sigma_m * sch.true_sigma_factor * noisier.get(aid, 1.0)
+        noisy = r + rng.normal(0.0, true_sigma, r.shape)
         noisy = np.array(
             [u.quantise(np.array([x]))[0] for u, x in zip(sensor.units, noisy, strict=True)]
         )

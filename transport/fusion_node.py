@@ -479,7 +479,7 @@ class FusionNode:
         ekf = a.ekf
         fused = ekf.counters.readings_fused - a.start_seen[1]
         bound = ekf.config.noise_scale_max
-        explained = all(sc.value < bound for sc in ekf.x.scales.values())
+        explained = all(v < bound for v in ekf.noise_scales.values())
         return fused >= CONSISTENT_READINGS and ekf.x.consecutive_rejects == 0 and explained
 
     def _restart_agent(self, a: Agent) -> None:

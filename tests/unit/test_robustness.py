@@ -182,6 +182,30 @@ def test_the_anchor_states_learn_a_2_mm_survey_error():
     assert np.mean(nees) < 3.0 * 1.5
 
 
+def test_a_noise_scale_per_anchor_finds_the_noisy_ones():
+    """Four of the 36 anchors read with 10x the stated sigma (100x the variance): one
+    scale for the sensor follows the median anchor, so the four are over-weighted and the
+    gate throws out their readings (188 rejects); a scale per anchor finds each of them
+    (38-104) and the others near 1, and the track is better and consistent."""
+    noisy = ((1, 10.0), (10, 10.0), (19, 10.0), (28, 10.0))
+    cfg = preset(
+        "flight", "ccd", 12.0, imu_rate_hz=200.0, imu_semantics=INSTANTANEOUS,
+        ccd=CcdSchedule(noisy_anchors=noisy),
+    )  # fmt: skip
+    sc = simulate(cfg, seed=1)
+    one = EkfEstimator(FusionConfig.from_scenario(sc))
+    acc_one = ate(one.run(sc.records), sc.truth_at, 4.0, 11.9)
+    per = EkfEstimator(FusionConfig.from_scenario(sc, noise_scale_per_anchor=True))
+    acc = ate(per.run(sc.records), sc.truth_at, 4.0, 11.9)
+    assert per.counters.resets == 0
+    assert acc.pos_rmse_m < 0.85 * acc_one.pos_rmse_m and acc.nees_mean < 6.0
+    assert per.counters.gate_rejects < 0.3 * one.counters.gate_rejects
+    scales = per.anchor_noise_scales
+    bad = [scales[("ccd", a)] for a, _ in noisy]
+    others = np.median([v for (_, a), v in scales.items() if a not in dict(noisy)])
+    assert min(bad) > 20.0 and min(bad) > 5.0 * others
+
+
 def test_anchor_states_need_a_survey_sigma():
     sc = simulate(preset("hover", "ccd", 0.2), seed=1)
     with pytest.raises(InputError, match="anchor_sigma_m > 0"):
