@@ -80,10 +80,23 @@ def robustness(d: dict) -> str:
     head = ["cell", "detections/s", "EKF restarts", "EKF mm", "EKF / filtering bound",
             "EKF NEES", "EKF max / RMSE", "fixed-lag mm", "batch mm", "batch / CRB",
             "outage s", "data gap s"]  # fmt: skip
-    return (
+    out = (
         f"## robustness ({d['written']}, {d['duration_s']:g} s, after {d['t_min_s']:g} s)\n\n"
         "Position RMSE; the bounds are the matched scenario's.\n\n" + _table(head, rows)
     )
+    starts = d.get("startups") or []
+    if starts:
+        srows = [[s["cell"], s["starts"], s["nees9_mean"], "{:.1f}-{:.1f}".format(*s["nees9_band"]),
+                  s["nees9_max"], s["pos_err_max_mm"], s["delay_median_s"], s["delay_max_s"]]
+                 for s in starts]  # fmt: skip
+        shead = ["start-up, joined late", "starts", "NEES (9 dof) mean", "95 % band",
+                 "NEES max", "position error max mm", "delay median s", "delay max s"]  # fmt: skip
+        out += (
+            "\n\nThe state the start-up graph hands to the filter, joining at 0, 3.1, 5.7, "
+            "8.3 and 10.1 s on three seeds: attitude, position and velocity against the "
+            "truth.\n\n" + _table(shead, srows)
+        )
+    return out
 
 
 def fusion_speed(d: dict) -> str:

@@ -15,6 +15,9 @@ Per cell and estimator (EKF, fixed-lag, batch): position RMSE after the 4 s ramp
 ratio to the bound (EKF: the filtering bound; smoothers: the CRB, both of the matched
 scenario), the mean pose NEES, EKF restarts, the longest pose outage against the longest
 gap in the optical data, and the largest position error after 4 s against the RMSE.
+Then the start-up table: the start-up graph joining each of a few cells (and the PSD and
+Lighthouse flights) at five times on three seeds, the NEES of the state it hands to the
+filter against its 95 % band, the largest position error, the delay after the join.
 Results: benchmarks/results/robustness.json.
 """
 
@@ -25,6 +28,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from scipy.stats import chi2
 
 try:
     from benchmarks._common import fmt_table, write_results
@@ -35,6 +39,8 @@ from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import bound_rms, cramer_rao, filtering_bound, pose_errors
 from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
+from lumenpose.fusion.startup import GraphInitializer
+from lumenpose.sensors.frames import so3_log
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
 from lumenpose.sensors.layouts import ceiling_grid, sparse_room
 from lumenpose.sensors.records import ImuSample
@@ -58,6 +64,7 @@ DATASHEET = ImuErrors(
 GRID = {"layout": ceiling_grid(0.5, 7.0, 4.0, (-1.0, -1.0)), "ccd": CcdSchedule(slot_s=1e-3)}
 SPARSE = {"layout": sparse_room()}
 INST200 = {"imu_rate_hz": 200.0, "imu_semantics": INSTANTANEOUS}
+NOISY4 = ((1, 10.0), (10, 10.0), (19, 10.0), (28, 10.0))  # 4 of 36 anchors at 10x sigma
 
 
 def _motion(name: str, duration: float, **kw) -> ScenarioConfig:
@@ -88,6 +95,20 @@ CELLS: dict[str, tuple] = {
         "flight", {**INST200, **GRID, "ccd": CcdSchedule(slot_s=1e-3, true_sigma_factor=30.0)}
     ),
     "paper flight 200 anchors 2 mm": ("flight", {**INST200, "anchor_error_m": 2e-3}),
+    "paper flight 200 anchors 2 mm, stated": (
+        "flight", {**INST200, "anchor_error_m": 2e-3}, {"anchor_sigma_m": 2e-3}
+    ),
+    "paper flight 200 anchors 2 mm, anchor states": (
+        "flight", {**INST200, "anchor_error_m": 2e-3},
+        {"anchor_sigma_m": 2e-3, "estimate_anchors": True},
+    ),
+    "paper flight 200 4 noisy anchors": (
+        "flight", {**INST200, "ccd": CcdSchedule(noisy_anchors=NOISY4)}
+    ),
+    "paper flight 200 4 noisy anchors, scale per anchor": (
+        "flight", {**INST200, "ccd": CcdSchedule(noisy_anchors=NOISY4)},
+        {"noise_scale_per_anchor": True},
+    ),
     "paper flight 200 clock 5 ms": ("flight", {**INST200, "clock_offset_s": 5e-3}),
     "paper flight 200 clock 5 ms, td state": (
         "flight", {**INST200, "clock_offset_s": 5e-3}, {"estimate_time_offset": True}
@@ -143,7 +164,7 @@ def run_cell(name: str, duration: float, seed: int = 1, smoothers: bool = True) 
         clock_offset_s=0.0,
         pose_jitter_m=0.0,
         pose_jitter_rad=0.0,
-        ccd=replace(sc_cfg.ccd, true_sigma_factor=1.0),
+        ccd=replace(sc_cfg.ccd, true_sigma_factor=1.0, noisy_anchors=()),
     )
     t0 = time.perf_counter()
     ekf = EkfEstimator(cfg)
@@ -179,6 +200,54 @@ def run_cell(name: str, duration: float, seed: int = 1, smoothers: bool = True) 
     }
 
 
+#: the start-up table: cells joined late, and the PSD and Lighthouse flights
+STARTUP_CELLS = (
+    "paper flight 1k", "paper flight 100 inst", "paper flight 200 datasheet",
+    "grid aggressive 200 inst", "grid flight 200 sigma x30", "sparse walk 200 inst",
+    "psd flight", "lighthouse flight",
+)  # fmt: skip
+JOIN_S = (0.0, 3.1, 5.7, 8.3, 10.1)  # when the estimator joins the flight
+
+
+def run_startups(name: str, seeds=(0, 1, 2)) -> dict:
+    """The start-up graph joining the flight at each of ``JOIN_S`` on each seed: the NEES of
+    the state it hands over (attitude, position, velocity: 9 dof) against the truth, its
+    position error, and how long after the join it starts."""
+    if name in CELLS:
+        motion, kw, *fusion = CELLS[name]
+        sc_cfg = _motion(motion, JOIN_S[-1] + 1.5, **kw)
+        over = {**_stated(name, sc_cfg), **(fusion[0] if fusion else {})}
+    else:
+        sc_cfg, over = preset("flight", name.split()[0], JOIN_S[-1] + 1.5), {}
+    nees, err, delay, failed = [], [], [], 0
+    for seed in seeds:
+        sc = simulate_scenario(sc_cfg, seed)
+        cfg = FusionConfig.from_scenario(sc, **over)
+        for t_join in JOIN_S:
+            g, init = GraphInitializer(cfg), None
+            for r in (r for r in sc.records if r.t_s >= t_join):
+                if (init := g.add(r)) is not None:
+                    break
+            if init is None:
+                failed += 1
+                continue
+            R, p, v = sc.truth_at(init.t_s)[:3]
+            pose = init.nav.pose()
+            e = np.r_[so3_log(R.T @ pose.rotation().matrix()), R.T @ (pose.translation() - p),
+                      init.nav.velocity() - v]  # fmt: skip
+            nees.append(float(e @ np.linalg.solve(init.P[:9, :9], e)))
+            err.append(float(np.linalg.norm(e[3:6])) * 1e3)
+            delay.append(init.t_s - t_join)
+    n = len(nees)
+    lo, hi = (chi2.ppf(q, 9 * n) / n for q in (0.025, 0.975))
+    return {
+        "cell": name, "starts": n, "no_start": failed, "nees9_mean": float(np.mean(nees)),
+        "nees9_band": [float(lo), float(hi)], "nees9_max": float(np.max(nees)),
+        "pos_err_max_mm": float(np.max(err)), "delay_median_s": float(np.median(delay)),
+        "delay_max_s": float(np.max(delay)),
+    }  # fmt: skip
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
@@ -186,7 +255,20 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", nargs="*", choices=list(CELLS), default=list(CELLS))
     ap.add_argument("--no-smoothers", action="store_true", help="the EKF only")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--startups", nargs="*", choices=STARTUP_CELLS, default=list(STARTUP_CELLS))
     args = ap.parse_args(argv)
+    starts = []
+    for name in args.startups:
+        t0 = time.perf_counter()
+        starts.append(run_startups(name))
+        print(f"start-up {name}: {starts[-1]} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    shead = ["start-up cell", "starts", "NEES9 mean", "95 % band", "NEES9 max", "pos err max mm"]
+    shead += ["delay median s", "delay max s"]
+    srows = [[s["cell"], s["starts"], s["nees9_mean"], "{:.1f}-{:.1f}".format(*s["nees9_band"]),
+              s["nees9_max"], s["pos_err_max_mm"], s["delay_median_s"], s["delay_max_s"]]
+             for s in starts]  # fmt: skip
+    if starts:
+        print(fmt_table(shead, srows), "\n", flush=True)
     head = ["cell", "det/s", "gap s", "restarts", "estimator", "RMSE mm", "/bound", "NEES"]
     head += ["outage s", "max/RMSE"]
     cells: list[dict] = []
@@ -206,7 +288,7 @@ def main(argv=None) -> int:
         if not args.no_write:
             doc = {"duration_s": args.duration, "seed": args.seed, "t_min_s": T_MIN}
             doc["smoothers"] = not args.no_smoothers
-            write_results("robustness", {**doc, "cells": cells})
+            write_results("robustness", {**doc, "startups": starts, "cells": cells})
     return 0
 
 
