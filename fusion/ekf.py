@@ -77,7 +77,8 @@ Restarts, only on evidence that persists and never in the ``restart_holdoff_s`` 
 (re)start: a run of at least ``reset_after_rejects`` gate rejects lasting ``divergence_s``
 (diverged), a noise scale driven to its bound ``noise_scale_max`` (unexplained: no noise
 level explains the innovations, the state is wrong), or a prior wider than
-``lost_sigma_m`` at an update (lost, after a long blackout). The filter starts again from
+``lost_sigma_m`` at an update (lost, after a long blackout), or a state that is no longer
+finite (non-finite: an update on a prior metres wide). The filter starts again from
 a start-up graph (:mod:`lumenpose.fusion.startup`), counted in ``counters.resets`` and by
 cause in ``counters.restart_causes``.
 
@@ -155,7 +156,8 @@ class EkfCounters:
     duplicates: int = 0
     out_of_range: int = 0  # IMU samples beyond the IMU's measurement range, refused
     resets: int = 0  # re-starts, each counted with its cause in ``restart_causes``
-    restart_causes: Counter = field(default_factory=Counter)  # diverged, unexplained, lost
+    #: diverged, unexplained, lost, non-finite
+    restart_causes: Counter = field(default_factory=Counter)
 
     @property
     def ccd(self) -> int:
@@ -521,6 +523,8 @@ class EkfEstimator:
             self.counters.optical[model.kind] += 1
         self._update(model, record)
         self._pim.resetIntegrationAndSetBias(self.x.bias)  # empty, with the updated bias
+        if not self._finite():
+            self._diverged = "non-finite"  # nothing after it could be trusted, or noticed
         if self._diverged:  # in a replay too: the rest of it starts the new filter
             self._restart(self._diverged)
             return
@@ -808,6 +812,8 @@ class EkfEstimator:
             nav, _, td, _, _ = self._retract(dx)
             R1, p1, J = self._reading_pose(nav, td)
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
+            if not (np.isfinite(h).all() and np.isfinite(H).all()):
+                break  # a reading the iterate cannot predict (behind, a plane missed)
             if J is not None:
                 H = H @ J
             h = h - H @ dx[self._cols]  # the prediction at the prior mean, linearised at dx
@@ -816,6 +822,12 @@ class EkfEstimator:
             if np.abs(step[0:6]).max() < 1e-7:
                 break
         return dx
+
+    def _finite(self) -> bool:
+        """The state and its covariance are finite (a NaN compares false with every
+        threshold: it would pass every test after it, forever)."""
+        t = self.x.nav.pose().translation()
+        return math.isfinite(self.x.P.trace() + t[0] + t[1] + t[2] + self.x.nav.velocity()[0])
 
     def _pos_sigma_m(self) -> float:
         """The prior's largest position sigma (body axes), m."""

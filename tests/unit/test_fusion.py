@@ -145,6 +145,46 @@ def test_gate_rejects_found_in_replays_restart_the_filter_as_in_time_order(fligh
     assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
 
 
+def test_a_state_that_is_no_longer_finite_restarts_the_filter(flight_ccd):
+    """A NaN compares false with every threshold, so a filter whose state went non-finite
+    (seen on a hand-held Lighthouse log, from an iterated update) would pass every test
+    after it and publish NaN forever. It restarts instead, counted as "non-finite", and
+    every epoch it records is finite."""
+    sc, cfg, _ = flight_ccd
+    ekf = EkfEstimator(cfg)
+    for r in sc.records:
+        ekf.process(r)
+        if r.t_s > 3.0 and ekf.initialized and not isinstance(r, ImuSample):
+            break
+    ekf.x.P = np.full_like(ekf.x.P, np.nan)  # as a numerical failure would leave it
+    tr = ekf.run([r for r in sc.records if r.t_s > ekf.x.t_s])
+    assert ekf.counters.restart_causes["non-finite"] == 1
+    assert np.isfinite(ekf.trajectory().positions).all() and len(tr) > 100
+    assert ate(tr, sc.truth_at, 4.5).pos_rmse_m < 1e-3
+
+
+def test_an_iterate_that_cannot_be_predicted_keeps_the_last_step(flight_ccd):
+    """The iterated update relinearises at each iterate; where a reading cannot be
+    predicted there (behind the sensor, a light plane missed: NaN rows) it keeps the last
+    finite step instead of updating with NaN."""
+    sc, cfg, _ = flight_ccd
+    ekf = EkfEstimator(replace(cfg, iterate_above_m=0.0))  # every update iterates
+    for r in sc.records:
+        ekf.process(r)
+        if r.t_s > 1.0 and ekf.initialized and not isinstance(r, ImuSample):
+            break
+    det = next(r for r in sc.records if isinstance(r, CcdDetection) and r.t_s > ekf.x.t_s)
+    model = ekf._models[CcdDetection]
+    pose = ekf.x.nav.pose()
+    rows = model.ekf_rows(det, pose.rotation().matrix(), pose.translation())
+    first = rows.repredict
+    rows.repredict = lambda R, t: tuple(np.full_like(a, np.nan) for a in first(R, t))
+    P0 = ekf.x.P
+    dx = ekf._joseph_iterated(rows, None, rows.R, ekf._cols)
+    assert np.isfinite(dx).all() and np.isfinite(ekf.x.P).all()
+    assert ekf.x.P.trace() < P0.trace()  # the first step's update, kept
+
+
 def test_a_replay_needing_records_no_longer_kept_is_refused():
     """Records are kept back to the oldest checkpoint, at most 10 x ``history_s``: after an
     optical blackout longer than that, a late record whose replay would start before the
