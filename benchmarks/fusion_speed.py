@@ -80,7 +80,7 @@ def ekf_operations(sc, n_imu: int = 20000) -> dict:
         t1 = time.perf_counter()
         before = ekf2.counters.readings_fused + ekf2.counters.gate_rejects
         model = ekf2._models[type(r)]
-        ekf2._update(model, r, ekf2.x.scales.get(model.kind))
+        ekf2._update(model, r)
         t2 = time.perf_counter()
         t_prop += t1 - t0
         t_upd += t2 - t1

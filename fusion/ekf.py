@@ -776,7 +776,9 @@ class EkfEstimator:
             # is wrong (a confident start on a wrong hypothesis grows it there in ~1 s,
             # while the readings it still accepts keep the run of rejects short); with a
             # scale per anchor, the sensor's median (one anchor's readings can be wrong)
-            at_bound = self._sensor_scale(rows.keys[0][0]) >= self.config.noise_scale_max
+            per_anchor = self.config.noise_scale_per_anchor
+            level = self._sensor_scale(rows.keys[0][0]) if per_anchor else scales[0].value
+            at_bound = level >= self.config.noise_scale_max
             if at_bound and t_s - x.t_started_s >= self.config.restart_holdoff_s:
                 self._diverged = "unexplained"
         n_ok = int(np.count_nonzero(ok))
