@@ -37,10 +37,15 @@ except ModuleNotFoundError:  # run as a script
 
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
-from lumenpose.fusion.evaluation import bound_rms, cramer_rao, filtering_bound, pose_errors
+from lumenpose.fusion.evaluation import (
+    bound_rms,
+    cramer_rao,
+    filtering_bound,
+    pose_error,
+    pose_errors,
+)
 from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.startup import GraphInitializer
-from lumenpose.sensors.frames import so3_log
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
 from lumenpose.sensors.layouts import ceiling_grid, sparse_room
 from lumenpose.sensors.records import ImuSample
@@ -233,8 +238,10 @@ def run_startups(name: str, seeds=(0, 1, 2)) -> dict:
                 continue
             R, p, v = sc.truth_at(init.t_s)[:3]
             pose = init.nav.pose()
-            e = np.r_[so3_log(R.T @ pose.rotation().matrix()), R.T @ (pose.translation() - p),
-                      init.nav.velocity() - v]  # fmt: skip
+            e = np.r_[
+                pose_error(R, p, pose.rotation().matrix(), pose.translation()),
+                init.nav.velocity() - v,
+            ]
             nees.append(float(e @ np.linalg.solve(init.P[:9, :9], e)))
             err.append(float(np.linalg.norm(e[3:6])) * 1e3)
             delay.append(init.t_s - t_join)

@@ -540,8 +540,7 @@ class EkfEstimator:
         self.counters.restart_causes[cause] += 1
         self._td_s = self.x.td_s
         if self._n > self._n_nav:
-            first = self._n_nav
-            extras = self.x.P[first:, first:].copy()
+            extras = self.x.P[self._n_nav :, self._n_nav :].copy()
             self._extras_kept = (dict(self.x.stations), dict(self.x.anchors), extras)
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)

@@ -27,6 +27,12 @@ from .results import EstimatedTrajectory
 TruthFn = Callable[[float], tuple]  # t -> (R, p, v, gyro_bias, accel_bias)
 
 
+def pose_error(R_true, p_true, R, p) -> np.ndarray:
+    """``[dtheta, dp]`` (6,) of pose ``(R, p)`` against the truth, in the truth's body
+    frame: the ``Pose3`` tangent every covariance here is in (to first order)."""
+    return np.concatenate([so3_log(R_true.T @ R), R_true.T @ (p - p_true)])
+
+
 def pose_errors(
     traj: EstimatedTrajectory, truth: TruthFn, t_min_s: float = -np.inf, t_max_s: float = np.inf
 ):
@@ -36,7 +42,7 @@ def pose_errors(
         if t < t_min_s or t > t_max_s:
             continue
         Rt, pt = truth(t)[:2]
-        es.append(np.concatenate([so3_log(Rt.T @ R), Rt.T @ (p - pt)]))
+        es.append(pose_error(Rt, pt, R, p))
         ts.append(t)
         cs.append(np.asarray(c)[:6, :6] if np.ndim(c) == 2 else np.full((6, 6), np.nan))
     return np.asarray(ts), np.asarray(es).reshape(-1, 6), np.asarray(cs).reshape(-1, 6, 6)

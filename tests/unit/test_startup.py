@@ -5,7 +5,7 @@ import pytest
 
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
-from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.evaluation import ate, pose_error
 from lumenpose.fusion.snapshot import ccd_levelled_poses, ccd_ml_pose
 from lumenpose.fusion.startup import GraphInitializer
 from lumenpose.sensors.frames import so3_exp, so3_log
@@ -141,8 +141,9 @@ def test_a_late_start_hands_over_a_covariance_that_covers_its_error(case, t0_s):
         assert init is not None
         R, p, v = sc.truth_at(init.t_s)[:3]
         pose = init.nav.pose()
-        e = np.r_[so3_log(R.T @ pose.rotation().matrix()), R.T @ (pose.translation() - p),
-                  init.nav.velocity() - v]  # fmt: skip
+        e = np.r_[
+            pose_error(R, p, pose.rotation().matrix(), pose.translation()), init.nav.velocity() - v
+        ]
         assert e @ np.linalg.solve(init.P[:9, :9], e) < 27.9, (seed, e)
         assert max(init.noise_scales.values()) < 1.5
 
