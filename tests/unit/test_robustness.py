@@ -210,3 +210,8 @@ def test_anchor_states_need_a_survey_sigma():
     sc = simulate(preset("hover", "ccd", 0.2), seed=1)
     with pytest.raises(InputError, match="anchor_sigma_m > 0"):
         FusionConfig.from_scenario(sc, estimate_anchors=True)
+    with pytest.raises(InputError, match="anchor_sigma_m > 0"):
+        FusionConfig.from_scenario(sc, estimate_anchors=True, anchor_sigma_m=float("nan"))
+    lh = simulate(preset("hover", "lighthouse", 0.2), seed=1)
+    with pytest.raises(InputError, match="no CCD or PSD sensor"):
+        FusionConfig.from_scenario(lh, estimate_anchors=True, anchor_sigma_m=1e-3)
