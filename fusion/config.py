@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec
+from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec, butterworth2_delay_s
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.lighthouse import LighthouseSystem
@@ -42,6 +42,11 @@ class FusionConfig:
     gyro_scale_sigma: float = 0.0  # the IMU's scale/misalignment error (relative, 1-sigma)
     accel_scale_sigma: float = 0.0  # as its datasheet gives it after calibration
     imu_gap_s: float = 0.05  # an IMU interval longer than this is a gap
+    #: a filtered IMU's lag behind the motion (its low-pass filter's group delay, e.g.
+    #: sensors.imu.butterworth2_delay_s), whose error tau du/dt is process noise
+    #: (lumenpose.fusion.imu.lag_covariance); 0: the samples do not lag
+    imu_lag_gyro_s: float = 0.0
+    imu_lag_accel_s: float = 0.0
     gap_accel_sigma_m_s2: float = 2.0  # random-acceleration noise across a gap (walking pace)
     gap_gyro_sigma_rad_s: float = 0.3  # tuned on the walk; a 200 deg/s flight is lost anyway
     init_window_s: float = 0.2  # start-up: records before the first try (lumenpose.fusion.startup)
@@ -88,7 +93,8 @@ class FusionConfig:
                 f"imu_semantics must be one of {', '.join(IMU_SEMANTICS)}, "
                 f"got {self.imu_semantics!r}"
             )
-        for name in ("station_sigma_m", "station_sigma_rad", "sweep_sigma_rad"):
+        for name in ("station_sigma_m", "station_sigma_rad", "sweep_sigma_rad",
+                     "imu_lag_gyro_s", "imu_lag_accel_s"):  # fmt: skip
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise InputError(f"{name} must be finite and >= 0, got {v!r}")
@@ -102,8 +108,10 @@ class FusionConfig:
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:
-        """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`."""
+        """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`
+        (its IMU's errors unstated but a low-pass filter's lag, which a firmware states)."""
         c = scenario.config
+        e = c.imu_errors
         kwargs = {
             "layout": scenario.layout,
             "imu": c.imu,
@@ -113,6 +121,8 @@ class FusionConfig:
             "body_R_sensor": c.body_R_sensor,
             "body_t_sensor_m": c.body_t_sensor_m,
             "imu_semantics": c.imu_semantics,
+            "imu_lag_gyro_s": 0.0 if e is None else butterworth2_delay_s(e.lowpass_gyro_hz),
+            "imu_lag_accel_s": 0.0 if e is None else butterworth2_delay_s(e.lowpass_accel_hz),
         }
         return cls(**{**kwargs, **overrides})
 

@@ -94,7 +94,7 @@ def _interval(out, traj, k: int, want, imu, t_imu, F: Factors) -> None:
                 ep.add(imu[i])
                 i += 1
             closing = imu[i] if i < len(imu) else None
-            pim, _ = ep.pim_to(t, bias, closing)
+            pim, *_ = ep.pim_to(t, bias, closing)
             nav, Phi_s, Q_s = epoch_transition(pim, nav, bias)
             Phi, Q = Phi_s @ Phi, Phi_s @ Q @ Phi_s.T + Q_s
         steps.append((t, nav, Phi, Q))

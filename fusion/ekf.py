@@ -113,6 +113,7 @@ from .imu import (
     ImuCursor,
     epoch_transition,
     gap_covariance,
+    lag_covariance,
     preintegration_params,
     scale_error_covariance,
     start_cursor,
@@ -585,6 +586,9 @@ class EkfEstimator:
         nav_j, F, Q = epoch_transition(self._pim, self.x.nav, self.x.bias)
         c = self.config
         Q = Q + scale_error_covariance(self._pim, c.gyro_scale_sigma, c.accel_scale_sigma)
+        lag = self.x.imu.take_lag()
+        if lag != (0.0, 0.0):
+            Q = Q + lag_covariance(lag, self._pim.deltaTij())
         gap_s = self.x.imu.take_gap()
         if gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the

@@ -24,7 +24,13 @@ from gtsam.symbol_shorthand import B, V, X
 from lumenpose.sensors.records import CcdDetection, ImuSample
 
 from .config import FusionConfig
-from .imu import gap_covariance, preintegration_params, scale_error_covariance, start_cursor
+from .imu import (
+    gap_covariance,
+    lag_covariance,
+    preintegration_params,
+    scale_error_covariance,
+    start_cursor,
+)
 from .marginals import NotAChainError, chain_marginals
 from .models import models_for
 from .models.ccd_reading import CcdReadingModel
@@ -56,19 +62,23 @@ class Factors:
             ),
         ]
 
-    def imu(self, k: int, pim, gap_s: float = 0.0):
+    def imu(self, k: int, pim, gap_s: float = 0.0, lag_var: tuple = (0.0, 0.0)):
         """``CombinedImuFactor`` with the PIM's full covariance plus the unmodelled scale
         errors' (:func:`~lumenpose.fusion.imu.scale_error_covariance`), plus the IMU gap's noise
         for ``gap_s`` seconds of held sample (:func:`~lumenpose.fusion.imu.gap_covariance`,
-        as the EKF adds it). GTSAM's constructor takes a "smart" Gaussian, which turns
-        Diagonal when every off-diagonal entry is below 1e-9 (absolute), as over a few ms of
-        IMU: the theta-p-v correlations were lost (DESIGN.md pitfall); this keeps them."""
+        as the EKF adds it), plus a filtered IMU's lag's (``lag_var``,
+        :func:`~lumenpose.fusion.imu.lag_covariance`). GTSAM's constructor takes a "smart"
+        Gaussian, which turns Diagonal when every off-diagonal entry is below 1e-9
+        (absolute), as over a few ms of IMU: the theta-p-v correlations were lost (DESIGN.md
+        pitfall); this keeps them."""
         c = self.config
         f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
         cov = pim.residualCovariance()
         cov = cov + scale_error_covariance(pim, c.gyro_scale_sigma, c.accel_scale_sigma)
         if gap_s > 0:
             cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
+        if lag_var != (0.0, 0.0):
+            cov = cov + lag_covariance(lag_var, pim.deltaTij())
         return f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(cov, False))
 
     def optical(self, record, pose_key: int, anchor_key, accepted=None, scales=None,
@@ -101,15 +111,16 @@ class EpochImu:
         self.has_imu = True
 
     def pim_to(self, t_s: float, bias, closing: ImuSample | None = None):
-        """The epoch's PIM up to ``t_s`` (``closing``: the sample whose interval holds it;
-        None: hold the newest) and its gap seconds; the next epoch starts empty."""
+        """``(pim, gap_s, lag_var)``: the epoch's PIM up to ``t_s`` (``closing``: the sample
+        whose interval holds it; None: hold the newest), its gap seconds and its lag's
+        variances (:meth:`Factors.imu`'s arguments); the next epoch starts empty."""
         if t_s > self.cursor.t_s and self.has_imu:
             self.segments.append(self.cursor.segment_to(t_s, closing))
         pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, bias)
         for a, g, dt in self.segments:
             pim.integrateMeasurement(a, g, dt)
         self.segments = []
-        return pim, self.cursor.take_gap()
+        return pim, self.cursor.take_gap(), self.cursor.take_lag()
 
 
 def append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:

@@ -76,11 +76,14 @@ class ImuCursor:
     gaps: int = 0
     interval_s: float = math.nan
     rate: tuple | None = None
+    lag_s: tuple = (0.0, 0.0)
+    lag_var: tuple = (0.0, 0.0)
 
     def copy(self) -> ImuCursor:
         return ImuCursor(
             self.t_s, self.accel, self.gyro, self.t_real_s, self.instantaneous,
             self.imu_gap_s, self.gap_s, self.in_gap, self.gaps, self.interval_s, self.rate,
+            self.lag_s, self.lag_var,
         )  # fmt: skip
 
     def segment_to(self, t1_s: float, closing=None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -92,6 +95,8 @@ class ImuCursor:
             self.gaps += not self.in_gap
             self.in_gap = True
             self.gap_s += g
+        if closing is not None and self.lag_s != (0.0, 0.0):
+            self._add_lag(closing, dt)
         if closing is None:
             a, w = self.accel, self.gyro
             self.rate = (a, w, _ZERO3)
@@ -112,6 +117,25 @@ class ImuCursor:
             self.t_real_s = closing.t_s
             self.in_gap = False
         return a, w, dt
+
+    def _add_lag(self, closing, dt: float) -> None:
+        """The lag's variances over a segment of ``dt`` toward ``closing``: the rate of change
+        ``u_dot`` (the slope to ``closing``) gives the error ``tau u_dot``, taken as white
+        with that sigma per sample interval ``T``: density ``(tau |u_dot|)^2 T``, times
+        ``dt``."""
+        T = closing.t_s - self.t_real_s
+        span = closing.t_s - self.t_s if self.instantaneous else T
+        if not (T > 0 and span > 0):
+            return
+        k = T * dt / (span * span)
+        dw, da = closing.gyro_rad_s - self.gyro, closing.accel_m_s2 - self.accel
+        (tg, ta), (vg, va) = self.lag_s, self.lag_var
+        self.lag_var = (vg + k * tg * tg * float(dw @ dw), va + k * ta * ta * float(da @ da))
+
+    def take_lag(self) -> tuple[float, float]:
+        """The lag's (gyro, accel) variances accumulated since the last call."""
+        v, self.lag_var = self.lag_var, (0.0, 0.0)
+        return v
 
     def take_gap(self) -> float:
         """The gap seconds accumulated since the last call."""
@@ -146,7 +170,8 @@ def start_cursor(config, t_s: float, last=None) -> ImuCursor:
     a, w = (np.zeros(3), np.zeros(3)) if last is None else (last.accel_m_s2, last.gyro_rad_s)
     t_real = t_s if last is None else last.t_s
     inst = config.imu_semantics == INSTANTANEOUS
-    return ImuCursor(t_s, a, w, t_real, inst, config.imu_gap_s)
+    lag = (config.imu_lag_gyro_s, config.imu_lag_accel_s)
+    return ImuCursor(t_s, a, w, t_real, inst, config.imu_gap_s, lag_s=lag)
 
 
 def gap_part_s(t0_s: float, t1_s: float, t_real_s: float, imu_gap_s: float) -> float:
@@ -165,6 +190,26 @@ def gap_covariance(gap_s: float, gyro_sigma_rad_s: float, accel_sigma_m_s2: floa
     Q[0:3, 0:3] = gyro_sigma_rad_s**2 * gap_s * np.eye(3)
     Q[3:6, 3:6] = accel_sigma_m_s2**2 * gap_s**3 / 3.0 * np.eye(3)
     Q[6:9, 6:9] = accel_sigma_m_s2**2 * gap_s * np.eye(3)
+    return Q
+
+
+def lag_covariance(lag_var: tuple, dt: float) -> np.ndarray:
+    """The process noise of a filtered IMU's lag over an interval ``dt``, in the
+    preintegration's order ``[theta, p, v, b_acc, b_gyro]`` (15x15). A low-pass filter
+    delays its output by ``tau`` (:func:`lumenpose.sensors.imu.butterworth2_delay_s`), so a
+    sample is wrong by ``tau u_dot`` to first order: nothing under hover, ~1 m/s^2 when a
+    hand swings the IMU (jerk ~100 m/s^3, ``tau`` = 7.5 ms at 30 Hz), far above the noise
+    density the IMU shows at rest. The optical-IMU time offset takes the delay common to
+    all samples; this is the error left around it. White with ``(tau |u_dot|)^2 T`` density
+    (``T`` the sample interval), ``lag_var = (v_g, v_a)`` its integral over the interval
+    (:meth:`ImuCursor.take_lag`): ``v_g I`` on the rotation, ``v_a I`` on the velocity,
+    ``v_a dt^2 / 3 I`` on the position. Isotropic: the same in the body and the world
+    frame (the EKF adds it to ``Q``, the smoothers to the IMU factor's covariance)."""
+    vg, va = lag_var
+    Q = np.zeros((15, 15))
+    Q[0:3, 0:3] = vg * np.eye(3)
+    Q[3:6, 3:6] = va * dt * dt / 3.0 * np.eye(3)
+    Q[6:9, 6:9] = va * np.eye(3)
     return Q
 
 

@@ -14,7 +14,8 @@ IMU at rest reads +9.81 on its up axis.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -96,8 +97,13 @@ class ImuErrors:
     - bias instability: a first-order Gauss-Markov bias of 1-sigma ``bias_instability_*``
       and correlation time ``bias_instability_tau_s``, on top of the random walk;
     - ``scale_factor`` (relative, 1-sigma per axis) and ``misalignment_rad`` (1-sigma per
-      off-diagonal entry): the sensed vector is ``(I + S + M) u``, drawn once per run.
-    None of these is in the estimators' model."""
+      off-diagonal entry): the sensed vector is ``(I + S + M) u``, drawn once per run;
+    - a firmware's low-pass filter (the Crazyflie's ``lpf2p``: a 2nd-order Butterworth of
+      cutoff ``lowpass_gyro_hz`` / ``lowpass_accel_hz``, 0: none) run on instantaneous
+      samples at ``lowpass_rate_hz``, then decimated to the output rate: the output lags
+      the motion by the filter's group delay (:func:`butterworth2_delay_s`).
+    None of these but the filter's lag (``FusionConfig.imu_lag_*``) is in the estimators'
+    model."""
 
     vibration_hz: float = 0.0
     vibration_accel_m_s2: float = 0.0
@@ -107,6 +113,77 @@ class ImuErrors:
     bias_instability_tau_s: float = 30.0
     scale_factor: float = 0.0
     misalignment_rad: float = 0.0
+    lowpass_gyro_hz: float = 0.0
+    lowpass_accel_hz: float = 0.0
+    lowpass_rate_hz: float = 1000.0
+
+    @property
+    def filtered(self) -> bool:
+        return self.lowpass_gyro_hz > 0 or self.lowpass_accel_hz > 0
+
+
+def butterworth2_delay_s(cutoff_hz: float) -> float:
+    """The low-frequency group delay of a 2nd-order Butterworth low-pass of cutoff
+    ``f_c``: ``H(s) = w_c^2 / (s^2 + sqrt(2) w_c s + w_c^2)``, ``tau = sqrt(2) / w_c``
+    (``w_c = 2 pi f_c``): 7.50 ms at 30 Hz, 2.81 ms at 80 Hz. 0 for no filter."""
+    return 0.0 if cutoff_hz <= 0 else math.sqrt(2.0) / (2.0 * math.pi * cutoff_hz)
+
+
+def undelay(
+    t_s: np.ndarray,
+    gyro: np.ndarray,
+    accel: np.ndarray,
+    gyro_delay_s: float,
+    accel_delay_s: float,
+    max_step_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A filtered IMU's samples ``(t, gyro, accel)`` (N,), (N, 3), (N, 3) moved back to the
+    motion they show: a filter of group delay ``tau`` outputs at ``t`` the motion of
+    ``t - tau`` (to first order), so the sample is restamped ``t - tau_g`` and its
+    accelerometer taken from ``t - tau_g + tau_a``, interpolated linearly between the two
+    samples around it (the gyro and the accelerometer are sampled together, their filters
+    differ). Where the next sample is more than ``max_step_s`` away (a gap, the end) the
+    sample's own accelerometer is kept. The error left (the filter's departure from a pure
+    delay, the interpolation) is :func:`lumenpose.fusion.imu.lag_covariance`'s to cover."""
+    t = np.asarray(t_s, float)
+    gyro, accel = np.asarray(gyro, float), np.asarray(accel, float)
+    shift = accel_delay_s - gyro_delay_s
+    out = accel.copy()
+    if len(t) > 1 and shift != 0.0:
+        k = np.searchsorted(t, t + shift, side="right") - 1  # the sample at or before
+        k = np.clip(k, 0, len(t) - 2)
+        f = (t + shift - t[k]) / (t[k + 1] - t[k])
+        ok = (t[k + 1] - t[k] <= max_step_s) & (f >= 0.0) & (f <= 1.0)
+        mix = accel[k] + f[:, None] * (accel[k + 1] - accel[k])
+        out[ok] = mix[ok]
+    return t - gyro_delay_s, gyro, out
+
+
+def _lowpass(series: ImuSeries, errors: ImuErrors, rate_hz: float) -> ImuSeries:
+    """``series`` (at ``errors.lowpass_rate_hz``) through the filters, each started at
+    its steady state on the first sample, decimated to ``rate_hz``."""
+    from scipy.signal import butter, lfilter, lfilter_zi
+
+    fs = errors.lowpass_rate_hz
+    step = int(round(fs / rate_hz))
+    if step < 1 or abs(step * rate_hz - fs) > 1e-6 * fs:
+        raise InputError(f"lowpass_rate_hz {fs:g} must be a multiple of rate_hz {rate_hz:g}")
+    gyro = np.array([s.gyro_rad_s for s in series.samples])
+    acc = np.array([s.accel_m_s2 for s in series.samples])
+
+    def filt(u: np.ndarray, cutoff_hz: float) -> np.ndarray:
+        if cutoff_hz <= 0:
+            return u
+        if not cutoff_hz < fs / 2:
+            raise InputError(f"lowpass cutoff {cutoff_hz:g} Hz must be below {fs / 2:g} Hz")
+        b, a = butter(2, cutoff_hz, fs=fs)
+        zi = lfilter_zi(b, a)[:, None] * u[0]
+        return lfilter(b, a, u, axis=0, zi=zi)[0]
+
+    gyro, acc = filt(gyro, errors.lowpass_gyro_hz), filt(acc, errors.lowpass_accel_hz)
+    keep = np.arange(step - 1, len(series.samples), step)
+    samples = [ImuSample(series.t_s[k], gyro[k], acc[k]) for k in keep]
+    return ImuSeries(samples, series.t_s[keep], series.gyro_bias[keep], series.accel_bias[keep])
 
 
 @dataclass(frozen=True)
@@ -152,11 +229,21 @@ def synthesize_imu(
     start and end). Integrated with the rotation at the interval start (GTSAM's scheme),
     these reproduce the true rotation and velocity exactly; position to O(dt^3).
     ``instantaneous`` (what most IMUs and ROS ``sensor_msgs/Imu`` deliver): the body rate
-    and ``R^T (a - g)`` at the sample's time. Then biases, white noise and ``errors``."""
+    and ``R^T (a - g)`` at the sample's time. Then biases, white noise and ``errors``;
+    with a low-pass filter (``errors.filtered``) the samples are made instantaneous at
+    ``errors.lowpass_rate_hz`` (``spec``'s noise density there), filtered and decimated
+    (``semantics`` must then be instantaneous: a filtered sample is no interval average)."""
     if not (rate_hz > 0 and duration_s > 0):
         raise InputError("rate_hz and duration_s must be positive")
     if semantics not in IMU_SEMANTICS:
         raise InputError(f"semantics must be one of {IMU_SEMANTICS}, got {semantics!r}")
+    if errors is not None and errors.filtered:
+        if semantics != INSTANTANEOUS:
+            raise InputError("a low-pass filtered IMU gives instantaneous samples")
+        raw = replace(errors, lowpass_gyro_hz=0.0, lowpass_accel_hz=0.0)
+        fine = synthesize_imu(trajectory, spec, errors.lowpass_rate_hz, duration_s, rng,
+                              t0_s, INSTANTANEOUS, raw)  # fmt: skip
+        return _lowpass(fine, errors, rate_hz)
     average = semantics == INTERVAL_AVERAGE
     dt = 1.0 / rate_hz
     n = int(round(duration_s * rate_hz))

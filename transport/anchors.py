@@ -10,11 +10,14 @@ node starts from the network.
      "lighthouse": {"stations": [{"id", "origin_m": [3], "rotation": [[3] x 3]}, ...],
                     "photodiodes_m": [[3], ...]},   a Lighthouse agent's (required)
      "time_offset": {"s": float, "estimate": bool},           optional: 0, not estimated
+     "imu_lag_s": {"gyro": float, "accel": float},            optional: 0, 0
      "session": "..."}
 
 ``time_offset``: a reading stamped ``t`` was taken at ``t + s`` on the IMU's clock
 (``FusionConfig.time_offset_s``); ``estimate``: the EKF estimates it from there
-(``FusionConfig.estimate_time_offset``). ``|s| <= 0.1``.
+(``FusionConfig.estimate_time_offset``). ``|s| <= 0.1``. ``imu_lag_s``: a filtered IMU's
+lag behind the motion, per sensor (``FusionConfig.imu_lag_gyro_s``, ``imu_lag_accel_s``),
+each in ``[0, 0.1]``.
 
 The same ``ccd`` / ``psd_camera`` objects make a sensor-model file (``--sensor-model FILE``).
 A Lighthouse agent's ``anchors`` are its stations' origins (ids: station + 1); its sweeps
@@ -56,6 +59,7 @@ def map_doc(
     time_offset_s: float = 0.0,
     estimate_time_offset: bool = False,
     lighthouse: LighthouseSystem | None = None,
+    imu_lag_s: tuple[float, float] = (0.0, 0.0),
 ) -> dict:
     """The map a publisher serves: its anchors, its optical sensor (and ``model``, if not the
     paper's), where it sits on the body (``body_R_sensor``, ``body_t_sensor_m``, if not the
@@ -63,7 +67,8 @@ def map_doc(
     its IMU samples mean (``interval_average`` or ``instantaneous``); ``session``: an id
     new on every start of the publisher (and every reboot of its device), so that a node
     knows when the agent's clock started again (:func:`new_session`); ``lighthouse``: a
-    Lighthouse agent's stations and deck."""
+    Lighthouse agent's stations and deck; ``imu_lag_s``: its IMU's (gyro, accelerometer) lag,
+    if filtered."""
     doc = {
         "sensor": sensor,
         "imu": asdict(imu),
@@ -80,6 +85,8 @@ def map_doc(
         doc["body_T_sensor"] = {"q_wxyz": quat_wxyz(R).tolist(), "t_m": t.tolist()}
     if time_offset_s != 0.0 or estimate_time_offset:
         doc["time_offset"] = {"s": float(time_offset_s), "estimate": bool(estimate_time_offset)}
+    if tuple(imu_lag_s) != (0.0, 0.0):
+        doc["imu_lag_s"] = {"gyro": float(imu_lag_s[0]), "accel": float(imu_lag_s[1])}
     if session is not None:
         doc["session"] = session
     return doc
@@ -239,6 +246,20 @@ def time_offset_from_doc(doc: dict) -> dict:
     return {"time_offset_s": float(s), "estimate_time_offset": estimate}
 
 
+def imu_lag_from_doc(doc: dict) -> dict:
+    """The ``FusionConfig`` fields of a map's ``imu_lag_s`` (none without one)."""
+    d = doc.get("imu_lag_s")
+    if d is None:
+        return {}
+    out = {}
+    for name in ("gyro", "accel"):
+        v = d.get(name, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 0.1:
+            raise ValueError(f"imu_lag_s.{name} must be a number of seconds in [0, 0.1], got {v!r}")
+        out[f"imu_lag_{name}_s"] = float(v)
+    return out
+
+
 def new_session() -> str:
     return os.urandom(6).hex()
 
@@ -302,7 +323,7 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
         model = sensor_from_doc(doc, sensor) if sensor != "lighthouse" else None
         system = lighthouse_from_doc(doc.get("lighthouse")) if sensor == "lighthouse" else None
         R_bs, t_bs = mounting_from_doc(doc)
-        offset = time_offset_from_doc(doc)
+        offset = time_offset_from_doc(doc) | imu_lag_from_doc(doc)
     except (KeyError, TypeError, ValueError, GeometryError) as exc:
         raise DecodeError(f"anchors: malformed map ({exc})") from None
     return FusionConfig(

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
+from lumenpose.sensors.imu import GRAVITY_M_S2, ImuErrors, ImuSpec, butterworth2_delay_s, undelay
 from lumenpose.sensors.lighthouse import (
     LH2_BEAM_PHASE_RAD,
     LighthouseSystem,
@@ -36,6 +36,17 @@ from lumenpose.sensors.records import ImuSample, LighthouseSweep, time_order
 from lumenpose.sensors.usdlog import UsdLog, read_usd_log
 
 SWEEP_GROUP_S = 2e-3  # lhAngle events of one station closer than this: one rotation
+#: the firmware's 2nd-order low-pass filters (crazyflie-firmware sensors_bmi088_bmp388.c,
+#: lpf2p at the 1 kHz IMU rate) before the log's 100 Hz samples: they lag the motion
+GYRO_LPF_HZ = 80.0
+ACCEL_LPF_HZ = 30.0
+#: a simulated IMU as the firmware logs it (the 1 kHz chip through those filters)
+FIRMWARE_IMU = ImuErrors(lowpass_gyro_hz=GYRO_LPF_HZ, lowpass_accel_hz=ACCEL_LPF_HZ)
+#: one station alone leaves the range along its ray to the deck's 3 cm photodiode
+#: baseline (sigma ~ r^2 sigma_angle / b: 0.1-0.3 m at 3-5 m, and ~40 % of a hand-held
+#: log is one station or none): a restart there would start from that station's sweeps
+LOST_SIGMA_M = 1.0
+IMU_GAP_S = 0.1  # the log's IMU stream pauses up to 70 ms on uSD writes
 
 
 @dataclass
@@ -88,11 +99,14 @@ def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4,
     processed): its events are grouped by station. A station's rotation whose every
     angle repeats its previous one exactly is the firmware's stale copy, logged again
     later (12 ms on a stick moving 3 m/s is 36 mm): dropped, counted in the returned
-    list's ``stale`` attribute."""
+    list's ``stale`` attribute. The IMU samples are moved back by the firmware's filter
+    delays (:func:`~lumenpose.sensors.imu.undelay`, :data:`GYRO_LPF_HZ`, :data:`ACCEL_LPF_HZ`)."""
     ff = log["fixedFrequency"]
     t = ff["t_us"] * (1e-6 * scale)
     gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
     acc = GRAVITY_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
+    t, gyro, acc = undelay(t, gyro, acc, butterworth2_delay_s(GYRO_LPF_HZ),
+                           butterworth2_delay_s(ACCEL_LPF_HZ), IMU_GAP_S)  # fmt: skip
     recs = _Records(ImuSample(t[k], gyro[k], acc[k]) for k in range(len(t)))
     a = log["lhAngle"]
     ta = a["t_us"] * (1e-6 * scale)
@@ -206,11 +220,20 @@ def write_simulated_flight(scenario, directory, log_nn: int = 0, scale: float = 
     ``led_s`` after the start and before the end), ``mocapNN.npy`` (300 Hz truth between
     the LED events, at ``markers_m`` in the body frame) and ``system-config.yaml``; the
     Crazyflie clock runs ``scale`` times slow (``t_log = t / scale``). :func:`load_flight`
-    reads it back."""
+    reads it back. The scenario's IMU must be filtered as the firmware filters it
+    (``imu_errors`` with :data:`FIRMWARE_IMU`'s filters): the reader undoes their delay."""
     import yaml
 
     from lumenpose.sensors.usdlog import write_usd_log
 
+    e = scenario.config.imu_errors
+    filters = (e.lowpass_gyro_hz, e.lowpass_accel_hz) if e is not None else (0.0, 0.0)
+    if filters != (GYRO_LPF_HZ, ACCEL_LPF_HZ):
+        raise InputError(
+            f"a uSD log's IMU is filtered at {GYRO_LPF_HZ:g} / {ACCEL_LPF_HZ:g} Hz (gyro / "
+            f"accelerometer), this scenario's at {filters[0]:g} / {filters[1]:g}: simulate "
+            "with imu_errors=FIRMWARE_IMU"
+        )
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     system, traj = scenario.lighthouse, scenario.trajectory
@@ -294,8 +317,10 @@ def run_log_publisher(args) -> int:
         print(f"publish-device: {exc}", file=sys.stderr)
         return 2
     records = log_records(log)
+    lag = (butterworth2_delay_s(GYRO_LPF_HZ), butterworth2_delay_s(ACCEL_LPF_HZ))
     doc = map_doc(system.layout(), "lighthouse", measured_imu_spec(log), INSTANTANEOUS,
-                  new_session(), estimate_time_offset=True, lighthouse=system)  # fmt: skip
+                  new_session(), estimate_time_offset=True, lighthouse=system,
+                  imu_lag_s=lag)  # fmt: skip
     anchors = codec.encode_json(codec.ANCHORS, doc)
     counts = {"imu": 0, "lighthouse": 0}
     stop = stop_event()
@@ -347,15 +372,19 @@ def flight_config(fl: Flight):
 
 def log_config(log: UsdLog, system: LighthouseSystem):
     """The fusion configuration of a uSD log: its stations, the deck at the body origin,
-    the IMU as :func:`measured_imu_spec` finds it (instantaneous samples), the time offset
+    the IMU as :func:`measured_imu_spec` finds it (instantaneous samples) lagging by the
+    firmware's low-pass filters (:data:`GYRO_LPF_HZ`, :data:`ACCEL_LPF_HZ`), the time offset
     estimated (the sweeps' processing latency against the filtered IMU), IMU gaps from
-    0.1 s (the log's stream pauses up to 70 ms on uSD writes)."""
+    0.1 s (the log's stream pauses up to 70 ms on uSD writes), and a restart only when
+    the position sigma passes :data:`LOST_SIGMA_M`."""
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.sensors.imu import INSTANTANEOUS
 
     return FusionConfig(
         layout=system.layout(), imu=measured_imu_spec(log), lighthouse=system,
-        imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=0.1,
+        imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=IMU_GAP_S,
+        imu_lag_gyro_s=butterworth2_delay_s(GYRO_LPF_HZ),
+        imu_lag_accel_s=butterworth2_delay_s(ACCEL_LPF_HZ), lost_sigma_m=LOST_SIGMA_M,
     )  # fmt: skip
 
 

@@ -319,10 +319,10 @@ def test_publish_device_reads_a_crazyflie_log_as_if_live(net, tmp_path):
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.records import LighthouseSweep
     from lumenpose.transport.anchors import config_from_doc
-    from lumenpose.transport.bitcraze import write_simulated_flight
+    from lumenpose.transport.bitcraze import FIRMWARE_IMU, write_simulated_flight
 
     sc = simulate(preset("walk", "lighthouse", 5.0, imu_rate_hz=100.0,
-                         imu_semantics=INSTANTANEOUS), 6)  # fmt: skip
+                         imu_semantics=INSTANTANEOUS, imu_errors=FIRMWARE_IMU), 6)  # fmt: skip
     write_simulated_flight(sc, tmp_path, scale=1.0)
     p = net.spawn(
         "publish-device", "--source", f"usdlog:{tmp_path / 'log00'}", "--agent", "cf1",

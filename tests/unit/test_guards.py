@@ -201,3 +201,24 @@ def test_an_imu_spec_comes_by_name_or_from_a_file(tmp_path, capsys):
     frames = tmp_path / "none.lpf"
     assert main(["publish-device", "--source", f"file:{frames}", "--imu", str(f)]) == 2
     assert "imu.json: not an IMU spec" in capsys.readouterr().err
+
+
+def test_the_map_carries_a_filtered_imus_lag():
+    """``imu_lag_s`` (a Crazyflie's firmware filters) reaches the fusion configuration
+    through JSON; absent, no lag; out of [0, 0.1] s or not a number: refused, naming it."""
+    import json
+
+    assert "imu_lag_s" not in _doc()
+    assert config_from_doc(_doc()).imu_lag_accel_s == 0.0
+    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS,
+                  imu_lag_s=(2.8e-3, 7.5e-3))  # fmt: skip
+    cfg = config_from_doc(json.loads(json.dumps(doc)))
+    assert (cfg.imu_lag_gyro_s, cfg.imu_lag_accel_s) == (2.8e-3, 7.5e-3)
+    for bad, says in [
+        ({"gyro": -1e-3}, "imu_lag_s.gyro"),
+        ({"accel": 0.5}, "imu_lag_s.accel"),
+        ({"accel": "7"}, r"in \[0, 0.1\]"),
+        ({"gyro": True}, "imu_lag_s.gyro"),
+    ]:
+        with pytest.raises(DecodeError, match=says):
+            config_from_doc(_doc(imu_lag_s=bad))

@@ -11,8 +11,8 @@ from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.imu import ImuCursor, preintegration_params
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_exp
-from lumenpose.sensors.imu import ImuSpec
-from lumenpose.sensors.records import ImuSample
+from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors, ImuSpec, butterworth2_delay_s, undelay
+from lumenpose.sensors.records import ImuSample, time_order
 from lumenpose.sensors.scenario import preset, simulate
 
 G = np.array([0.0, 0.0, 9.81])
@@ -105,3 +105,88 @@ def test_unknown_semantics_is_refused():
     sc = simulate(preset("hover", "ccd", 0.1), seed=0)
     with pytest.raises(InputError, match="imu_semantics"):
         FusionConfig.from_scenario(sc, imu_semantics="averaged")
+
+
+# -- a filtered IMU (a firmware's low-pass before the samples) --------------------------
+LPF = ImuErrors(lowpass_gyro_hz=80.0, lowpass_accel_hz=30.0)
+
+
+def _flight_100hz(errors, seed: int = 1):
+    cfg = preset("flight", "lighthouse", 7.0, imu_rate_hz=100.0,
+                 imu_semantics=INSTANTANEOUS, imu_errors=errors)  # fmt: skip
+    return simulate(cfg, seed=seed)
+
+
+def test_the_simulated_low_pass_lags_the_motion_by_its_group_delay():
+    """A 2nd-order Butterworth at 30 Hz (the Crazyflie's accelerometer filter) on the
+    simulated flight: its samples are the motion of 7.5 ms before (tau = sqrt(2) / w_c),
+    to 1/100 of the error of reading them as the motion at their stamp (0.15 m/s^2)."""
+    clean = ImuSpec.ideal()
+    cfg = preset("flight", "ccd", 3.0, imu=clean, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
+                 imu_errors=ImuErrors(lowpass_accel_hz=30.0))  # fmt: skip
+    sc = simulate(cfg, seed=0)
+    tau = butterworth2_delay_s(30.0)
+    assert tau == pytest.approx(7.5026e-3, rel=1e-4)
+    t = np.array([s.t_s for s in sc.imu.samples])[50:]  # the filter's start settled
+    acc = np.array([s.accel_m_s2 for s in sc.imu.samples])[50:]
+
+    def force(ts):  # the true specific force in the body frame
+        return np.array([x.R.T @ (x.a_m_s2 + G) for x in map(sc.trajectory.state, ts)])
+
+    at_stamp = np.abs(acc - force(t)).max()
+    delayed = np.abs(acc - force(t - tau)).max()
+    assert at_stamp > 0.1 and delayed < 0.01 * at_stamp
+
+
+def test_undelay_moves_each_channel_back_by_its_delay():
+    """Rates linear in time, each channel ``tau`` late: restamped by the gyro's delay,
+    the accelerometer read ``tau_a - tau_g`` later between its samples, both are exact;
+    across a gap (and at the end) the sample's own accelerometer is kept."""
+    t = np.r_[np.arange(0.0, 0.1, 0.01), 0.3, 0.31]  # a 0.21 s gap after 0.09 s
+    tg, ta = 2.8e-3, 7.5e-3
+    gyro = np.c_[t - tg, 2 * (t - tg), np.zeros_like(t)]
+    accel = np.c_[np.zeros_like(t), 3 * (t - ta), np.ones_like(t)]
+    t1, g1, a1 = undelay(t, gyro, accel, tg, ta, max_step_s=0.05)
+    assert np.allclose(t1, t - tg) and np.array_equal(g1, gyro)
+    inside = np.r_[0:9, 10]  # the next sample is 10 ms away
+    assert np.allclose(a1[inside, 1], 3 * t1[inside], atol=1e-15)
+    assert np.array_equal(a1[[9, 11]], accel[[9, 11]])
+
+
+def test_the_lag_variance_is_tau_times_the_rate_of_change_over_the_interval():
+    """``(tau |u_dot|)^2 T dt``: two segments of one 10 ms interval sum to the whole."""
+    for inst in (True, False):
+        cur = ImuCursor(0.0, G, np.zeros(3), 0.0, instantaneous=inst, lag_s=(2e-3, 5e-3))
+        closing = _sample(0.01, [0.0, 0.3, 0.4], G + [0.0, 0.0, 2.0])  # 50 rad/s^2, 200 m/s^3
+        cur.segment_to(4e-3, closing)
+        cur.segment_to(0.01, closing)
+        vg, va = cur.take_lag()
+        assert vg == pytest.approx((2e-3 * 50.0) ** 2 * 0.01 * 0.01)
+        assert va == pytest.approx((5e-3 * 200.0) ** 2 * 0.01 * 0.01)
+        assert cur.take_lag() == (0.0, 0.0)
+
+
+def test_a_filtered_imu_undelayed_and_its_lag_stated_keeps_the_track_consistent():
+    """100 Hz samples of a 1 kHz IMU through the Crazyflie's filters (gyro 80 Hz,
+    accelerometer 30 Hz) on the simulated flight: read at their stamps they are 2.8 and
+    7.5 ms late and the EKF is off by centimetres at a NEES in the hundreds; undelayed and
+    the lag's error stated (``imu_lag_*``, as ``FusionConfig.from_scenario`` states the
+    filter) it is sub-millimetre and consistent, and so is the batch."""
+    sc = _flight_100hz(LPF)
+    assert sc.config.imu_errors.filtered
+    as_stamped = FusionConfig.from_scenario(sc, imu_lag_gyro_s=0.0, imu_lag_accel_s=0.0)
+    late = ate(EkfEstimator(as_stamped).run(sc.records), sc.truth_at, 4.0, 6.9)
+    tg, ta = butterworth2_delay_s(80.0), butterworth2_delay_s(30.0)
+    cfg = FusionConfig.from_scenario(sc)
+    assert (cfg.imu_lag_gyro_s, cfg.imu_lag_accel_s) == (tg, ta)
+    imu = sc.imu.samples
+    t, g, a = undelay(np.array([s.t_s for s in imu]), np.array([s.gyro_rad_s for s in imu]),
+                      np.array([s.accel_m_s2 for s in imu]), tg, ta, cfg.imu_gap_s)  # fmt: skip
+    optical = [r for r in sc.records if not isinstance(r, ImuSample)]
+    records = sorted(optical + [ImuSample(*x) for x in zip(t, g, a, strict=True)], key=time_order)
+    ekf = EkfEstimator(cfg)
+    good = ate(ekf.run(records), sc.truth_at, 4.0, 6.9)
+    assert late.pos_rmse_m > 10e-3 and late.nees_mean > 100
+    assert good.pos_rmse_m < 1e-3 and good.nees_mean < 9.0 and ekf.counters.resets == 0
+    batch = ate(BatchEstimator(cfg, covariances=False).run(records), sc.truth_at, 4.0, 6.9)
+    assert batch.pos_rmse_m < good.pos_rmse_m

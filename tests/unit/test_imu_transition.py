@@ -119,3 +119,20 @@ def test_transition_propagates_like_monte_carlo_of_the_preintegration():
         got = np.r_[d[0:6], nav_j.attitude().matrix() @ d[6:9]]
         want = (Phi @ dx)[0:9]
         assert np.allclose(got, want, rtol=0, atol=1e-3 * np.abs(want).max())
+
+
+def test_the_smoothers_imu_factor_carries_the_lag_noise_the_ekf_adds():
+    """A filtered IMU's lag (:func:`~lumenpose.fusion.imu.lag_covariance`): the factor's
+    covariance is the PIM's plus exactly the ``Q`` term the EKF adds."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.factors import Factors
+    from lumenpose.fusion.imu import lag_covariance
+    from lumenpose.sensors.scenario import preset, simulate
+
+    pim, _, _ = _pim(4, 2.0)
+    cfg = FusionConfig.from_scenario(simulate(preset("hover", "ccd", 0.3), 0))
+    lag = (1e-6, 4e-5)
+    f = Factors(cfg, False).imu(1, pim, 0.0, lag)
+    extra = f.noiseModel().covariance() - np.array(pim.residualCovariance())
+    Q = lag_covariance(lag, pim.deltaTij())
+    assert np.abs(extra - Q).max() < 1e-12 * np.abs(Q).max() and Q[6, 6] == 4e-5

@@ -509,9 +509,10 @@ def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
 
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import evaluate, write_simulated_flight
+    from lumenpose.transport.bitcraze import FIRMWARE_IMU, evaluate, write_simulated_flight
 
-    cfg = preset("walk", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS)
+    cfg = preset("walk", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
+                 imu_errors=FIRMWARE_IMU)  # fmt: skip
     write_simulated_flight(simulate(cfg, 4), tmp_path / "d", scale=1.011)
     rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("ekf", "onboard"))
     assert rep["clock_scale"] == pytest.approx(1.011, abs=1e-3)  # a 300 Hz sample in 7 s
@@ -536,11 +537,11 @@ def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, caps
     and one line on stderr names the byte where it was cut."""
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import write_simulated_flight
+    from lumenpose.transport.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.transport.cli import main
 
     sc = simulate(preset("walk", "lighthouse", 6.0, imu_rate_hz=100.0,
-                         imu_semantics=INSTANTANEOUS), 5)  # fmt: skip
+                         imu_semantics=INSTANTANEOUS, imu_errors=FIRMWARE_IMU), 5)  # fmt: skip
     write_simulated_flight(sc, tmp_path, scale=1.0)
     assert main(["smooth", str(tmp_path / "log00"), "--out", str(tmp_path / "o"), "--no-plot"]) == 0
     tum = np.loadtxt(tmp_path / "o" / "log00_batch.tum")
@@ -663,9 +664,10 @@ def test_the_lever_arm_to_the_markers_is_fitted_with_its_sigma(tmp_path):
     errors after the fit are under half the rigid fit's (10.8 mm: the markers swing)."""
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import evaluate, write_simulated_flight
+    from lumenpose.transport.bitcraze import FIRMWARE_IMU, evaluate, write_simulated_flight
 
-    cfg = preset("flight", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS)
+    cfg = preset("flight", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
+                 imu_errors=FIRMWARE_IMU)  # fmt: skip
     write_simulated_flight(simulate(cfg, 7), tmp_path / "d", markers_m=(0.01, -0.02, 0.03))
     rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("ekf",), plot=False, lever=True)
     ekf = rep["estimators"]["ekf"]
