@@ -14,7 +14,6 @@ import gtsam
 import numpy as np
 from numba import njit
 
-from lumenpose.sensors.frames import cross
 from lumenpose.sensors.imu import GRAVITY_M_S2, INSTANTANEOUS, ImuSpec
 
 _FLOOR = 1e-12  # a perfect IMU still needs a positive-definite factor
@@ -146,6 +145,7 @@ class ImuCursor:
 _ZERO3 = np.zeros(3)
 
 
+@njit(cache=True)
 def _midpoint_segment(a0, w0, a1, w1, dt: float):
     """The constant ``(accel, gyro)`` that integrates like rates linear from ``(a0, w0)``
     to ``(a1, w1)`` over ``dt``, to O(dt^3), in GTSAM's scheme (each segment's force
@@ -157,10 +157,11 @@ def _midpoint_segment(a0, w0, a1, w1, dt: float):
             + dt (w0 x a0 / 2 + w0 x da / 3 + dw x a0 / 6 + dw x da / 8)] + O(dt^3),
 
     ``dw = w1 - w0``, ``da = a1 - a0``. Without the terms an instantaneous IMU at 100 Hz on
-    a 200 deg/s flight carries ~0.2 m/s^2 of error."""
+    a 200 deg/s flight carries ~0.2 m/s^2 of error. Compiled: a segment per IMU sample and
+    per epoch, 2.5 us against numpy's 90 on 3-vectors."""
     dw, da = w1 - w0, a1 - a0
-    w = 0.5 * (w0 + w1) + cross(w0, w1) * (dt / 12.0)
-    scull = cross(w0, 0.5 * a0 + da / 3.0) + cross(dw, a0 / 6.0 + da / 8.0)
+    w = 0.5 * (w0 + w1) + np.cross(w0, w1) * (dt / 12.0)
+    scull = np.cross(w0, 0.5 * a0 + da / 3.0) + np.cross(dw, a0 / 6.0 + da / 8.0)
     return 0.5 * (a0 + a1) + dt * scull, w
 
 
@@ -206,11 +207,7 @@ def lag_covariance(lag_var: tuple, dt: float) -> np.ndarray:
     ``v_a dt^2 / 3 I`` on the position. Isotropic: the same in the body and the world
     frame (the EKF adds it to ``Q``, the smoothers to the IMU factor's covariance)."""
     vg, va = lag_var
-    Q = np.zeros((15, 15))
-    Q[0:3, 0:3] = vg * np.eye(3)
-    Q[3:6, 3:6] = va * dt * dt / 3.0 * np.eye(3)
-    Q[6:9, 6:9] = va * np.eye(3)
-    return Q
+    return np.diag(np.repeat([vg, va * dt * dt / 3.0, va, 0.0, 0.0], 3))
 
 
 def scale_error_covariance(pim, gyro_scale_sigma: float, accel_scale_sigma: float) -> np.ndarray:

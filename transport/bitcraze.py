@@ -47,6 +47,10 @@ FIRMWARE_IMU = ImuErrors(lowpass_gyro_hz=GYRO_LPF_HZ, lowpass_accel_hz=ACCEL_LPF
 #: log is one station or none): a restart there would start from that station's sweeps
 LOST_SIGMA_M = 1.0
 IMU_GAP_S = 0.1  # the log's IMU stream pauses up to 70 ms on uSD writes
+#: a sweep's angle departs from its linearisation by ~d^2 / (2 r^2) at a position error
+#: d: at r = 2 m a tenth of its 0.5 mrad sigma up to d = 20 mm; the iterated update
+#: (FusionConfig.iterate_above_m, 2 mm for micrometre CCD readings) pays only above that
+ITERATE_ABOVE_M = 0.02
 
 
 @dataclass
@@ -375,8 +379,9 @@ def log_config(log: UsdLog, system: LighthouseSystem):
     the IMU as :func:`measured_imu_spec` finds it (instantaneous samples) lagging by the
     firmware's low-pass filters (:data:`GYRO_LPF_HZ`, :data:`ACCEL_LPF_HZ`), the time offset
     estimated (the sweeps' processing latency against the filtered IMU), IMU gaps from
-    0.1 s (the log's stream pauses up to 70 ms on uSD writes), and a restart only when
-    the position sigma passes :data:`LOST_SIGMA_M`."""
+    0.1 s (the log's stream pauses up to 70 ms on uSD writes), a restart only when the
+    position sigma passes :data:`LOST_SIGMA_M`, an iterated update only above
+    :data:`ITERATE_ABOVE_M`."""
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.sensors.imu import INSTANTANEOUS
 
@@ -385,6 +390,7 @@ def log_config(log: UsdLog, system: LighthouseSystem):
         imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=IMU_GAP_S,
         imu_lag_gyro_s=butterworth2_delay_s(GYRO_LPF_HZ),
         imu_lag_accel_s=butterworth2_delay_s(ACCEL_LPF_HZ), lost_sigma_m=LOST_SIGMA_M,
+        iterate_above_m=ITERATE_ABOVE_M,
     )  # fmt: skip
 
 

@@ -29,6 +29,7 @@ from lumenpose.fusion.graph import FixedLagEstimator
 from lumenpose.fusion.ordering import ReorderWindow
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz
+from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE
 from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.sensors.scenario import preset, simulate
 
@@ -633,12 +634,14 @@ class FusionNode:
 
 
 def warm_up_estimators() -> float:
-    """Run the EKF briefly on a simulated CCD and PSD hover, fed as the node feeds it, so
-    that its compiled kernels are loaded (or, on a fresh install, compiled: seconds) before
-    the first record arrives instead of stalling it. Returns the seconds it took."""
+    """Run the EKF briefly on a simulated CCD, PSD and Lighthouse hover (the last with
+    instantaneous IMU samples), fed as the node feeds it, so that its compiled kernels are
+    loaded (or, on a fresh install, compiled: seconds) before the first record arrives
+    instead of stalling it. Returns the seconds it took."""
     t0 = time.perf_counter()
-    for sensor in ("ccd", "psd"):
-        sc = simulate(preset("hover", sensor, 0.5), 0)
+    for sensor in ("ccd", "psd", "lighthouse"):
+        semantics = INSTANTANEOUS if sensor == "lighthouse" else INTERVAL_AVERAGE
+        sc = simulate(preset("hover", sensor, 0.5, imu_semantics=semantics), 0)
         ekf = EkfEstimator(FusionConfig.from_scenario(sc))
         ekf.run(codec.decode(codec.encode(r)) for r in sc.records)
         pose_msg(ekf.t_now_s, ekf.predict_now(), ekf.P)
