@@ -61,7 +61,6 @@ from lumenpose.sensors.lighthouse import (
     SWEEP_TILTS_RAD,
     BaseStation,
     light_plane_normal,
-    sweep_angle_jacobian,
     sweep_angle_tilt_derivative,
 )
 from lumenpose.sensors.records import LighthouseSweep
@@ -250,7 +249,7 @@ class LighthouseSweepModel(MeasurementModel):
         st = self.system.stations[rec.base_station]
         R, t = at
         d = self.d_body[rec.sensors]
-        g = sweep_angle_jacobian(st.in_station(t + d @ R.T), rec.sweeps)
+        g = _sweep_rows(st, d, rec.sweeps, R, t)[1]
         n = light_plane_normal(rec.angles_rad, rec.sweeps) @ st.R.T  # world frame
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         # |d alpha / d distance| at the guess: alpha's gradient is normal to its level set
