@@ -34,8 +34,11 @@ except ModuleNotFoundError:  # run as a script
 from lumenpose.transport.bitcraze import evaluate
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "bitcraze-lh2"
-#: the flight and the two hand-held crossing-beam moves (scored at the fixes: bitcraze.dataset_mask)
-LOGS = (("lh2_kalman_flight", 0), ("lh2_crossingBeam_move", 0), ("lh2_crossingBeam_move", 1))
+#: the flight, the two hand-held crossing-beam moves (scored at the fixes:
+#: bitcraze.dataset_mask) and 12 s standing still (scored, its rigid fit takes the
+#: position: the jitter about it)
+LOGS = (("lh2_kalman_flight", 0), ("lh2_crossingBeam_move", 0), ("lh2_crossingBeam_move", 1),
+        ("lh2_kalman_jitter", 0))  # fmt: skip
 
 
 def run_simulated(duration_s: float) -> list[dict]:
