@@ -2,7 +2,8 @@
 lumenpose records, and the dataset's clock map.
 
 - :func:`log_records`: ``fixedFrequency`` events as :class:`ImuSample` (deg/s -> rad/s,
-  g -> m/s^2: the filtered 100 Hz log, instantaneous samples), ``lhAngle`` events as one
+  g -> m/s^2: the filtered 100 Hz log, instantaneous samples, moved back by the
+  firmware's filter delays), ``lhAngle`` events as one
   :class:`LighthouseSweep` per base-station rotation (its ``correctedAngle``s: the
   calibration removed on board), the on-board position estimate, the LED events.
 - :func:`read_mocap`: ``mocapNN.npy`` (Qualisys ms, the markers' centroid; NaN rows where
