@@ -44,8 +44,9 @@ ACCEL_LPF_HZ = 30.0
 #: a simulated IMU as the firmware logs it (the 1 kHz chip through those filters)
 FIRMWARE_IMU = ImuErrors(lowpass_gyro_hz=GYRO_LPF_HZ, lowpass_accel_hz=ACCEL_LPF_HZ)
 #: one station alone leaves the range along its ray to the deck's 3 cm photodiode
-#: baseline (sigma ~ r^2 sigma_angle / b: 0.1-0.3 m at 3-5 m, and ~40 % of a hand-held
-#: log is one station or none): a restart there would start from that station's sweeps
+#: baseline (sigma ~ r^2 sigma_angle / b: 0.1-0.3 m at 3-5 m; a hand-held log sees both
+#: stations in only ~22 % of its 40 ms windows): a restart there would start from that
+#: station's sweeps
 LOST_SIGMA_M = 1.0
 IMU_GAP_S = 0.1  # the log's IMU stream pauses up to 70 ms on uSD writes
 #: a sweep's angle departs from its linearisation by ~d^2 / (2 r^2) at a position error
