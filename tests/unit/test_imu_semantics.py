@@ -190,3 +190,28 @@ def test_a_filtered_imu_undelayed_and_its_lag_stated_keeps_the_track_consistent(
     assert good.pos_rmse_m < 1e-3 and good.nees_mean < 9.0 and ekf.counters.resets == 0
     batch = ate(BatchEstimator(cfg, covariances=False).run(records), sc.truth_at, 4.0, 6.9)
     assert batch.pos_rmse_m < good.pos_rmse_m
+
+
+def test_a_filter_the_simulator_cannot_run_is_refused_naming_why():
+    """A filter rate that is no multiple of the output rate, a cutoff at or above its
+    Nyquist frequency, or interval-average samples from a filtered IMU: InputError."""
+    traj_cfg = dict(imu_rate_hz=300.0, imu_semantics=INSTANTANEOUS)
+    for errors, says, extra in [
+        (ImuErrors(lowpass_accel_hz=30.0, lowpass_rate_hz=1000.0), "multiple of rate_hz", {}),
+        (ImuErrors(lowpass_accel_hz=600.0, lowpass_rate_hz=1200.0), "below 600 Hz", {}),
+        (LPF, "instantaneous samples", {"imu_semantics": "interval_average"}),
+    ]:
+        with pytest.raises(InputError, match=says):
+            simulate(preset("hover", "ccd", 0.1, **{**traj_cfg, **extra}, imu_errors=errors), 0)
+
+
+def test_a_simulated_usd_log_needs_the_firmwares_filters(tmp_path):
+    """``write_simulated_flight`` writes what the reader undoes: an IMU that is not filtered
+    as the firmware filters it is refused, naming the filters."""
+    from lumenpose.transport.bitcraze import write_simulated_flight
+
+    sc = simulate(preset("hover", "lighthouse", 0.2, imu_rate_hz=100.0,
+                         imu_semantics=INSTANTANEOUS), 0)  # fmt: skip
+    with pytest.raises(InputError, match="imu_errors=FIRMWARE_IMU"):
+        write_simulated_flight(sc, tmp_path)
+    assert not (tmp_path / "log00").exists()
