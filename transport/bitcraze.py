@@ -364,11 +364,16 @@ CROSSING_DELTA_MAX = 0.1  # ... and for crossing-beam runs: the beams' miss dist
 #: score 27.0 / 23.8 mm on lh2_crossingBeam_move/log00 / log01, the dataset's own figures)
 CROSSING_NEAR_S = 0.005
 REFINE_S = 0.1  # start and end clock offsets refined within this (the dataset's +-100 ms)
-ESTIMATORS = ("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "onboard")
+ESTIMATORS = ("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "batch_calibrated",
+              "onboard")  # fmt: skip
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
 #: with these prior sigmas (loose: the corrections found on log00 are up to 50 mm, 17 mrad,
 #: and priors four times looser give the same score)
 STATION_SIGMA_M, STATION_SIGMA_RAD = 0.05, 0.02
+#: ``batch_calibrated``: also each sweep's phase and tilt, with this prior sigma (the
+#: on-board calibration leaves ~0.3 mrad median residuals on these logs: a prior of 1 mrad
+#: lets the graph correct that much without pulling it to zero)
+SWEEP_SIGMA_RAD = 1e-3
 
 
 def flight_config(fl: Flight):
@@ -535,7 +540,8 @@ def _scores(fl: Flight, t, err, d0: float, d1: float) -> dict:
 @dataclass
 class EstimatorRun:
     """One estimator on a flight: its estimate on the log's clock, what the report adds
-    (``batch_stations``: each station's correction; ``ekf``: its innovations per station)
+    (``batch_stations``: each station's correction; ``batch_calibrated``: each station's
+    and each sweep's phase and tilt; ``ekf``: its innovations per station)
     and the EKF's innovations (:attr:`EkfEstimator.innovations`, corrected clock)."""
 
     t_log_s: np.ndarray
@@ -570,10 +576,12 @@ def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
             extra["stations"] = ekf_station_corrections(ekf, fl.system)
     elif name == "fixed_lag":
         tr = FixedLagEstimator(cfg.with_stations_fixed()).run(fl.records)
-    elif name in ("batch", "batch_stations"):
-        batch = BatchEstimator(refined if name == "batch_stations" else cfg, covariances=False)
+    elif name in ("batch", "batch_stations", "batch_calibrated"):
+        if name == "batch_calibrated":
+            refined = replace(refined, sweep_sigma_rad=SWEEP_SIGMA_RAD)
+        batch = BatchEstimator(refined if name != "batch" else cfg, covariances=False)
         tr = batch.run(fl.records)
-        if name == "batch_stations":
+        if name != "batch":
             extra["stations"] = station_corrections(
                 batch.result, fl.system, batch.station_covariances
             )

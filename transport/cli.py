@@ -373,9 +373,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out", help="where the TUM files, report and plot go")
     p.add_argument(
         "--estimators", nargs="+", default=["ekf", "fixed_lag", "batch", "onboard"],
-        choices=("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "onboard"),
+        choices=("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations",
+                 "batch_calibrated", "onboard"),
         help="ekf, fixed_lag, batch, onboard (default); ekf_stations, batch_stations: the "
-        "EKF, the batch refining the stations",
+        "EKF, the batch refining the stations; batch_calibrated: the batch refining the "
+        "stations and each sweep's phase and tilt",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")

@@ -708,3 +708,32 @@ def test_log_records_group_a_burst_by_station_and_drop_stale_repeats():
     # station 0: bursts 1 and 3 (burst 2's copy dropped); station 1: burst 2; 2 sweeps each
     assert sorted((r.base_station, len(r.sensors)) for r in sweeps) == [(0, 2)] * 4 + [(1, 2)] * 2
     assert all(set(r.sensors) == {0, 1} for r in sweeps)
+
+
+def test_the_calibrated_batch_reports_each_sweeps_correction_with_its_sigma(tmp_path):
+    """``batch_calibrated`` on a simulated log whose stations and sweeps are as configured:
+    each station's and each sweep's phase and tilt correction is reported with its sigma,
+    and each is zero within three of them; the command offers every estimator there is."""
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.bitcraze import (
+        ESTIMATORS,
+        FIRMWARE_IMU,
+        evaluate,
+        write_simulated_flight,
+    )
+    from lumenpose.transport.cli import build_parser
+
+    cfg = preset("walk", "lighthouse", 4.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
+                 imu_errors=FIRMWARE_IMU)  # fmt: skip
+    write_simulated_flight(simulate(cfg, 3), tmp_path / "d", scale=1.0)
+    rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("batch_calibrated",), plot=False)
+    r = rep["estimators"]["batch_calibrated"]
+    assert r["all"]["mean_mm"] < 1.0
+    for st in r["stations"].values():
+        for value in ("dphase_mrad", "dtilt_mrad", "do_mm"):
+            sigma = value.replace("_mrad", "_sigma_mrad").replace("_mm", "_sigma_mm")
+            v, s = np.array(st[value]), np.array(st[sigma])
+            assert np.all(s > 0) and np.all(np.abs(v) < 3 * s + 1e-3), (value, v, s)
+    args = build_parser().parse_args(["dataset", "bitcraze", "x", "--estimators", *ESTIMATORS])
+    assert tuple(args.estimators) == ESTIMATORS
