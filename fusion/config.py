@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec, butterworth2_delay_s
+from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.lighthouse import LighthouseSystem
@@ -121,9 +121,9 @@ class FusionConfig:
             "body_R_sensor": c.body_R_sensor,
             "body_t_sensor_m": c.body_t_sensor_m,
             "imu_semantics": c.imu_semantics,
-            "imu_lag_gyro_s": 0.0 if e is None else butterworth2_delay_s(e.lowpass_gyro_hz),
-            "imu_lag_accel_s": 0.0 if e is None else butterworth2_delay_s(e.lowpass_accel_hz),
         }
+        if e is not None:
+            kwargs["imu_lag_gyro_s"], kwargs["imu_lag_accel_s"] = e.lag_s
         return cls(**{**kwargs, **overrides})
 
     def require_ccd(self) -> LinearCcdSensor:

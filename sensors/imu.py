@@ -121,6 +121,13 @@ class ImuErrors:
     def filtered(self) -> bool:
         return self.lowpass_gyro_hz > 0 or self.lowpass_accel_hz > 0
 
+    @property
+    def lag_s(self) -> tuple[float, float]:
+        """The filters' (gyro, accelerometer) group delays (:func:`butterworth2_delay_s`)."""
+        return butterworth2_delay_s(self.lowpass_gyro_hz), butterworth2_delay_s(
+            self.lowpass_accel_hz
+        )
+
 
 def butterworth2_delay_s(cutoff_hz: float) -> float:
     """The low-frequency group delay of a 2nd-order Butterworth low-pass of cutoff

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import GRAVITY_M_S2, ImuErrors, ImuSpec, butterworth2_delay_s, undelay
+from lumenpose.sensors.imu import GRAVITY_M_S2, ImuErrors, ImuSpec, undelay
 from lumenpose.sensors.lighthouse import (
     LH2_BEAM_PHASE_RAD,
     LighthouseSystem,
@@ -111,8 +111,7 @@ def log_records(log: UsdLog, scale: float = 1.0, sigma_rad: float = 5e-4,
     t = ff["t_us"] * (1e-6 * scale)
     gyro = np.deg2rad(np.c_[ff["gyro.x"], ff["gyro.y"], ff["gyro.z"]])
     acc = GRAVITY_M_S2 * np.c_[ff["acc.x"], ff["acc.y"], ff["acc.z"]]
-    t, gyro, acc = undelay(t, gyro, acc, butterworth2_delay_s(GYRO_LPF_HZ),
-                           butterworth2_delay_s(ACCEL_LPF_HZ), IMU_GAP_S)  # fmt: skip
+    t, gyro, acc = undelay(t, gyro, acc, *FIRMWARE_IMU.lag_s, IMU_GAP_S)
     recs = _Records(ImuSample(t[k], gyro[k], acc[k]) for k in range(len(t)))
     a = log["lhAngle"]
     ta = a["t_us"] * (1e-6 * scale)
@@ -323,10 +322,9 @@ def run_log_publisher(args) -> int:
         print(f"publish-device: {exc}", file=sys.stderr)
         return 2
     records = log_records(log)
-    lag = (butterworth2_delay_s(GYRO_LPF_HZ), butterworth2_delay_s(ACCEL_LPF_HZ))
     doc = map_doc(system.layout(), "lighthouse", measured_imu_spec(log), INSTANTANEOUS,
                   new_session(), estimate_time_offset=True, lighthouse=system,
-                  imu_lag_s=lag)  # fmt: skip
+                  imu_lag_s=FIRMWARE_IMU.lag_s)  # fmt: skip
     anchors = codec.encode_json(codec.ANCHORS, doc)
     counts = {"imu": 0, "lighthouse": 0}
     stop = stop_event()
@@ -392,11 +390,11 @@ def log_config(log: UsdLog, system: LighthouseSystem):
     from lumenpose.fusion.config import FusionConfig
     from lumenpose.sensors.imu import INSTANTANEOUS
 
+    lag_gyro_s, lag_accel_s = FIRMWARE_IMU.lag_s
     return FusionConfig(
         layout=system.layout(), imu=measured_imu_spec(log), lighthouse=system,
         imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=IMU_GAP_S,
-        imu_lag_gyro_s=butterworth2_delay_s(GYRO_LPF_HZ),
-        imu_lag_accel_s=butterworth2_delay_s(ACCEL_LPF_HZ), lost_sigma_m=LOST_SIGMA_M,
+        imu_lag_gyro_s=lag_gyro_s, imu_lag_accel_s=lag_accel_s, lost_sigma_m=LOST_SIGMA_M,
         iterate_above_m=ITERATE_ABOVE_M,
     )  # fmt: skip
 
