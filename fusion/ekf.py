@@ -7,15 +7,16 @@ velocity variable), bias in ``ConstantBias`` order. (DESIGN.md says "NavState ta
 the order is NavState's; the velocity increment is world-frame here so that the EKF and
 the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marginals.)
 
-Predict (:meth:`EkfEstimator._predict`). IMU samples go into a GTSAM
-``PreintegratedCombinedMeasurements``; at an optical epoch ``j``
+Predict (:meth:`EkfEstimator._predict`). IMU samples go into the compiled preintegration
+(:mod:`lumenpose.fusion.propagation`, GTSAM's ``PreintegratedCombinedMeasurements``
+written once as a kernel); at an optical epoch ``j``
 
-    x_j = pim.predict(x_i),     P_j = Phi P_i Phi^T + Q
+    x_j = predict(x_i),     P_j = Phi P_i Phi^T + Q
 
-with ``(Phi, Q)`` from :func:`lumenpose.fusion.imu.epoch_transition`: GTSAM's own
-prediction Jacobians, equal to the linearised ``CombinedImuFactor`` the smoothers use
-(tested), so the filter and the graphs share one IMU model; filterpy's ``kalman.predict``
-does the covariance algebra.
+with ``(Phi, Q)`` from :func:`lumenpose.fusion.propagation.transition`, equal to the
+linearised ``CombinedImuFactor`` the smoothers use (tested against GTSAM's, and the
+covariance algebra against filterpy's ``kalman.predict``), so the filter and the graphs
+share one IMU model.
 
 Update (:meth:`EkfEstimator._update`). The record's measurement model
 (:mod:`lumenpose.fusion.models`) gives its rows ``z, h, H, R`` in blocks (a CCD unit: one
@@ -98,24 +99,23 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from filterpy import kalman
 from scipy.stats import chi2
 
 from lumenpose.sensors.errors import InputError, LumenposeError
 from lumenpose.sensors.frames import skew
 from lumenpose.sensors.records import ImuSample
 
-from . import update
+from . import propagation, update
 from .adaptive import NoiseScale
 from .config import FusionConfig
 from .errors import DuplicateRecordError, LateRecordError, UnknownAnchorError
 from .imu import (
     ImuCursor,
-    epoch_transition,
     gap_covariance,
     lag_covariance,
+    noise_densities,
     preintegration_params,
-    scale_error_covariance,
+    scale_error_covariance_of,
     start_cursor,
 )
 from .models import EkfRows, models_for
@@ -169,18 +169,46 @@ class EkfCounters:
         return self.optical["psd"]
 
 
+@dataclass(frozen=True, slots=True)
+class StateNow:
+    """The filter's state at one instant ``t_s``: attitude ``world_R_body``, position (m),
+    world velocity (m/s) and the covariance of ``[dtheta, dp, dv]`` (9 x 9; the error
+    state's tangent: body-frame rotation and position, world velocity)."""
+
+    t_s: float
+    R: np.ndarray
+    p_m: np.ndarray
+    v_m_s: np.ndarray
+    cov: np.ndarray
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        """The ``[omega, p]`` block (6 x 6): ``Pose3``'s tangent order."""
+        return self.cov[:6, :6]
+
+    @property
+    def position_sigma_m(self) -> float:
+        """The root of the position covariance's trace (m)."""
+        c = self.cov
+        return math.sqrt(c[3, 3] + c[4, 4] + c[5, 5])
+
+
 @dataclass(slots=True)
 class FilterState:
     """Everything the filter's next step depends on; a checkpoint is a copy of it.
 
-    ``nav, bias`` the nominal state at the epoch ``t_s``, ``P`` its error-state covariance
-    (replaced, never mutated); ``imu`` how far the IMU is integrated since the epoch (into
-    the PIM) and the IMU gap in it; ``scales`` each sensor's noise scale;
-    ``consecutive_rejects`` the run of gate rejects, since ``t_first_reject_s``."""
+    ``R, p, v, b`` the nominal state at the epoch ``t_s`` (attitude ``world_R_body``,
+    position and world velocity, m and m/s, bias ``[b_acc, b_gyro]``), ``P`` its
+    error-state covariance (arrays replaced, never mutated); ``imu`` how far the IMU is
+    integrated since the epoch (into the preintegration) and the IMU gap in it;
+    ``scales`` each sensor's noise scale; ``consecutive_rejects`` the run of gate
+    rejects, since ``t_first_reject_s``."""
 
     t_s: float
-    nav: gtsam.NavState
-    bias: gtsam.imuBias.ConstantBias
+    R: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    b: np.ndarray
     P: np.ndarray
     imu: ImuCursor
     #: per sensor kind (:mod:`lumenpose.fusion.adaptive`), and per (kind, anchor) id
@@ -194,9 +222,17 @@ class FilterState:
     #: the anchors' positions, by id (when refined: their 3 states each)
     anchors: dict = field(default_factory=dict)
 
+    @property
+    def nav(self) -> gtsam.NavState:
+        return gtsam.NavState(gtsam.Pose3(gtsam.Rot3(self.R), self.p), self.v)
+
+    @property
+    def bias(self) -> gtsam.imuBias.ConstantBias:
+        return gtsam.imuBias.ConstantBias(self.b[0:3], self.b[3:6])
+
     def copy(self) -> FilterState:
         return FilterState(
-            self.t_s, self.nav, self.bias, self.P, self.imu.copy(),
+            self.t_s, self.R, self.p, self.v, self.b, self.P, self.imu.copy(),
             {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
             self.consecutive_rejects, self.t_first_reject_s, self.td_s, dict(self.stations),
             dict(self.anchors),
@@ -224,6 +260,8 @@ class EkfEstimator:
         self.config = config
         self._on_epoch = on_epoch
         self.params = preintegration_params(config.imu, config.integration_sigma)
+        self._noise = noise_densities(config.imu, config.integration_sigma)
+        self._g = np.asarray(self.params.n_gravity, dtype=float)
         self.x: FilterState  # the state, from the start (``_start``) on
         self.counters = EkfCounters()
         self._mask: np.ndarray | None = None  # readings of the current epoch that passed
@@ -259,7 +297,6 @@ class EkfEstimator:
             self._cols = _POSE_DT_COLS
         else:
             self._cols = _POSE_V_COLS if config.time_offset_s != 0.0 else _POSE_COLS
-        self._zero15 = np.zeros(15)
         self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
@@ -345,7 +382,15 @@ class EkfEstimator:
 
     def predict_now(self) -> gtsam.NavState:
         """The state at :attr:`t_now_s`: the epoch state with the IMU integrated since."""
-        return self._pim.predict(self.x.nav, self.x.bias)
+        s = self.state_now()
+        return gtsam.NavState(gtsam.Pose3(gtsam.Rot3(s.R), s.p_m), s.v_m_s)
+
+    def state_now(self) -> StateNow:
+        """The state and its covariance at :attr:`t_now_s`, one instant: the epoch's with
+        the IMU integrated since (``P_now = Phi P Phi^T + Q`` over it)."""
+        x = self.x
+        s = propagation.state_at_end(self._pim, x.R, x.p, x.v, self._g, x.P)
+        return StateNow(x.imu.t_s, s[0:9].reshape(3, 3), s[9:12], s[12:15], s[15:].reshape(9, 9))
 
     # -- start-up ------------------------------------------------------------------------
     def _bootstrap(self, record) -> None:
@@ -386,9 +431,12 @@ class EkfEstimator:
         if self._extras_kept is not None:  # a restart: stations and anchors as refined so far
             stations, anchors, block[k:, k:] = self._extras_kept
         P = _embed(np.array(init.P, dtype=float), block)
-        self.x = FilterState(t, init.nav, init.bias, P, cursor, scales, t, td_s=self._td_s,
+        pose = init.nav.pose()
+        R, p = pose.rotation().matrix(), np.asarray(pose.translation(), dtype=float)
+        v, b = np.asarray(init.nav.velocity(), dtype=float), np.asarray(init.bias.vector())
+        self.x = FilterState(t, R, p, v, b, P, cursor, scales, t, td_s=self._td_s,
                              stations=stations, anchors=anchors)  # fmt: skip
-        self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.x.bias)
+        self._pim = propagation.new_buffer(b)
         self._t_last = t
         self._diverged: str | None = None  # the cause, once there is evidence
         self.initialized = True
@@ -523,7 +571,7 @@ class EkfEstimator:
         if not self._replaying:
             self.counters.optical[model.kind] += 1
         self._update(model, record)
-        self._pim.resetIntegrationAndSetBias(self.x.bias)  # empty, with the updated bias
+        propagation.reset(self._pim, self.x.b)  # empty, with the updated bias
         if not self._finite():
             self._diverged = "non-finite"  # nothing after it could be trusted, or noticed
         if self._diverged:  # in a replay too: the rest of it starts the new filter
@@ -570,7 +618,7 @@ class EkfEstimator:
         cur = self.x.imu
         gaps = cur.gaps
         accel, gyro, dt = cur.segment_to(t_s, closing)
-        self._pim.integrateMeasurement(accel, gyro, dt)
+        propagation.integrate(self._pim, accel, gyro, dt, self._noise)
         if not self._replaying:
             self.counters.imu_gaps += cur.gaps - gaps
 
@@ -581,43 +629,38 @@ class EkfEstimator:
         emptied for the next interval."""
         if t_s > self.x.imu.t_s:
             self._integrate_to(t_s, closing)
-        if self._pim.deltaTij() <= 0:
+        pim = self._pim
+        T = pim[propagation.DT]
+        if T <= 0:
             return
-        nav_j, F, Q = epoch_transition(self._pim, self.x.nav, self.x.bias)
-        c = self.config
-        Q = Q + scale_error_covariance(self._pim, c.gyro_scale_sigma, c.accel_scale_sigma)
-        lag = self.x.imu.take_lag()
+        x, c = self.x, self.config
+        R_j, p_j, v_j, F, Q = propagation.transition(pim, x.R, x.p, x.v, self._g)
+        if c.gyro_scale_sigma > 0 or c.accel_scale_sigma > 0:
+            dth = float(np.linalg.norm(pim[propagation.ZETA : propagation.ZETA + 3]))
+            dv = float(np.linalg.norm(pim[propagation.ZETA + 6 : propagation.ZETA + 9]))
+            Q = Q + scale_error_covariance_of(dth, dv, T, c.gyro_scale_sigma, c.accel_scale_sigma)
+        lag = x.imu.take_lag()
         if lag != (0.0, 0.0):
-            Q = Q + lag_covariance(lag, self._pim.deltaTij())
-        gap_s = self.x.imu.take_gap()
+            Q = Q + lag_covariance(lag, T)
+        gap_s = x.imu.take_gap()
         if gap_s > 0:
             # across an IMU gap the held sample is no gyro/accelerometer measurement: the
             # biases do not act on that part of the prediction, and optical updates must not
             # explain the hold's error as a bias (they would, through Phi's bias columns)
-            held = min(1.0, gap_s / self._pim.deltaTij())
+            held = min(1.0, gap_s / T)
             F[0:9, 9:15] *= 1.0 - held
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
-        P = self.x.P
-        _, P15 = kalman.predict(self._zero15, P[:15, :15], F, Q)  # filterpy: F P F^T + Q
-        if self._n > 15:
-            # td a random walk, stations and anchors constant: none is moved by the IMU, so
-            # with F = diag(F15, I) only the cross-covariance moves, F15 P[15, rest]
-            P = P.copy()
-            P[:15, :15] = P15
-            P[:15, 15:] = F @ P[:15, 15:]
-            P[15:, :15] = P[:15, 15:].T
-            if self._td:
-                walk = c.time_offset_walk_s_sqrt_s
-                P[15, 15] += walk * walk * self._pim.deltaTij()
-            self.x.P = P
-        else:
-            self.x.P = P15
-        self.x.nav = nav_j
-        self.x.t_s = t_s
-        self._pim.resetIntegrationAndSetBias(self.x.bias)
+        # td a random walk, stations and anchors constant: none is moved by the IMU, so
+        # with F = diag(F15, I) only their cross-covariance moves, F15 P[15, rest]
+        P = propagation.propagate_covariance(x.P, F, Q)
+        if self._td:
+            walk = c.time_offset_walk_s_sqrt_s
+            P[15, 15] += walk * walk * T
+        x.P, x.R, x.p, x.v, x.t_s = P, R_j, p_j, v_j, t_s
+        propagation.reset(pim, x.b)
 
     # -- updates -------------------------------------------------------------------------
-    def _reading_pose(self, nav: gtsam.NavState, td_s: float):
+    def _reading_pose(self, R: np.ndarray, p: np.ndarray, v: np.ndarray, td_s: float):
         """``(R', p', J)``: the body pose a reading stamped at the epoch was taken at, and
         ``J`` (6 x len(cols)), the derivative of its tangent by the error state's columns
         ``cols``. With no time offset (not estimated, configured 0) it is the epoch's pose,
@@ -633,16 +676,13 @@ class EkfEstimator:
         (the biases' terms, ``-td`` times their error, are left out: ``< 1e-6`` of a
         reading for ``|td| <= 10 ms``). The rates are one sample's, noisy: see
         :meth:`_extrapolation_covariance`."""
-        pose = nav.pose()
-        R, p = pose.rotation().matrix(), pose.translation()
         if len(self._cols) == 6:
             return R, p, None
-        cur, bias = self.x.imu, self.x.bias
+        cur, b = self.x.imu, self.x.b
         f, w, w_dot = cur.rate if cur.rate is not None else (cur.accel, cur.gyro, np.zeros(3))
-        omega = w - bias.gyroscope()
-        v = nav.velocity()
-        f_b = f - bias.accelerometer()
-        a = R @ f_b + self.params.n_gravity
+        omega = w - b[3:6]
+        f_b = f - b[0:3]
+        a = R @ f_b + self._g
         phi = omega * td_s + 0.5 * td_s * td_s * w_dot
         C = gtsam.Rot3.Expmap(phi).matrix()
         R1 = R @ C
@@ -674,7 +714,8 @@ class EkfEstimator:
         """The record's rows (its model's :meth:`ekf_rows`, at the reading's pose): each
         block gated on its own, the blocks that pass in one Joseph update, each block's
         ``R`` times its noise scale. Sets the epoch's accepted mask."""
-        R1, p1, J = self._reading_pose(self.x.nav, self.x.td_s)
+        x = self.x
+        R1, p1, J = self._reading_pose(x.R, x.p, x.v, x.td_s)
         refined = model.kind == "lighthouse" and record.base_station in self._st_cols
         anchored = bool(self._an_cols) and model.kind != "lighthouse"
         if refined:
@@ -814,8 +855,8 @@ class EkfEstimator:
         P0 = self.x.P
         dx, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
         for _ in range(1, self.config.iterations_max if iterate else 1):
-            nav, _, td, _, _ = self._retract(dx)
-            R1, p1, J = self._reading_pose(nav, td)
+            R, p, v, _, td, _, _ = self._retract(dx)
+            R1, p1, J = self._reading_pose(R, p, v, td)
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if not (np.isfinite(h).all() and np.isfinite(H).all()):
                 break  # a reading the iterate cannot predict (behind, a plane missed)
@@ -831,8 +872,8 @@ class EkfEstimator:
     def _finite(self) -> bool:
         """The state and its covariance are finite (a NaN compares false with every
         threshold: it would pass every test after it, forever)."""
-        t = self.x.nav.pose().translation()
-        return math.isfinite(self.x.P.trace() + t[0] + t[1] + t[2] + self.x.nav.velocity()[0])
+        x = self.x
+        return math.isfinite(x.P.trace() + x.p[0] + x.p[1] + x.p[2] + x.v[0] + x.R[0, 0])
 
     def _pos_sigma_m(self) -> float:
         """The prior's largest position sigma (body axes), m."""
@@ -840,26 +881,26 @@ class EkfEstimator:
         return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
 
     def _retract(self, dx: np.ndarray):
-        """``(nav, bias, td, stations, anchors) = x [+] dx``."""
-        pose = self.x.nav.pose().retract(dx[0:6])
-        nav = gtsam.NavState(pose, self.x.nav.velocity() + dx[6:9])
+        """``(R, p, v, b, td, stations, anchors) = x [+] dx``."""
+        R, p, v, b = propagation.retract(self.x.R, self.x.p, self.x.v, self.x.b, dx)
         td = self.x.td_s + dx[15] if self._td else self.x.td_s
         stations = self.x.stations
         if self._st_cols:
             stations = dict(stations)
             for bs, c in self._st_cols.items():
                 st, d = stations[bs], dx[c]
-                R = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
-                stations[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R)
+                R_st = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
+                stations[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R_st)
         anchors = self.x.anchors
         if self._an_cols:
             anchors = {a: x + dx[self._an_cols[a]] for a, x in anchors.items()}
-        return nav, self.x.bias.retract(dx[9:15]), td, stations, anchors
+        return R, p, v, b, td, stations, anchors
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
-        self.x.nav, self.x.bias, self.x.td_s, self.x.stations, self.x.anchors = self._retract(dx)
+        x = self.x
+        x.R, x.p, x.v, x.b, x.td_s, x.stations, x.anchors = self._retract(dx)
 
     @property
     def stations(self) -> dict:
@@ -894,16 +935,8 @@ class EkfEstimator:
 
     # -- history -------------------------------------------------------------------------
     def _record_epoch(self) -> None:
-        pose = self.x.nav.pose()
-        self.traj.append(
-            self.x.t_s,
-            pose.rotation().matrix(),
-            pose.translation(),
-            self.x.nav.velocity(),
-            self.x.bias.vector(),
-            self.x.P[:15, :15],
-            self._mask,
-        )
+        x = self.x
+        self.traj.append(x.t_s, x.R, x.p, x.v, x.b, x.P[:15, :15], self._mask)
         self._mask = None
 
     def _checkpoint(self) -> None:
@@ -935,7 +968,7 @@ class EkfEstimator:
         # rejects seen before the late record arrived were decided on a state without it:
         # the replay decides again, and only its decisions can declare divergence
         self._diverged = None
-        self._pim.resetIntegrationAndSetBias(self.x.bias)
+        propagation.reset(self._pim, self.x.b)
         self.traj.truncate_after(cp.t_s)
         self._t_last = cp.t_s
         replaying, restarted = self._replaying, False

@@ -19,14 +19,30 @@ from lumenpose.sensors.imu import GRAVITY_M_S2, INSTANTANEOUS, ImuSpec
 _FLOOR = 1e-12  # a perfect IMU still needs a positive-definite factor
 
 
+def noise_densities(spec: ImuSpec, integration_sigma: float = 1e-5) -> np.ndarray:
+    """``[gyro, accel, integration, bias_acc, bias_gyro]``: the IMU's covariance densities
+    per axis (isotropic), floored - GTSAM's preintegration parameters and the EKF's compiled
+    preintegration (:mod:`lumenpose.fusion.propagation`) both take these."""
+    return np.array(
+        [
+            max(spec.gyro_noise_rad_s_rthz**2, _FLOOR),
+            max(spec.accel_noise_m_s2_rthz**2, _FLOOR),
+            integration_sigma**2,
+            max(spec.accel_bias_rw_m_s3_rthz**2, _FLOOR),
+            max(spec.gyro_bias_rw_rad_s2_rthz**2, _FLOOR),
+        ]
+    )
+
+
 def preintegration_params(spec: ImuSpec, integration_sigma: float = 1e-5):
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY_M_S2)
+    q_g, q_a, q_i, q_ba, q_bg = noise_densities(spec, integration_sigma)
     I3 = np.eye(3)
-    p.setGyroscopeCovariance(max(spec.gyro_noise_rad_s_rthz**2, _FLOOR) * I3)
-    p.setAccelerometerCovariance(max(spec.accel_noise_m_s2_rthz**2, _FLOOR) * I3)
-    p.setBiasOmegaCovariance(max(spec.gyro_bias_rw_rad_s2_rthz**2, _FLOOR) * I3)
-    p.setBiasAccCovariance(max(spec.accel_bias_rw_m_s3_rthz**2, _FLOOR) * I3)
-    p.setIntegrationCovariance(integration_sigma**2 * I3)
+    p.setGyroscopeCovariance(q_g * I3)
+    p.setAccelerometerCovariance(q_a * I3)
+    p.setBiasOmegaCovariance(q_bg * I3)
+    p.setBiasAccCovariance(q_ba * I3)
+    p.setIntegrationCovariance(q_i * I3)
     return p
 
 
@@ -211,22 +227,30 @@ def lag_covariance(lag_var: tuple, dt: float) -> np.ndarray:
 
 
 def scale_error_covariance(pim, gyro_scale_sigma: float, accel_scale_sigma: float) -> np.ndarray:
-    """Process noise of the IMU's unmodelled scale-factor and misalignment errors over the
-    PIM, in its order ``[theta, p, v, b_acc, b_gyro]`` (15x15): an error of relative sigma
-    ``s`` on each sensed increment, ``s^2 |dtheta|^2 I`` on the rotation and ``s^2 |dv|^2
-    I`` on the velocity (``dv`` the integrated specific force), ``dt^2 / 3`` of that on the
-    position. A datasheet's 0.3 % gyro scale error on a 200 deg/s flight is ~10 mrad/s that
-    no bias random walk follows; white over an epoch (ms between optical updates) it is
-    bounded, and isotropic (the same in the body and the world frame)."""
+    """:func:`scale_error_covariance_of` a GTSAM PIM (the smoothers')."""
+    dth = float(np.linalg.norm(gtsam.Rot3.Logmap(pim.deltaRij())))
+    dv = float(np.linalg.norm(pim.deltaVij()))
+    return scale_error_covariance_of(dth, dv, pim.deltaTij(), gyro_scale_sigma, accel_scale_sigma)
+
+
+def scale_error_covariance_of(
+    dtheta_rad: float, dv_m_s: float, dt_s: float, gyro_scale_sigma: float,
+    accel_scale_sigma: float,
+) -> np.ndarray:  # fmt: skip
+    """Process noise of the IMU's unmodelled scale-factor and misalignment errors over a
+    preintegration of rotation ``|dtheta|``, integrated specific force ``|dv|`` and length
+    ``dt``, in its order ``[theta, p, v, b_acc, b_gyro]`` (15x15): an error of relative
+    sigma ``s`` on each sensed increment, ``s^2 |dtheta|^2 I`` on the rotation and
+    ``s^2 |dv|^2 I`` on the velocity, ``dt^2 / 3`` of that on the position. A datasheet's
+    0.3 % gyro scale error on a 200 deg/s flight is ~10 mrad/s that no bias random walk
+    follows; white over an epoch (ms between optical updates) it is bounded, and isotropic
+    (the same in the body and the world frame)."""
     Q = np.zeros((15, 15))
     if gyro_scale_sigma <= 0 and accel_scale_sigma <= 0:
         return Q
-    dth = float(np.linalg.norm(gtsam.Rot3.Logmap(pim.deltaRij())))
-    dv = float(np.linalg.norm(pim.deltaVij()))
-    dt = pim.deltaTij()
-    Q[0:3, 0:3] = (gyro_scale_sigma * dth) ** 2 * np.eye(3)
-    qv = (accel_scale_sigma * dv) ** 2
-    Q[3:6, 3:6] = qv * dt * dt / 3.0 * np.eye(3)
+    Q[0:3, 0:3] = (gyro_scale_sigma * dtheta_rad) ** 2 * np.eye(3)
+    qv = (accel_scale_sigma * dv_m_s) ** 2
+    Q[3:6, 3:6] = qv * dt_s * dt_s / 3.0 * np.eye(3)
     Q[6:9, 6:9] = qv * np.eye(3)
     return Q
 

@@ -50,9 +50,11 @@ class ImuSpec:
 
     def in_range(self, gyro_rad_s, accel_m_s2) -> bool:
         """Every axis of a (finite) sample within the measurement ranges."""
-        return bool(
-            np.max(np.abs(gyro_rad_s)) <= self.gyro_range_rad_s
-            and np.max(np.abs(accel_m_s2)) <= self.accel_range_m_s2
+        # on Python floats: a node checks every sample, and numpy's reductions on 3-vectors
+        # cost ~10x this
+        g, a = np.asarray(gyro_rad_s).tolist(), np.asarray(accel_m_s2).tolist()
+        return max(map(abs, g)) <= self.gyro_range_rad_s and (
+            max(map(abs, a)) <= self.accel_range_m_s2
         )
 
     @classmethod

@@ -3,7 +3,6 @@
 from collections import deque
 from dataclasses import replace
 
-import gtsam
 import numpy as np
 import pytest
 
@@ -136,16 +135,12 @@ def test_the_time_offset_jacobian_is_the_numerical_derivative(flight_clock_5ms):
         ekf.process(r)
         if r.t_s > 3.0 and ekf._waiting == deque() and not isinstance(r, ImuSample):
             break
-    nav, td = ekf.x.nav, -4e-3
-    R1, p1, J = ekf._reading_pose(nav, td)
+    x, td = ekf.x, -4e-3
+    R1, p1, J = ekf._reading_pose(x.R, x.p, x.v, td)
 
     def tangent(d):
-        pose = nav.pose()
-        R, p = pose.rotation().matrix(), pose.translation()
-        moved = gtsam.NavState(
-            gtsam.Pose3(gtsam.Rot3(R @ so3_exp(d[0:3])), p + R @ d[3:6]), nav.velocity() + d[6:9]
-        )
-        Rd, pd, _ = ekf._reading_pose(moved, td + d[9])
+        Rd, pd, _ = ekf._reading_pose(x.R @ so3_exp(d[0:3]), x.p + x.R @ d[3:6], x.v + d[6:9],
+                                      td + d[9])  # fmt: skip
         return np.r_[so3_log(R1.T @ Rd), R1.T @ (pd - p1)]
 
     Jn = numerical_jacobian(tangent, np.zeros(10), 1e-7)
