@@ -122,11 +122,7 @@ from .models import EkfRows, models_for
 from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
 from .startup import GraphInitializer, InitialState
-
-_POSE_COLS = np.arange(6)  # the error-state columns an optical row measures ...
-_POSE_V_COLS = np.arange(9)  # ... with a known time offset: the pose and the velocity
-_POSE_DT_COLS = np.r_[0:9, 15]  # ... with an estimated one: and the offset
-
+from .state import POSE, StateLayout
 
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
 
@@ -276,27 +272,29 @@ class EkfEstimator:
         }
         self._models = models_for(config)  # record type -> its measurement model
         self._td = config.estimate_time_offset  # the 16th state
-        n_nav = 16 if self._td else 15
         refined = sorted(config.lighthouse.stations) if (
             config.lighthouse is not None and config.refines_stations) else []  # fmt: skip
-        #: each refined station's 6 error-state columns, after the others
-        self._st_cols = {bs: np.arange(n_nav + 6 * i, n_nav + 6 * i + 6)
-                         for i, bs in enumerate(refined)}  # fmt: skip
-        first = n_nav + 6 * len(refined)
         self._positions = config.layout.positions_by_id()
-        #: each refined anchor's 3 error-state columns (world position), after the stations
-        self._an_cols = {a: np.arange(first + 3 * i, first + 3 * i + 3)
-                         for i, a in enumerate(sorted(self._positions))
-                         if config.estimate_anchors}  # fmt: skip
-        self._n_nav = n_nav
-        self._n = first + 3 * len(self._an_cols)  # error-state dimension
+        anchors = sorted(self._positions) if config.estimate_anchors else []
+        #: the error state's blocks (:mod:`lumenpose.fusion.state`)
+        self.layout = L = StateLayout.for_filter(self._td, refined, anchors)
+        #: each refined station's 6 columns, each refined anchor's 3 (world position)
+        self._st_cols = {bs: L.cols(("station", bs)) for bs in refined}
+        self._an_cols = {a: L.cols(("anchor", a)) for a in anchors}
+        self._n = L.n  # error-state dimension
+        #: the first of the states a restart keeps (the stations', the anchors')
+        self._extras_from = L.n_core + (1 if self._td else 0)
+        self._pos0 = L.slice("position").start
+        self._td_col = L.slice("time_offset").start if self._td else -1
         #: the stations' and anchors' estimates and their covariance block that a restart
         #: keeps (None: as configured)
         self._extras_kept: tuple[dict, dict, np.ndarray] | None = None
+        # the columns an optical row measures: the pose; with a known time offset the
+        # velocity too (the reading pose is extrapolated), with an estimated one the offset
         if config.estimate_time_offset:
-            self._cols = _POSE_DT_COLS
+            self._cols = L.cols(*POSE, "velocity", "time_offset")
         else:
-            self._cols = _POSE_V_COLS if config.time_offset_s != 0.0 else _POSE_COLS
+            self._cols = L.cols(*POSE, "velocity") if config.time_offset_s != 0.0 else L.cols(*POSE)
         self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
@@ -418,8 +416,9 @@ class EkfEstimator:
             for m in self._models.values()
         }
         c = self.config
+        L = self.layout
         k = 1 if self._td else 0  # the stations' columns start after td
-        block = np.zeros((self._n - 15, self._n - 15))
+        block = np.zeros((L.n - L.n_core, L.n - L.n_core))
         if self._td:
             block[0, 0] = c.time_offset_sigma_s**2
         system = c.lighthouse
@@ -458,7 +457,7 @@ class EkfEstimator:
         configured td, 0)`` when it is not estimated)."""
         if not self._td or not self.initialized:
             return self._td_s, 0.0
-        return self.x.td_s, math.sqrt(self.x.P[15, 15])
+        return self.x.td_s, math.sqrt(self.x.P[self._td_col, self._td_col])
 
     @property
     def noise_scales(self) -> dict[str, float]:
@@ -588,8 +587,8 @@ class EkfEstimator:
         self.counters.resets += 1
         self.counters.restart_causes[cause] += 1
         self._td_s = self.x.td_s
-        if self._n > self._n_nav:
-            extras = self.x.P[self._n_nav :, self._n_nav :].copy()
+        if self._n > self._extras_from:
+            extras = self.x.P[self._extras_from :, self._extras_from :].copy()
             self._extras_kept = (dict(self.x.stations), dict(self.x.anchors), extras)
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
@@ -648,14 +647,14 @@ class EkfEstimator:
             # biases do not act on that part of the prediction, and optical updates must not
             # explain the hold's error as a bias (they would, through Phi's bias columns)
             held = min(1.0, gap_s / T)
-            F[0:9, 9:15] *= 1.0 - held
+            F[self.layout.nav, self.layout.bias] *= 1.0 - held
             Q = Q + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
         # td a random walk, stations and anchors constant: none is moved by the IMU, so
         # with F = diag(F15, I) only their cross-covariance moves, F15 P[15, rest]
         P = propagation.propagate_covariance(x.P, F, Q)
         if self._td:
             walk = c.time_offset_walk_s_sqrt_s
-            P[15, 15] += walk * walk * T
+            P[self._td_col, self._td_col] += walk * walk * T
         x.P, x.R, x.p, x.v, x.t_s = P, R_j, p_j, v_j, t_s
         propagation.reset(pim, x.b)
 
@@ -878,12 +877,13 @@ class EkfEstimator:
     def _pos_sigma_m(self) -> float:
         """The prior's largest position sigma (body axes), m."""
         P = self.x.P
-        return math.sqrt(max(P[3, 3], P[4, 4], P[5, 5]))
+        i = self._pos0
+        return math.sqrt(max(P[i, i], P[i + 1, i + 1], P[i + 2, i + 2]))
 
     def _retract(self, dx: np.ndarray):
         """``(R, p, v, b, td, stations, anchors) = x [+] dx``."""
         R, p, v, b = propagation.retract(self.x.R, self.x.p, self.x.v, self.x.b, dx)
-        td = self.x.td_s + dx[15] if self._td else self.x.td_s
+        td = self.x.td_s + dx[self._td_col] if self._td else self.x.td_s
         stations = self.x.stations
         if self._st_cols:
             stations = dict(stations)
@@ -936,7 +936,8 @@ class EkfEstimator:
     # -- history -------------------------------------------------------------------------
     def _record_epoch(self) -> None:
         x = self.x
-        self.traj.append(x.t_s, x.R, x.p, x.v, x.b, x.P[:15, :15], self._mask)
+        n = self.layout.n_core
+        self.traj.append(x.t_s, x.R, x.p, x.v, x.b, x.P[:n, :n], self._mask)
         self._mask = None
 
     def _checkpoint(self) -> None:
@@ -991,10 +992,10 @@ class EkfEstimator:
 
 
 def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:
-    """The (15, 15) ``A`` with the block ``extra`` of the states after the 15 (the time
-    offset, the stations, the anchors) on the diagonal, uncorrelated with the rest."""
-    k = len(extra)
-    out = np.zeros((15 + k, 15 + k))
-    out[:15, :15] = A
-    out[15:, 15:] = extra
+    """The core states' covariance ``A`` with the block ``extra`` of the states after them
+    (the time offset, the stations, the anchors) on the diagonal, uncorrelated with them."""
+    n, k = len(A), len(extra)
+    out = np.zeros((n + k, n + k))
+    out[:n, :n] = A
+    out[n:, n:] = extra
     return out
