@@ -298,6 +298,7 @@ class EkfEstimator:
         self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
         self._replaying = False
+        self._late_record = None  # the record a replay is for (counted as it is fused)
         #: called with a late record and the number of records its replay would re-fuse,
         #: before the replay; False skips it (counted in ``counters.replays_skipped``,
         #: :class:`LateRecordError`): the fusion node's budget
@@ -550,6 +551,15 @@ class EkfEstimator:
     def _fuse_or_start(self, record, closing: ImuSample | None) -> None:
         if not self.initialized:  # an epoch before restarted the filter
             self._bootstrap(record)
+            return
+        if self._replaying and record is self._late_record:
+            # the late record itself, fused when its closing sample is re-fused: counted
+            # (records, readings, rejects, status) as it would have been in time order
+            self._replaying = False
+            try:
+                self._epoch(record, closing)
+            finally:
+                self._replaying = True
             return
         self._epoch(record, closing)
 
@@ -973,6 +983,7 @@ class EkfEstimator:
         self.traj.truncate_after(cp.t_s)
         self._t_last = cp.t_s
         replaying, restarted = self._replaying, False
+        late_before, self._late_record = self._late_record, record
         self.counters.replays += 1
         try:
             for r in records:
@@ -989,6 +1000,7 @@ class EkfEstimator:
                     pass  # accepted when it arrived; a start-up refusal is no news
         finally:
             self._replaying = replaying
+            self._late_record = late_before
 
 
 def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:

@@ -133,3 +133,27 @@ def test_replay_history_keeps_records_back_to_the_oldest_checkpoint_after_a_blac
         h.remember(r, r.t_s)
     with pytest.raises(LateRecordError, match="older than the records kept"):
         h.rewind(_ccd(1.5))
+
+
+def test_late_detections_are_counted_once_as_in_time_order():
+    """Every detection 4 ms late (behind the IMU samples after it, as zenoh interleaves two
+    keys): each is fused by a replay, waiting there for its closing sample, and counted -
+    records, readings, rejects, per-anchor status - exactly as the in-order run counts it."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+
+    sc = simulate(preset("flight", "ccd", 2.0), seed=1)
+    ref, ekf = (EkfEstimator(FusionConfig.from_scenario(sc)) for _ in range(2))
+    ref.run(sc.records)
+    late = sorted(sc.records, key=lambda r: r.t_s + (0.0 if type(r) is ImuSample else 4e-3))
+    ekf.run(late)
+    a, b = ekf.counters, ref.counters
+    assert a.replays > 300 and a.resets == b.resets == 0
+    assert a.optical == b.optical and a.ccd > 300
+    assert (a.readings_fused, a.gate_rejects, a.imu) == (b.readings_fused, b.gate_rejects, b.imu)
+    assert {k: (s.accepted, s.rejected) for k, s in ekf.status.items()} == {
+        k: (s.accepted, s.rejected) for k, s in ref.status.items()
+    }
+    assert np.array_equal(ekf.trajectory().p_m[-1], ref.trajectory().p_m[-1])
