@@ -91,6 +91,7 @@ last bit (tested). Older than the history: :class:`LateRecordError` (counted).
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import Counter, deque
 from collections.abc import Callable
@@ -379,6 +380,12 @@ class EkfEstimator:
         state there, not at its own time)."""
         return self.x.imu.t_s
 
+    @property
+    def t_imu_s(self) -> float:
+        """The newest IMU sample's time (-inf before the start): an optical record more than
+        ``imu_gap_s`` after it is fused on the held sample, as across an IMU gap."""
+        return self.x.imu.t_real_s if self.initialized else -math.inf
+
     def predict_now(self) -> gtsam.NavState:
         """The state at :attr:`t_now_s`: the epoch state with the IMU integrated since."""
         s = self.state_now()
@@ -530,16 +537,19 @@ class EkfEstimator:
         if isinstance(record, ImuSample):
             self._integrate_imu(record)
             return
+        cur = self.x.imu
+        if record.t_s - cur.t_real_s <= self.config.imu_gap_s and record.t_s > cur.t_s:
+            # waits, not yet fused: the IMU samples before it that arrive after it (another
+            # key, delivered a little later) are still in time order, not late
+            bisect.insort(self._waiting, record, key=_time)
+            return
         self._last_optical = True
         self._t_last = max(self._t_last, record.t_s)
-        cur = self.x.imu
         if record.t_s <= cur.t_s:
             self._epoch(record)
-        elif record.t_s - cur.t_real_s > self.config.imu_gap_s:  # no IMU to wait for
+        else:  # no IMU to wait for: a gap
             self._fuse_waiting(None)
             self._fuse_or_start(record, None)
-        else:
-            self._waiting.append(record)
 
     def _fuse_waiting(self, closing: ImuSample | None) -> None:
         """Fuse the records waiting for the IMU up to ``closing`` (the sample after them;
@@ -1001,6 +1011,10 @@ class EkfEstimator:
         finally:
             self._replaying = replaying
             self._late_record = late_before
+
+
+def _time(record) -> float:
+    return record.t_s
 
 
 def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:

@@ -90,8 +90,18 @@ class ReplayHistory:
         """Keep a record just fused (in time order); drop the ones no replay can need: a
         replay starts at the newest checkpoint before the late record, and the oldest
         checkpoint kept is the newest one before the horizon - after an optical blackout
-        longer than ``history_s``, the one before the blackout."""
-        self._records.append((*time_order(record), next(self._seq), record))
+        longer than ``history_s``, the one before the blackout. A record older than the
+        newest kept (an IMU sample fused after the detection that waits for it) goes in its
+        place."""
+        item = (*time_order(record), next(self._seq), record)
+        recs = self._records
+        if recs and item[:2] < recs[-1][:2]:
+            i = len(recs) - 1
+            while i > 0 and item[:2] < recs[i - 1][:2]:
+                i -= 1
+            recs.insert(i, item)
+        else:
+            recs.append(item)
         if self._records[0][0] >= t_newest_s - self._keep_s:
             return
         horizon = t_newest_s - self._keep_s

@@ -252,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_nonneg,
         default=None,
         help="records wait this long (record time) to be fused in time order; default "
-        "50 for the EKF, 300 for the fixed-lag smoother (which refuses what comes later)",
+        "0 for the EKF (a late record is re-fused at its own time), 300 for the fixed-lag "
+        "smoother (which refuses what comes later)",
     )
     p.add_argument(
         "--estimator",

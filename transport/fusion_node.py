@@ -11,6 +11,7 @@ optimises), the newest state on ``<agent>/pose/smoothed``. Status once a second.
 
 from __future__ import annotations
 
+import bisect
 import gc
 import logging
 import os
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from lumenpose.fusion.config import FusionConfig
-from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.ekf import EkfEstimator, StateNow
 from lumenpose.fusion.graph import FixedLagEstimator
 from lumenpose.fusion.ordering import ReorderWindow
 from lumenpose.sensors.errors import LumenposeError
@@ -42,16 +43,20 @@ from .topics import RECORD_KINDS, agent_of, key, node_key
 
 log = logging.getLogger("lumenpose")
 
-# The node's reorder window (record time), per estimator. The EKF re-fuses a later record
-# at its own time, so its window only sets how often that happens. The fixed-lag smoother
+# The node's reorder window (record time), per estimator. The EKF fuses a record when it
+# arrives and re-fuses a later one at its own time (a replay from its checkpoint before
+# it): no window, so that a pose waits for nothing; a window only sets how often a replay
+# happens, at the cost of its length in latency. The fixed-lag smoother
 # refuses a record older than what it has applied: on 2 cores, at a lower priority, its
 # input arrives in bursts; it publishes a 1 s lag anyway.
-EKF_REORDER_MS = 50.0
+EKF_REORDER_MS = 0.0
 FIXED_LAG_REORDER_MS = 300.0
 _ZERO6 = np.zeros((6, 6))
 _HEADER = codec.MAGIC + bytes([codec.VERSION])  # every lumenpose payload starts so
 PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
 QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
+#: an optical record ahead of the IMU is held at most this long (wall time) for the IMU
+HOLD_MAX_S = 0.5
 MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
 IDLE_S = 60.0  # an agent with no payload for this long is forgotten
 CONVERGED_M = 0.005  # position sigma (3-D) under which poses are published after a start:
@@ -90,6 +95,10 @@ REBASE_S = 0.5  # a new clock without a new session: records on it alone for thi
 REPLAYED_RECORDS_PER_S = 20_000.0
 
 
+def _held_time(item) -> float:
+    return item[0].t_s
+
+
 def _clock() -> SourceClock:
     """An agent's record clock: a new time base after 50 records and REBASE_S on it alone."""
     return SourceClock(MAX_LEAD_S, MAX_BACK_S, rebase_after=50, rebase_s=REBASE_S)
@@ -107,11 +116,11 @@ def _check_covariance(P: np.ndarray) -> None:
         raise FloatingPointError("the covariance is not symmetric")
 
 
-def pose_msg(t_s: float, nav, P: np.ndarray, flags: int = 0) -> codec.PoseMsg:
-    """The POSE message of a ``gtsam.NavState`` with the ``[omega, p]`` block of its
-    covariance ``P`` (6x6 or larger)."""
+def pose_msg(state: StateNow, flags: int = 0) -> codec.PoseMsg:
+    """The POSE message of the EKF's state at one instant (:meth:`EkfEstimator.state_now`):
+    the pose with the ``[omega, p]`` block of its covariance at that same instant."""
     return codec.PoseMsg(
-        t_s, nav.position(), quat_wxyz(nav.attitude().matrix()), nav.velocity(), P[:6, :6], flags
+        state.t_s, state.p_m, quat_wxyz(state.R), state.v_m_s, state.pose_cov, flags
     )
 
 
@@ -141,6 +150,8 @@ class Agent:
     last_rx_s: float = 0.0  # monotonic time of its last payload (idle agents expire)
     smoother: FixedLagEstimator | None = None
     pending: list = field(default_factory=list)  # records that came before the map
+    #: optical records held until the IMU reaches them: (record, arrival, held since)
+    held: deque = field(default_factory=deque)
     map_asked_s: float = -np.inf
     last_pose_t_s: float = -np.inf
     received: int = 0  # valid sensor records received
@@ -286,16 +297,49 @@ class FusionNode:
             return True
         for r in items:
             for due, t in a.window.push(r, t_rx):
-                self._fuse(a, due, t)
+                self._merge(a, due, t)
+        self._release_held(a, time.monotonic() - HOLD_MAX_S)
         self._publish_poses(batch=len(items) > 1)
         return True
 
     def flush(self) -> None:
-        """Fuse every record still waiting in a reorder window."""
+        """Fuse every record still waiting in a reorder window, or held for the IMU."""
         for a in self.agents.values():
             for r, t_rx in a.window.flush():
-                self._fuse(a, r, t_rx)
+                self._merge(a, r, t_rx)
+            self._release_held(a, np.inf)
         self._publish_poses(batch=False)
+
+    def _merge(self, a: Agent, record, t_rx) -> None:
+        """Merge the agent's IMU and optical streams (each in order on its key) into time
+        order: an optical record ahead of the IMU by more than the filter's ``imu_gap_s``
+        (which the filter would take for an IMU gap) is held until the IMU reaches it, or
+        for HOLD_MAX_S of wall time (a real gap). zenoh keeps each key's order, not the
+        order between keys: under load one key's records come hundreds of ms behind the
+        other's, and each late IMU sample would cost a replay."""
+        if type(record) is ImuSample:
+            held = a.held
+            while held and held[0][0].t_s <= record.t_s:  # reached: before it in time order
+                self._fuse(a, *held.popleft()[:2])
+            self._fuse(a, record, t_rx)
+            return
+        ekf = a.ekf
+        if (
+            t_rx is not None
+            and ekf is not None
+            and ekf.initialized
+            and (a.held or record.t_s > ekf.t_imu_s + ekf.config.imu_gap_s)
+        ):
+            bisect.insort(a.held, (record, t_rx, time.monotonic()), key=_held_time)
+            return
+        self._fuse(a, record, t_rx)
+
+    def _release_held(self, a: Agent, held_before_s: float) -> None:
+        """Fuse the records held for the IMU since before ``held_before_s`` (wall time: how
+        long the node has waited, not how long a backlog has)."""
+        held = a.held
+        while held and held[0][2] < held_before_s:
+            self._fuse(a, *held.popleft()[:2])
 
     def _query_map(self, a: Agent) -> None:
         """Ask for the agent's anchor map without waiting: the reply comes back through the
@@ -336,6 +380,7 @@ class FusionNode:
         a.time_bases[cause] += 1
         a.window = ReorderWindow(self.reorder_s)
         a.pending.clear()
+        a.held.clear()
         a.last_pose_t_s = -np.inf
         if cause != "clock":
             a.clock = _clock()
@@ -400,7 +445,7 @@ class FusionNode:
         pending, a.pending = a.pending, []
         for r in pending:
             for due, t in a.window.push(r, None):
-                self._fuse(a, due, t)
+                self._merge(a, due, t)
         self._publish_poses(batch=False)
 
     def _fuse(self, a: Agent, record, t_rx) -> None:
@@ -421,11 +466,11 @@ class FusionNode:
             t_now = a.ekf.t_now_s
             if t_now > a.last_pose_t_s:
                 a.last_pose_t_s = t_now
-                P = a.ekf.P
-                flags = self._publishable(a, t_now, float(np.sqrt(P[3, 3] + P[4, 4] + P[5, 5])))
+                state = a.ekf.state_now()
+                flags = self._publishable(a, t_now, state.position_sigma_m)
                 if flags is None:
                     return
-                pose = pose_msg(t_now, a.ekf.predict_now(), P, flags)
+                pose = pose_msg(state, flags)
                 if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
                     raise FloatingPointError("the state is not finite")
                 self._out.append((a, pose, t_rx))
@@ -644,7 +689,7 @@ def warm_up_estimators() -> float:
         sc = simulate(preset("hover", sensor, 0.5, imu_semantics=semantics), 0)
         ekf = EkfEstimator(FusionConfig.from_scenario(sc))
         ekf.run(codec.decode(codec.encode(r)) for r in sc.records)
-        pose_msg(ekf.t_now_s, ekf.predict_now(), ekf.P)
+        pose_msg(ekf.state_now())
     return time.perf_counter() - t0
 
 

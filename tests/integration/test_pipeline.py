@@ -624,6 +624,51 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     assert np.sqrt(np.mean(np.square(err))) < 0.01
 
 
+def test_the_node_holds_a_detection_ahead_of_the_imu_instead_of_replaying():
+    """IMU samples 150 ms behind the detections in arrival (the other key's backlog, as a
+    busy node sees it), with the default settings: each detection more than the filter's
+    IMU gap ahead of the IMU is held until the IMU reaches it, so the filter sees time
+    order - no replay after the start, every sample's pose published once and in order, the
+    offline EKF's accuracy."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.fusion_node import FusionNode
+
+    sc = simulate(preset("flight", "ccd", 3.0), seed=2)
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
+    prefix = "h" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node = FusionNode(s, prefix)
+        node.q.put((f"{prefix}/a/anchors", doc, None))
+        stamps, publish = [], node._publish_poses
+
+        def publish_and_keep(batch: bool) -> None:
+            stamps.extend((m.t_s, *m.p_m) for _, m, _ in node._out)
+            publish(batch)
+
+        node._publish_poses = publish_and_keep
+        arrival = sorted(sc.records, key=lambda r: r.t_s + (0.15 if type(r) is ImuSample else 0))
+        for r in arrival:  # one payload at a time, as it arrives
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), time.monotonic()))
+            while node.step(0.0):
+                pass
+        node.flush()
+        ekf = node.agents["a"].ekf
+    poses = np.array([p for p in stamps if p[0] > 1.0])
+    # the replays left are the start's: the start-up graph hands over the detections it
+    # holds, 150 ms ahead of its IMU, and the filter takes them for an IMU gap (~100 of the
+    # 2 750 samples re-fuse them); with the IMU as late as this from the start on, each
+    # sample was a replay (2 686)
+    assert ekf.counters.replays < 150 and ekf.counters.resets == 0
+    assert np.all(np.diff(poses[:, 0]) > 0) and len(poses) > 1900
+    err = [np.linalg.norm(p[1:4] - sc.truth_at(p[0])[1]) for p in poses]
+    assert np.sqrt(np.mean(np.square(err))) < 1e-3
+
+
 def test_poses_after_the_last_truth_sample_are_not_scored_against_a_held_truth():
     """The live node's last poses come after the logged truth ends. ``truth_fn`` holds its
     last sample there, so the demo and ``smooth`` score only up to it (``t_max_s``): a

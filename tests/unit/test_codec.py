@@ -187,6 +187,7 @@ def test_node_pose_message_is_gtsams_state_in_every_quaternion_branch():
     rotations in every branch of the matrix-to-quaternion conversion, through the codec."""
     import gtsam
 
+    from lumenpose.fusion.ekf import StateNow
     from lumenpose.transport.fusion_node import pose_msg
 
     rng = np.random.default_rng(3)
@@ -197,7 +198,8 @@ def test_node_pose_message_is_gtsams_state_in_every_quaternion_branch():
     P = np.diag(np.arange(1.0, 16.0)) * 1e-6
     for R in rots:
         nav = gtsam.NavState(R, rng.normal(size=3), rng.normal(size=3))
-        back = _round(pose_msg(2.5, nav, P, flags=1))
+        state = StateNow(2.5, R.matrix(), nav.position(), nav.velocity(), P[:9, :9])
+        back = _round(pose_msg(state, flags=1))
         q = R.toQuaternion()
         want = np.array([q.w(), q.x(), q.y(), q.z()]) * (1.0 if q.w() >= 0 else -1.0)
         assert back.t_s == 2.5 and back.flags == 1 and np.array_equal(back.cov, P[:6, :6])

@@ -157,3 +157,26 @@ def test_late_detections_are_counted_once_as_in_time_order():
         k: (s.accepted, s.rejected) for k, s in ref.status.items()
     }
     assert np.array_equal(ekf.trajectory().p_m[-1], ref.trajectory().p_m[-1])
+
+
+def test_imu_samples_behind_a_waiting_detection_are_in_order_not_late():
+    """IMU samples 4 ms behind the detections (the other key delivered a little later):
+    each detection waits for its closing sample, so the samples after it are still in time
+    order - no replay, and the in-order run's result to the bit."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+
+    sc = simulate(preset("flight", "ccd", 2.0), seed=1)
+    ref, ekf = (EkfEstimator(FusionConfig.from_scenario(sc)) for _ in range(2))
+    ref.run(sc.records)
+    def arrival(r):  # from 1 s on (the start-up graph has started the filter), behind
+        return r.t_s + (4e-3 if type(r) is ImuSample and r.t_s > 1.0 else 0.0)
+
+    ekf.run(sorted(sc.records, key=arrival))
+    assert ekf.trajectory().t_s[0] < 1.0
+    assert ekf.counters.replays == 0 and ekf.counters.optical == ref.counters.optical
+    assert ekf.counters.readings_fused == ref.counters.readings_fused
+    assert np.array_equal(ekf.trajectory().p_m[-1], ref.trajectory().p_m[-1])
+    assert np.array_equal(ekf.P, ref.P)
