@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: test test-unit test-integration demo bench lint wheel-check clean
+.PHONY: test test-unit test-integration test-long demo bench lint wheel-check clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -15,16 +15,20 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # unit tests: in-process (sensors, estimators, codec); integration: zenoh sessions, processes,
-# MCAP files, the examples and benchmarks run small
+# MCAP files, the examples and benchmarks run small. The tests marked long (processes for
+# tens of seconds each) run in test-long, which CI runs after these.
 test: test-unit test-integration
 
 # unit tests are independent in-process computations: one worker per core of the 2-core
 # machine (pytest-xdist; a test file's module fixtures are made once, on its worker)
 test-unit: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not long" tests/unit
 
 test-integration: $(STAMP)
-	$(BIN)/python -m pytest -q tests/integration
+	$(BIN)/python -m pytest -q -m "not long" tests/integration
+
+test-long: $(STAMP)
+	$(BIN)/python -m pytest -q -m long tests
 
 demo: $(STAMP)
 	$(BIN)/lumenpose demo --out out

@@ -18,6 +18,7 @@ Everything that indexes the state vector asks the layout (:meth:`StateLayout.col
 
 from __future__ import annotations
 
+import builtins
 from collections.abc import Hashable, Iterable
 
 import numpy as np
@@ -31,7 +32,7 @@ class StateLayout:
     """Named blocks, each a contiguous slice of the error state, in the order given."""
 
     def __init__(self, blocks: Iterable[tuple[Hashable, int]]):
-        self._slices: dict[Hashable, slice] = {}
+        self._slices: dict[Hashable, builtins.slice] = {}
         n = 0
         for name, size in blocks:
             if name in self._slices:
@@ -48,7 +49,7 @@ class StateLayout:
     ) -> StateLayout:
         """The core blocks, then a time offset, each station's and each anchor's, in the
         order given (sorted ids make one layout per configuration)."""
-        blocks = list(CORE)
+        blocks: list[tuple[Hashable, int]] = list(CORE)
         if time_offset:
             blocks.append(("time_offset", 1))
         blocks += [(("station", s), 6) for s in stations]
@@ -58,7 +59,7 @@ class StateLayout:
     def __contains__(self, name: Hashable) -> bool:
         return name in self._slices
 
-    def slice(self, name: Hashable) -> slice:
+    def slice(self, name: Hashable) -> builtins.slice:
         """The block's slice of the error state (``KeyError`` naming it if absent)."""
         try:
             return self._slices[name]
@@ -74,12 +75,12 @@ class StateLayout:
         return [k[1] for k in self._slices if isinstance(k, tuple) and k[0] == kind]
 
     @property
-    def nav(self) -> slice:
+    def nav(self) -> builtins.slice:
         """The attitude, position and velocity blocks together."""
         return slice(self._slices["attitude"].start, self._slices["velocity"].stop)
 
     @property
-    def bias(self) -> slice:
+    def bias(self) -> builtins.slice:
         """The accelerometer and gyro bias blocks together."""
         return slice(self._slices["accel_bias"].start, self._slices["gyro_bias"].stop)
 

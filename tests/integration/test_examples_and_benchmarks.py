@@ -136,6 +136,7 @@ def test_benchmarks_readme_is_what_the_results_give(script):
     assert script("benchmarks/report.py").main(["--check"]) == 0
 
 
+@pytest.mark.long  # processes for ~20 s: make test-long
 def test_faults_benchmark_small_one_message_attacks(script):
     """One live cell of the faults benchmark (a real node process, 6 s): the node stays up,
     publishes no non-finite pose, counts the ten attacks, and its poses stay on the truth."""

@@ -40,6 +40,7 @@ def _mounted():
     return {"body_R_sensor": R.as_matrix(), "body_t_sensor_m": t}
 
 
+@pytest.mark.long  # processes for 20-40 s: make test-long
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
     log = tmp_path / "run.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
@@ -245,6 +246,7 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     assert all(r is not None and r >= 0 for r in rates) and max(rates) > 100, why
 
 
+@pytest.mark.long  # processes for 20-40 s: make test-long
 def test_late_joining_node_gets_the_anchor_map_by_query(net):
     """A node started while a publisher flies (2 m/s, 200 deg/s) asks for the anchor map (a
     query) and fuses from then on; its first pose is a converged one (the start-up graph,
@@ -359,6 +361,7 @@ def test_router_mode_with_two_clients(net):
     assert wait_done(router, 10) == 0
 
 
+@pytest.mark.long  # processes for 20-40 s: make test-long
 def test_publisher_killed_and_restarted_mid_run(net):
     fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "300")
     net.listening()
@@ -404,6 +407,7 @@ def test_publisher_killed_and_restarted_mid_run(net):
     assert max(err) < 0.02 and np.sqrt(np.mean(np.square(err))) < 2e-3
 
 
+@pytest.mark.long  # processes for 20-40 s: make test-long
 def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     """The smoother as the demo runs it, at a lower priority than the live EKF. On a busy
     machine it is starved and refuses the records that come later than its window; each
@@ -702,6 +706,7 @@ def _processes_with(word: str) -> list[int]:
     return pids
 
 
+@pytest.mark.long  # processes for 20-40 s: make test-long
 def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
     """SIGTERM to ``lumenpose demo`` mid-flight: its recorder, node and agents stop with it,
     and it prints the accuracy of what was logged (exit 130), on a prefix of its own."""

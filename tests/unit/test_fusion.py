@@ -122,6 +122,7 @@ def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
         assert getattr(ekf.counters, c) == getattr(ref.counters, c), c  # the late one counted
 
 
+@pytest.mark.long  # ~30 s a case: make test-long
 @pytest.mark.parametrize("late_s", [0.05, 0.15])
 def test_gate_rejects_found_in_replays_restart_the_filter_as_in_time_order(flight_ccd, late_s):
     """0.8 s of 2 mm multipath on every CCD reading, the noise scale fixed: in time order

@@ -171,6 +171,7 @@ def test_imu_samples_behind_a_waiting_detection_are_in_order_not_late():
     sc = simulate(preset("flight", "ccd", 2.0), seed=1)
     ref, ekf = (EkfEstimator(FusionConfig.from_scenario(sc)) for _ in range(2))
     ref.run(sc.records)
+
     def arrival(r):  # from 1 s on (the start-up graph has started the filter), behind
         return r.t_s + (4e-3 if type(r) is ImuSample and r.t_s > 1.0 else 0.0)
 
