@@ -157,7 +157,10 @@ def d_jr_times(theta, v):
 def integrate(buf, accel, gyro, dt, noise):
     """Integrate one segment of constant measured ``(accel, gyro)`` over ``dt`` into
     ``buf`` (in place). ``noise``: ``[gyro, accel, integration, bias_acc, bias_gyro]``
-    covariance densities (isotropic: per axis)."""
+    covariance densities (isotropic: per axis). A segment of no length (an epoch at a
+    sample's own time, then the sample) changes nothing."""
+    if not dt > 0.0:
+        return
     f = np.empty(3)
     w = np.empty(3)
     theta = np.empty(3)

@@ -181,3 +181,27 @@ def test_imu_samples_behind_a_waiting_detection_are_in_order_not_late():
     assert ekf.counters.readings_fused == ref.counters.readings_fused
     assert np.array_equal(ekf.trajectory().p_m[-1], ref.trajectory().p_m[-1])
     assert np.array_equal(ekf.P, ref.P)
+
+
+def test_a_detection_at_a_samples_own_time_that_comes_first_waits_for_it():
+    """PSD windows end on IMU sample times: a window that arrives before its sample waits
+    for it, its epoch made at the sample's time, and the sample's own segment is then
+    empty - the in-order run's result, no failure."""
+    from lumenpose.fusion.config import FusionConfig
+    from lumenpose.fusion.ekf import EkfEstimator
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+
+    sc = simulate(preset("hover", "psd", 2.0), seed=3)
+    imu_times = {r.t_s for r in sc.records if type(r) is ImuSample}
+    assert sum(r.t_s in imu_times for r in sc.records if type(r) is not ImuSample) > 50
+    ref, ekf = (EkfEstimator(FusionConfig.from_scenario(sc)) for _ in range(2))
+    ref.run(sc.records)
+
+    def arrival(r):  # after the start, each window before the samples up to 4 ms before it
+        return r.t_s + (4e-3 if type(r) is ImuSample and r.t_s > 1.0 else 0.0)
+
+    ekf.run(sorted(sc.records, key=arrival))
+    assert not ekf.refused and ekf.counters.replays == 0
+    assert ekf.counters.optical == ref.counters.optical
+    assert np.allclose(ekf.trajectory().p_m[-1], ref.trajectory().p_m[-1], rtol=0, atol=1e-12)

@@ -124,3 +124,12 @@ def test_the_state_now_is_the_transition_at_the_newest_sample():
     assert np.array_equal(s0[9:12], nav.position()) and np.array_equal(
         s0[15:].reshape(9, 9), P[:9, :9]
     )
+
+
+def test_a_segment_of_no_length_changes_nothing():
+    """An epoch at a sample's own time, then the sample: the segment between is empty (a
+    division by its length would fail the filter)."""
+    _, buf, _, _ = _both(1, 2.0, 3, 1e-3, NOISY)
+    before = buf.copy()
+    pg.integrate(buf, np.array([0.0, 0.0, 9.81]), np.ones(3), 0.0, np.ones(5))
+    assert np.array_equal(buf, before)
