@@ -588,6 +588,7 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     assert resets == 0 and n > 0.9 * sum(not isinstance(r, ImuSample) for r in sc.records)
 
 
+@pytest.mark.long  # ~12 s of replays: make test-long
 def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     """IMU samples 150 ms of record time behind the detections (a burst): each is re-fused
     by a replay that leaves the state at the newest detection's epoch. The pose is stamped

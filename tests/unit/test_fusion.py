@@ -95,6 +95,7 @@ def test_every_optical_record_late_gives_the_in_order_trajectory(flight_ccd, lat
     assert len(tl) == len(tr) and np.array_equal(tl.positions, tr.positions)
 
 
+@pytest.mark.long  # 5-7 s a case: make test-long
 @pytest.mark.parametrize("late_s", [0.05, 0.15])
 def test_a_filter_lost_in_a_replay_restarts_as_in_time_order(late_s):
     """Across a 0.5 s IMU gap at 200 deg/s the PSD filter's prior grows past
@@ -296,6 +297,7 @@ def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
     assert ate(tr, sc.truth_at, 5.0).pos_rmse_m < 0.5e-3
 
 
+@pytest.mark.long  # 5-7 s a case: make test-long
 @pytest.mark.parametrize("sensor", ["ccd", "psd"])
 def test_half_second_imu_gap_in_a_200_deg_s_flight(sensor):
     """The hold across the gap decouples the biases (no bias explains the hold's error) and
@@ -323,6 +325,7 @@ def test_half_second_imu_gap_in_a_200_deg_s_flight(sensor):
     assert before.n > after.n > 0
 
 
+@pytest.mark.long  # 5-7 s a case: make test-long
 @pytest.mark.parametrize("t_gap", [1.5, 2.13, 3.6, 5.49])
 def test_a_blackout_of_every_record_restarts_from_a_snapshot_and_recovers(t_gap):
     """1.5 s with neither IMU nor optical records (a crashed publisher): the prior grows to

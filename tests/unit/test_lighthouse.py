@@ -397,6 +397,7 @@ def _rigid_error_mm(traj, tr, after_s: float = 2.0) -> float:
     return 1e3 * float(np.sqrt(np.mean(np.sum((tr.positions[keep] @ R.T + c - truth) ** 2, 1))))
 
 
+@pytest.mark.long  # a Gauss-Newton batch of ~9 s: make test-long
 def test_the_batch_refines_a_misplaced_station():
     """Station 0 given 30 mm and 10 mrad off its true pose: the batch that takes it as
     given is distorted by it (> 4 mm after a rigid fit), the batch that refines the
@@ -619,6 +620,7 @@ def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
     assert np.linalg.norm(st.origin_m - wrong_a.origin_m) > 0.005  # it moved
 
 
+@pytest.mark.long  # a Gauss-Newton batch of ~9 s: make test-long
 def test_the_batch_refines_a_sweeps_tilt_and_phase():
     """Station 0's sweep 1 plane tilted 4 mrad and its phase 3 mrad off what the readings
     are corrected for: the batch refining the stations alone is bent by it (> 0.5 mm after
