@@ -6,7 +6,7 @@ Processes: the fusion node (``lumenpose fuse``) and, in the same run, a do-nothi
 (``lumenpose relay``: subscribe, republish) as the baseline. This process publishes
 simulated agents' records (1 kHz IMU + CCD detections) in real time and subscribes to the
 poses; latency = pose received - IMU sample published, on this process's clock.
-- latency: median and p99, node (reorder window 0 and the default 50 ms) beside the relay,
+- latency: median and p99, node (reorder window 0, and the default settings) beside the relay,
   the relay and the window-0 node in alternation over ``--rounds`` rounds (ratio per round);
 - throughput: one agent fed at x10 (window 500 ms of record time = 50 ms of wall time);
 - agents: how many real-time agents one node process (one core) keeps up with, and two node
@@ -309,7 +309,7 @@ def main(argv=None) -> int:
     ]
     nd = res["node_default"]
     rows.append(
-        ["node, 50 ms window", nd["latency_ms_median"], nd["latency_ms_p99"],
+        ["node, default settings", nd["latency_ms_median"], nd["latency_ms_p99"],
          nd["node_internal_latency_ms_median"]]
     )  # fmt: skip
     print(fmt_table(["run", "median ms", "p99 ms", "in-node median ms"], rows))
