@@ -337,20 +337,8 @@ def retract(R, p, v, b, dx):
     """``x [+] dx`` of the 15 navigation and bias states: ``Pose3.retract``'s (the pose
     composed with ``Exp([dtheta, dp])``, ``R' = R Exp(dtheta)``, ``p' = p + R J_l(dtheta)
     dp``), the world velocity and the biases added."""
-    th = dx[0:3].copy()
-    t2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2]
-    s, a, bb, _, _, _ = _so3_coefficients(t2)
-    W = np.empty((3, 3))
-    _skew(th, W)
-    W2 = np.empty((3, 3))
-    _mm3(W, W, W2)
-    E = np.empty((3, 3))
-    V = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            e = 1.0 if i == j else 0.0
-            E[i, j] = e + s * W[i, j] + a * W2[i, j]
-            V[i, j] = e + a * W[i, j] + bb * W2[i, j]
+    E, Jr, _ = so3_functions(dx[0:3].copy())
+    V = Jr.T.copy()  # J_l(theta) = J_r(theta)^T
     R2 = np.empty((3, 3))
     _mm3(R, E, R2)
     u = np.empty(3)
