@@ -28,6 +28,7 @@ as ratios within one run (the machines are shared and their speed varies by seve
 | `fusion_accuracy.py` | EKF, fixed-lag and batch on nine flights against the bounds; faults |
 | `robustness.py` | the same outside the matched regime: IMU rates and realism, layouts, mismatch |
 | `fusion_speed.py` | real-time factors, the EKF's parts, batch marginals, custom vs built-in |
+| `speed_ab.py` | the estimators' speed, this tree against another commit's, in one run |
 | `ccd_centroid.py` | CCD spot detectors against the spot-position bound |
 | `psd_precision.py` | PSD I/Q precision against integration time and distance |
 | `transport.py` | the fusion node on loopback: latency against a relay, agents per node |
@@ -111,6 +112,19 @@ def fusion_speed(d: dict) -> str:
     )
 
 
+def speed_ab(d: dict) -> str:
+    rows = [
+        [case, d["duration_s"] / d["wall_s"]["this tree"][case],
+         d["duration_s"] / d["wall_s"][d["against"]][case], up]
+        for case, up in d["speedup"].items()
+    ]  # fmt: skip
+    head = ["case", "this tree, x real time", f"{d['against']}, x real time", "speed-up"]
+    return (
+        f"## speed_ab ({d['written']}, {d['duration_s']:g} s flights, best of {d['rounds']})"
+        "\n\n" + _table(head, rows)
+    )
+
+
 def transport(d: dict) -> str:
     lr = d["latency_rounds"]
     rows = [
@@ -183,7 +197,8 @@ def lighthouse(d: dict) -> str:
 def render() -> str:
     parts = [INTRO]
     for name, fn in (("fusion_accuracy", fusion_accuracy), ("robustness", robustness),
-                     ("fusion_speed", fusion_speed), ("transport", transport),
+                     ("fusion_speed", fusion_speed), ("speed_ab", speed_ab),
+                     ("transport", transport),
                      ("faults", faults), ("lighthouse", lighthouse)):  # fmt: skip
         d = _load(name)
         if d is not None:

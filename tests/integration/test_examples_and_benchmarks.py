@@ -161,3 +161,15 @@ def test_lighthouse_benchmark_says_where_it_looked(script, tmp_path, capsys):
     assert "no dataset at" in capsys.readouterr().out
     real = ["--parts", "real", "--no-write", "--out", str(tmp_path)]
     assert mod.main(["--data", str(tmp_path), *real]) == 0
+
+
+@pytest.mark.long  # the exported tree compiles its kernels afresh: ~1 min
+def test_speed_ab_times_two_trees_each_on_its_own_code(script, tmp_path):
+    """The A/B's parts: a commit exported and linked as a package, each tree's probe run
+    in a subprocess imports that tree's own code (checked by path) and times the case."""
+    mod = script("benchmarks/speed_ab.py")
+    other = mod._export("HEAD", tmp_path / "b")
+    here = mod._probe(mod._linked_tree(mod.ROOT, tmp_path / "a"), ["ekf psd"], 1.0)
+    there = mod._probe(mod._linked_tree(other, tmp_path / "b" / "pkg"), ["ekf psd"], 1.0)
+    assert here["where"] == str(mod.ROOT) and there["where"] == str(other.resolve())
+    assert 0 < here["ekf psd"] < 60 and 0 < there["ekf psd"] < 60
