@@ -1,10 +1,13 @@
 """The fusion node (``lumenpose fuse``): one estimator per agent, fed from the network.
 
-zenoh callbacks only put payloads on a queue; the node's loop decodes them, puts each
-agent's records in time order (a :class:`~lumenpose.fusion.ordering.ReorderWindow` of
-``reorder_s`` record time: zenoh delivers each key in order but interleaves the keys) and
-hands them to the agent's estimator. ``estimator="ekf"``: a pose per IMU sample on
-``<agent>/pose`` (the EKF's state at that sample, :meth:`EkfEstimator.predict_now`);
+zenoh callbacks only put payloads on a queue; the node's loop decodes them and hands each
+agent's records to its estimator as they come (zenoh delivers each key in order but
+interleaves the keys): a detection ahead of the IMU is held until the IMU reaches it
+(:meth:`FusionNode._merge`), one behind it is fused at its own time by the EKF's replay;
+a :class:`~lumenpose.fusion.ordering.ReorderWindow` of ``reorder_s`` record time (0 for
+the EKF by default) can hold every record first. ``estimator="ekf"``: a pose per IMU
+sample on ``<agent>/pose`` (the EKF's state and covariance at that sample's instant,
+:meth:`EkfEstimator.state_now`);
 ``"fixed_lag"``: the fixed-lag smoother (its own process: GTSAM holds the GIL while it
 optimises), the newest state on ``<agent>/pose/smoothed``. Status once a second.
 """
