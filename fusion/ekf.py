@@ -86,7 +86,10 @@ cause in ``counters.restart_causes``.
 Late records (:class:`lumenpose.fusion.ordering.ReplayHistory`). A record older than the
 newest rolls the filter back to the checkpoint before it and re-fuses everything after it
 in time order, restarting where time order would: the result is the in-order run's, to the
-last bit (tested). Older than the history: :class:`LateRecordError` (counted).
+last bit (tested), and the late record is counted as it would have been. Older than the
+history: :class:`LateRecordError` (counted). "Newest" is the newest record fused: an
+optical record waiting for the IMU sample that closes its interval is not yet fused, so
+the samples before it that arrive after it are in order, not late.
 """
 
 from __future__ import annotations
