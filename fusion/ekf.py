@@ -126,8 +126,11 @@ from .models import EkfRows, models_for
 from .ordering import ReplayHistory
 from .results import EstimatedTrajectory
 from .startup import GraphInitializer, InitialState
-from .state import POSE, StateLayout
+from .state import CORE, POSE, StateLayout
 
+_CORE = StateLayout(CORE)  # StateNow's covariance: the core's navigation blocks
+_POSE_BLOCK = slice(_CORE.slice("attitude").start, _CORE.slice("position").stop)
+_POSITION = _CORE.slice("position")
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
 
 
@@ -184,13 +187,12 @@ class StateNow:
     @property
     def pose_cov(self) -> np.ndarray:
         """The ``[omega, p]`` block (6 x 6): ``Pose3``'s tangent order."""
-        return self.cov[:6, :6]
+        return self.cov[_POSE_BLOCK, _POSE_BLOCK]
 
     @property
     def position_sigma_m(self) -> float:
         """The root of the position covariance's trace (m)."""
-        c = self.cov
-        return math.sqrt(c[3, 3] + c[4, 4] + c[5, 5])
+        return math.sqrt(float(np.trace(self.cov[_POSITION, _POSITION])))
 
 
 @dataclass(slots=True)

@@ -270,7 +270,11 @@ class FusionNode:
         """Handle one queued payload (waiting up to ``timeout_s``); False if there was none."""
         try:
             k, payload, t_rx = self.q.get(timeout=timeout_s)
-        except queue.Empty:
+        except queue.Empty:  # nothing came: held records are released on time all the same
+            before = time.monotonic() - HOLD_MAX_S
+            for a in self.agents.values():
+                if a.held:
+                    self._release_held(a, before)
             return False
         if self.received is not None:
             self.received.append((k, payload))

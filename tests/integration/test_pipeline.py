@@ -800,3 +800,37 @@ def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
     err = [np.linalg.norm(p.p_m - sc.trajectory.pose(p.t_s)[1]) for p in late]
     assert max(err) < 2e-3
     assert np.linalg.norm(poses[-1].p_m - offline.p_m[-1]) < 1e-3
+
+
+def test_a_held_detection_is_released_when_no_payload_comes(monkeypatch):
+    """The IMU stops: a detection held for it is fused once its hold is over even when the
+    agent sends nothing more (the queue empty), not kept until the node stops."""
+    import lumenpose.transport.fusion_node as fn
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+
+    sc = simulate(preset("hover", "ccd", 2.0), seed=1)
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
+    prefix = "r" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node = fn.FusionNode(s, prefix)
+        node.q.put((f"{prefix}/a/anchors", doc, None))
+        upto = [r for r in sc.records if r.t_s <= 1.5]
+        for r in upto:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+        while node.step(0.0):
+            pass
+        a = node.agents["a"]
+        assert a.ekf.initialized and not a.held
+        ahead = next(r for r in sc.records if type(r) is not ImuSample and r.t_s > 1.6)
+        node.q.put((f"{prefix}/a/ccd", codec.encode(ahead), time.monotonic()))
+        node.step(0.0)
+        assert len(a.held) == 1
+        n_ccd = a.ekf.counters.ccd
+        monkeypatch.setattr(fn, "HOLD_MAX_S", -1.0)  # every hold is over
+        assert not node.step(0.0)  # the queue is empty
+        assert not a.held and a.ekf.counters.ccd == n_ccd + 1
