@@ -96,7 +96,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -109,10 +109,11 @@ from lumenpose.sensors.errors import InputError, LumenposeError
 from lumenpose.sensors.frames import skew
 from lumenpose.sensors.records import ImuSample
 
-from . import propagation, update
+from . import epochs, propagation, update
 from .adaptive import NoiseScale
 from .config import FusionConfig
-from .errors import DuplicateRecordError, LateRecordError, UnknownAnchorError
+from .errors import UnknownAnchorError
+from .health import AnchorStatus, EkfCounters, Health
 from .imu import (
     ImuCursor,
     gap_covariance,
@@ -123,7 +124,7 @@ from .imu import (
     start_cursor,
 )
 from .models import EkfRows, models_for
-from .ordering import ReplayHistory
+from .replay import Replay
 from .results import EstimatedTrajectory
 from .startup import GraphInitializer, InitialState
 from .state import CORE, POSE, StateLayout
@@ -132,44 +133,6 @@ _CORE = StateLayout(CORE)  # StateNow's covariance: the core's navigation blocks
 _POSE_BLOCK = slice(_CORE.slice("attitude").start, _CORE.slice("position").stop)
 _POSITION = _CORE.slice("position")
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
-
-
-@dataclass
-class AnchorStatus:
-    """Innovation statistics of one (sensor, anchor) pair."""
-
-    accepted: int = 0
-    rejected: int = 0
-    last_innovation: float = float("nan")  # m (CCD) or norm in m (PSD)
-    last_test_ratio: float = float("nan")  # NIS / gate threshold (> 1: rejected)
-    last_fusion_t_s: float = float("nan")
-
-
-@dataclass
-class EkfCounters:
-    imu: int = 0
-    optical: Counter = field(default_factory=Counter)  # records per sensor kind
-    readings_fused: int = 0
-    gate_rejects: int = 0
-    behind_sensor: int = 0
-    late_refused: int = 0
-    replays: int = 0
-    replays_skipped: int = 0  # late records the replay gate refused (``replay_gate``)
-    unknown_anchor: int = 0
-    imu_gaps: int = 0
-    duplicates: int = 0
-    out_of_range: int = 0  # IMU samples beyond the IMU's measurement range, refused
-    resets: int = 0  # re-starts, each counted with its cause in ``restart_causes``
-    #: diverged, unexplained, lost, non-finite
-    restart_causes: Counter = field(default_factory=Counter)
-
-    @property
-    def ccd(self) -> int:
-        return self.optical["ccd"]
-
-    @property
-    def psd(self) -> int:
-        return self.optical["psd"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,10 +228,10 @@ class EkfEstimator:
         self._noise = noise_densities(config.imu, config.integration_sigma)
         self._g = np.asarray(self.params.n_gravity, dtype=float)
         self.x: FilterState  # the state, from the start (``_start``) on
-        self.counters = EkfCounters()
+        #: counters, each anchor's status, the restart evidence (:mod:`~.health`)
+        self.health = Health(config)
         self._mask: np.ndarray | None = None  # readings of the current epoch that passed
         self.refused: list[tuple[object, Exception]] = []
-        self.status: dict[tuple[str, int], AnchorStatus] = {}
         self.innovations: list[tuple] | None = [] if record_innovations else None
         self.traj = EstimatedTrajectory()
         self.imu_rate: list[tuple[float, gtsam.NavState]] | None = [] if record_imu_rate else None
@@ -302,13 +265,9 @@ class EkfEstimator:
         else:
             self._cols = L.cols(*POSE, "velocity") if config.time_offset_s != 0.0 else L.cols(*POSE)
         self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
-        self._history = ReplayHistory(config.history_s, _KEEP_MAX_HISTORIES * config.history_s)
-        self._replaying = False
-        self._late_record = None  # the record a replay is for (counted as it is fused)
-        #: called with a late record and the number of records its replay would re-fuse,
-        #: before the replay; False skips it (counted in ``counters.replays_skipped``,
-        #: :class:`LateRecordError`): the fusion node's budget
-        self.replay_gate: Callable[[Any, int], bool] | None = None
+        #: late records (:mod:`~.replay`); its ``gate`` is :attr:`replay_gate`
+        self.replay = Replay(config.history_s, _KEEP_MAX_HISTORIES * config.history_s,
+                             self.health)  # fmt: skip
         self._init = GraphInitializer(config)
         self._waiting: deque = deque()  # optical records waiting for the IMU to cover them
         self.initialized = False
@@ -365,6 +324,26 @@ class EkfEstimator:
 
     def trajectory(self) -> EstimatedTrajectory:
         return self.traj
+
+    @property
+    def counters(self) -> EkfCounters:
+        return self.health.counters
+
+    @property
+    def status(self) -> dict[tuple[str, int], AnchorStatus]:
+        """Each (sensor, anchor)'s innovation statistics."""
+        return self.health.status
+
+    @property
+    def replay_gate(self) -> Callable[[Any, int], bool] | None:
+        """Called with a late record and the number of records its replay would re-fuse,
+        before the replay; False skips it (counted in ``counters.replays_skipped``,
+        :class:`~.errors.LateRecordError`): the fusion node's budget."""
+        return self.replay.gate
+
+    @replay_gate.setter
+    def replay_gate(self, gate) -> None:
+        self.replay.gate = gate
 
     @property
     def nav(self) -> gtsam.NavState:
@@ -450,11 +429,11 @@ class EkfEstimator:
                              stations=stations, anchors=anchors)  # fmt: skip
         self._pim = propagation.new_buffer(b)
         self._t_last = t
-        self._diverged: str | None = None  # the cause, once there is evidence
+        self.health.cause = None
         self.initialized = True
         self._record_epoch()
         self._checkpoint()
-        if self._on_epoch is not None and not self._replaying:
+        if self._on_epoch is not None and self.health.counting:
             self._on_epoch((None, len(self.traj) - 1))
 
     def _new_scale(self, model, value: float, window: int | None = None) -> NoiseScale:
@@ -513,7 +492,7 @@ class EkfEstimator:
         ``accel_range_m_s2``) is clipped or corrupt: refused (``InputError``), counted."""
         imu = self.config.imu
         if not imu.in_range(s.gyro_rad_s, s.accel_m_s2):
-            self.counters.out_of_range += 1
+            self.health.count("out_of_range")
             raise InputError(
                 f"IMU sample at t={s.t_s} beyond the IMU's range "
                 f"(gyro {imu.gyro_range_rad_s:.3g} rad/s, accel {imu.accel_range_m_s2:.3g} m/s^2)"
@@ -531,26 +510,27 @@ class EkfEstimator:
         try:
             model.check(record)
         except UnknownAnchorError:
-            self.counters.unknown_anchor += 1
+            self.health.count("unknown_anchor")
             raise
 
     # -- record handling -----------------------------------------------------------------
     def _apply(self, record) -> None:
-        """An optical record waits for the IMU sample that covers its time (:class:`~lumenpose
-        .fusion.imu.ImuCursor`), unless the IMU is in a gap; an IMU sample fuses the
-        records that waited for it."""
+        """An optical record is an epoch where the epoch rule places it (:mod:`lumenpose
+        .fusion.epochs`): it waits for the IMU sample that covers its time, unless the IMU
+        is in a gap; an IMU sample fuses the records that waited for it."""
         if isinstance(record, ImuSample):
             self._integrate_imu(record)
             return
         cur = self.x.imu
-        if record.t_s - cur.t_real_s <= self.config.imu_gap_s and record.t_s > cur.t_s:
-            # waits, not yet fused: the IMU samples before it that arrive after it (another
-            # key, delivered a little later) are still in time order, not late
+        where = epochs.placement(record.t_s, cur.t_s, cur.t_real_s, self.config.imu_gap_s)
+        if where == epochs.WAIT:
+            # not yet fused: the IMU samples before it that arrive after it (another key,
+            # delivered a little later) are still in time order, not late
             bisect.insort(self._waiting, record, key=_time)
             return
         self._last_optical = True
         self._t_last = max(self._t_last, record.t_s)
-        if record.t_s <= cur.t_s:
+        if where == epochs.NOW:
             self._epoch(record)
         else:  # no IMU to wait for: a gap
             self._fuse_waiting(None)
@@ -567,65 +547,53 @@ class EkfEstimator:
         if not self.initialized:  # an epoch before restarted the filter
             self._bootstrap(record)
             return
-        if self._replaying and record is self._late_record:
-            # the late record itself, fused when its closing sample is re-fused: counted
-            # (records, readings, rejects, status) as it would have been in time order
-            self._replaying = False
-            try:
-                self._epoch(record, closing)
-            finally:
-                self._replaying = True
-            return
-        self._epoch(record, closing)
+        # in a replay, the late record itself is counted (records, readings, rejects,
+        # status) as it would have been in time order, when its closing sample is re-fused
+        with self.replay.fusing(record):
+            self._epoch(record, closing)
 
     def _epoch(self, record, closing: ImuSample | None = None) -> None:
         """Predict to the record's time, update with it, checkpoint."""
         self._predict(record.t_s, closing)
-        c = self.config
-        if (
-            self._pos_sigma_m() > c.lost_sigma_m
-            and record.t_s - self.x.t_started_s >= c.restart_holdoff_s
-        ):
+        if self.health.lost(self.x, self._pos_sigma_m(), record.t_s):
             # a long blackout (no IMU, no optical): the prior is too wide for any
             # linearised update to be trusted - start again from a start-up graph
             self._restart("lost")
             self._bootstrap(record)
             return
         model = self._models[type(record)]
-        if not self._replaying:
-            self.counters.optical[model.kind] += 1
+        self.health.count_optical(model.kind)
         self._update(model, record)
         propagation.reset(self._pim, self.x.b)  # empty, with the updated bias
         if not self._finite():
-            self._diverged = "non-finite"  # nothing after it could be trusted, or noticed
-        if self._diverged:  # in a replay too: the rest of it starts the new filter
-            self._restart(self._diverged)
+            self.health.cause = "non-finite"  # nothing after it could be trusted, or noticed
+        if self.health.cause:  # in a replay too: the rest of it starts the new filter
+            self._restart(self.health.cause)
             return
         self._record_epoch()
         self._checkpoint()
-        if self._on_epoch is not None and not self._replaying:
+        if self._on_epoch is not None and self.health.counting:
             self._on_epoch((record, len(self.traj) - 1))
 
     def _restart(self, cause: str) -> None:
         """The state is lost (``cause``: "diverged", "lost"): start again from a start-up
         graph (:class:`~lumenpose.fusion.startup.GraphInitializer`)."""
-        self.counters.resets += 1
-        self.counters.restart_causes[cause] += 1
+        self.health.restarted(cause)
         self._td_s = self.x.td_s
         if self._n > self._extras_from:
             extras = self.x.P[self._extras_from :, self._extras_from :].copy()
             self._extras_kept = (dict(self.x.stations), dict(self.x.anchors), extras)
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
-        self._history.clear()
+        self.replay.history.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
         """Fuse the optical records waiting for ``s`` (each at its own time inside the
         interval ``s`` closes), then integrate up to ``s``."""
         self._last_optical = False
-        self.counters.imu += not self._replaying
+        self.health.count("imu")
         if s.t_s <= self.x.imu.t_s:
-            self.counters.duplicates += not self._replaying
+            self.health.count("duplicates")
             return
         if self._waiting:
             self._fuse_waiting(s)
@@ -635,7 +603,7 @@ class EkfEstimator:
         self._integrate_to(s.t_s, s)
         if s.t_s > self._t_last:
             self._t_last = s.t_s
-        if self.imu_rate is not None and not self._replaying:
+        if self.imu_rate is not None and self.health.counting:
             self.imu_rate.append((s.t_s, self.predict_now()))
 
     def _integrate_to(self, t_s: float, closing: ImuSample | None) -> None:
@@ -643,8 +611,8 @@ class EkfEstimator:
         gaps = cur.gaps
         accel, gyro, dt = cur.segment_to(t_s, closing)
         propagation.integrate(self._pim, accel, gyro, dt, self._noise)
-        if not self._replaying:
-            self.counters.imu_gaps += cur.gaps - gaps
+        if cur.gaps != gaps:
+            self.health.count("imu_gaps", cur.gaps - gaps)
 
     def _predict(self, t_s: float, closing: ImuSample | None = None) -> None:
         """To the epoch ``t_s``: the IMU integrated up to it (``closing``: the sample whose
@@ -765,8 +733,8 @@ class EkfEstimator:
             return
         for key, usable in zip(rows.keys, rows.usable.tolist(), strict=True):
             if not usable:  # behind the sensor, or not finite
-                self.counters.behind_sensor += 1
-                self._status(key, False, np.nan, np.inf, record.t_s)
+                self.health.count("behind_sensor")
+                self.health.block(key, False, np.nan, np.inf, record.t_s)
         scales = self._block_scales(model, rows.keys)
         self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra)
 
@@ -808,31 +776,13 @@ class EkfEstimator:
         ratios = nis / self._gate[dof]
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         ok = rows.usable & (ratios <= 1.0)
-        if self.innovations is not None and not self._replaying:
+        if self.innovations is not None and self.health.counting:
             signed = y if dof == 1 else innov
             blocks_all = zip(rows.keys, signed, ratios, rows.usable, strict=True)
             self.innovations.extend((t_s, k, float(v), float(r)) for k, v, r, u in blocks_all if u)
-        blocks = zip(
-            rows.keys, rows.usable.tolist(), ok.tolist(), innov.tolist(), ratios.tolist(),
-            strict=True,
-        )  # fmt: skip
         x = self.x
-        for key, usable, good, inn, ratio in blocks:
-            if not usable:
-                continue
-            self._status(key, good, inn, ratio, t_s)
-            if good:
-                x.consecutive_rejects = 0
-                x.t_first_reject_s = math.inf
-                continue
-            self.counters.gate_rejects += not self._replaying
-            x.consecutive_rejects += 1
-            x.t_first_reject_s = min(x.t_first_reject_s, t_s)
-        if x.consecutive_rejects >= self.config.reset_after_rejects:
-            c = self.config
-            persisted = t_s - x.t_first_reject_s >= c.divergence_s
-            if persisted and t_s - x.t_started_s >= c.restart_holdoff_s:
-                self._diverged = "diverged"
+        self.health.gate_outcome(x, rows.keys, rows.usable.tolist(), ok.tolist(),
+                                 innov.tolist(), ratios.tolist(), t_s)  # fmt: skip
         if self.config.adapt_noise:
             if one is not None:
                 one.observe(nis[rows.usable].tolist())
@@ -846,16 +796,13 @@ class EkfEstimator:
             # scale per anchor, the sensor's median (one anchor's readings can be wrong)
             per_anchor = self.config.noise_scale_per_anchor
             level = self._sensor_scale(rows.keys[0][0]) if per_anchor else scales[0].value
-            at_bound = level >= self.config.noise_scale_max
-            if at_bound and t_s - x.t_started_s >= self.config.restart_holdoff_s:
-                self._diverged = "unexplained"
+            self.health.noise_level(x, level, t_s)
         n_ok = int(np.count_nonzero(ok))
         if n_ok == 0:
             return ok
         idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
         self._inject(self._joseph_iterated(rows, idx, Rm, cols, H_extra))
-        if not self._replaying:
-            self.counters.readings_fused += n_ok
+        self.health.count("readings_fused", n_ok)
         return ok
 
     def _joseph_iterated(self, rows: EkfRows, idx, R: np.ndarray, cols: np.ndarray,
@@ -945,19 +892,6 @@ class EkfEstimator:
         return {a: (self.x.anchors[a], self.x.P[np.ix_(c, c)].copy())
                 for a, c in self._an_cols.items()}  # fmt: skip
 
-    def _status(self, key, ok: bool, innov: float, ratio: float, t_s: float) -> None:
-        st = self.status.get(key)
-        if st is None:
-            st = self.status[key] = AnchorStatus()
-        if not self._replaying:
-            if ok:
-                st.accepted += 1
-            else:
-                st.rejected += 1
-        st.last_innovation, st.last_test_ratio = innov, ratio
-        if ok:
-            st.last_fusion_t_s = t_s
-
     # -- history -------------------------------------------------------------------------
     def _record_epoch(self) -> None:
         x = self.x
@@ -966,56 +900,37 @@ class EkfEstimator:
         self._mask = None
 
     def _checkpoint(self) -> None:
-        self._history.checkpoint(self.x.copy(), self._t_last)
+        self.replay.history.checkpoint(self.x.copy(), self._t_last)
 
     def _remember(self, record) -> None:
-        self._history.remember(record, self._t_last)
+        self.replay.history.remember(record, self._t_last)
 
     def _late(self, record) -> None:
         """Fuse a record older than the newest at its own time: back to the checkpoint
         before it, then every record after that again, in time order (the in-order run's
         result, to the last bit). Where the replay's own decisions restart the filter
         (divergence, or lost), the records after that one start the new filter."""
-        try:
-            k = self._history.replay_start(record)
-        except LateRecordError:
-            self.counters.late_refused += 1
-            raise
-        except DuplicateRecordError:
-            self.counters.duplicates += 1
-            raise
-        gate = self.replay_gate
-        if gate is not None and not gate(record, self._history.replay_size(k)):
-            self.counters.replays_skipped += 1
-            raise LateRecordError(f"record at t={record.t_s:.6f} s: replay skipped (gate)")
-        cp, records = self._history.rewind(record, k)
+        cp, records = self.replay.rewind(record)
         self.x = cp.copy()  # a copy: the checkpoint stays as it was
         self._waiting.clear()  # they are in the history, after the checkpoint
         # rejects seen before the late record arrived were decided on a state without it:
         # the replay decides again, and only its decisions can declare divergence
-        self._diverged = None
+        self.health.cause = None
         propagation.reset(self._pim, self.x.b)
         self.traj.truncate_after(cp.t_s)
         self._t_last = cp.t_s
-        replaying, restarted = self._replaying, False
-        late_before, self._late_record = self._late_record, record
-        self.counters.replays += 1
-        try:
+        restarted = False
+        with self.replay.run(record):
             for r in records:
-                # the others were counted when they arrived (records, readings, rejects);
-                # the late record is counted here, as it is fused, as in time order
-                self._replaying = replaying or r is not record
                 restarted = restarted or not self.initialized
-                if not restarted:
-                    self._apply(r)  # already in the history
-                    continue
-                try:
-                    self.process(r)  # into the new filter's (emptied) history
-                except LumenposeError:
-                    pass  # accepted when it arrived; a start-up refusal is no news
-        finally:
-            self._replaying = replaying
-            self._late_record = late_before
+                with self.replay.fusing(r):
+                    if not restarted:
+                        self._apply(r)  # already in the history
+                        continue
+                    try:
+                        self.process(r)  # into the new filter's (emptied) history
+                    except LumenposeError:
+                        pass  # accepted when it arrived; a start-up refusal is no news
 
 
 def _time(record) -> float:

@@ -24,6 +24,7 @@ from gtsam.symbol_shorthand import B, V, X
 from lumenpose.sensors.records import CcdDetection, ImuSample
 
 from .config import FusionConfig
+from .epochs import GAP, WAIT, EpochReport, accepts, placement
 from .imu import (
     gap_covariance,
     lag_covariance,
@@ -160,16 +161,22 @@ def build_batch_graph(
     gated: bool = True,
     custom_ccd: bool = False,
     scales: dict | None = None,
+    report: EpochReport | None = None,
 ):
-    """Graph and values: a state per epoch of ``tr`` (an EKF run, or the truth for the CRB).
+    """Graph and values: a state at each epoch of ``tr``, by the epoch rule
+    (:mod:`lumenpose.fusion.epochs`) over the records ``recs`` (sorted).
 
-    ``tr`` gives the epoch times, the values, and (epoch 0) the prior; ``recs`` are sorted.
-    ``gated``: only the readings the EKF's chi-square gate accepted get factors (else
-    every reading, and the robust kernel alone judges them). ``scales``: each sensor's
-    noise scale (the EKF's estimate). ``custom_ccd``: CCD readings as Python
-    CustomFactors instead of the built-in equivalent.
+    ``tr`` gives the states' times (the first: the start; each later one an optical
+    record's stamp, :func:`~lumenpose.fusion.epochs.epoch_times`), their initial values and
+    (epoch 0) the prior: initial values from the EKF for the batch, a hypothesis for the
+    start-up graph, the truth for the CRB. ``gated``: only the readings ``tr.accepted``
+    marks get factors (else every reading, and the robust kernel alone judges them).
+    ``scales``: each sensor's noise scale. ``custom_ccd``: CCD readings as Python
+    CustomFactors instead of the built-in equivalent. ``report``, if given, counts the
+    states made and every record left out, by reason (:class:`EpochReport`).
     """
     F = Factors(config, custom_ccd)
+    report = EpochReport() if report is None else report
     times = list(tr.t_s)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -196,10 +203,10 @@ def build_batch_graph(
     for r in recs:  # the newest IMU sample at or before the start is held into the first
         if r.t_s > times[0]:  # epoch, as the EKF holds it (an instantaneous IMU's rate
             break  # at the start is that sample's)
-        if isinstance(r, ImuSample):
+        if type(r) is ImuSample and accepts(F.models, config, r):
             last = r
     imu = EpochImu(F, times[0], last)
-    waiting: list = []  # epochs waiting for the IMU sample after them (as in the EKF)
+    waiting: list = []  # states waiting for the IMU sample after them (rule 2)
 
     def add_epochs(closing: ImuSample | None) -> None:
         nonlocal k
@@ -213,18 +220,30 @@ def build_batch_graph(
         waiting.clear()
 
     for r in recs:
-        if r.t_s < times[0] or (r.t_s == times[0] and not isinstance(r, ImuSample)):
+        is_imu = type(r) is ImuSample
+        if r.t_s < times[0] or (r.t_s == times[0] and not is_imu):
+            report.before_start += not is_imu
             continue
-        if isinstance(r, ImuSample):
+        if not accepts(F.models, config, r):
+            report.refused += 1
+            continue
+        if is_imu:
             if r.t_s > imu.cursor.t_s:
                 add_epochs(r)
             imu.add(r)
             continue
         j = k + len(waiting) + 1
         if j >= len(times) or abs(r.t_s - times[j]) > 1e-12:
-            continue  # an optical record the EKF did not make an epoch of
+            report.not_in_epochs += 1  # the caller's epochs have no state here
+            continue
+        report.optical += 1
+        cur = imu.cursor
+        where = placement(r.t_s, cur.t_s, cur.t_real_s, config.imu_gap_s)
+        if where == GAP:
+            add_epochs(None)  # the records waiting before it, on the held sample
         waiting.append(r)
-        if r.t_s - imu.cursor.t_real_s > config.imu_gap_s:
-            add_epochs(None)  # an IMU gap: the EKF did not wait either
+        if where != WAIT:
+            add_epochs(None)
     add_epochs(None)
+    report.states = k + 1
     return graph, values, times[: k + 1]

@@ -22,8 +22,10 @@ from lumenpose.sensors.records import ImuSample, time_order
 from .config import FusionConfig
 from .continuous import poses_at
 from .ekf import EkfEstimator
+from .epochs import EpochReport, epoch_times
 from .errors import LateRecordError
 from .factors import EpochImu, Factors, append_state, build_batch_graph, state_marginals
+from .models import models_for
 from .models.lighthouse_sweep import CALIBRATION_SYMBOL, STATION_SYMBOL
 from .ordering import ReorderWindow
 from .results import EstimatedTrajectory
@@ -60,6 +62,8 @@ class BatchEstimator:
         self.graph: gtsam.NonlinearFactorGraph | None = None
         self.iterations = 0
         self.error_initial = self.error_final = float("nan")
+        #: the last run's states and the records it left out, by reason
+        self.report = EpochReport()
         #: refined Lighthouse stations: key -> (6, 6) marginal, tangent [rotation, origin]
         self.station_covariances: dict[int, np.ndarray] = {}
 
@@ -84,9 +88,14 @@ class BatchEstimator:
             recs = sorted(shifted(recs, td_s), key=time_order)
             init_traj = _moved_by(init_traj, td_s)
         stage("graph")
+        # the states are the records' own (the epoch rule), from the EKF's start on; the
+        # EKF gives their initial values, nothing else
+        times = epoch_times(recs, init_traj.t_s[0], models_for(self.config), self.config)
+        self.report = EpochReport()
         graph, values, times = build_batch_graph(
-            self.config, recs, init_traj, gated=self.gated, scales=ekf.noise_scales
-        )
+            self.config, recs, initial_at(init_traj, times), gated=self.gated,
+            scales=ekf.noise_scales, report=self.report,
+        )  # fmt: skip
         stage("lm")
         self.error_initial = graph.error(values)
         if self.config.refines_stations:  # the stations' Pose3 eliminated last
@@ -438,6 +447,28 @@ def gauss_newton(graph, values, max_iterations: int, last=(), rel_tol: float = 1
         if done:
             break
     return values, it
+
+
+def initial_at(tr: EstimatedTrajectory, times) -> EstimatedTrajectory:
+    """Initial values at ``times`` (sorted, from ``tr``'s first epoch on) from the epochs of
+    ``tr``: at a time ``tr`` has an epoch at, that epoch (the k-th of several at one time
+    for its k-th state there), with its accepted readings; elsewhere (a record the EKF made
+    no epoch of: fused in a start-up after a restart) the newest epoch before it, with no
+    accepted mask (every reading used, the robust kernel judges)."""
+    t_tr = np.asarray(tr.t_s)
+    out = EstimatedTrajectory()
+    used: dict[float, int] = {}
+    for t in times:
+        lo = int(np.searchsorted(t_tr, t, side="left"))
+        hi = int(np.searchsorted(t_tr, t, side="right"))
+        nth = used.get(t, 0)
+        if lo + nth < hi:  # an epoch at this time
+            i, acc = lo + nth, tr.accepted[lo + nth]
+            used[t] = nth + 1
+        else:
+            i, acc = max(hi - 1, 0), None
+        out.append(t, tr.R[i], tr.p_m[i], tr.v_m_s[i], tr.bias[i], tr.cov[i], acc)
+    return out
 
 
 def _moved_by(tr: EstimatedTrajectory, td_s: float) -> EstimatedTrajectory:

@@ -7,7 +7,8 @@ import pytest
 
 from lumenpose.fusion.baselines import dead_reckoning, sequential_snapshot
 from lumenpose.fusion.config import FusionConfig
-from lumenpose.fusion.ekf import EkfEstimator, LateRecordError, UnknownAnchorError
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.errors import LateRecordError, UnknownAnchorError
 from lumenpose.fusion.evaluation import ate, bound_rms, cramer_rao, filtering_bound, nees_band, rpe
 from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.results import read_tum

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from lumenpose.fusion.errors import DuplicateRecordError, LateRecordError
-from lumenpose.fusion.ordering import ReorderWindow, ReplayHistory
+from lumenpose.fusion.ordering import ReorderWindow
+from lumenpose.fusion.replay import ReplayHistory
 from lumenpose.sensors.records import CcdDetection, ImuSample, time_order
 
 
