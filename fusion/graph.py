@@ -127,8 +127,7 @@ class BatchEstimator:
 
     def _ekf_pass(self, config: FusionConfig, recs) -> EkfEstimator:
         ekf = EkfEstimator(config, self.initial)
-        for r in recs:
-            ekf.process(r)
+        ekf.run(recs)  # a record it refuses is counted (``ekf.refused``), not fatal
         return ekf
 
     def poses_at(self, times) -> EstimatedTrajectory:
