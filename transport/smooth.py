@@ -184,8 +184,9 @@ def smooth_log(
             "refused_payloads": a["refused"],
             "states": len(traj),
             # the optical records that are no state, by reason (the epoch rule)
-            "left_out": {k: getattr(batch.report, k)
-                         for k in ("before_start", "refused", "not_in_epochs")},
+            "left_out": {
+                k: getattr(batch.report, k) for k in ("before_start", "refused", "not_in_epochs")
+            },
             "rate_hz": rate_hz,
             "tum": str(tum),
             "states_tum": str(states_tum),
