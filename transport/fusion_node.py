@@ -58,6 +58,12 @@ _ZERO6 = np.zeros((6, 6))
 _HEADER = codec.MAGIC + bytes([codec.VERSION])  # every lumenpose payload starts so
 PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
 QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
+#: An agent whose oldest payload has waited this long in the node (wall time) cannot be
+#: kept up with: its oldest IMU payloads are dropped (counted, ``imu_shed``; the EKF bridges
+#: them as an IMU gap) until it is within this of now, instead of falling seconds behind.
+#: Not before its estimator has started (the start-up graph holds the loop) and never its
+#: detections (each is a fix; on a held IMU sample the filter fuses it).
+SHED_AFTER_S = 1.0
 #: an optical record ahead of the IMU is held at most this long (wall time) for the IMU
 HOLD_MAX_S = 0.5
 MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
@@ -165,6 +171,9 @@ class Agent:
     # each restarts this agent's estimator (the others go on)
     rate_base: tuple | None = None  # (time, counts) at the last status
     pubs: dict = field(default_factory=dict)
+    #: its payloads waiting for the loop: (key, kind, payload, arrival)
+    inbox: deque = field(default_factory=deque)
+    imu_shed: int = 0  # IMU payloads dropped unread: the node could not keep up (SHED_AFTER_S)
     #: records replays may re-fuse (REPLAYED_RECORDS_PER_S); late records beyond: skipped
     replay_budget: TokenBucket = field(default_factory=_replay_budget)
 
@@ -212,7 +221,9 @@ class FusionNode:
         self.converged_m, self.lost_m = converged_m, lost_m
         self.ros2 = ros2
         self.agents: dict[str, Agent] = {}
+        #: payloads from the zenoh threads; the loop sorts them into each agent's inbox
         self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self._turns: deque[Agent] = deque()  # agents with payloads waiting, in turn
         self.warn = RateLimitedLog(log)
         #: node-wide: ``queue_dropped``, ``agents_refused`` (over ``max_agents``),
         #: ``agents_expired`` (NODE_COUNTS)
@@ -267,21 +278,79 @@ class FusionNode:
 
     # -- the loop --------------------------------------------------------------------------
     def step(self, timeout_s: float = 0.05) -> bool:
-        """Handle one queued payload (waiting up to ``timeout_s``); False if there was none."""
-        try:
-            k, payload, t_rx = self.q.get(timeout=timeout_s)
-        except queue.Empty:  # nothing came: held records are released on time all the same
+        """Handle one payload (waiting up to ``timeout_s`` for one); False if there was none.
+
+        Fair under load: the payloads taken from :attr:`q` wait in their agent's inbox, and
+        the agents take turns, one payload each, so that an agent that costs more (a burst,
+        a replay, a start-up) delays only itself; one that falls more than SHED_AFTER_S
+        behind sheds its oldest IMU payloads (:meth:`_shed`)."""
+        self._sort_intake(timeout_s if not self._turns else 0.0)
+        if not self._turns:  # nothing came: held records are released on time all the same
             before = time.monotonic() - HOLD_MAX_S
             for a in self.agents.values():
                 if a.held:
                     self._release_held(a, before)
             return False
-        if self.received is not None:
-            self.received.append((k, payload))
-        name, kind = agent_of(self.prefix, k)
-        a = self._agent(name)
-        if a is None:
-            return True
+        a = self._turns.popleft()
+        self._shed(a)
+        k, kind, payload, t_rx = a.inbox.popleft()
+        if a.inbox:
+            self._turns.append(a)
+        self._handle(a, k, kind, payload, t_rx)
+        return True
+
+    def pending(self) -> int:
+        """Payloads waiting for the loop (in the intake queue and the agents' inboxes)."""
+        return self.q.qsize() + sum(len(a.inbox) for a in self._turns)
+
+    def _sort_intake(self, timeout_s: float) -> None:
+        """Move every payload waiting in :attr:`q` to its agent's inbox (waiting up to
+        ``timeout_s`` for the first)."""
+        q = self.q
+        try:
+            item = q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            k, payload, t_rx = item
+            if self.received is not None:
+                self.received.append((k, payload))
+            name, kind = agent_of(self.prefix, k)
+            a = self._agent(name)
+            if a is not None:
+                if not a.inbox:
+                    self._turns.append(a)
+                a.inbox.append((k, kind, payload, t_rx))
+            try:
+                item = q.get_nowait()
+            except queue.Empty:
+                return
+
+    def _shed(self, a: Agent) -> None:
+        """Drop the agent's IMU payloads that have waited more than SHED_AFTER_S, oldest
+        first, once its estimator runs (module constant's docstring)."""
+        box = a.inbox
+        if a.ekf is None or not a.ekf.initialized or box[0][3] is None:
+            return
+        too_old = time.monotonic() - SHED_AFTER_S
+        if box[0][3] >= too_old:
+            return
+        kept, shed = deque(), 0
+        while box and box[0][3] is not None and box[0][3] < too_old:
+            item = box.popleft()
+            if item[1] == "imu":
+                shed += 1
+            else:
+                kept.append(item)
+        box.extendleft(reversed(kept))
+        if shed:
+            a.imu_shed += shed
+            self.warn(logging.WARNING, f"shed/{a.name}",
+                      "agent %s: %d IMU payloads over %.1f s old dropped (the node is behind)",
+                      a.name, shed, SHED_AFTER_S)  # fmt: skip
+
+    def _handle(self, a: Agent, k: str, kind: str, payload: bytes, t_rx) -> None:
+        """Decode one payload of agent ``a`` on key ``k`` and hand on what it carries."""
         try:
             msg = codec.decode(payload)
             if kind == "anchors" and codec.peek_type(payload) != codec.ANCHORS:
@@ -291,23 +360,22 @@ class FusionNode:
         except codec.DecodeError as exc:
             a.refused_payloads += 1
             self.warn(logging.WARNING, "payload", "refused payload on %s: %s", k, exc)
-            return True
+            return
         if kind == "anchors":
             self._on_map(a, k, msg)
-            return True
+            return
         items = self._plausible(a, msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
         a.received += len(items)
         if a.ekf is None:
             a.pending.extend(items)
             del a.pending[:-PENDING_MAX]  # bounded while no map is known
             self._query_map(a)
-            return True
+            return
         for r in items:
             for due, t in a.window.push(r, t_rx):
                 self._merge(a, due, t)
         self._release_held(a, time.monotonic() - HOLD_MAX_S)
         self._publish_poses(batch=len(items) > 1)
-        return True
 
     def flush(self) -> None:
         """Fuse every record still waiting in a reorder window, or held for the IMU."""
@@ -612,6 +680,7 @@ class FusionNode:
             "replays_skipped": c.replays_skipped,
             "resets": c.resets,
             "late_refused": c.late_refused,
+            "imu_shed": a.imu_shed,
             #: per anchor: [accepted, rejected] by the gate so far (lumenpose view)
             "anchor_gate": {
                 str(k[1]): [st.accepted, st.rejected] for k, st in a.ekf.status.items()
@@ -647,7 +716,7 @@ class FusionNode:
             "agents_without_map": len(waiting),
             "records_without_map": sum(len(a.pending) for a in waiting),
             "max_agents": self.max_agents,
-            "queued": self.q.qsize(),
+            "queued": self.pending(),
             "refused_other_agents": self._door[""],  # names beyond max_agents
             "log_lines_held": sum(self.warn.held.values()),
             **{k: self.counts[k] for k in NODE_COUNTS},
@@ -736,7 +805,7 @@ def run_fusion_node(args) -> int:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             node.step()
             budget = time.monotonic() + 0.05  # status stays on time under a backlog
-            while not node.q.empty() and time.monotonic() < budget:  # no queue.Empty raised
+            while node.pending() and time.monotonic() < budget:  # no queue.Empty raised
                 node.step(0.0)
             if time.monotonic() >= next_status:
                 node.publish_status()

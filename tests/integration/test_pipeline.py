@@ -834,3 +834,77 @@ def test_a_held_detection_is_released_when_no_payload_comes(monkeypatch):
         monkeypatch.setattr(fn, "HOLD_MAX_S", -1.0)  # every hold is over
         assert not node.step(0.0)  # the queue is empty
         assert not a.held and a.ekf.counters.ccd == n_ccd + 1
+
+
+def _node_with_agents(s, prefix: str, names, seed: int = 4):
+    """A node on ``s`` with one started CCD agent per name (1 s of a hover each)."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.fusion_node import FusionNode
+
+    sc = simulate(preset("hover", "ccd", 2.0), seed=seed)
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
+    node = FusionNode(s, prefix)
+    head = [r for r in sc.records if r.t_s < 1.0]
+    for name in names:
+        node.q.put((f"{prefix}/{name}/anchors", doc, None))
+        for r in head:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/{name}/{kind}", codec.encode(r), None))
+    while node.step(0.0):
+        pass
+    assert all(node.agents[n].ekf.initialized for n in names)
+    return node, [r for r in sc.records if r.t_s >= 1.0]
+
+
+def test_agents_take_turns_so_a_backlog_delays_only_its_own_agent():
+    """Agent a's 1 000 queued payloads ahead of one of agent b's: b's is handled second,
+    not after a's backlog."""
+    from lumenpose.sensors.records import ImuSample
+
+    prefix = "f" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node, tail = _node_with_agents(s, prefix, ("a", "b"))
+        a, b = node.agents["a"], node.agents["b"]
+        imu = [r for r in tail if type(r) is ImuSample]
+        for r in imu[:1000]:
+            node.q.put((f"{prefix}/a/imu", codec.encode(r), time.monotonic()))
+        node.q.put((f"{prefix}/b/imu", codec.encode(imu[0]), time.monotonic()))
+        got_a, got_b = a.received, b.received
+        assert node.step(0.0) and node.step(0.0)
+        assert (a.received - got_a, b.received - got_b) == (1, 1)
+        assert node.pending() == 999
+        while node.step(0.0):
+            pass
+        assert a.received - got_a == 1000 and a.imu_shed == 0
+
+
+def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
+    """Payloads that waited more than SHED_AFTER_S: the IMU ones are dropped and counted
+    (in the status too), the detections among them still fused; the fresh ones fused."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.transport.fusion_node import SHED_AFTER_S
+
+    prefix = "g" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node, tail = _node_with_agents(s, prefix, ("a",))
+        a = node.agents["a"]
+        now = time.monotonic()
+        old, fresh = tail[:300], tail[300:400]
+        for r in old:  # as if they had waited 2 SHED_AFTER_S in the node
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), now - 2 * SHED_AFTER_S))
+        for r in fresh:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), time.monotonic()))
+        received = a.received
+        while node.step(0.0):
+            pass
+        n_old_imu = sum(type(r) is ImuSample for r in old)
+        assert a.imu_shed == n_old_imu > 200
+        assert a.received - received == len(old) - n_old_imu + len(fresh)
+        assert a.ekf.counters.imu_gaps >= 1 and a.ekf.initialized  # bridged as a gap
+        assert node.status(a, time.monotonic(), {})["imu_shed"] == n_old_imu
