@@ -107,7 +107,7 @@ from scipy.stats import chi2
 
 from lumenpose.sensors.errors import InputError, LumenposeError
 from lumenpose.sensors.frames import skew
-from lumenpose.sensors.records import ImuSample
+from lumenpose.sensors.records import ImuSample, batch_arrays
 
 from . import epochs, propagation, update
 from .adaptive import NoiseScale
@@ -132,6 +132,7 @@ from .state import CORE, POSE, StateLayout
 _CORE = StateLayout(CORE)  # StateNow's covariance: the core's navigation blocks
 _POSE_BLOCK = slice(_CORE.slice("attitude").start, _CORE.slice("position").stop)
 _POSITION = _CORE.slice("position")
+_ZERO3 = np.zeros(3)
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
 
 
@@ -156,6 +157,17 @@ class StateNow:
     def position_sigma_m(self) -> float:
         """The root of the position covariance's trace (m)."""
         return math.sqrt(float(np.trace(self.cov[_POSITION, _POSITION])))
+
+
+@dataclass(frozen=True, slots=True)
+class BatchResult:
+    """What :meth:`EkfEstimator.process_batch` did with each sample of a batch:
+    ``states[i]`` the state after sample ``i`` (with ``states=True``; None where it was not
+    fused or the filter had not started), ``refused`` the ``(index, error)`` of each sample
+    it refused (counted, as :meth:`EkfEstimator.process` counts them)."""
+
+    states: list | None
+    refused: list
 
 
 @dataclass(slots=True)
@@ -296,6 +308,75 @@ class EkfEstimator:
         self._apply(record)
         self._remember(record)
 
+    def process_batch(self, t_s, gyro_rad_s, accel_m_s2, states: bool = False) -> BatchResult:
+        """Fuse IMU samples given as arrays, ``t (N,)``, ``gyro (N, 3)``, ``accel (N, 3)``,
+        in one call (a wire batch): the result of :meth:`process` on each in turn, to the
+        last bit (tested), where a run of samples in time order after the newest record
+        and before the next detection waiting for the IMU integrates in one compiled call.
+        ``states``: also the state after each sample (:meth:`state_now` there). A batch
+        with non-finite values or the wrong shapes raises ``InputError`` (nothing fused);
+        a sample beyond the IMU's range is refused alone (:attr:`BatchResult.refused`)."""
+        t, g, a = batch_arrays(t_s, gyro_rad_s, accel_m_s2)
+        make = ImuSample.checked_in_bulk
+        samples = [make(t[i], g[i], a[i]) for i in range(t.size)]
+        return self._process_samples(samples, t, g, a, states)
+
+    def _process_samples(self, samples, t, g, a, states: bool) -> BatchResult:
+        """:meth:`process_batch` on ``samples`` and the same samples as arrays."""
+        n = t.size
+        out: list | None = [None] * n if states else None
+        refused = []
+        i = 0
+        while i < n:
+            k = self._run_end(t, g, a, i)
+            if k > i:
+                self._integrate_run(samples, t, g, a, i, k, out)
+                i = k
+                continue
+            try:
+                self.process(samples[i])  # the one-sample path: its rules, its errors
+            except LumenposeError as exc:
+                refused.append((i, exc))
+            else:
+                if out is not None and self.initialized:
+                    out[i] = self.state_now()
+            i += 1
+        return BatchResult(out, refused)
+
+    def _run_end(self, t: np.ndarray, g: np.ndarray, a: np.ndarray, i: int) -> int:
+        """The end ``k`` of the run of samples from ``i`` that :meth:`_integrate_run` takes
+        (``k == i``: none): in range, in time order after the newest record fused and
+        before the first detection waiting for the IMU (its closing sample, and everything
+        else, goes through :meth:`process`)."""
+        if not self.initialized or self.imu_rate is not None:
+            return i
+        limit = self._waiting[0].t_s if self._waiting else math.inf
+        imu = self.config.imu
+        after = max(self._t_last, self.x.imu.t_s)
+        return propagation.run_end(t, g, a, i, imu.gyro_range_rad_s, imu.accel_range_m_s2,
+                                   after, limit)  # fmt: skip
+
+    def _integrate_run(self, samples, t, g, a, i: int, k: int, out: list | None) -> None:
+        """Integrate samples ``i..k-1`` in one compiled call (:meth:`_run_end`'s run), as
+        :meth:`_integrate_imu` would one by one; remember them for replays."""
+        x = self.x
+        cur = x.imu
+        gaps = cur.gaps
+        rows = np.empty((k - i if out is not None else 0, 96))
+        propagation.integrate_samples(self._pim, cur.s, t[i:k], a[i:k], g[i:k], self._noise,
+                                      x.R, x.p, x.v, self._g, x.P, rows)  # fmt: skip
+        health = self.health
+        health.count("imu", k - i)
+        if cur.gaps != gaps:
+            health.count("imu_gaps", cur.gaps - gaps)
+        self._last_optical = False
+        self._t_last = float(t[k - 1])
+        self.replay.history.remember_samples(samples[i:k], self._t_last)
+        if out is not None:
+            for j, r in enumerate(rows):
+                out[i + j] = StateNow(float(t[i + j]), r[0:9].reshape(3, 3), r[9:12],
+                                      r[12:15], r[15:].reshape(9, 9))  # fmt: skip
+
     def _is_late(self, record) -> bool:
         """Older than the newest record, or an IMU sample at the time of an optical record
         already fused (in time order the IMU sample comes first)."""
@@ -305,16 +386,35 @@ class EkfEstimator:
 
     def run(self, records, strict: bool = False) -> EstimatedTrajectory:
         """Process a sequence. ``strict=False``: a refused record is counted in
-        ``self.refused`` (with its error) and the run goes on, as a node would."""
+        ``self.refused`` (with its error) and the run goes on, as a node would. The IMU
+        samples between two detections go in as one batch (:meth:`process_batch`)."""
+        run: list = []
         for r in records:
+            if type(r) is ImuSample:
+                run.append(r)
+                continue
+            if run:
+                self._run_samples(run, strict)
+                run = []
             try:
                 self.process(r)
             except LumenposeError as exc:
                 if strict:
                     raise
                 self.refused.append((r, exc))
+        if run:
+            self._run_samples(run, strict)
         self.flush()
         return self.trajectory()
+
+    def _run_samples(self, run: list, strict: bool) -> None:
+        t = np.fromiter((s.t_s for s in run), float, len(run))
+        g = np.array([s.gyro_rad_s for s in run])
+        a = np.array([s.accel_m_s2 for s in run])
+        refused = self._process_samples(run, t, g, a, False).refused
+        if refused and strict:
+            raise refused[0][1]
+        self.refused.extend((run[i], exc) for i, exc in refused)
 
     def flush(self) -> None:
         """Fuse the optical records still waiting for the IMU sample after them (the end
@@ -609,8 +709,11 @@ class EkfEstimator:
     def _integrate_to(self, t_s: float, closing: ImuSample | None) -> None:
         cur = self.x.imu
         gaps = cur.gaps
-        accel, gyro, dt = cur.segment_to(t_s, closing)
-        propagation.integrate(self._pim, accel, gyro, dt, self._noise)
+        if closing is None:
+            propagation.advance(self._pim, cur.s, t_s, False, 0.0, _ZERO3, _ZERO3, self._noise)
+        else:
+            propagation.advance(self._pim, cur.s, t_s, True, closing.t_s, closing.accel_m_s2,
+                                closing.gyro_rad_s, self._noise)  # fmt: skip
         if cur.gaps != gaps:
             self.health.count("imu_gaps", cur.gaps - gaps)
 

@@ -8,7 +8,6 @@ world with gravity 9.81 m/s^2 along -z (DESIGN.md).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -53,7 +52,12 @@ def bias_prior_sigmas(spec: ImuSpec) -> np.ndarray:
     )
 
 
-@dataclass(slots=True)
+# the cursor's state array (ImuCursor.s)
+C_T, C_A, C_W, C_TREAL, C_INST, C_IMU_GAP, C_GAP_S, C_IN_GAP, C_GAPS = 0, 1, 4, 7, 8, 9, 10, 11, 12
+C_INTERVAL, C_HAS_RATE, C_RA, C_RW, C_RWD, C_LAG_S, C_LAG_VAR = 13, 14, 15, 18, 21, 24, 26
+C_SIZE = 28
+
+
 class ImuCursor:
     """How far an estimator has integrated the IMU, and what it integrates next.
 
@@ -80,85 +84,120 @@ class ImuCursor:
     integration took them (the interval's value; the interpolated value and its slope).
     """
 
-    t_s: float
-    accel: np.ndarray
-    gyro: np.ndarray
-    t_real_s: float
-    instantaneous: bool = False
-    imu_gap_s: float = 0.05
-    gap_s: float = 0.0
-    in_gap: bool = False
-    gaps: int = 0
-    interval_s: float = math.nan
-    rate: tuple | None = None
-    lag_s: tuple = (0.0, 0.0)
-    lag_var: tuple = (0.0, 0.0)
+    __slots__ = ("s",)
+
+    def __init__(self, t_s: float, accel, gyro, t_real_s: float, instantaneous: bool = False,
+                 imu_gap_s: float = 0.05, lag_s: tuple = (0.0, 0.0), state=None):  # fmt: skip
+        if state is not None:
+            self.s = state
+            return
+        s = self.s = np.zeros(C_SIZE)
+        s[C_T], s[C_TREAL], s[C_INST], s[C_IMU_GAP] = t_s, t_real_s, instantaneous, imu_gap_s
+        s[C_A : C_A + 3], s[C_W : C_W + 3] = accel, gyro
+        s[C_INTERVAL] = math.nan
+        s[C_LAG_S : C_LAG_S + 2] = lag_s
 
     def copy(self) -> ImuCursor:
-        return ImuCursor(
-            self.t_s, self.accel, self.gyro, self.t_real_s, self.instantaneous,
-            self.imu_gap_s, self.gap_s, self.in_gap, self.gaps, self.interval_s, self.rate,
-            self.lag_s, self.lag_var,
-        )  # fmt: skip
+        return ImuCursor(0.0, None, None, 0.0, state=self.s.copy())
+
+    t_s = property(lambda self: float(self.s[C_T]))
+    t_real_s = property(lambda self: float(self.s[C_TREAL]))
+    accel = property(lambda self: self.s[C_A : C_A + 3].copy())
+    gyro = property(lambda self: self.s[C_W : C_W + 3].copy())
+    instantaneous = property(lambda self: bool(self.s[C_INST]))
+    imu_gap_s = property(lambda self: float(self.s[C_IMU_GAP]))
+    gap_s = property(lambda self: float(self.s[C_GAP_S]))
+    in_gap = property(lambda self: bool(self.s[C_IN_GAP]))
+    gaps = property(lambda self: int(self.s[C_GAPS]))
+    interval_s = property(lambda self: float(self.s[C_INTERVAL]))
+    lag_s = property(lambda self: (float(self.s[C_LAG_S]), float(self.s[C_LAG_S + 1])))
+    lag_var = property(lambda self: (float(self.s[C_LAG_VAR]), float(self.s[C_LAG_VAR + 1])))
+
+    @property
+    def rate(self) -> tuple | None:
+        s = self.s
+        if not s[C_HAS_RATE]:
+            return None
+        return s[C_RA : C_RA + 3].copy(), s[C_RW : C_RW + 3].copy(), s[C_RWD : C_RWD + 3].copy()
 
     def segment_to(self, t1_s: float, closing=None) -> tuple[np.ndarray, np.ndarray, float]:
         """``(accel, gyro, dt)`` to integrate from ``t_s`` to ``t1_s > t_s``, and move
         there. ``closing``: the first sample at or after ``t1_s``, or None to hold."""
-        dt = t1_s - self.t_s
-        g = gap_part_s(self.t_s, t1_s, self.t_real_s, self.imu_gap_s)
-        if g > 0:
-            self.gaps += not self.in_gap
-            self.in_gap = True
-            self.gap_s += g
-        if closing is not None and self.lag_s != (0.0, 0.0):
-            self._add_lag(closing, dt)
         if closing is None:
-            a, w = self.accel, self.gyro
-            self.rate = (a, w, _ZERO3)
-        elif not self.instantaneous:
-            a, w = closing.accel_m_s2, closing.gyro_rad_s
-            self.rate = (a, w, _ZERO3)
-        else:
-            f = dt / (closing.t_s - self.t_s)
-            a1 = self.accel + f * (closing.accel_m_s2 - self.accel)
-            w1 = self.gyro + f * (closing.gyro_rad_s - self.gyro)
-            self.rate = (a1, w1, (closing.gyro_rad_s - self.gyro) / (closing.t_s - self.t_s))
-            a, w = _midpoint_segment(self.accel, self.gyro, a1, w1, dt)
-            self.accel, self.gyro = a1, w1
-        self.t_s = t1_s
-        if closing is not None and t1_s >= closing.t_s:
-            self.accel, self.gyro = closing.accel_m_s2, closing.gyro_rad_s
-            self.interval_s = closing.t_s - self.t_real_s
-            self.t_real_s = closing.t_s
-            self.in_gap = False
-        return a, w, dt
-
-    def _add_lag(self, closing, dt: float) -> None:
-        """The lag's variances over a segment of ``dt`` toward ``closing``: the rate of change
-        ``u_dot`` (the slope to ``closing``) gives the error ``tau u_dot``, taken as white
-        with that sigma per sample interval ``T``: density ``(tau |u_dot|)^2 T``, times
-        ``dt``."""
-        T = closing.t_s - self.t_real_s
-        span = closing.t_s - self.t_s if self.instantaneous else T
-        if not (T > 0 and span > 0):
-            return
-        k = T * dt / (span * span)
-        dw, da = closing.gyro_rad_s - self.gyro, closing.accel_m_s2 - self.accel
-        (tg, ta), (vg, va) = self.lag_s, self.lag_var
-        self.lag_var = (vg + k * tg * tg * float(dw @ dw), va + k * ta * ta * float(da @ da))
+            return segment(self.s, t1_s, False, 0.0, _ZERO3, _ZERO3)
+        return segment(self.s, t1_s, True, closing.t_s, closing.accel_m_s2, closing.gyro_rad_s)
 
     def take_lag(self) -> tuple[float, float]:
         """The lag's (gyro, accel) variances accumulated since the last call."""
-        v, self.lag_var = self.lag_var, (0.0, 0.0)
+        v = self.lag_var
+        self.s[C_LAG_VAR : C_LAG_VAR + 2] = 0.0
         return v
 
     def take_gap(self) -> float:
         """The gap seconds accumulated since the last call."""
-        g, self.gap_s = self.gap_s, 0.0
+        g = float(self.s[C_GAP_S])
+        self.s[C_GAP_S] = 0.0
         return g
 
 
 _ZERO3 = np.zeros(3)
+
+
+@njit(cache=True)
+def segment(s, t1, has_closing, ct, ca, cw):
+    """:meth:`ImuCursor.segment_to` on the state array ``s``: ``(accel, gyro, dt)`` from
+    ``s[C_T]`` to ``t1``; the closing sample ``(ct, ca, cw)`` if ``has_closing``."""
+    t0 = s[C_T]
+    dt = t1 - t0
+    g = max(0.0, t1 - max(t0, s[C_TREAL] + s[C_IMU_GAP]))  # gap_part_s
+    if g > 0:
+        if s[C_IN_GAP] == 0.0:
+            s[C_GAPS] += 1.0
+        s[C_IN_GAP] = 1.0
+        s[C_GAP_S] += g
+    if has_closing and (s[C_LAG_S] != 0.0 or s[C_LAG_S + 1] != 0.0):
+        _add_lag(s, ct, ca, cw, dt)
+    a0, w0 = s[C_A : C_A + 3].copy(), s[C_W : C_W + 3].copy()
+    s[C_HAS_RATE] = 1.0
+    s[C_RWD : C_RWD + 3] = 0.0
+    if not has_closing:  # held: the rate is the held value
+        a, w = a0, w0
+    elif s[C_INST] == 0.0:  # the closing sample's value over its interval
+        a, w = ca.copy(), cw.copy()
+    else:  # linear between the samples: the rate at t1 interpolated, with its slope
+        f = dt / (ct - t0)
+        a1 = a0 + f * (ca - a0)
+        w1 = w0 + f * (cw - w0)
+        s[C_RWD : C_RWD + 3] = (cw - w0) / (ct - t0)
+        a, w = _midpoint_segment(a0, w0, a1, w1, dt)
+        s[C_A : C_A + 3], s[C_W : C_W + 3] = a1, w1
+    if s[C_INST] == 0.0:  # the rate the integration took
+        s[C_RA : C_RA + 3], s[C_RW : C_RW + 3] = a, w
+    else:
+        s[C_RA : C_RA + 3], s[C_RW : C_RW + 3] = s[C_A : C_A + 3], s[C_W : C_W + 3]
+    s[C_T] = t1
+    if has_closing and t1 >= ct:
+        s[C_A : C_A + 3], s[C_W : C_W + 3] = ca, cw
+        s[C_INTERVAL] = ct - s[C_TREAL]
+        s[C_TREAL] = ct
+        s[C_IN_GAP] = 0.0
+    return a, w, dt
+
+
+@njit(cache=True)
+def _add_lag(s, ct, ca, cw, dt):
+    """The lag's variances over a segment of ``dt`` toward the closing sample: the rate of
+    change ``u_dot`` (the slope to it) gives the error ``tau u_dot``, taken as white with
+    that sigma per sample interval ``T``: density ``(tau |u_dot|)^2 T``, times ``dt``."""
+    T = ct - s[C_TREAL]
+    span = ct - s[C_T] if s[C_INST] != 0.0 else T
+    if not (T > 0 and span > 0):
+        return
+    k = T * dt / (span * span)
+    dw, da = cw - s[C_W : C_W + 3], ca - s[C_A : C_A + 3]
+    tg, ta = s[C_LAG_S], s[C_LAG_S + 1]
+    s[C_LAG_VAR] += k * tg * tg * (dw @ dw)
+    s[C_LAG_VAR + 1] += k * ta * ta * (da @ da)
 
 
 @njit(cache=True)
@@ -184,7 +223,7 @@ def _midpoint_segment(a0, w0, a1, w1, dt: float):
 def start_cursor(config, t_s: float, last=None) -> ImuCursor:
     """A cursor at ``t_s`` for ``config`` (a :class:`~lumenpose.fusion.config.FusionConfig`),
     holding the newest sample before it (``last``; None: zeros, as if at ``t_s``)."""
-    a, w = (np.zeros(3), np.zeros(3)) if last is None else (last.accel_m_s2, last.gyro_rad_s)
+    a, w = (_ZERO3, _ZERO3) if last is None else (last.accel_m_s2, last.gyro_rad_s)
     t_real = t_s if last is None else last.t_s
     inst = config.imu_semantics == INSTANTANEOUS
     lag = (config.imu_lag_gyro_s, config.imu_lag_accel_s)

@@ -44,6 +44,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .imu import segment
+
 #: the preintegration buffer (float64): time, zeta, bias Jacobians, covariance, bias
 DT, ZETA, H_BA, H_BG, COV, BIAS, SIZE = 0, 1, 10, 37, 64, 289, 295
 
@@ -367,3 +369,45 @@ def state_at_end(buf, R, p, v, g, P):
         for j in range(9):
             out[15 + 9 * i + j] = 0.5 * (P9[i, j] + P9[j, i])
     return out
+
+
+@njit(cache=True)
+def integrate_samples(buf, cur, t, accel, gyro, noise, R, p, v, g, P, out):
+    """Integrate the IMU samples ``t (N,), accel, gyro (N, 3)`` (each after the cursor's
+    time ``cur[C_T]`` and the one before it) into ``buf``, each closing its own interval:
+    the cursor's rule (:func:`lumenpose.fusion.imu.segment`) and :func:`integrate` per
+    sample, in one call. If ``out`` has rows, row ``i`` is :func:`state_at_end` after
+    sample ``i`` (from the epoch state ``R, p, v, P``)."""
+    for i in range(t.shape[0]):
+        a, w, dt = segment(cur, t[i], True, t[i], accel[i], gyro[i])
+        integrate(buf, a, w, dt, noise)
+        if out.shape[0] > 0:
+            out[i] = state_at_end(buf, R, p, v, g, P)
+
+
+@njit(cache=True)
+def run_end(t, gyro, accel, i, gyro_max, accel_max, t_after, t_before):
+    """The end ``k`` of the run of samples from ``i`` that :func:`integrate_samples` may
+    take (``k == i``: none): each within the ranges (every axis), after ``t_after`` and the
+    sample before it, before ``t_before``."""
+    k, prev = i, t_after
+    while k < t.shape[0]:
+        tk = t[k]
+        if not (prev < tk < t_before):
+            break
+        if max(abs(gyro[k, 0]), abs(gyro[k, 1]), abs(gyro[k, 2])) > gyro_max:
+            break
+        if max(abs(accel[k, 0]), abs(accel[k, 1]), abs(accel[k, 2])) > accel_max:
+            break
+        prev = tk
+        k += 1
+    return k
+
+
+@njit(cache=True)
+def advance(buf, cur, t1, has_closing, ct, ca, cw, noise):
+    """One segment: the cursor ``cur`` moved to ``t1`` by its rule
+    (:func:`lumenpose.fusion.imu.segment`; the closing sample ``(ct, ca, cw)`` if
+    ``has_closing``) and the segment integrated into ``buf``, in one call."""
+    a, w, dt = segment(cur, t1, has_closing, ct, ca, cw)
+    integrate(buf, a, w, dt, noise)

@@ -69,6 +69,22 @@ class ReplayHistory:
             recs.insert(i, item)
         else:
             recs.append(item)
+        self._trim(t_newest_s)
+
+    def remember_samples(self, samples, t_newest_s: float) -> None:
+        """:meth:`remember` each of ``samples``: IMU samples in time order, each after every
+        record kept (a run the filter integrated in one call)."""
+        if not samples:
+            return
+        recs, seq = self._records, self._seq
+        if recs and samples[0].t_s <= recs[-1][0]:
+            for s in samples:
+                self.remember(s, t_newest_s)
+            return
+        recs.extend((s.t_s, 0, next(seq), s) for s in samples)
+        self._trim(t_newest_s)
+
+    def _trim(self, t_newest_s: float) -> None:
         if self._records[0][0] >= t_newest_s - self._keep_s:
             return
         horizon = t_newest_s - self._keep_s

@@ -56,6 +56,33 @@ class ImuSample:
         _set(self, "gyro_rad_s", g)
         _set(self, "accel_m_s2", a)
 
+    @classmethod
+    def checked_in_bulk(cls, t_s: float, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray):
+        """A sample whose values the caller has checked already, for many at once (a
+        decoded batch: float64, shapes ``(3,)``, every value finite; :func:`batch_arrays`):
+        the same sample, without the per-sample checks (a tenth of the cost)."""
+        out = object.__new__(cls)
+        _set(out, "t_s", float(t_s))
+        _set(out, "gyro_rad_s", gyro_rad_s)
+        _set(out, "accel_m_s2", accel_m_s2)
+        return out
+
+
+def batch_arrays(t_s, gyro_rad_s, accel_m_s2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IMU samples as arrays ``(t (N,), gyro (N, 3), accel (N, 3))``, float64, checked as
+    :class:`ImuSample` checks one (finite values, the shapes): ``InputError`` otherwise."""
+    t = np.ascontiguousarray(t_s, dtype=float).reshape(-1)
+    g = np.ascontiguousarray(gyro_rad_s, dtype=float)
+    a = np.ascontiguousarray(accel_m_s2, dtype=float)
+    if g.shape != (t.size, 3) or a.shape != (t.size, 3):
+        raise InputError(
+            f"IMU batch: {t.size} times need gyro and accel of shape ({t.size}, 3), "
+            f"got {g.shape} and {a.shape}"
+        )
+    if not (np.isfinite(t).all() and np.isfinite(g).all() and np.isfinite(a).all()):
+        raise InputError("IMU batch has non-finite values")
+    return t, g, a
+
 
 @dataclass(frozen=True, eq=False)
 class CcdDetection:

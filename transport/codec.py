@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from math import isfinite
 
 import numpy as np
@@ -103,7 +103,20 @@ class RawCcdLine:
 
 @dataclass(frozen=True)
 class ImuBatch:
+    """IMU samples in one message, time-ordered. Decoded, it also carries them as one
+    ``(N, 7)`` array ``[t, gyro, accel]`` (``table``), so that an estimator takes the batch
+    in one call (:meth:`arrays`)."""
+
     samples: tuple  # ImuSample, time-ordered
+    table: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(t (N,), gyro (N, 3), accel (N, 3))``."""
+        a = self.table
+        if a is None:
+            a = np.array([[s.t_s, *s.gyro_rad_s, *s.accel_m_s2] for s in self.samples])
+            a = a.reshape(-1, 7)
+        return a[:, 0], a[:, 1:4], a[:, 4:7]
 
 
 @dataclass(frozen=True)
@@ -326,7 +339,9 @@ def decode(payload) -> object:
                 raise DecodeError("imubatch: non-finite value")
             if n > 1 and not np.all(np.diff(a[:, 0]) > 0):
                 raise DecodeError("imubatch: sample times are not increasing")
-            return ImuBatch(tuple(ImuSample(r[0], r[1:4], r[4:7]) for r in a))
+            a = a.copy()  # its own memory, not the payload's
+            make = ImuSample.checked_in_bulk  # finite and shaped: checked above, at once
+            return ImuBatch(tuple(make(r[0], r[1:4], r[4:7]) for r in a), a)
         if t == POSEBATCH:
             n = _count("posebatch", body, _POSE.size)
             return PoseBatch(

@@ -371,9 +371,18 @@ class FusionNode:
             del a.pending[:-PENDING_MAX]  # bounded while no map is known
             self._query_map(a)
             return
-        for r in items:
-            for due, t in a.window.push(r, t_rx):
-                self._merge(a, due, t)
+        if (
+            isinstance(msg, codec.ImuBatch)
+            and len(items) == len(msg.samples)
+            and a.smoother is None
+            and a.window.window_s == 0.0
+            and not len(a.window)
+        ):
+            self._fuse_imu_batch(a, msg, t_rx)  # one call into the estimator
+        else:
+            for r in items:
+                for due, t in a.window.push(r, t_rx):
+                    self._merge(a, due, t)
         self._release_held(a, time.monotonic() - HOLD_MAX_S)
         self._publish_poses(batch=len(items) > 1)
 
@@ -408,6 +417,42 @@ class FusionNode:
             bisect.insort(a.held, (record, t_rx, time.monotonic()), key=_held_time)
             return
         self._fuse(a, record, t_rx)
+
+    def _fuse_imu_batch(self, a: Agent, msg: codec.ImuBatch, t_rx) -> None:
+        """An IMU batch in one :meth:`EkfEstimator.process_batch` call (or one per part
+        between the held detections it reaches, each fused before the first sample at or
+        after it, as :meth:`_merge` fuses them), a pose per sample as :meth:`_fuse` makes."""
+        t, g, acc = msg.arrays()
+        i, n = 0, t.size
+        while i < n:
+            j = n
+            if a.held:  # the held detections up to this part's end go before it
+                j = max(i, min(n, int(np.searchsorted(t, a.held[0][0].t_s, side="left"))))
+            if j > i:
+                self._fuse_part(a, t[i:j], g[i:j], acc[i:j], t_rx)
+                i = j
+            if i < n:
+                while a.held and a.held[0][0].t_s <= t[i]:
+                    self._fuse(a, *a.held.popleft()[:2])
+                self._fuse_part(a, t[i : i + 1], g[i : i + 1], acc[i : i + 1], t_rx)
+                i += 1
+
+    def _fuse_part(self, a: Agent, t, g, acc, t_rx) -> None:
+        a.records += t.size
+        try:
+            res = a.ekf.process_batch(t, g, acc, states=True)
+            for i, exc in res.refused:
+                a.refused_records += 1
+                self.warn(logging.INFO, "record", "agent %s: IMU sample at t = %r refused: %s",
+                          a.name, float(t[i]), exc)  # fmt: skip
+            for state in res.states:
+                if state is not None:
+                    self._pose_out(a, state, t_rx)
+        except LumenposeError as exc:
+            a.refused_records += t.size
+            self.warn(logging.INFO, "record", "agent %s: IMU batch refused: %s", a.name, exc)
+        except Exception as exc:  # noqa: BLE001 - one agent's failure is not the node's
+            self._failed(a, exc)
 
     def _release_held(self, a: Agent, held_before_s: float) -> None:
         """Fuse the records held for the IMU since before ``held_before_s`` (wall time: how
@@ -536,27 +581,33 @@ class FusionNode:
                 _check_covariance(a.ekf.P)
                 return
             # the pose is the EKF's newest state, stamped with its own time: after a late
-            # sample (re-fused by a replay) that is a newer epoch's, not the sample's; a
-            # pose is published only when that time moves on
-            t_now = a.ekf.t_now_s
-            if t_now > a.last_pose_t_s:
-                a.last_pose_t_s = t_now
-                state = a.ekf.state_now()
-                flags = self._publishable(a, t_now, state.position_sigma_m)
-                if flags is None:
-                    return
-                pose = pose_msg(state, flags)
-                if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
-                    raise FloatingPointError("the state is not finite")
-                self._out.append((a, pose, t_rx))
+            # sample (re-fused by a replay) that is a newer epoch's, not the sample's
+            if a.ekf.t_now_s > a.last_pose_t_s:
+                self._pose_out(a, a.ekf.state_now(), t_rx)
         except LumenposeError as exc:
             a.refused_records += 1
             self.warn(logging.INFO, "record", "agent %s: record refused: %s", a.name, exc)
         except Exception as exc:  # noqa: BLE001 - one agent's failure is not the node's
-            a.estimator_failures += 1
-            self.warn(logging.WARNING, "estimator", "agent %s: estimator failed (%s: %s), "
-                      "restarted", a.name, type(exc).__name__, exc)  # fmt: skip
-            self._restart_agent(a)
+            self._failed(a, exc)
+
+    def _pose_out(self, a: Agent, state: StateNow, t_rx) -> None:
+        """The pose of ``state`` to publish, if its time moves on and it is publishable."""
+        if not state.t_s > a.last_pose_t_s:
+            return
+        a.last_pose_t_s = state.t_s
+        flags = self._publishable(a, state.t_s, state.position_sigma_m)
+        if flags is None:
+            return
+        pose = pose_msg(state, flags)
+        if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
+            raise FloatingPointError("the state is not finite")
+        self._out.append((a, pose, t_rx))
+
+    def _failed(self, a: Agent, exc: Exception) -> None:
+        a.estimator_failures += 1
+        self.warn(logging.WARNING, "estimator", "agent %s: estimator failed (%s: %s), "
+                  "restarted", a.name, type(exc).__name__, exc)  # fmt: skip
+        self._restart_agent(a)
 
     def _publishable(self, a: Agent, t_s: float, sigma_m: float) -> int | None:
         """The flags to publish the pose at ``t_s`` with (``sigma_m``: its position sigma,

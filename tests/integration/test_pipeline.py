@@ -908,3 +908,66 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         assert a.received - received == len(old) - n_old_imu + len(fresh)
         assert a.ekf.counters.imu_gaps >= 1 and a.ekf.initialized  # bridged as a gap
         assert node.status(a, time.monotonic(), {})["imu_shed"] == n_old_imu
+
+
+def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sample():
+    """No reorder window (the default): each IMU batch is one estimator call
+    (``process_batch``), split only at the detections held for it; the poses (every
+    sample's) and counters are those of the same payloads handed on sample by sample."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.fusion_node import FusionNode
+
+    sc = simulate(preset("walk", "ccd", 1.5), seed=8)
+    doc = codec.encode_json(
+        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    )
+    batcher = codec.ImuBatcher(10)
+    wire = [m for r in sc.records for m in batcher.add(r)] + batcher.flush()
+    calls = Counter()
+
+    def run(one_call: bool):
+        prefix = "c" + os.urandom(4).hex()
+        with open_session(listen=[OWN_PORT]) as s:
+            node = FusionNode(s, prefix)
+            if not one_call:  # the oracle: each sample through the per-record path
+                node._fuse_imu_batch = lambda a, msg, t_rx: [
+                    node._merge(a, r, t_rx) for r in msg.samples
+                ]
+            else:
+                batch_call = node._fuse_part
+
+                def counted(*args):
+                    calls["process_batch"] += 1
+                    batch_call(*args)
+
+                node._fuse_part = counted
+            poses, publish = [], node._publish_poses
+
+            def keep(batch: bool) -> None:
+                poses.extend((m.t_s, *m.p_m, *m.cov.ravel()) for _, m, _ in node._out)
+                publish(batch)
+
+            node._publish_poses = keep
+            node.q.put((f"{prefix}/a/anchors", doc, None))
+            for m in wire:
+                kind = "imu" if isinstance(m, ImuSample | codec.ImuBatch) else "ccd"
+                node.q.put((f"{prefix}/a/{kind}", codec.encode(m), time.monotonic()))
+                while node.step(0.0):
+                    pass
+            node.flush()
+            return np.array(poses), node.agents["a"].ekf.counters
+
+    fast, c_fast = run(True)
+    oracle, c_oracle = run(False)
+    n_batches = sum(isinstance(m, codec.ImuBatch) for m in wire)
+    assert n_batches <= calls["process_batch"] < 1.1 * n_batches  # ~ one call per batch
+    assert c_fast == c_oracle and c_fast.readings_fused > 500
+    # the same poses where both published one (publishing starts once converged, judged
+    # after the batch in one call: a few poses earlier than sample by sample)
+    t_oracle = {t: k for k, t in enumerate(oracle[:, 0])}
+    common = [(k, t_oracle[t]) for k, t in enumerate(fast[:, 0]) if t in t_oracle]
+    assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
+    k_fast, k_oracle = np.array(common).T
+    np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
