@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	# compile the EKF's numba kernels once into their cache (~10 s), not in the first node
-	$(BIN)/python -c "from lumenpose.transport.fusion_node import warm_up_estimators as w; w()"
+	$(BIN)/lumenpose warm-up
 	touch $(STAMP)
 
 # unit tests: in-process (sensors, estimators, codec); integration: zenoh sessions, processes,
@@ -53,6 +53,7 @@ wheel-check: $(STAMP)
 	"$$tmp/venv/bin/python" -m pip install --quiet build/wheel/lumenpose-*.whl && \
 	cd "$$tmp" && \
 	"$$tmp/venv/bin/lumenpose" --version && \
+	"$$tmp/venv/bin/lumenpose" warm-up && "$$tmp/venv/bin/lumenpose" warm-up && \
 	"$$tmp/venv/bin/lumenpose" reproduce ccd > ccd.txt && grep -q "Table 5" ccd.txt && \
 	"$$tmp/venv/bin/lumenpose" reproduce psd --trials 3 > psd.txt && grep -q "Table 5" psd.txt && \
 	"$$tmp/venv/bin/lumenpose" demo --duration 5 --out demo && test -s demo/demo.mcap && \

@@ -392,6 +392,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="also write the tables to this JSON file")
     p.add_argument("--trials", type=_count, help="Monte-Carlo draws (psd; default 100)")
 
+    sub.add_parser(
+        "warm-up",
+        help="compile the estimators' kernels into their cache once (after an install)",
+        description="numba's cache: beside the package, or where the install is read-only "
+        "the user cache folder numba falls back to (NUMBA_CACHE_DIR chooses one); a node "
+        "started after it loads the kernels in about a second instead of compiling them "
+        "(about a minute on 2 cores).",
+    )
+
     p = sub.add_parser("relay", help="benchmark baseline: republish <agent>/imu as <agent>/pose")
     add_session_args(p)
     p.add_argument("--max-s", type=_nonneg, default=0.0)
@@ -505,6 +514,11 @@ def _run(argv: list[str]) -> int:
         from .recorder import run_replay
 
         return run_replay(args)
+    if args.cmd == "warm-up":
+        from .fusion_node import warm_up_estimators
+
+        print(f"lumenpose: estimator kernels ready in {warm_up_estimators():.1f} s")
+        return 0
     if args.cmd == "relay":
         from .relay import run_relay
 

@@ -815,7 +815,16 @@ def warm_up_estimators() -> float:
         semantics = INSTANTANEOUS if sensor == "lighthouse" else INTERVAL_AVERAGE
         sc = simulate(preset("hover", sensor, 0.5, imu_semantics=semantics), 0)
         ekf = EkfEstimator(FusionConfig.from_scenario(sc))
-        ekf.run(codec.decode(codec.encode(r)) for r in sc.records)
+        batcher = codec.ImuBatcher(10)  # as a node gets them: IMU batches, detections
+        for m in [m for r in sc.records for m in batcher.add(r)] + batcher.flush():
+            m = codec.decode(codec.encode(m))
+            try:
+                if isinstance(m, codec.ImuBatch):
+                    ekf.process_batch(*m.arrays(), states=True)
+                else:
+                    ekf.process(m)
+            except LumenposeError:
+                pass  # a record the start-up refuses: not what this is about
         pose_msg(ekf.state_now())
     return time.perf_counter() - t0
 
