@@ -26,18 +26,18 @@ total covariance is what the gate needs.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from scipy.stats import chi2
 
 
 class NoiseScale:
-    """The scale of one sensor kind's ``R``; ``copy()`` for the filter's checkpoints."""
+    """The scale of one sensor kind's ``R``; ``copy()`` for the filter's checkpoints (the
+    window is a ring of floats: a copy is one array copy)."""
 
     MAX_STEP = 4.0  # the most one look may grow the scale by
 
-    __slots__ = ("dof", "window", "every", "deadband", "lambda_max", "value", "_u", "_n")
+    __slots__ = ("dof", "window", "every", "deadband", "lambda_max", "value", "_u", "_len",
+                 "_at", "_n")  # fmt: skip
 
     def __init__(
         self,
@@ -50,23 +50,30 @@ class NoiseScale:
         self.dof, self.window, self.every = dof, window, every
         self.deadband, self.lambda_max = deadband, lambda_max
         self.value = 1.0
-        self._u: deque[float] = deque(maxlen=window)
+        self._u = np.empty(window)  # the last ``window`` u, a ring: the next goes at _at
+        self._len = 0
+        self._at = 0
         self._n = 0  # blocks since the last look
 
     def copy(self) -> NoiseScale:
-        c = NoiseScale(self.dof, self.window, self.every, self.deadband, self.lambda_max)
-        c.value, c._n = self.value, self._n
-        c._u.extend(self._u)
+        c = NoiseScale.__new__(NoiseScale)
+        c.dof, c.window, c.every = self.dof, self.window, self.every
+        c.deadband, c.lambda_max, c.value = self.deadband, self.lambda_max, self.value
+        c._u, c._len, c._at, c._n = self._u.copy(), self._len, self._at, self._n
         return c
 
     def observe(self, nis: list[float]) -> None:
         """The blocks' NIS (computed with the current ``lambda``); may move ``lambda``."""
-        self._u.extend(x / self.dof for x in nis)
+        u, w, d = self._u, self.window, self.dof
+        for x in nis:
+            u[self._at] = x / d
+            self._at = (self._at + 1) % w
+        self._len = min(self._len + len(nis), w)
         self._n += len(nis)
-        if self._n < self.every or len(self._u) < self.window // 4:
+        if self._n < self.every or self._len < w // 4:
             return
         self._n = 0
-        m = float(np.median(self._u)) / _MEDIAN[self.dof]
+        m = float(np.median(u[: self._len])) / _MEDIAN[d]
         if 1.0 / self.deadband <= m <= self.deadband:
             return
         m = min(m, self.MAX_STEP)  # a state error, not the noise, may be behind a burst
@@ -75,7 +82,7 @@ class NoiseScale:
         if step == 1.0:
             return
         self.value = new
-        self._u = deque((u / step for u in self._u), maxlen=self.window)  # as if scaled then
+        u[: self._len] /= step  # as if scaled then
 
 
 _MEDIAN = {d: float(chi2.median(d)) / d for d in (1, 2, 3)}

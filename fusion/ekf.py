@@ -133,6 +133,10 @@ _CORE = StateLayout(CORE)  # StateNow's covariance: the core's navigation blocks
 _POSE_BLOCK = slice(_CORE.slice("attitude").start, _CORE.slice("position").stop)
 _POSITION = _CORE.slice("position")
 _ZERO3 = np.zeros(3)
+#: run() hands the IMU samples between two detections on as one batch from this many on:
+#: the arrays cost about what one-by-one costs for ~8 samples (a CCD flight at 1 kHz has ~5
+#: between its detections, a PSD flight ~25; benchmarks/fusion_speed.py)
+_BATCH_MIN = 8
 _KEEP_MAX_HISTORIES = 10  # records kept at most this many history_s (an optical blackout)
 
 
@@ -387,7 +391,8 @@ class EkfEstimator:
     def run(self, records, strict: bool = False) -> EstimatedTrajectory:
         """Process a sequence. ``strict=False``: a refused record is counted in
         ``self.refused`` (with its error) and the run goes on, as a node would. The IMU
-        samples between two detections go in as one batch (:meth:`process_batch`)."""
+        samples between two detections go in as one batch (:meth:`process_batch`) where
+        there are at least ``_BATCH_MIN`` of them."""
         run: list = []
         for r in records:
             if type(r) is ImuSample:
@@ -408,6 +413,15 @@ class EkfEstimator:
         return self.trajectory()
 
     def _run_samples(self, run: list, strict: bool) -> None:
+        if len(run) < _BATCH_MIN:  # too few to pay for the arrays: one by one
+            for r in run:
+                try:
+                    self.process(r)
+                except LumenposeError as exc:
+                    if strict:
+                        raise
+                    self.refused.append((r, exc))
+            return
         t = np.fromiter((s.t_s for s in run), float, len(run))
         g = np.array([s.gyro_rad_s for s in run])
         a = np.array([s.accel_m_s2 for s in run])
@@ -875,10 +889,12 @@ class EkfEstimator:
             d = np.sqrt(np.repeat([s.value for s in scales], dof))
             Rm = rows.R * np.outer(d, d)
         H = rows.H if H_extra is None else np.hstack([rows.H, H_extra])
-        nis = update.block_nis(self.x.P, H, cols, y, Rm, dof)
-        ratios = nis / self._gate[dof]
+        iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
+        threshold = self._gate[dof]
+        nis, ok, dx, P = update.gated_update(self.x.P, H, cols, y, Rm, dof, threshold,
+                                             rows.usable)  # fmt: skip
+        ratios = nis / threshold
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
-        ok = rows.usable & (ratios <= 1.0)
         if self.innovations is not None and self.health.counting:
             signed = y if dof == 1 else innov
             blocks_all = zip(rows.keys, signed, ratios, rows.usable, strict=True)
@@ -903,45 +919,44 @@ class EkfEstimator:
         n_ok = int(np.count_nonzero(ok))
         if n_ok == 0:
             return ok
-        idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
-        self._inject(self._joseph_iterated(rows, idx, Rm, cols, H_extra))
+        if iterate:
+            idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
+            dx, P = self._iterated(rows, idx, Rm, cols, H_extra, dx, P)
+        self.x.P = P
+        self._inject(dx)
         self.health.count("readings_fused", n_ok)
         return ok
 
-    def _joseph_iterated(self, rows: EkfRows, idx, R: np.ndarray, cols: np.ndarray,
-                         H_extra: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
-        """The error state of the Joseph update with the rows ``idx`` (None: all) and
-        noise ``R``; sets P.
-
-        While the prior position sigma exceeds ``config.iterate_above_m`` (after a gap, at
-        start-up) the update is iterated (IEKF: a 1 um reading is more precise than the
-        model's linearisation is then accurate): relinearised at the updated state, with
-        the prior kept, ``h <- h(x_i) - H_i dx_i``."""
+    def _iterated(self, rows: EkfRows, idx, R: np.ndarray, cols: np.ndarray,
+                  H_extra: np.ndarray | None, dx: np.ndarray, P: np.ndarray):  # fmt: skip
+        """``(dx, P+)`` of the update with the rows ``idx`` (None: all) and noise ``R``,
+        iterated from its first step ``(dx, P)`` (IEKF, while the prior position sigma
+        exceeds ``config.iterate_above_m``: after a gap, at start-up, a 1 um reading is more
+        precise than the model's linearisation is then accurate): relinearised at the
+        updated state, with the prior kept, ``h <- h(x_i) - H_i dx_i``."""
         pick = (lambda a: a) if idx is None else (lambda a: a[idx])
-        z, h, H = pick(rows.z), pick(rows.h), pick(rows.H)
+        z = pick(rows.z)
         E = None if H_extra is None else pick(H_extra)
 
         def full(H):  # the pose rows with the station's, if refined
             return H if E is None else np.hstack([H, E])
 
         Rm = R if idx is None else R[np.ix_(idx, idx)]
-        iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
         P0 = self.x.P
-        dx, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
-        for _ in range(1, self.config.iterations_max if iterate else 1):
-            R, p, v, _, td, _, _ = self._retract(dx)
-            R1, p1, J = self._reading_pose(R, p, v, td)
+        for _ in range(1, self.config.iterations_max):
+            Rr, p, v, _, td, _, _ = self._retract(dx)
+            R1, p1, J = self._reading_pose(Rr, p, v, td)
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if not (np.isfinite(h).all() and np.isfinite(H).all()):
                 break  # a reading the iterate cannot predict (behind, a plane missed)
             if J is not None:
                 H = H @ J
             h = h - H @ dx[self._cols]  # the prediction at the prior mean, linearised at dx
-            new, self.x.P = update.joseph_update(P0, full(H), cols, z - h, Rm)
+            new, P = update.joseph_update(P0, full(H), cols, z - h, Rm)
             step, dx = new - dx, new
             if np.abs(step[0:6]).max() < 1e-7:
                 break
-        return dx
+        return dx, P
 
     def _finite(self) -> bool:
         """The state and its covariance are finite (a NaN compares false with every

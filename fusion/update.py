@@ -136,3 +136,59 @@ def joseph_update(
             P2[i, j] = s
             P2[j, i] = s
     return dx, P2
+
+
+@njit(cache=True)
+def gated_update(P, H, cols, y, R, dof, threshold, usable):
+    """The gate and the update in one call: ``(nis, ok, dx, P+)``.
+
+    Each block ``j`` of ``dof`` rows is tested on its own, ``nis_j = y_j^T S_jj^-1 y_j``
+    (:func:`block_nis`), and accepted if ``usable[j]`` and ``nis_j <= threshold``; the
+    accepted blocks' rows make one Joseph update (:func:`joseph_update`, the same numbers);
+    with none accepted ``dx = 0`` and ``P+`` is ``P`` itself."""
+    n = P.shape[0]
+    A = _pht(P, H, cols)
+    n_blocks = y.shape[0] // dof
+    nis = np.empty(n_blocks)
+    ok = np.zeros(n_blocks, dtype=np.bool_)
+    n_ok = 0
+    for j in range(n_blocks):
+        a = j * dof
+        S = np.empty((dof, dof))
+        for r in range(dof):
+            for q in range(dof):
+                s = R[a + r, a + q]
+                for c in range(cols.shape[0]):
+                    s += H[a + r, c] * A[cols[c], a + q]
+                S[r, q] = s
+        if dof == 1:
+            nis[j] = y[a] * y[a] / S[0, 0]
+        else:  # 2 x 2 inverse in closed form
+            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+            y0, y1 = y[a], y[a + 1]
+            nis[j] = (S[1, 1] * y0 * y0 - (S[0, 1] + S[1, 0]) * y0 * y1 + S[0, 0] * y1 * y1) / det
+        if usable[j] and nis[j] <= threshold:
+            ok[j] = True
+            n_ok += 1
+    if n_ok == 0:
+        return nis, ok, np.zeros(n), P
+    if n_ok == n_blocks:
+        dx, P2 = joseph_update(P, H, cols, y, R)
+        return nis, ok, dx, P2
+    rows = np.empty(n_ok * dof, dtype=np.int64)
+    m = 0
+    for j in range(n_blocks):
+        if ok[j]:
+            for r in range(dof):
+                rows[m] = j * dof + r
+                m += 1
+    Hs = np.empty((rows.shape[0], H.shape[1]))
+    ys = np.empty(rows.shape[0])
+    Rs = np.empty((rows.shape[0], rows.shape[0]))
+    for i in range(rows.shape[0]):
+        Hs[i] = H[rows[i]]
+        ys[i] = y[rows[i]]
+        for q in range(rows.shape[0]):
+            Rs[i, q] = R[rows[i], rows[q]]
+    dx, P2 = joseph_update(P, Hs, cols, ys, Rs)
+    return nis, ok, dx, P2

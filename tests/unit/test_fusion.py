@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from lumenpose.fusion import update
 from lumenpose.fusion.baselines import dead_reckoning, sequential_snapshot
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
@@ -183,9 +184,11 @@ def test_an_iterate_that_cannot_be_predicted_keeps_the_last_step(flight_ccd):
     first = rows.repredict
     rows.repredict = lambda R, t: tuple(np.full_like(a, np.nan) for a in first(R, t))
     P0 = ekf.x.P
-    dx = ekf._joseph_iterated(rows, None, rows.R, ekf._cols)
-    assert np.isfinite(dx).all() and np.isfinite(ekf.x.P).all()
-    assert ekf.x.P.trace() < P0.trace()  # the first step's update, kept
+    dx1, P1 = update.joseph_update(P0, rows.H, ekf._cols, rows.z - rows.h, rows.R)
+    dx, P = ekf._iterated(rows, None, rows.R, ekf._cols, None, dx1, P1)
+    assert np.isfinite(dx).all() and np.isfinite(P).all()
+    np.testing.assert_array_equal(dx, dx1)  # the first step's update, kept
+    assert P.trace() < P0.trace()
 
 
 def test_a_replay_needing_records_no_longer_kept_is_refused():

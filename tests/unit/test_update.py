@@ -54,3 +54,25 @@ def test_joseph_update_refuses_an_indefinite_innovation_covariance():
     P, H6, y, R = _case(2)
     with pytest.raises(np.linalg.LinAlgError):
         update.joseph_update(P * 0.0, H6, POSE, y, -R)
+
+
+@pytest.mark.parametrize("dof", [1, 2])
+def test_gated_update_is_the_gate_then_the_update_of_the_blocks_that_pass(dof):
+    """One call: each block's NIS as block_nis gives it, accepted if usable and under the
+    threshold, and the accepted rows' Joseph update, to the last bit."""
+    P, Hc, y, R = _case(4 * dof)
+    y[dof : 2 * dof] *= 1e3  # the second block far outside the gate
+    usable = np.array([True, True, True, False])  # the fourth behind the sensor
+    nis_ref = update.block_nis(P, Hc, POSE, y, R, dof)
+    threshold = float(np.sort(nis_ref)[2]) * 1.01  # the three smallest pass the gate
+    nis, ok, dx, P_new = update.gated_update(P, Hc, POSE, y, R, dof, threshold, usable)
+    np.testing.assert_array_equal(nis, nis_ref)
+    np.testing.assert_array_equal(ok, usable & (nis_ref <= threshold))
+    assert not ok[1] and not ok[3] and ok.sum() >= 1
+    rows = np.flatnonzero(np.repeat(ok, dof))
+    dx_ref, P_ref = update.joseph_update(P, Hc[rows], POSE, y[rows], R[np.ix_(rows, rows)])
+    np.testing.assert_array_equal(dx, dx_ref)
+    np.testing.assert_array_equal(P_new, P_ref)
+    # none passes: nothing moves
+    nis, ok, dx, P_same = update.gated_update(P, Hc, POSE, y, R, dof, 0.0, usable)
+    assert not ok.any() and not dx.any() and P_same is P
