@@ -10,6 +10,7 @@ so no factor ever lands on a marginalised key.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import replace
 from typing import Any
 
@@ -22,7 +23,7 @@ from lumenpose.sensors.records import ImuSample, time_order
 from .config import FusionConfig
 from .continuous import poses_at
 from .ekf import EkfEstimator
-from .epochs import EpochReport, epoch_times
+from .epochs import GAP, WAIT, EpochReport, epoch_times, placement
 from .errors import LateRecordError
 from .factors import EpochImu, Factors, append_state, build_batch_graph, state_marginals
 from .models import models_for
@@ -139,8 +140,10 @@ class BatchEstimator:
 class FixedLagEstimator:
     """Online ``IncrementalFixedLagSmoother`` over the last ``lag_s`` seconds.
 
-    An EKF runs alongside on the same records: it supplies the start-up, the initial guess
-    of each new state, and the state to restart from if the smoother fails (an
+    Its states are the records' own, by the epoch rule (:mod:`lumenpose.fusion.epochs`;
+    :attr:`report` counts the records that are none). An EKF runs alongside on the same
+    records: it supplies the start-up, the initial guess of each new state, and the state to
+    restart from if the smoother fails (an
     "Indeterminant linear system" poisons it; counted in ``resets``). Records wait
     ``reorder_s`` (a :class:`~lumenpose.fusion.ordering.ReorderWindow`) so that slightly
     out-of-order ones are inserted in time order; older ones raise
@@ -188,6 +191,10 @@ class FixedLagEstimator:
         self._times: dict[int, float] = {}
         self._smoother: Any = None  # a gtsam.IncrementalFixedLagSmoother once started
         self._last: ImuSample | None = None  # the newest IMU sample applied
+        self._waiting: deque = deque()  # optical records waiting for the IMU (the rule)
+        self._ekf_index: dict[int, int] = {}  # id(record) -> the EKF's epoch of it
+        #: the smoother's states and the optical records that are none, by reason
+        self.report = EpochReport()
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
@@ -224,15 +231,18 @@ class FixedLagEstimator:
 
     # -- internals -----------------------------------------------------------------------
     def _apply(self, r) -> None:
-        """The record to the EKF; a state for each epoch it made (an IMU sample makes the
-        epochs that waited for it, ``r`` closing their interval)."""
+        """The record to the EKF alongside, then to the smoother's own states by the epoch
+        rule (:mod:`lumenpose.fusion.epochs`): an optical record waits for the IMU sample
+        that closes its interval (``r``), unless the IMU is in a gap. The EKF gives each
+        state its initial value, its epoch of the same record (the same rule), and the
+        start and every restart; a record it made no epoch of (refused, in its start-up) is
+        no state, counted in :attr:`report`."""
         self._t_applied = r.t_s
         try:
             self.ekf.process(r)
         finally:
-            epochs, self._epochs[:] = list(self._epochs), []
-        closing = r if isinstance(r, ImuSample) else None
-        for record, i in epochs:
+            made, self._epochs[:] = list(self._epochs), []
+        for record, i in made:
             if self._last is None:
                 # no IMU sample yet: a state would hang on an IMU factor of zero length, an
                 # indeterminate system; the graph starts at the first epoch after one
@@ -240,20 +250,45 @@ class FixedLagEstimator:
             if record is None or self._smoother is None:  # the EKF (re)started there
                 self._reset_from_ekf(i)
             else:
-                self._add_state(record, i, closing)
-        if closing is not None:
+                self._ekf_index[id(record)] = i
+        if type(r) is ImuSample:
+            self._add_waiting(r)
             if self._smoother is not None:
                 self._imu.add(r)
             self._last = r
+            return
+        if self._smoother is None:
+            self.report.before_start += 1
+            return
+        cur = self._imu.cursor
+        where = placement(r.t_s, cur.t_s, cur.t_real_s, self.config.imu_gap_s)
+        if where == GAP:
+            self._add_waiting(None)  # the records waiting before it, on the held sample
+        self._waiting.append(r)
+        if where != WAIT:
+            self._add_waiting(None)
+
+    def _add_waiting(self, closing: ImuSample | None) -> None:
+        """A state for each record waiting for ``closing`` (the IMU sample after it; None:
+        all, on the held sample)."""
+        while self._waiting and (closing is None or self._waiting[0].t_s <= closing.t_s):
+            rec = self._waiting.popleft()
+            i = self._ekf_index.pop(id(rec), None)
+            if self._smoother is None or i is None:
+                self.report.not_in_epochs += 1  # the EKF alongside has no value for it
+                continue
+            self.report.optical += 1
+            self._add_state(rec, i, closing)
 
     def flush(self) -> None:
         for r, _ in self._window.flush():
             self._apply(r)
         self.ekf.flush()  # the epochs still waiting for an IMU sample, on the held one
-        epochs, self._epochs[:] = list(self._epochs), []
-        for record, i in epochs:
-            if record is not None and self._smoother is not None:
-                self._add_state(record, i, None)
+        made, self._epochs[:] = list(self._epochs), []
+        for record, i in made:
+            if record is not None:
+                self._ekf_index[id(record)] = i
+        self._add_waiting(None)
 
     def _keep_window(self) -> None:
         """Store the newest estimate of every state still in the window."""
@@ -280,6 +315,10 @@ class FixedLagEstimator:
         gn.setWildfireThreshold(self.config.isam2_wildfire_threshold)
         isam.setOptimizationParams(gn)
         self._smoother = gtsam.IncrementalFixedLagSmoother(lag, isam)
+        self.report.not_in_epochs += len(self._waiting)  # before the new start: none
+        self._waiting.clear()
+        self._ekf_index.clear()
+        self.report.states += 1
         nav, bias, P = self._ekf_epoch(i)
         self._k += 1
         k, t = self._k, self.ekf.trajectory().t_s[i]
@@ -334,6 +373,7 @@ class FixedLagEstimator:
         """A state for the EKF's epoch ``i`` (of record ``r``): its IMU factor (``closing``:
         the sample after it), its optical factors, the EKF's estimate as initial guess."""
         self._k += 1
+        self.report.states += 1
         k, t = self._k, r.t_s
         self._times[k] = t
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}

@@ -9,7 +9,7 @@ import pytest
 from lumenpose.fusion import epochs
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
-from lumenpose.fusion.graph import BatchEstimator
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.models import models_for
 from lumenpose.sensors.records import CcdDetection, ImuSample
 from lumenpose.sensors.scenario import preset, simulate
@@ -83,3 +83,19 @@ def test_epoch_times_are_the_start_and_each_accepted_optical_record_after_it(fli
     times = epochs.epoch_times(sc.records, t0, models_for(cfg), cfg)
     expected = [t0] + [r.t_s for r in sc.records if type(r) is not ImuSample and r.t_s > t0]
     assert times == expected
+
+
+def test_the_fixed_lag_smoother_makes_its_states_by_the_same_rule(flight):
+    """The smoother decides its states itself (the rule over the records as they come);
+    the EKF alongside gives their initial values: the same states as the EKF's epochs, every
+    optical record accounted for."""
+    sc, cfg = flight
+    fl = FixedLagEstimator(cfg)
+    tr = fl.run(sc.records)
+    ekf_times = fl.ekf.trajectory().times
+    np.testing.assert_array_equal(tr.times, ekf_times[ekf_times >= tr.times[0]])
+    rep = fl.report
+    n_optical = sum(type(r) is not ImuSample for r in sc.records)
+    assert rep.states == len(tr) and rep.optical == rep.states - 1
+    assert rep.optical + rep.before_start + rep.not_in_epochs == n_optical
+    assert rep.before_start > 0  # the EKF's start-up window
