@@ -401,26 +401,24 @@ class EkfEstimator:
             if run:
                 self._run_samples(run, strict)
                 run = []
-            try:
-                self.process(r)
-            except LumenposeError as exc:
-                if strict:
-                    raise
-                self.refused.append((r, exc))
+            self._process_or_refuse(r, strict)
         if run:
             self._run_samples(run, strict)
         self.flush()
         return self.trajectory()
 
+    def _process_or_refuse(self, r, strict: bool) -> None:
+        try:
+            self.process(r)
+        except LumenposeError as exc:
+            if strict:
+                raise
+            self.refused.append((r, exc))
+
     def _run_samples(self, run: list, strict: bool) -> None:
         if len(run) < _BATCH_MIN:  # too few to pay for the arrays: one by one
             for r in run:
-                try:
-                    self.process(r)
-                except LumenposeError as exc:
-                    if strict:
-                        raise
-                    self.refused.append((r, exc))
+                self._process_or_refuse(r, strict)
             return
         t = np.fromiter((s.t_s for s in run), float, len(run))
         g = np.array([s.gyro_rad_s for s in run])

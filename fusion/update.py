@@ -85,21 +85,25 @@ def block_nis(
     n = y.shape[0] // dof
     out = np.empty(n)
     for j in range(n):
-        a = j * dof
-        S = np.empty((dof, dof))
-        for r in range(dof):
-            for q in range(dof):
-                s = R[a + r, a + q]
-                for c in range(cols.shape[0]):
-                    s += H[a + r, c] * A[cols[c], a + q]
-                S[r, q] = s
-        if dof == 1:
-            out[j] = y[a] * y[a] / S[0, 0]
-        else:  # 2 x 2 inverse in closed form
-            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            y0, y1 = y[a], y[a + 1]
-            out[j] = (S[1, 1] * y0 * y0 - (S[0, 1] + S[1, 0]) * y0 * y1 + S[0, 0] * y1 * y1) / det
+        out[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof)
     return out
+
+
+@njit(cache=True)
+def _nis_of_block(A, H, cols, y, R, dof, a):
+    """``y_j^T S_jj^-1 y_j`` of the block of ``dof`` rows from row ``a`` (``A = P H^T``)."""
+    S = np.empty((dof, dof))
+    for r in range(dof):
+        for q in range(dof):
+            s = R[a + r, a + q]
+            for c in range(cols.shape[0]):
+                s += H[a + r, c] * A[cols[c], a + q]
+            S[r, q] = s
+    if dof == 1:
+        return y[a] * y[a] / S[0, 0]
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]  # 2 x 2 inverse in closed form
+    y0, y1 = y[a], y[a + 1]
+    return (S[1, 1] * y0 * y0 - (S[0, 1] + S[1, 0]) * y0 * y1 + S[0, 0] * y1 * y1) / det
 
 
 @njit(cache=True)
@@ -153,20 +157,7 @@ def gated_update(P, H, cols, y, R, dof, threshold, usable):
     ok = np.zeros(n_blocks, dtype=np.bool_)
     n_ok = 0
     for j in range(n_blocks):
-        a = j * dof
-        S = np.empty((dof, dof))
-        for r in range(dof):
-            for q in range(dof):
-                s = R[a + r, a + q]
-                for c in range(cols.shape[0]):
-                    s += H[a + r, c] * A[cols[c], a + q]
-                S[r, q] = s
-        if dof == 1:
-            nis[j] = y[a] * y[a] / S[0, 0]
-        else:  # 2 x 2 inverse in closed form
-            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            y0, y1 = y[a], y[a + 1]
-            nis[j] = (S[1, 1] * y0 * y0 - (S[0, 1] + S[1, 0]) * y0 * y1 + S[0, 0] * y1 * y1) / det
+        nis[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof)
         if usable[j] and nis[j] <= threshold:
             ok[j] = True
             n_ok += 1
