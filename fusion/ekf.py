@@ -98,11 +98,12 @@ import bisect
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import gtsam
 import numpy as np
+from scipy.linalg import block_diag
 from scipy.stats import chi2
 
 from lumenpose.sensors.errors import InputError, LumenposeError
@@ -111,6 +112,7 @@ from lumenpose.sensors.records import ImuSample, batch_arrays
 
 from . import epochs, propagation, update
 from .adaptive import NoiseScale
+from .blocks import Anchors, Stations, TimeOffset, blocks_for
 from .config import FusionConfig
 from .errors import UnknownAnchorError
 from .health import AnchorStatus, EkfCounters, Health
@@ -256,31 +258,24 @@ class EkfEstimator:
             2: chi2.ppf(config.gate_probability, 2),
         }
         self._models = models_for(config)  # record type -> its measurement model
-        self._td = config.estimate_time_offset  # the 16th state
         refined = sorted(config.lighthouse.stations) if (
             config.lighthouse is not None and config.refines_stations) else []  # fmt: skip
-        self._positions = config.layout.positions_by_id()
-        anchors = sorted(self._positions) if config.estimate_anchors else []
+        positions = config.layout.positions_by_id()
+        anchors = sorted(positions) if config.estimate_anchors else []
         #: the error state's blocks (:mod:`lumenpose.fusion.state`)
-        self.layout = L = StateLayout.for_filter(self._td, refined, anchors)
-        #: each refined station's 6 columns, each refined anchor's 3 (world position)
-        self._st_cols = {bs: L.cols(("station", bs)) for bs in refined}
-        self._an_cols = {a: L.cols(("anchor", a)) for a in anchors}
-        self._n = L.n  # error-state dimension
-        #: the first of the states a restart keeps (the stations', the anchors')
-        self._extras_from = L.n_core + (1 if self._td else 0)
+        self.layout = L = StateLayout.for_filter(config.estimate_time_offset, refined, anchors)
+        #: the optional blocks this configuration has, each a component (:mod:`~.blocks`)
+        self.blocks = blocks_for(config, L, positions)
+        self._offset = next((b for b in self.blocks if isinstance(b, TimeOffset)), None)
         self._pos0 = L.slice("position").start
-        self._td_col = L.slice("time_offset").start if self._td else -1
-        #: the stations' and anchors' estimates and their covariance block that a restart
-        #: keeps (None: as configured)
-        self._extras_kept: tuple[dict, dict, np.ndarray] | None = None
+        #: what the blocks keep across a restart, by field (None: the first start)
+        self._kept: dict | None = None
         # the columns an optical row measures: the pose; with a known time offset the
         # velocity too (the reading pose is extrapolated), with an estimated one the offset
         if config.estimate_time_offset:
             self._cols = L.cols(*POSE, "velocity", "time_offset")
         else:
             self._cols = L.cols(*POSE, "velocity") if config.time_offset_s != 0.0 else L.cols(*POSE)
-        self._td_s = config.time_offset_s  # a (re)start's td: the estimate kept across restarts
         #: late records (:mod:`~.replay`); its ``gate`` is :attr:`replay_gate`
         self.replay = Replay(config.history_s, _KEEP_MAX_HISTORIES * config.history_s,
                              self.health)  # fmt: skip
@@ -519,26 +514,16 @@ class EkfEstimator:
             m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
             for m in self._models.values()
         }
-        c = self.config
-        L = self.layout
-        k = 1 if self._td else 0  # the stations' columns start after td
-        block = np.zeros((L.n - L.n_core, L.n - L.n_core))
-        if self._td:
-            block[0, 0] = c.time_offset_sigma_s**2
-        system = c.lighthouse
-        stations = {} if system is None else {bs: system.stations[bs] for bs in self._st_cols}
-        prior = np.array([c.station_sigma_rad] * 3 + [c.station_sigma_m] * 3) ** 2
-        prior_an = np.full(3 * len(self._an_cols), c.anchor_sigma_m**2)
-        block[k:, k:] = np.diag(np.r_[np.tile(prior, len(stations)), prior_an])
-        anchors = {a: self._positions[a] for a in self._an_cols}
-        if self._extras_kept is not None:  # a restart: stations and anchors as refined so far
-            stations, anchors, block[k:, k:] = self._extras_kept
-        P = _embed(np.array(init.P, dtype=float), block)
+        values, cov = {"td_s": self.config.time_offset_s}, []
+        for blk in self.blocks:  # their estimates: as configured, or kept by a restart
+            kept = None if self._kept is None else self._kept[blk.field]
+            values[blk.field], c = blk.start(kept)
+            cov.append(c)
+        P = _embed(np.array(init.P, dtype=float), block_diag(*cov) if cov else np.zeros((0, 0)))
         pose = init.nav.pose()
         R, p = pose.rotation().matrix(), np.asarray(pose.translation(), dtype=float)
         v, b = np.asarray(init.nav.velocity(), dtype=float), np.asarray(init.bias.vector())
-        self.x = FilterState(t, R, p, v, b, P, cursor, scales, t, td_s=self._td_s,
-                             stations=stations, anchors=anchors)  # fmt: skip
+        self.x = FilterState(t, R, p, v, b, P, cursor, scales, t, **values)
         self._pim = propagation.new_buffer(b)
         self._t_last = t
         self.health.cause = None
@@ -559,9 +544,12 @@ class EkfEstimator:
     def time_offset_s(self) -> tuple[float, float]:
         """``(td, sigma)``: the optical-IMU time offset estimate and its sigma, s (``(the
         configured td, 0)`` when it is not estimated)."""
-        if not self._td or not self.initialized:
-            return self._td_s, 0.0
-        return self.x.td_s, math.sqrt(self.x.P[self._td_col, self._td_col])
+        b = self._offset
+        if b is None:
+            return self.config.time_offset_s, 0.0
+        if not self.initialized:
+            return (b.value0 if self._kept is None else self._kept[b.field]), 0.0
+        return self.x.td_s, b.sigma(self.x.P)
 
     @property
     def noise_scales(self) -> dict[str, float]:
@@ -691,10 +679,7 @@ class EkfEstimator:
         """The state is lost (``cause``: "diverged", "lost"): start again from a start-up
         graph (:class:`~lumenpose.fusion.startup.GraphInitializer`)."""
         self.health.restarted(cause)
-        self._td_s = self.x.td_s
-        if self._n > self._extras_from:
-            extras = self.x.P[self._extras_from :, self._extras_from :].copy()
-            self._extras_kept = (dict(self.x.stations), dict(self.x.anchors), extras)
+        self._kept = {blk.field: blk.keep(self.x) for blk in self.blocks}
         self.initialized = False
         self._init = GraphInitializer(self.config, restart=True)
         self.replay.history.clear()
@@ -760,9 +745,8 @@ class EkfEstimator:
         # td a random walk, stations and anchors constant: none is moved by the IMU, so
         # with F = diag(F15, I) only their cross-covariance moves, F15 P[15, rest]
         P = propagation.propagate_covariance(x.P, F, Q)
-        if self._td:
-            walk = c.time_offset_walk_s_sqrt_s
-            P[self._td_col, self._td_col] += walk * walk * T
+        for blk in self.blocks:
+            blk.walk(P, T)
         x.P, x.R, x.p, x.v, x.t_s = P, R_j, p_j, v_j, t_s
         propagation.reset(pim, x.b)
 
@@ -823,26 +807,22 @@ class EkfEstimator:
         ``R`` times its noise scale. Sets the epoch's accepted mask."""
         x = self.x
         R1, p1, J = self._reading_pose(x.R, x.p, x.v, x.td_s)
-        refined = model.kind == "lighthouse" and record.base_station in self._st_cols
-        anchored = bool(self._an_cols) and model.kind != "lighthouse"
-        if refined:
-            station = self.x.stations[record.base_station]
-            rows = model.ekf_rows(record, R1, p1, station)
-        elif anchored:
-            rows = model.ekf_rows(record, R1, p1, anchors=self.x.anchors)
-        else:
-            rows = model.ekf_rows(record, R1, p1)
+        kwargs, taking = {}, []  # the blocks that take part: their values into the rows
+        for blk in self.blocks:
+            args = blk.rows(model, record, getattr(x, blk.field))
+            if args is not None:
+                kwargs.update(args)
+                taking.append(blk)
+        rows = model.ekf_rows(record, R1, p1, **kwargs)
         if J is not None:
             td = self.x.td_s
             rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
             rows.H = rows.H @ J
         cols, H_extra = self._cols, None
-        if refined:
-            H_extra = model.station_rows(record, R1, p1, station)
-            cols = np.r_[self._cols, self._st_cols[record.base_station]]
-        elif anchored:
-            H_extra, anchor_cols = self._anchor_rows(rows)
-            cols = np.r_[self._cols, anchor_cols]
+        if taking:  # the rows in the blocks' columns, after the pose's
+            parts = [b.extra_rows(model, record, R1, p1, getattr(x, b.field), rows) for b in taking]
+            H_extra = np.hstack([h for h, _ in parts])
+            cols = np.concatenate([self._cols] + [c for _, c in parts])
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -852,18 +832,6 @@ class EkfEstimator:
                 self.health.block(key, False, np.nan, np.inf, record.t_s)
         scales = self._block_scales(model, rows.keys)
         self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra)
-
-    def _anchor_rows(self, rows: EkfRows) -> tuple[np.ndarray, np.ndarray]:
-        """``(H_A, cols)``: the rows in the error-state columns of their anchors (each
-        block's ``H_anchor`` in its own anchor's three), and those columns."""
-        assert rows.H_anchor is not None, "a CCD or PSD model gives H_anchor"
-        ids = list(dict.fromkeys(key[1] for key in rows.keys))
-        where = {a: 3 * j for j, a in enumerate(ids)}
-        H_A = np.zeros((len(rows.z), 3 * len(ids)))
-        for b, key in enumerate(rows.keys):
-            r, j = slice(b * rows.dof, (b + 1) * rows.dof), where[key[1]]
-            H_A[r, j : j + 3] = rows.H_anchor[r]
-        return H_A, np.concatenate([self._an_cols[a] for a in ids])
 
     def _gate_and_update(self, rows: EkfRows, t_s: float, scales: list[NoiseScale],
                          cols: np.ndarray, H_extra: np.ndarray | None) -> np.ndarray:  # fmt: skip
@@ -970,19 +938,12 @@ class EkfEstimator:
 
     def _retract(self, dx: np.ndarray):
         """``(R, p, v, b, td, stations, anchors) = x [+] dx``."""
-        R, p, v, b = propagation.retract(self.x.R, self.x.p, self.x.v, self.x.b, dx)
-        td = self.x.td_s + dx[self._td_col] if self._td else self.x.td_s
-        stations = self.x.stations
-        if self._st_cols:
-            stations = dict(stations)
-            for bs, c in self._st_cols.items():
-                st, d = stations[bs], dx[c]
-                R_st = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
-                stations[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R_st)
-        anchors = self.x.anchors
-        if self._an_cols:
-            anchors = {a: x + dx[self._an_cols[a]] for a, x in anchors.items()}
-        return R, p, v, b, td, stations, anchors
+        x = self.x
+        R, p, v, b = propagation.retract(x.R, x.p, x.v, x.b, dx)
+        new = {"td_s": x.td_s, "stations": x.stations, "anchors": x.anchors}
+        for blk in self.blocks:
+            new[blk.field] = blk.retract(new[blk.field], dx)
+        return R, p, v, b, new["td_s"], new["stations"], new["anchors"]
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
@@ -996,8 +957,7 @@ class EkfEstimator:
         [dtheta, do])``; empty when they are not refined."""
         if not self.initialized:
             return {}
-        return {bs: (self.x.stations[bs], self.x.P[np.ix_(c, c)].copy())
-                for bs, c in self._st_cols.items()}  # fmt: skip
+        return self._refined(Stations)
 
     @property
     def anchors(self) -> dict:
@@ -1005,8 +965,15 @@ class EkfEstimator:
         empty when they are not refined (``FusionConfig.estimate_anchors``)."""
         if not self.initialized:
             return {}
-        return {a: (self.x.anchors[a], self.x.P[np.ix_(c, c)].copy())
-                for a, c in self._an_cols.items()}  # fmt: skip
+        return self._refined(Anchors)
+
+    def _refined(self, kind) -> dict:
+        """Id to ``(estimate, covariance)`` of each block of the component ``kind``."""
+        for blk in self.blocks:
+            if isinstance(blk, kind):
+                value, P = getattr(self.x, blk.field), self.x.P
+                return {i: (value[i], P[np.ix_(c, c)].copy()) for i, c in blk.cols_of.items()}
+        return {}
 
     # -- history -------------------------------------------------------------------------
     def _record_epoch(self) -> None:

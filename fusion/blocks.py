@@ -1,0 +1,159 @@
+"""The EKF's optional state blocks, each a component that a configuration has or not.
+
+A block owns one field of the filter's state (:class:`~lumenpose.fusion.ekf.FilterState`:
+``td_s``, ``stations``, ``anchors``), its columns in the error state
+(:class:`~lumenpose.fusion.state.StateLayout`) and everything the filter does with it:
+
+- ``start(kept)``: its estimate and covariance block at a (re)start (``kept``: what
+  :meth:`keep` took from the state before a restart; None: the first start);
+- ``keep(x)``: what a restart carries over;
+- ``walk(P, T)``: its process noise over ``T`` seconds (added in place);
+- ``retract(value, dx)``: ``value [+] dx`` (its columns of ``dx``);
+- ``rows(model, record, value)``: the arguments its value gives a model's ``ekf_rows``
+  (None: the block does not take part in this record), and ``extra_rows(...)``: the rows
+  in its columns, ``(H_extra, cols)``.
+
+The filter iterates the blocks it has (:func:`blocks_for`); none of them names another.
+The equations are in :mod:`lumenpose.fusion.ekf`'s docstring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+
+from .models import EkfRows
+from .state import StateLayout
+
+
+class TimeOffset:
+    """The optical-IMU time offset ``td`` (1 state, s): a random walk
+    (``time_offset_walk_s_sqrt_s``) from ``N(time_offset_s, time_offset_sigma_s^2)``; a
+    restart keeps the estimate, with the prior's sigma. (It moves every reading's pose: the
+    filter's reading-pose extrapolation, not rows of its own.)"""
+
+    field = "td_s"
+
+    def __init__(self, config, layout: StateLayout):
+        self.cols = layout.cols("time_offset")
+        self.col = int(self.cols[0])
+        self.value0 = config.time_offset_s
+        self.var0 = config.time_offset_sigma_s**2
+        self.walk_var = config.time_offset_walk_s_sqrt_s**2
+
+    def start(self, kept):
+        return (self.value0 if kept is None else kept), np.array([[self.var0]])
+
+    def keep(self, x):
+        return x.td_s
+
+    def walk(self, P: np.ndarray, T: float) -> None:
+        P[self.col, self.col] += self.walk_var * T
+
+    def retract(self, value: float, dx: np.ndarray) -> float:
+        return value + dx[self.col]
+
+    def rows(self, model, record, value):
+        return None
+
+    def sigma(self, P: np.ndarray) -> float:
+        return math.sqrt(P[self.col, self.col])
+
+
+class Stations:
+    """The Lighthouse stations' poses (6 states each, ``[dtheta, do]``: the station at
+    ``(R_st Exp(dtheta), o + R_st do)``), constant, from a prior of ``station_sigma_rad`` /
+    ``station_sigma_m`` about the configured poses; a restart keeps the estimates and their
+    covariance block. A sweep of a refined station gains ``H_S`` in its columns."""
+
+    field = "stations"
+
+    def __init__(self, config, layout: StateLayout):
+        self.ids = layout.blocks("station")
+        self.cols_of = {bs: layout.cols(("station", bs)) for bs in self.ids}
+        self.cols = np.concatenate(list(self.cols_of.values()))
+        self.value0 = {bs: config.lighthouse.stations[bs] for bs in self.ids}
+        prior = np.array([config.station_sigma_rad] * 3 + [config.station_sigma_m] * 3) ** 2
+        self.cov0 = np.diag(np.tile(prior, len(self.ids)))
+
+    def start(self, kept):
+        return (dict(self.value0), self.cov0.copy()) if kept is None else kept
+
+    def keep(self, x):
+        return dict(x.stations), x.P[np.ix_(self.cols, self.cols)].copy()
+
+    def walk(self, P: np.ndarray, T: float) -> None:
+        pass  # constant
+
+    def retract(self, value: dict, dx: np.ndarray) -> dict:
+        out = dict(value)
+        for bs, c in self.cols_of.items():
+            st, d = out[bs], dx[c]
+            R_st = st.R @ gtsam.Rot3.Expmap(d[:3]).matrix()
+            out[bs] = replace(st, origin_m=st.origin_m + st.R @ d[3:], R=R_st)
+        return out
+
+    def rows(self, model, record, value):
+        if model.kind != "lighthouse" or record.base_station not in self.cols_of:
+            return None
+        return {"station": value[record.base_station]}
+
+    def extra_rows(self, model, record, R1, p1, value, rows: EkfRows):
+        H = model.station_rows(record, R1, p1, value[record.base_station])
+        return H, self.cols_of[record.base_station]
+
+
+class Anchors:
+    """The anchors' world positions (3 states each, m), constant, from a prior of
+    ``anchor_sigma_m`` about the surveyed ones; a restart keeps them as the stations. A
+    CCD or PSD reading gains its model's ``H_anchor`` in its anchor's columns (and its ``R``
+    no longer carries the survey error)."""
+
+    field = "anchors"
+
+    def __init__(self, config, layout: StateLayout, positions: dict):
+        self.ids = layout.blocks("anchor")
+        self.cols_of = {a: layout.cols(("anchor", a)) for a in self.ids}
+        self.cols = np.concatenate(list(self.cols_of.values()))
+        self.value0 = {a: positions[a] for a in self.ids}
+        self.cov0 = np.diag(np.full(3 * len(self.ids), config.anchor_sigma_m**2))
+
+    start = Stations.start
+
+    def keep(self, x):
+        return dict(x.anchors), x.P[np.ix_(self.cols, self.cols)].copy()
+
+    def walk(self, P: np.ndarray, T: float) -> None:
+        pass  # constant
+
+    def retract(self, value: dict, dx: np.ndarray) -> dict:
+        return {a: p + dx[self.cols_of[a]] for a, p in value.items()}
+
+    def rows(self, model, record, value):
+        return None if model.kind == "lighthouse" else {"anchors": value}
+
+    def extra_rows(self, model, record, R1, p1, value, rows: EkfRows):
+        """``(H_A, cols)``: each block's ``H_anchor`` in its own anchor's three columns."""
+        assert rows.H_anchor is not None, "a CCD or PSD model gives H_anchor"
+        ids = list(dict.fromkeys(key[1] for key in rows.keys))
+        where = {a: 3 * j for j, a in enumerate(ids)}
+        H_A = np.zeros((len(rows.z), 3 * len(ids)))
+        for b, key in enumerate(rows.keys):
+            r, j = slice(b * rows.dof, (b + 1) * rows.dof), where[key[1]]
+            H_A[r, j : j + 3] = rows.H_anchor[r]
+        return H_A, np.concatenate([self.cols_of[a] for a in ids])
+
+
+def blocks_for(config, layout: StateLayout, positions: dict) -> list:
+    """The optional blocks of ``layout``, in its order."""
+    out: list = []
+    if "time_offset" in layout:
+        out.append(TimeOffset(config, layout))
+    if layout.blocks("station"):
+        out.append(Stations(config, layout))
+    if layout.blocks("anchor"):
+        out.append(Anchors(config, layout, positions))
+    return out
