@@ -514,7 +514,8 @@ class EkfEstimator:
             m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
             for m in self._models.values()
         }
-        values, cov = {"td_s": self.config.time_offset_s}, []
+        values: dict[str, Any] = {"td_s": self.config.time_offset_s}
+        cov = []
         for blk in self.blocks:  # their estimates: as configured, or kept by a restart
             kept = None if self._kept is None else self._kept[blk.field]
             values[blk.field], c = blk.start(kept)
