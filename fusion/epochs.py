@@ -29,6 +29,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.records import ImuSample
 
@@ -78,6 +80,18 @@ def accepts(models: dict, config, record) -> bool:
     except LumenposeError:
         return False
     return True
+
+
+def clipped(records, spec) -> set[int]:
+    """Rule 5 for the IMU samples of ``records`` at once: the ``id`` of each sample beyond
+    the IMU's range (``spec``: its :class:`~lumenpose.sensors.imu.ImuSpec`)."""
+    imu = [r for r in records if type(r) is ImuSample]
+    if not imu:
+        return set()
+    g = np.abs(np.array([r.gyro_rad_s for r in imu])).max(axis=1)
+    a = np.abs(np.array([r.accel_m_s2 for r in imu])).max(axis=1)
+    bad = (g > spec.gyro_range_rad_s) | (a > spec.accel_range_m_s2)
+    return {id(imu[i]) for i in np.flatnonzero(bad)}
 
 
 def epoch_times(records, t0_s: float, models: dict, config) -> list[float]:

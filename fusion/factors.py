@@ -24,12 +24,13 @@ from gtsam.symbol_shorthand import B, V, X
 from lumenpose.sensors.records import CcdDetection, ImuSample
 
 from .config import FusionConfig
-from .epochs import GAP, WAIT, EpochReport, accepts, placement
+from .epochs import GAP, WAIT, EpochReport, accepts, clipped, placement
 from .imu import (
     gap_covariance,
     lag_covariance,
     preintegration_params,
     scale_error_covariance,
+    segments_of,
     start_cursor,
 )
 from .marginals import NotAChainError, chain_marginals
@@ -98,30 +99,51 @@ class Factors:
 class EpochImu:
     """The IMU samples of one epoch -> its PIM and the IMU gap in it, through the EKF's
     :class:`~lumenpose.fusion.imu.ImuCursor` (the same segments, the same gap seconds,
-    whose noise goes into the factor: a hold is no IMU measurement)."""
+    whose noise goes into the factor: a hold is no IMU measurement). The samples added
+    are cut into segments in one compiled call (:func:`~lumenpose.fusion.imu.segments_of`)
+    when the cursor or the PIM is next asked for."""
 
     def __init__(self, F: Factors, t_s: float, last: ImuSample | None = None):
         self.F = F
-        self.cursor = start_cursor(F.config, t_s, last)
+        self._cursor = start_cursor(F.config, t_s, last)
         self.has_imu = last is not None
-        self.segments: list[tuple] = []
+        self.segments: list[np.ndarray] = []  # (k, 7) each: [accel, gyro, dt] per segment
+        self._added: list[ImuSample] = []
+
+    @property
+    def cursor(self):
+        """The cursor, every sample added integrated into it."""
+        self._cut()
+        return self._cursor
 
     def add(self, r: ImuSample) -> None:
-        if r.t_s > self.cursor.t_s:
-            self.segments.append(self.cursor.segment_to(r.t_s, r))
+        self._added.append(r)
         self.has_imu = True
+
+    def _cut(self) -> None:
+        added = self._added
+        if not added:
+            return
+        self._added = []
+        t = np.fromiter((r.t_s for r in added), float, len(added))
+        a = np.array([r.accel_m_s2 for r in added])
+        w = np.array([r.gyro_rad_s for r in added])
+        self.segments.append(segments_of(self._cursor.s, t, a, w))
 
     def pim_to(self, t_s: float, bias, closing: ImuSample | None = None):
         """``(pim, gap_s, lag_var)``: the epoch's PIM up to ``t_s`` (``closing``: the sample
         whose interval holds it; None: hold the newest), its gap seconds and its lag's
         variances (:meth:`Factors.imu`'s arguments); the next epoch starts empty."""
-        if t_s > self.cursor.t_s and self.has_imu:
-            self.segments.append(self.cursor.segment_to(t_s, closing))
+        cur = self.cursor
+        if t_s > cur.t_s and self.has_imu:
+            a, g, dt = cur.segment_to(t_s, closing)
+            self.segments.append(np.concatenate([a, g, [dt]])[None])
         pim = gtsam.PreintegratedCombinedMeasurements(self.F.params, bias)
-        for a, g, dt in self.segments:
-            pim.integrateMeasurement(a, g, dt)
+        for segs in self.segments:
+            for row in segs.tolist():  # Python floats: cheaper to slice than array rows
+                pim.integrateMeasurement(row[0:3], row[3:6], row[6])
         self.segments = []
-        return pim, self.cursor.take_gap(), self.cursor.take_lag()
+        return pim, cur.take_gap(), cur.take_lag()
 
 
 def append_state(traj: EstimatedTrajectory, t, values: gtsam.Values, k: int, cov) -> None:
@@ -203,7 +225,7 @@ def build_batch_graph(
     for r in recs:  # the newest IMU sample at or before the start is held into the first
         if r.t_s > times[0]:  # epoch, as the EKF holds it (an instantaneous IMU's rate
             break  # at the start is that sample's)
-        if type(r) is ImuSample and accepts(F.models, config, r):
+        if type(r) is ImuSample and config.imu.in_range(r.gyro_rad_s, r.accel_m_s2):
             last = r
     imu = EpochImu(F, times[0], last)
     waiting: list = []  # states waiting for the IMU sample after them (rule 2)
@@ -219,16 +241,17 @@ def build_batch_graph(
                 graph.add(f)
         waiting.clear()
 
+    out_of_range = clipped(recs, config.imu)
     for r in recs:
         is_imu = type(r) is ImuSample
         if r.t_s < times[0] or (r.t_s == times[0] and not is_imu):
             report.before_start += not is_imu
             continue
-        if not accepts(F.models, config, r):
+        if (id(r) in out_of_range) if is_imu else not accepts(F.models, config, r):
             report.refused += 1
             continue
         if is_imu:
-            if r.t_s > imu.cursor.t_s:
+            if waiting and r.t_s > imu.cursor.t_s:
                 add_epochs(r)
             imu.add(r)
             continue

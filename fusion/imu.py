@@ -185,6 +185,23 @@ def segment(s, t1, has_closing, ct, ca, cw):
 
 
 @njit(cache=True)
+def segments_of(s, t, accel, gyro):
+    """The segments ``[accel, gyro, dt]`` (k, 7) of the samples ``t (N,), accel, gyro (N,
+    3)`` after the cursor ``s`` (each closing its own interval, :func:`segment`); a sample
+    at or before the cursor's time makes none."""
+    out = np.empty((t.shape[0], 7))
+    m = 0
+    for i in range(t.shape[0]):
+        if t[i] > s[C_T]:
+            a, w, dt = segment(s, t[i], True, t[i], accel[i], gyro[i])
+            out[m, 0:3] = a
+            out[m, 3:6] = w
+            out[m, 6] = dt
+            m += 1
+    return out[:m]
+
+
+@njit(cache=True)
 def _add_lag(s, ct, ca, cw, dt):
     """The lag's variances over a segment of ``dt`` toward the closing sample: the rate of
     change ``u_dot`` (the slope to it) gives the error ``tau u_dot``, taken as white with
