@@ -117,6 +117,8 @@ from .config import FusionConfig
 from .errors import UnknownAnchorError
 from .health import AnchorStatus, EkfCounters, Health
 from .imu import (
+    C_GAPS,
+    C_T,
     ImuCursor,
     gap_covariance,
     lag_covariance,
@@ -690,7 +692,7 @@ class EkfEstimator:
         interval ``s`` closes), then integrate up to ``s``."""
         self._last_optical = False
         self.health.count("imu")
-        if s.t_s <= self.x.imu.t_s:
+        if s.t_s <= self.x.imu.s[C_T]:
             self.health.count("duplicates")
             return
         if self._waiting:
@@ -705,15 +707,15 @@ class EkfEstimator:
             self.imu_rate.append((s.t_s, self.predict_now()))
 
     def _integrate_to(self, t_s: float, closing: ImuSample | None) -> None:
-        cur = self.x.imu
-        gaps = cur.gaps
+        c = self.x.imu.s  # the cursor's state: its gap count read raw (a sample's path)
+        gaps = c[C_GAPS]
         if closing is None:
-            propagation.advance(self._pim, cur.s, t_s, False, 0.0, _ZERO3, _ZERO3, self._noise)
+            propagation.advance(self._pim, c, t_s, False, 0.0, _ZERO3, _ZERO3, self._noise)
         else:
-            propagation.advance(self._pim, cur.s, t_s, True, closing.t_s, closing.accel_m_s2,
+            propagation.advance(self._pim, c, t_s, True, closing.t_s, closing.accel_m_s2,
                                 closing.gyro_rad_s, self._noise)  # fmt: skip
-        if cur.gaps != gaps:
-            self.health.count("imu_gaps", cur.gaps - gaps)
+        if c[C_GAPS] != gaps:
+            self.health.count("imu_gaps", int(c[C_GAPS] - gaps))
 
     def _predict(self, t_s: float, closing: ImuSample | None = None) -> None:
         """To the epoch ``t_s``: the IMU integrated up to it (``closing``: the sample whose
