@@ -249,17 +249,19 @@ def node_ceiling(seconds: float) -> dict:
     )
     with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, "ceiling", reorder_s=0.0)
-        node.q.put(("ceiling/a0/anchors", doc, time.monotonic()))
+        # no arrival times: the whole flight is queued at once, and a node sheds what waited
+        # for more than a second (SHED_AFTER_S); this measures its work, not its shedding
+        node.q.put(("ceiling/a0/anchors", doc, None))
         for r in sc.records:
             kind = "imu" if isinstance(r, ImuSample) else "ccd"
-            node.q.put((f"ceiling/a0/{kind}", codec.encode(r), time.monotonic()))
-        n = node.q.qsize()
+            node.q.put((f"ceiling/a0/{kind}", codec.encode(r), None))
+        n = node.pending()
         t0 = time.perf_counter()
         t_started, left = None, 0
         while node.step(0.0):
             a = node.agents.get("a0")
             if t_started is None and a is not None and a.ekf is not None and a.ekf.initialized:
-                t_started, left = time.perf_counter(), node.q.qsize()
+                t_started, left = time.perf_counter(), node.pending()
         wall = time.perf_counter() - t0
     per_agent = n / seconds
     steady = left / (t0 + wall - t_started) if t_started else None

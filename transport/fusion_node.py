@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import gc
 import logging
+import math
 import os
 import pickle
 import queue
@@ -599,7 +600,7 @@ class FusionNode:
         if flags is None:
             return
         pose = pose_msg(state, flags)
-        if not (np.isfinite(pose.p_m).all() and np.isfinite(pose.cov).all()):
+        if not math.isfinite(pose.p_m.sum() + pose.cov.sum()):  # a NaN or inf anywhere
             raise FloatingPointError("the state is not finite")
         self._out.append((a, pose, t_rx))
 
