@@ -62,8 +62,10 @@ QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counte
 #: An agent whose oldest payload has waited this long in the node (wall time) cannot be
 #: kept up with: its oldest IMU payloads are dropped (counted, ``imu_shed``; the EKF bridges
 #: them as an IMU gap) until it is within this of now, instead of falling seconds behind.
-#: Not before its estimator has started (the start-up graph holds the loop) and never its
-#: detections (each is a fix; on a held IMU sample the filter fuses it).
+#: Not before its estimator has run for SHED_AFTER_S (its start-up graph holds the loop, up
+#: to a second on a busy machine: that backlog is worked off, not shed, or the new filter
+#: would start on an IMU gap) and never its detections (each is a fix; on a held IMU
+#: sample the filter fuses it).
 SHED_AFTER_S = 1.0
 #: an optical record ahead of the IMU is held at most this long (wall time) for the IMU
 HOLD_MAX_S = 0.5
@@ -175,6 +177,8 @@ class Agent:
     #: its payloads waiting for the loop: (key, kind, payload, arrival)
     inbox: deque = field(default_factory=deque)
     imu_shed: int = 0  # IMU payloads dropped unread: the node could not keep up (SHED_AFTER_S)
+    #: (its estimator, wall time) since when it runs: no shedding in the first SHED_AFTER_S
+    running_since: tuple = (None, 0.0)
     #: records replays may re-fuse (REPLAYED_RECORDS_PER_S); late records beyond: skipped
     replay_budget: TokenBucket = field(default_factory=_replay_budget)
 
@@ -329,11 +333,17 @@ class FusionNode:
 
     def _shed(self, a: Agent) -> None:
         """Drop the agent's IMU payloads that have waited more than SHED_AFTER_S, oldest
-        first, once its estimator runs (module constant's docstring)."""
-        box = a.inbox
-        if a.ekf is None or not a.ekf.initialized or box[0][3] is None:
+        first, once its estimator has run for SHED_AFTER_S (module constant's docstring)."""
+        box, ekf = a.inbox, a.ekf
+        if ekf is None or box[0][3] is None:
             return
-        too_old = time.monotonic() - SHED_AFTER_S
+        now = time.monotonic()
+        if not ekf.initialized or a.running_since[0] is not ekf:
+            a.running_since = (ekf if ekf.initialized else None, now)
+            return
+        if now - a.running_since[1] < SHED_AFTER_S:
+            return  # the backlog its start-up graph held up is worked off first
+        too_old = now - SHED_AFTER_S
         if box[0][3] >= too_old:
             return
         kept, shed = deque(), 0

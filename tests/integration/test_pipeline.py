@@ -884,7 +884,8 @@ def test_agents_take_turns_so_a_backlog_delays_only_its_own_agent():
 
 def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
     """Payloads that waited more than SHED_AFTER_S: the IMU ones are dropped and counted
-    (in the status too), the detections among them still fused; the fresh ones fused."""
+    (in the status too), the detections among them still fused; the fresh ones fused.
+    Right after the filter's start the same backlog is fused, not shed."""
     from lumenpose.sensors.records import ImuSample
     from lumenpose.transport.fusion_node import SHED_AFTER_S
 
@@ -893,6 +894,8 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         node, tail = _node_with_agents(s, prefix, ("a",))
         a = node.agents["a"]
         now = time.monotonic()
+        # as if its filter had run for 2 SHED_AFTER_S (no shedding right after a start)
+        a.running_since = (a.ekf, now - 2 * SHED_AFTER_S)
         old, fresh = tail[:300], tail[300:400]
         for r in old:  # as if they had waited 2 SHED_AFTER_S in the node
             kind = "imu" if type(r) is ImuSample else "ccd"
@@ -908,6 +911,16 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         assert a.received - received == len(old) - n_old_imu + len(fresh)
         assert a.ekf.counters.imu_gaps >= 1 and a.ekf.initialized  # bridged as a gap
         assert node.status(a, time.monotonic(), {})["imu_shed"] == n_old_imu
+        # a filter that has just started works off its start-up's backlog instead
+        a.running_since = (None, 0.0)
+        backlog = tail[400:600]
+        for r in backlog:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), time.monotonic() - 2 * SHED_AFTER_S))
+        received = a.received
+        while node.step(0.0):
+            pass
+        assert a.imu_shed == n_old_imu and a.received - received == len(backlog)
 
 
 def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sample():
