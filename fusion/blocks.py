@@ -63,7 +63,32 @@ class TimeOffset:
         return math.sqrt(P[self.col, self.col])
 
 
-class Stations:
+class _Constant:
+    """A set of constant blocks (no process noise), one per id, from a prior about their
+    configured values; a restart keeps the estimates and their covariance block. A
+    subclass sets ``cols_of`` (id -> columns), ``value0`` and ``cov0``."""
+
+    field: str
+    cols_of: dict
+    value0: dict
+    cov0: np.ndarray
+
+    @property
+    def cols(self) -> np.ndarray:
+        return np.concatenate(list(self.cols_of.values()))
+
+    def start(self, kept):
+        return (dict(self.value0), self.cov0.copy()) if kept is None else kept
+
+    def keep(self, x):
+        c = self.cols
+        return dict(getattr(x, self.field)), x.P[np.ix_(c, c)].copy()
+
+    def walk(self, P: np.ndarray, T: float) -> None:
+        pass  # constant
+
+
+class Stations(_Constant):
     """The Lighthouse stations' poses (6 states each, ``[dtheta, do]``: the station at
     ``(R_st Exp(dtheta), o + R_st do)``), constant, from a prior of ``station_sigma_rad`` /
     ``station_sigma_m`` about the configured poses; a restart keeps the estimates and their
@@ -72,21 +97,11 @@ class Stations:
     field = "stations"
 
     def __init__(self, config, layout: StateLayout):
-        self.ids = layout.blocks("station")
-        self.cols_of = {bs: layout.cols(("station", bs)) for bs in self.ids}
-        self.cols = np.concatenate(list(self.cols_of.values()))
-        self.value0 = {bs: config.lighthouse.stations[bs] for bs in self.ids}
+        ids = layout.blocks("station")
+        self.cols_of = {bs: layout.cols(("station", bs)) for bs in ids}
+        self.value0 = {bs: config.lighthouse.stations[bs] for bs in ids}
         prior = np.array([config.station_sigma_rad] * 3 + [config.station_sigma_m] * 3) ** 2
-        self.cov0 = np.diag(np.tile(prior, len(self.ids)))
-
-    def start(self, kept):
-        return (dict(self.value0), self.cov0.copy()) if kept is None else kept
-
-    def keep(self, x):
-        return dict(x.stations), x.P[np.ix_(self.cols, self.cols)].copy()
-
-    def walk(self, P: np.ndarray, T: float) -> None:
-        pass  # constant
+        self.cov0 = np.diag(np.tile(prior, len(ids)))
 
     def retract(self, value: dict, dx: np.ndarray) -> dict:
         out = dict(value)
@@ -106,7 +121,7 @@ class Stations:
         return H, self.cols_of[record.base_station]
 
 
-class Anchors:
+class Anchors(_Constant):
     """The anchors' world positions (3 states each, m), constant, from a prior of
     ``anchor_sigma_m`` about the surveyed ones; a restart keeps them as the stations. A
     CCD or PSD reading gains its model's ``H_anchor`` in its anchor's columns (and its ``R``
@@ -115,19 +130,10 @@ class Anchors:
     field = "anchors"
 
     def __init__(self, config, layout: StateLayout, positions: dict):
-        self.ids = layout.blocks("anchor")
-        self.cols_of = {a: layout.cols(("anchor", a)) for a in self.ids}
-        self.cols = np.concatenate(list(self.cols_of.values()))
-        self.value0 = {a: positions[a] for a in self.ids}
-        self.cov0 = np.diag(np.full(3 * len(self.ids), config.anchor_sigma_m**2))
-
-    start = Stations.start
-
-    def keep(self, x):
-        return dict(x.anchors), x.P[np.ix_(self.cols, self.cols)].copy()
-
-    def walk(self, P: np.ndarray, T: float) -> None:
-        pass  # constant
+        ids = layout.blocks("anchor")
+        self.cols_of = {a: layout.cols(("anchor", a)) for a in ids}
+        self.value0 = {a: positions[a] for a in ids}
+        self.cov0 = np.diag(np.full(3 * len(ids), config.anchor_sigma_m**2))
 
     def retract(self, value: dict, dx: np.ndarray) -> dict:
         return {a: p + dx[self.cols_of[a]] for a, p in value.items()}
