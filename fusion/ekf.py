@@ -328,9 +328,10 @@ class EkfEstimator:
         n = t.size
         out: list | None = [None] * n if states else None
         refused = []
+        ok = self.config.imu.in_range_rows(g, a)
         i = 0
         while i < n:
-            k = self._run_end(t, g, a, i)
+            k = self._run_end(t, ok, i)
             if k > i:
                 self._integrate_run(samples, t, g, a, i, k, out)
                 i = k
@@ -345,7 +346,7 @@ class EkfEstimator:
             i += 1
         return BatchResult(out, refused)
 
-    def _run_end(self, t: np.ndarray, g: np.ndarray, a: np.ndarray, i: int) -> int:
+    def _run_end(self, t: np.ndarray, ok: np.ndarray, i: int) -> int:
         """The end ``k`` of the run of samples from ``i`` that :meth:`_integrate_run` takes
         (``k == i``: none): in range, in time order after the newest record fused and
         before the first detection waiting for the IMU (its closing sample, and everything
@@ -353,10 +354,7 @@ class EkfEstimator:
         if not self.initialized or self.imu_rate is not None:
             return i
         limit = self._waiting[0].t_s if self._waiting else math.inf
-        imu = self.config.imu
-        after = max(self._t_last, self.x.imu.t_s)
-        return propagation.run_end(t, g, a, i, imu.gyro_range_rad_s, imu.accel_range_m_s2,
-                                   after, limit)  # fmt: skip
+        return propagation.run_end(t, ok, i, max(self._t_last, self.x.imu.t_s), limit)
 
     def _integrate_run(self, samples, t, g, a, i: int, k: int, out: list | None) -> None:
         """Integrate samples ``i..k-1`` in one compiled call (:meth:`_run_end`'s run), as

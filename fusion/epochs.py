@@ -88,10 +88,9 @@ def clipped(records, spec) -> set[int]:
     imu = [r for r in records if type(r) is ImuSample]
     if not imu:
         return set()
-    g = np.abs(np.array([r.gyro_rad_s for r in imu])).max(axis=1)
-    a = np.abs(np.array([r.accel_m_s2 for r in imu])).max(axis=1)
-    bad = (g > spec.gyro_range_rad_s) | (a > spec.accel_range_m_s2)
-    return {id(imu[i]) for i in np.flatnonzero(bad)}
+    ok = spec.in_range_rows(np.array([r.gyro_rad_s for r in imu]),
+                            np.array([r.accel_m_s2 for r in imu]))  # fmt: skip
+    return {id(imu[i]) for i in np.flatnonzero(~ok)}
 
 
 def epoch_times(records, t0_s: float, models: dict, config) -> list[float]:

@@ -386,20 +386,13 @@ def integrate_samples(buf, cur, t, accel, gyro, noise, R, p, v, g, P, out):
 
 
 @njit(cache=True)
-def run_end(t, gyro, accel, i, gyro_max, accel_max, t_after, t_before):
+def run_end(t, ok, i, t_after, t_before):
     """The end ``k`` of the run of samples from ``i`` that :func:`integrate_samples` may
-    take (``k == i``: none): each within the ranges (every axis), after ``t_after`` and the
-    sample before it, before ``t_before``."""
+    take (``k == i``: none): each ``ok`` (within the IMU's ranges), after ``t_after`` and
+    the sample before it, before ``t_before``."""
     k, prev = i, t_after
-    while k < t.shape[0]:
-        tk = t[k]
-        if not (prev < tk < t_before):
-            break
-        if max(abs(gyro[k, 0]), abs(gyro[k, 1]), abs(gyro[k, 2])) > gyro_max:
-            break
-        if max(abs(accel[k, 0]), abs(accel[k, 1]), abs(accel[k, 2])) > accel_max:
-            break
-        prev = tk
+    while k < t.shape[0] and ok[k] and prev < t[k] < t_before:
+        prev = t[k]
         k += 1
     return k
 

@@ -57,6 +57,11 @@ class ImuSpec:
             max(map(abs, a)) <= self.accel_range_m_s2
         )
 
+    def in_range_rows(self, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> np.ndarray:
+        """:meth:`in_range` of each row of ``(N, 3)`` arrays at once (a batch, a log)."""
+        g = np.abs(gyro_rad_s).max(axis=1) <= self.gyro_range_rad_s
+        return g & (np.abs(accel_m_s2).max(axis=1) <= self.accel_range_m_s2)
+
     @classmethod
     def bmi088(cls) -> ImuSpec:
         """Consumer MEMS (Bosch BMI088, datasheet BST-BMI088-DS001): gyro rate noise
