@@ -984,3 +984,33 @@ def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sam
     assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
     k_fast, k_oracle = np.array(common).T
     np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
+
+
+def test_a_clipped_sample_in_an_imu_batch_is_refused_alone_and_the_rest_fused():
+    """A wire IMU batch (one estimator call) with one sample beyond the IMU's range: that
+    sample refused and counted, the nine others fused, no pose published for it."""
+    from lumenpose.sensors.records import ImuSample
+
+    prefix = "k" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node, tail = _node_with_agents(s, prefix, ("a",))
+        a = node.agents["a"]
+        samples = [r for r in tail if type(r) is ImuSample][:10]
+        bad = samples[4]
+        too_big = np.full(3, 2 * a.ekf.config.imu.gyro_range_rad_s)
+        samples[4] = ImuSample(bad.t_s, too_big, bad.accel_m_s2)
+        refused, imu, out = a.refused_records, a.ekf.counters.imu, a.ekf.counters.out_of_range
+        poses, publish = [], node._publish_poses
+
+        def keep(batch: bool) -> None:
+            poses.extend(m.t_s for _, m, _ in node._out)
+            publish(batch)
+
+        node._publish_poses = keep
+        node.q.put((f"{prefix}/a/imu", codec.encode(codec.ImuBatch(tuple(samples))), None))
+        while node.step(0.0):
+            pass
+        assert a.refused_records - refused == 1 and a.ekf.counters.out_of_range - out == 1
+        assert a.ekf.counters.imu - imu == 9
+        assert bad.t_s not in poses and len(poses) == 9
+        assert all(np.isfinite(t) for t in poses)
