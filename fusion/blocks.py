@@ -139,11 +139,11 @@ class Anchors(_Constant):
         return {a: p + dx[self.cols_of[a]] for a, p in value.items()}
 
     def rows(self, model, record, value):
-        return None if model.kind == "lighthouse" else {"anchors": value}
+        return {"anchors": value} if model.anchor_block else None
 
     def extra_rows(self, model, record, R1, p1, value, rows: EkfRows):
         """``(H_A, cols)``: each block's ``H_anchor`` in its own anchor's three columns."""
-        assert rows.H_anchor is not None, "a CCD or PSD model gives H_anchor"
+        assert rows.H_anchor is not None, "a model with anchor_block gives H_anchor"
         ids = list(dict.fromkeys(key[1] for key in rows.keys))
         where = {a: 3 * j for j, a in enumerate(ids)}
         H_A = np.zeros((len(rows.z), 3 * len(ids)))

@@ -24,6 +24,9 @@ class FusionConfig:
     ccd_sensor: LinearCcdSensor | None = None
     psd_camera: PsdCamera | None = None
     lighthouse: LighthouseSystem | None = None  # base stations and the deck's photodiodes
+    #: the agent's other sensor kinds, ``{kind name: its spec}`` (a UWB tag's
+    #: ``lumenpose.sensors.uwb.UwbSystem``, a plugin's): each kind's model reads its own
+    sensors: dict = field(default_factory=dict)
     station_sigma_m: float = 0.0  # the batch refines each station's pose about its config
     station_sigma_rad: float = 0.0  # ... with these prior sigmas (0, 0: taken as exact)
     #: > 0: the batch refining the stations also refines, per station and sweep, a phase
@@ -118,6 +121,7 @@ class FusionConfig:
             "ccd_sensor": scenario.ccd_sensor,
             "psd_camera": scenario.psd_camera,
             "lighthouse": scenario.lighthouse,
+            "sensors": dict(scenario.config.sensors),
             "body_R_sensor": c.body_R_sensor,
             "body_t_sensor_m": c.body_t_sensor_m,
             "imu_semantics": c.imu_semantics,
@@ -149,9 +153,10 @@ class FusionConfig:
         return replace(self, station_sigma_m=0.0, station_sigma_rad=0.0, sweep_sigma_rad=0.0)
 
     def describe(self) -> str:
-        skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse"}
+        skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse", "sensors"}
         lines = [
             f"{f.name} = {getattr(self, f.name)!r}" for f in fields(self) if f.name not in skip
         ]
         lines.append(f"layout: {len(self.layout)} anchors")
+        lines += [f"sensors.{name}: {type(spec).__name__}" for name, spec in self.sensors.items()]
         return "\n".join(lines)

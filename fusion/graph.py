@@ -331,7 +331,7 @@ class FixedLagEstimator:
         values.insert(B(k), bias)
         stamps = dict.fromkeys((X(k), V(k), B(k)), self._stamp(t))
         self._window_t = -np.inf
-        self._anchor_keys: dict[int, tuple[int, float]] = {}
+        self._anchor_keys: dict[tuple[str, int], tuple[int, float]] = {}
         self._generation = getattr(self, "_generation", 0) + 1
         self._smoother.update(graph, values, stamps)
         self._imu = EpochImu(self.F, t, self._last)
@@ -340,7 +340,7 @@ class FixedLagEstimator:
 
     def _anchor_key(self, model, aid: int, t: float, graph, values, stamps) -> int:
         if self.config.anchor_sigma_m > 0:  # surveyed anchors: one shared key per anchor
-            prev = self._anchor_keys.get(aid)
+            prev = self._anchor_keys.get((model.kind, aid))
             new = prev is None or t - prev[1] > 0.5 * self.config.lag_s
             if prev is None or new:
                 self._generation += 1
@@ -353,7 +353,7 @@ class FixedLagEstimator:
         if new:
             values.insert(key, model.anchor_value(aid))
             graph.add(model.anchor_prior(key, aid))
-        self._anchor_keys[aid] = (key, t)
+        self._anchor_keys[(model.kind, aid)] = (key, t)
         stamps[key] = self._stamp(t)
         return key
 

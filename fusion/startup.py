@@ -45,13 +45,10 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.frames import so3_log
 from lumenpose.sensors.imu import GRAVITY_M_S2
 from lumenpose.sensors.records import (
-    CcdDetection,
     ImuSample,
-    LighthouseSweep,
-    PsdObservation,
     time_order,
 )
 
@@ -60,8 +57,8 @@ from .errors import DegenerateGeometryError
 from .factors import build_batch_graph, state_marginals
 from .imu import bias_prior_sigmas
 from .models import models_for
+from .models.base import Snapshot, SnapshotContext
 from .results import EstimatedTrajectory
-from .snapshot import ccd_levelled_poses, ccd_ml_pose, pnp
 
 
 @dataclass
@@ -78,15 +75,6 @@ def initial_state_from_truth(t_s, R, p, v, P_diag_sigmas, bias=None) -> InitialS
     b = gtsam.imuBias.ConstantBias() if bias is None else bias
     nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R), np.asarray(p, float)), np.asarray(v, float))
     return InitialState(float(t_s), nav, b, np.diag(np.asarray(P_diag_sigmas, float) ** 2))
-
-
-@dataclass(frozen=True)
-class _Hypothesis:
-    R: np.ndarray  # world_R_sensor
-    t: np.ndarray
-    cost: float  # the snapshot's whitened squared residual
-    n: int  # its scalar readings
-    covariance: np.ndarray  # (6, 6) in the sensor's [omega, v] tangent, as stated
 
 
 class GraphInitializer:
@@ -219,7 +207,8 @@ class GraphInitializer:
         opt = [r for r in opt if r.t_s > t0]
         if not opt:
             raise DegenerateGeometryError("start-up: no optical record after the first state")
-        hyps = self._hypotheses_from_start(imu, t0, opt)
+        kind, hyps = self._hypotheses_from_start(imu, t0, opt)
+        opt = [r for r in opt if type(r) is kind]  # the others join once the filter runs
         recs = sorted([s for s in imu if s.t_s >= t0] + opt, key=time_order)
         solved = sorted((self._graph(h, t0, recs, opt) for h in hyps), key=lambda g: g[0])
         cost, init = solved[0][0], solved[0][1]
@@ -229,7 +218,7 @@ class GraphInitializer:
         self._check_determined(init.P)
         return init
 
-    def _hypotheses_from_start(self, imu, t0: float, opt: list) -> list[_Hypothesis]:
+    def _hypotheses_from_start(self, imu, t0: float, opt: list) -> tuple[type, list[Snapshot]]:
         """Hypotheses from the window's first ``window_s`` of records, doubled until a
         snapshot fits (few detections, or none triangulable, in a short stretch)."""
         w = self.window_s
@@ -256,108 +245,26 @@ class GraphInitializer:
         f = np.mean([s.accel_m_s2 for s in imu], axis=0)
         return self.config.body_R_sensor.T @ (f / max(np.linalg.norm(f), 1e-12))
 
-    def _hypotheses(self, records, up) -> list[_Hypothesis]:
-        """Sensor poses that fit ``records`` as a snapshot: distinct local minima, best
-        first, at most ``MAX_HYPOTHESES``."""
-        cfg = self.config
-        ccd = [r for r in records if isinstance(r, CcdDetection)]
-        psd = [r for r in records if isinstance(r, PsdObservation)]
-        sweeps = [r for r in records if isinstance(r, LighthouseSweep)]
-        if ccd and cfg.ccd_sensor is not None:
-            hyps = self._ccd_hypotheses(ccd, up)
-        elif psd and cfg.psd_camera is not None:
-            hyps = [self._psd_hypothesis(psd)]
-        elif sweeps and cfg.lighthouse is not None:
-            hyps = [self._lighthouse_hypothesis(sweeps, up)]
+    def _hypotheses(self, records, up) -> tuple[type, list[Snapshot]]:
+        """``(record type, sensor poses)``: the snapshots of the first sensor kind (in the
+        registry's order) that has records in ``records`` and a snapshot solver
+        (``MeasurementModel.snapshots``): distinct local minima, best first, at most
+        ``MAX_HYPOTHESES``."""
+        ctx = SnapshotContext(up, self.motion_sigmas, self.MAX_HYPOTHESES, self.OUTLIER_SIGMA)
+        for rtype, model in self._models.items():
+            mine = [r for r in records if type(r) is rtype]
+            if mine and model.starts:
+                hyps = model.snapshots(mine, ctx)
+                break
         else:
-            raise DegenerateGeometryError("no optical records for the configured sensor")
-        distinct: list[_Hypothesis] = []
+            raise DegenerateGeometryError("no records of a sensor the filter can start from")
+        distinct: list[Snapshot] = []
         for h in sorted(hyps, key=lambda h: h.cost):
             if all(not _same_pose(h, d) for d in distinct):
                 distinct.append(h)
-        return distinct[: self.MAX_HYPOTHESES]
+        return rtype, distinct[: self.MAX_HYPOTHESES]
 
-    def _ccd_hypotheses(self, ccd: list[CcdDetection], up) -> list[_Hypothesis]:
-        sensor = self.config.require_ccd()
-        X = np.array([self.config.layout.position(r.anchor_id) for r in ccd])
-        U = np.array([r.readings_m for r in ccd])
-        sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
-        seeds: list = [None]  # None: triangulation's seed inside ccd_ml_pose
-        if up is not None:
-            try:
-                seeds += ccd_levelled_poses(sensor, X, U, up, self.MAX_HYPOTHESES)
-            except DegenerateGeometryError:
-                pass
-        out = []
-        for seed in seeds:
-            try:
-                out.append(self._robust_ccd(X, U, sig, seed))
-            except (DegenerateGeometryError, np.linalg.LinAlgError):
-                if seed is not None:  # the readings leave the snapshot singular, but
-                    out.append(self._seed_hypothesis(X, U, sig, *seed))  # not the graph
-        if not out:
-            raise DegenerateGeometryError("start-up: no CCD snapshot fits the window")
-        return out
-
-    def _robust_ccd(self, X, U, sig, seed, max_rounds: int = 5) -> _Hypothesis:
-        """ML snapshot with outlier rejection: a detection whose worst whitened reading
-        residual exceeds ``OUTLIER_SIGMA`` times the residuals' robust scale (MAD, at least
-        1: motion in the window inflates every residual) is dropped and the pose solved
-        again."""
-        sensor = self.config.require_ccd()
-        keep = np.ones(len(X), dtype=bool)
-        for _ in range(max_rounds):
-            sol = ccd_ml_pose(sensor, X[keep], U[keep], sig[keep], init=seed)
-            p = transform_to(sol.R, sol.t, X)
-            r = np.abs(U - sensor.project_raw(p)) / sig
-            worst = np.nanmax(np.where(np.isfinite(U), r, 0.0), axis=1)
-            scale = max(1.0, 1.4826 * float(np.median(r[keep][np.isfinite(r[keep])])))
-            bad = keep & (worst > self.OUTLIER_SIGMA * scale)
-            if not bad.any():
-                n = int(np.isfinite(U[keep]).sum())
-                return _Hypothesis(sol.R, sol.t, sol.cost, n, sol.covariance)
-            keep &= ~bad
-        raise DegenerateGeometryError("start-up snapshot: too many outliers")
-
-    def _seed_hypothesis(self, X, U, sig, R, t) -> _Hypothesis:
-        """A levelled seed as it is, where the ML snapshot is singular (two or three
-        anchors, none read by three units): gravity fixes the tilt, and the IMU in the
-        graph the rest. Its covariance is the start-up prior's motion sigmas."""
-        sensor = self.config.require_ccd()
-        r = (U - sensor.project_raw(transform_to(R, t, X))) / sig
-        ok = np.isfinite(r)
-        cov = np.diag(np.repeat(np.square(self.motion_sigmas), 3))
-        return _Hypothesis(R, t, float(np.sum(r[ok] ** 2)), int(ok.sum()), cov)
-
-    def _psd_hypothesis(self, psd: list[PsdObservation]) -> _Hypothesis:
-        """PnP on each emitter's mean impact point over the window."""
-        cfg = self.config
-        acc: dict[int, list] = {}
-        for r in psd:
-            for i, m in zip(r.emitter_ids, r.impacts_m, strict=True):
-                acc.setdefault(int(i), []).append(m)
-        ids = sorted(acc)
-        E = np.array([cfg.layout.position(i) for i in ids])
-        M = np.array([np.mean(acc[i], axis=0) for i in ids])
-        sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
-        sol = pnp(E, M, cfg.require_psd(), sigma_m=sigma, full=True)
-        return _Hypothesis(sol.R, sol.t, sol.cost, 2 * len(ids), sol.covariance)
-
-    def _lighthouse_hypothesis(self, sweeps: list[LighthouseSweep], up) -> _Hypothesis:
-        """The Gauss-Newton snapshot of the window's sweeps (``lighthouse_sweep.snapshot_pose``),
-        as the sensor (deck) pose."""
-        from .models.lighthouse_sweep import snapshot_pose
-
-        cfg = self.config
-        model = self._models[LighthouseSweep]
-        up_body = None if up is None else cfg.body_R_sensor @ up
-        R_b, t_b, cost, n, cov_b = snapshot_pose(model, sweeps, up_body)
-        body_T_sensor = gtsam.Pose3(gtsam.Rot3(cfg.body_R_sensor), cfg.body_t_sensor_m)
-        Ad_inv = body_T_sensor.inverse().AdjointMap()  # body tangent -> sensor tangent
-        R_s, t_s = R_b @ cfg.body_R_sensor, t_b + R_b @ cfg.body_t_sensor_m
-        return _Hypothesis(R_s, t_s, cost, n, Ad_inv @ cov_b @ Ad_inv.T)
-
-    def _graph(self, h: _Hypothesis, t0: float, recs: list, opt: list):
+    def _graph(self, h: Snapshot, t0: float, recs: list, opt: list):
         """``(cost, InitialState)`` of the start-up graph from hypothesis ``h``; the cost
         is the first (Gaussian, unscaled) solve's ``2 E``, comparable across hypotheses.
 
@@ -447,7 +354,8 @@ class GraphInitializer:
     def _at_rest(self) -> InitialState:
         """No IMU in the window: the snapshot of every record, its covariance scaled by the
         residuals and widened by the prior's motion sigmas, at rest at the last record."""
-        h = self._hypotheses(self.optical, None)[0]
+        rtype, hyps = self._hypotheses(self.optical, None)
+        h = hyps[0]
         scale = max(1.0, h.cost / max(1, h.n - 6))
         R_b, p_b = self._body_pose(h.R, h.t)
         cfg = self.config
@@ -455,7 +363,7 @@ class GraphInitializer:
         P = self._prior()
         P[:6, :6] += scale * Ad @ h.covariance @ Ad.T  # sensor -> body tangent
         nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_b), p_b), np.zeros(3))
-        kind = self._kind(self.optical[0])
+        kind = self._models[rtype].kind
         bias = gtsam.imuBias.ConstantBias()
         return InitialState(self.optical[-1].t_s, nav, bias, P, {kind: scale})
 
@@ -467,7 +375,7 @@ def _insort(records: list, record) -> None:
         bisect.insort(records, record, key=lambda r: r.t_s)
 
 
-def _same_pose(a: _Hypothesis, b: _Hypothesis) -> bool:
+def _same_pose(a: Snapshot, b: Snapshot) -> bool:
     """Within 1 deg and 1 cm: the same local minimum."""
     angle = float(np.linalg.norm(so3_log(a.R.T @ b.R)))
     return angle < np.deg2rad(1.0) and float(np.linalg.norm(a.t - b.t)) < 0.01

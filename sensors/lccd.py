@@ -29,12 +29,16 @@ Units: SI (metres) everywhere. ``LinearCcdSensor.paper()`` is Table 1 in metres.
 
 from __future__ import annotations
 
+import math
+import struct
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ._check import as_points
 from .errors import GeometryError, InputError
+from .records import CcdDetection
+from .registry import SensorKind, register
 
 _MM = 1e-3
 
@@ -334,3 +338,38 @@ class LinearCcdSensor:
         X, Y = np.meshgrid(g, g)
         pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, height_m)])
         return pts[:, :2], self.measurable_by(pts, min_units)
+
+
+# -- the kind: its record on the wire (lumenpose.sensors.registry) -------------------------
+_WIRE_HEAD = struct.Struct("<dIdB")  # t f8 | anchor u4 | sigma_m f8 | n u1 | readings n f8
+
+
+def _encode(d: CcdDetection) -> bytes:
+    r = d.readings_m
+    return _WIRE_HEAD.pack(d.t_s, d.anchor_id, d.sigma_m, len(r)) + r.astype("<f8").tobytes()
+
+
+def _decode(body: memoryview) -> CcdDetection:
+    if len(body) < _WIRE_HEAD.size:
+        raise InputError(f"body is {len(body)} bytes, shorter than {_WIRE_HEAD.size}")
+    ts, aid, sigma, n = _WIRE_HEAD.unpack_from(body)
+    if len(body) != _WIRE_HEAD.size + 8 * n:
+        raise InputError(f"body is {len(body)} bytes, expected {_WIRE_HEAD.size + 8 * n}")
+    if n == 0:
+        raise InputError("no readings")
+    if not (math.isfinite(ts) and math.isfinite(sigma)):
+        raise InputError("non-finite value")
+    r = np.frombuffer(body, "<f8", n, _WIRE_HEAD.size).copy()
+    if np.any(np.isinf(r)):
+        raise InputError("infinite reading")
+    if not np.isfinite(r).any():
+        raise InputError("every reading is NaN")
+    if not sigma > 0:
+        raise InputError(f"sigma_m must be positive, got {sigma}")
+    return CcdDetection(ts, aid, r, sigma)
+
+
+register(SensorKind(
+    "ccd", CcdDetection, 2, _encode, _decode,
+    summary="linear-CCD position-orientation sensor: one anchor's readings on each unit",
+))  # fmt: skip

@@ -29,6 +29,7 @@ photodiodes, facing up, see a station above the deck's plane.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,8 @@ import numpy as np
 
 from .errors import InputError
 from .layouts import Layout
+from .records import LighthouseSweep
+from .registry import SensorKind, register
 
 #: the light planes' tilts, sweep 0 and sweep 1 (rad)
 SWEEP_TILTS_RAD = (-math.pi / 6.0, math.pi / 6.0)
@@ -266,3 +269,38 @@ def load_system_config(path: str | Path) -> LighthouseSystem:
     if not stations:
         raise InputError(f"{path}: no base stations (geos)")
     return LighthouseSystem(stations)
+
+
+# -- the kind: its record on the wire (lumenpose.sensors.registry) -------------------------
+_WIRE_HEAD = struct.Struct("<dBdB")  # t f8 | station u1 | sigma_rad f8 | k u1 | items
+_WIRE_ITEM = np.dtype([("sensor", "u1"), ("sweep", "u1"), ("angle", "<f8")])
+
+
+def _encode(s: LighthouseSweep) -> bytes:
+    k = len(s.angles_rad)
+    if not 1 <= k <= 255 or s.base_station > 255 or np.any(s.sensors > 255):
+        raise ValueError("sweep: 1 to 255 readings, station and photodiodes below 256")
+    items = np.empty(k, _WIRE_ITEM)
+    items["sensor"], items["sweep"], items["angle"] = s.sensors, s.sweeps, s.angles_rad
+    return _WIRE_HEAD.pack(s.t_s, s.base_station, s.sigma_rad, k) + items.tobytes()
+
+
+def _decode(body: memoryview) -> LighthouseSweep:
+    if len(body) < _WIRE_HEAD.size:
+        raise InputError("truncated header")
+    ts, bs, sigma, k = _WIRE_HEAD.unpack_from(body)
+    want = _WIRE_HEAD.size + k * _WIRE_ITEM.itemsize
+    if len(body) != want:
+        raise InputError(f"body is {len(body)} bytes, expected {want}")
+    if k == 0:
+        raise InputError("no readings")
+    if not (math.isfinite(ts) and math.isfinite(sigma)):
+        raise InputError("non-finite value")
+    a = np.frombuffer(body, _WIRE_ITEM, k, _WIRE_HEAD.size)
+    return LighthouseSweep(ts, bs, a["sensor"], a["sweep"], a["angle"], sigma)
+
+
+register(SensorKind(
+    "lighthouse", LighthouseSweep, 11, _encode, _decode, wire_name="sweep",
+    summary="Lighthouse deck: one base station's rotation, its planes' angles at the diodes",
+))  # fmt: skip

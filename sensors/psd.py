@@ -26,12 +26,16 @@ Anode arrays are ordered ``[X1, X2, Y1, Y2]`` everywhere in lumenpose.
 
 from __future__ import annotations
 
+import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
 
 from ._check import as_points
 from .errors import GeometryError, InputError
+from .records import PsdObservation
+from .registry import SensorKind, register
 
 ANODES = ("X1", "X2", "Y1", "Y2")
 
@@ -196,3 +200,42 @@ def impact_from_anodes_jacobian(
     J[:, 0, :] = (sx[None, :] - xy[:, :1]) / total[:, None]
     J[:, 1, :] = (sy[None, :] - xy[:, 1:]) / total[:, None]
     return J
+
+
+# -- the kind: its record on the wire (lumenpose.sensors.registry) -------------------------
+_WIRE_HEAD = struct.Struct("<dB")  # t f8 | k u1 | k x (id u4 | x, y, cxx, cxy, cyy f8)
+_WIRE_ITEM = np.dtype([("id", "<u4"), ("m", "<f8", 2), ("c", "<f8", 3)])
+
+
+def _encode(o: PsdObservation) -> bytes:
+    items = np.empty(len(o.emitter_ids), _WIRE_ITEM)
+    items["id"], items["m"] = o.emitter_ids, o.impacts_m
+    c = o.covariances_m2
+    items["c"] = np.stack([c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]], axis=1) if len(c) else 0.0
+    return _WIRE_HEAD.pack(o.t_s, len(items)) + items.tobytes()
+
+
+def _decode(body: memoryview) -> PsdObservation:
+    if len(body) < _WIRE_HEAD.size:
+        raise InputError("truncated header")
+    ts, k = _WIRE_HEAD.unpack_from(body)
+    want = _WIRE_HEAD.size + k * _WIRE_ITEM.itemsize
+    if len(body) != want:
+        raise InputError(f"body is {len(body)} bytes, expected {want}")
+    if not math.isfinite(ts):
+        raise InputError("non-finite value")
+    a = np.frombuffer(body, _WIRE_ITEM, k, _WIRE_HEAD.size)
+    m, (cxx, cxy, cyy) = a["m"].copy(), a["c"].T
+    if not (np.isfinite(m).all() and np.isfinite(a["c"]).all()):
+        raise InputError("non-finite value")
+    bad = ~((cxx > 0) & (cyy > 0) & (cxx * cyy - cxy * cxy > 0))
+    if bad.any():
+        raise InputError(f"covariance of emitter {a['id'][bad][0]} is not positive definite")
+    c = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], 1)
+    return PsdObservation(ts, a["id"].astype(np.int64), m.reshape(-1, 2), c.reshape(-1, 2, 2))
+
+
+register(SensorKind(
+    "psd", PsdObservation, 3, _encode, _decode,
+    summary="PSD angle-of-arrival receiver: the emitters of one FDMA window, impact points",
+))  # fmt: skip

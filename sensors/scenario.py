@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import registry
 from .frames import so3_exp, transform_to
 from .imu import INTERVAL_AVERAGE, ImuErrors, ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
@@ -91,6 +92,9 @@ class ScenarioConfig:
     clock_offset_s: float = 0.0  # optical stamps later than the measurement by this
     pose_jitter_m: float = 0.0  # readings taken at a perturbed pose (1-sigma per axis)
     pose_jitter_rad: float = 0.0
+    #: the agent's other sensor kinds, ``{kind name: spec}`` (e.g. ``{"uwb": UwbSystem}``),
+    #: each simulated by its kind's hook (lumenpose.sensors.registry.simulate)
+    sensors: dict = field(default_factory=dict)
     name: str = "custom"
 
 
@@ -281,6 +285,9 @@ def simulate(config: ScenarioConfig, seed: int = 0) -> Scenario:
         optical = list(lighthouse_sweeps(config, system, rng, mrng))
     else:
         raise ValueError(f"sensor must be 'ccd', 'psd' or 'lighthouse', got {config.sensor!r}")
+    if config.sensors:  # a stream of their own: the main sensor's draws stay as they were
+        other = np.random.default_rng([seed, 1])
+        optical += registry.simulate(config.sensors, config.trajectory, other, config.duration_s)
     records: list[Record] = sorted([*imu.samples, *optical], key=time_order)
     return Scenario(config, records, imu, layout, sensor, camera, true, system)
 

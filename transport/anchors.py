@@ -11,6 +11,9 @@ node starts from the network.
                     "photodiodes_m": [[3], ...]},   a Lighthouse agent's (required)
      "time_offset": {"s": float, "estimate": bool},           optional: 0, not estimated
      "imu_lag_s": {"gyro": float, "accel": float},            optional: 0, 0
+     "sensors": {"<kind>": {its section}, ...},                optional: the agent's other
+                    sensor kinds (a UWB tag: lumenpose.sensors.uwb), each section read by its
+                    kind (lumenpose.sensors.registry); "sensor" may name one of them
      "session": "..."}
 
 ``time_offset``: a reading stamped ``t`` was taken at ``t + s`` on the IMU's clock
@@ -36,7 +39,8 @@ from dataclasses import asdict, fields
 import numpy as np
 
 from lumenpose.fusion.config import FusionConfig
-from lumenpose.sensors.errors import GeometryError
+from lumenpose.sensors import registry
+from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz, quat_wxyz_to_matrix
 from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS, ImuSpec
 from lumenpose.sensors.layouts import Layout
@@ -60,6 +64,7 @@ def map_doc(
     estimate_time_offset: bool = False,
     lighthouse: LighthouseSystem | None = None,
     imu_lag_s: tuple[float, float] = (0.0, 0.0),
+    sensors: dict | None = None,
 ) -> dict:
     """The map a publisher serves: its anchors, its optical sensor (and ``model``, if not the
     paper's), where it sits on the body (``body_R_sensor``, ``body_t_sensor_m``, if not the
@@ -68,7 +73,8 @@ def map_doc(
     new on every start of the publisher (and every reboot of its device), so that a node
     knows when the agent's clock started again (:func:`new_session`); ``lighthouse``: a
     Lighthouse agent's stations and deck; ``imu_lag_s``: its IMU's (gyro, accelerometer) lag,
-    if filtered."""
+    if filtered; ``sensors``: its other sensor kinds' specs by name (``FusionConfig.sensors``),
+    each written as its kind writes it (:func:`lumenpose.sensors.registry.specs_doc`)."""
     doc = {
         "sensor": sensor,
         "imu": asdict(imu),
@@ -87,6 +93,8 @@ def map_doc(
         doc["time_offset"] = {"s": float(time_offset_s), "estimate": bool(estimate_time_offset)}
     if tuple(imu_lag_s) != (0.0, 0.0):
         doc["imu_lag_s"] = {"gyro": float(imu_lag_s[0]), "accel": float(imu_lag_s[1])}
+    if sensors:
+        doc["sensors"] = registry.specs_doc(sensors)
     if session is not None:
         doc["session"] = session
     return doc
@@ -211,7 +219,7 @@ def load_sensor_model(path, sensor: str) -> LinearCcdSensor | PsdCamera:
         if not isinstance(doc, dict) or key not in doc:
             raise ValueError(f"no {key!r} object for a {sensor} sensor")
         return sensor_from_doc(doc, sensor)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, GeometryError) as exc:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, LumenposeError) as exc:
         raise DecodeError(f"{path}: not a sensor model ({exc})") from None
 
 
@@ -318,15 +326,19 @@ def config_from_doc(doc: dict, room_half_size_m: float = ROOM_HALF_SIZE_M) -> Fu
             np.array([[e["x"], e["y"], e["z"]] for e in a], dtype=float),
             np.array([e.get("freq_hz", np.nan) for e in a], dtype=float),
         )
-        if sensor not in ("ccd", "psd", "lighthouse"):
-            raise ValueError(f"unknown sensor {sensor!r}")
-        model = sensor_from_doc(doc, sensor) if sensor != "lighthouse" else None
+        sensors = registry.specs_from_doc(doc.get("sensors", {}))
+        if sensor not in ("ccd", "psd", "lighthouse") and sensor not in sensors:
+            known = sensor in registry.names()
+            raise ValueError(f"sensor {sensor!r} has no section in 'sensors'" if known
+                             else f"unknown sensor {sensor!r}")  # fmt: skip
+        model = sensor_from_doc(doc, sensor) if sensor in ("ccd", "psd") else None
         system = lighthouse_from_doc(doc.get("lighthouse")) if sensor == "lighthouse" else None
         R_bs, t_bs = mounting_from_doc(doc)
         offset = time_offset_from_doc(doc) | imu_lag_from_doc(doc)
-    except (KeyError, TypeError, ValueError, GeometryError) as exc:
+    except (KeyError, TypeError, ValueError, LumenposeError) as exc:
         raise DecodeError(f"anchors: malformed map ({exc})") from None
     return FusionConfig(
+        sensors=sensors,
         layout=layout,
         imu=imu,
         ccd_sensor=model if sensor == "ccd" else None,

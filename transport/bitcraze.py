@@ -311,7 +311,7 @@ def run_log_publisher(args) -> int:
 
     from . import codec
     from .anchors import map_doc, new_session
-    from .publisher import _KIND, agent_publishers, paced
+    from .publisher import agent_publishers, key_of, paced
     from .session import announce_ready, session_from_args, stop_event
 
     path = Path(args.source.removeprefix("usdlog:"))
@@ -338,7 +338,7 @@ def run_log_publisher(args) -> int:
         token = announce_ready(s, args.prefix, "device")  # noqa: F841 - publishing from now on
         next_map = time.monotonic() + 1.0
         for r in paced(records, args.speed, stop):
-            kind = _KIND[type(r)]
+            kind = key_of(r)
             pubs[kind].put(codec.encode(r))
             counts[kind] += 1
             if time.monotonic() >= next_map:

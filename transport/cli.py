@@ -22,6 +22,7 @@ import traceback
 
 import zenoh
 
+from lumenpose.sensors import registry
 from lumenpose.sensors.errors import LumenposeError
 
 from .. import __version__
@@ -180,6 +181,11 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor", choices=("ccd", "psd", "lighthouse"), default="ccd")
     p.add_argument("--scenario", choices=("hover", "walk", "flight"), default="flight")
     p.add_argument("--psd-mode", choices=("fdma", "sequential"), default="fdma")
+    p.add_argument(
+        "--with-sensor", action="append", metavar="KIND", choices=registry.simulated(),
+        help=f"also carry a sensor of this kind, simulated in a room about the start "
+        f"(repeatable; {', '.join(registry.simulated())})",
+    )  # fmt: skip
     p.add_argument("--duration", type=_positive, default=30.0, help="simulated seconds")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--speed", type=_positive, default=1.0, help="x real time")

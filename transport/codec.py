@@ -36,16 +36,17 @@ from math import isfinite
 
 import numpy as np
 
+from lumenpose.sensors import registry
 from lumenpose.sensors.errors import LumenposeError
-from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
+from lumenpose.sensors.records import ImuSample
 
 MAGIC = b"LP"
 VERSION = 1
 IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS, IMUBATCH, POSEBATCH, SWEEP = range(1, 12)
-TYPE_NAMES = {
+#: the codec's own message types; a sensor kind's records (CCD 2, PSD 3, SWEEP 11 and
+#: any other kind: lumenpose.sensors.registry) are named by :func:`type_name`
+CORE_TYPE_NAMES = {
     IMU: "imu",
-    CCD: "ccd",
-    PSD: "psd",
     POSE: "pose",
     STATUS: "status",
     RAWCCD: "rawccd",
@@ -53,19 +54,13 @@ TYPE_NAMES = {
     ANCHORS: "anchors",
     IMUBATCH: "imubatch",
     POSEBATCH: "posebatch",
-    SWEEP: "sweep",
 }
 _HDR = struct.Struct("<2sBB")
 _IMU = struct.Struct("<d3d3d")
-_CCD = struct.Struct("<dIdB")
-_PSD_HEAD = struct.Struct("<dB")
-_PSD_ITEM = struct.Struct("<Iddddd")
 _POSE = struct.Struct("<d3d4d3d21dB")
 _RAWCCD = struct.Struct("<dIBH")
 _RAWPSD = struct.Struct("<ddI")
 _COUNT = struct.Struct("<H")
-_SWEEP_HEAD = struct.Struct("<dBdB")
-_SWEEP_ITEM = np.dtype([("sensor", "u1"), ("sweep", "u1"), ("angle", "<f8")])
 _IU = np.triu_indices(6)
 _IU_FLAT = np.ravel_multi_index(_IU, (6, 6))  # the upper triangle, row-major
 
@@ -154,8 +149,37 @@ class RawPsdBlock:
     samples_v: np.ndarray  # (n, 4) float32
 
 
+def type_name(msg_type: int) -> str:
+    """``imu``, ``pose``, ..., or a sensor kind's wire name (``ccd``, ``sweep``, ...)."""
+    name = CORE_TYPE_NAMES.get(msg_type)
+    if name is None:
+        kind = registry.of_wire(msg_type)
+        if kind is None:
+            raise KeyError(msg_type)
+        name = kind.wire_name
+    return name
+
+
 def encoding_schema(msg_type: int) -> str:
-    return f"lumenpose/{TYPE_NAMES[msg_type]}/v1"
+    return f"lumenpose/{type_name(msg_type)}/v1"
+
+
+def record_type_id(record_type: type) -> int:
+    """The message type of a sensor record type (``KeyError`` for another type)."""
+    kind = registry.of_type(record_type)
+    if kind is None:
+        raise KeyError(record_type)
+    return kind.wire_id
+
+
+def _check_kinds() -> None:
+    """No sensor kind takes a core message type."""
+    for k in registry.kinds():
+        if k.wire_id in CORE_TYPE_NAMES:
+            raise registry.InputError(
+                f"sensor kind {k.name!r}: wire id {k.wire_id} is the codec's "
+                f"{CORE_TYPE_NAMES[k.wire_id]!r} message"
+            )
 
 
 def _hdr(t: int) -> bytes:
@@ -169,26 +193,6 @@ def encode(msg) -> bytes:
     """Bytes of one record/message (see the module docstring for the layout)."""
     if isinstance(msg, ImuSample):
         return _IMU_HDR + _IMU.pack(msg.t_s, *msg.gyro_rad_s.tolist(), *msg.accel_m_s2.tolist())
-    if isinstance(msg, CcdDetection):
-        r = msg.readings_m
-        return (
-            _hdr(CCD)
-            + _CCD.pack(msg.t_s, msg.anchor_id, msg.sigma_m, len(r))
-            + r.astype("<f8").tobytes()
-        )
-    if isinstance(msg, PsdObservation):
-        out = [_hdr(PSD), _PSD_HEAD.pack(msg.t_s, len(msg.emitter_ids))]
-        for i, m, c in zip(msg.emitter_ids, msg.impacts_m, msg.covariances_m2, strict=True):
-            out.append(_PSD_ITEM.pack(int(i), m[0], m[1], c[0, 0], c[0, 1], c[1, 1]))
-        return b"".join(out)
-    if isinstance(msg, LighthouseSweep):
-        k = len(msg.angles_rad)
-        if not 1 <= k <= 255 or msg.base_station > 255 or np.any(msg.sensors > 255):
-            raise ValueError("sweep: 1 to 255 readings, station and photodiodes below 256")
-        items = np.empty(k, _SWEEP_ITEM)
-        items["sensor"], items["sweep"], items["angle"] = msg.sensors, msg.sweeps, msg.angles_rad
-        head = _SWEEP_HEAD.pack(msg.t_s, msg.base_station, msg.sigma_rad, k)
-        return _hdr(SWEEP) + head + items.tobytes()
     if isinstance(msg, PoseMsg):
         return _POSE_HDR + _pose_body(msg)
     if isinstance(msg, ImuBatch):
@@ -206,6 +210,9 @@ def encode(msg) -> bytes:
     if isinstance(msg, RawPsdBlock):
         s = np.asarray(msg.samples_v, dtype="<f4").reshape(-1, 4)
         return _hdr(RAWPSD) + _RAWPSD.pack(msg.t0_s, msg.fs_hz, len(s)) + s.tobytes()
+    kind = registry.of_record(msg)
+    if kind is not None:
+        return _hdr(kind.wire_id) + kind.encode(msg)
     raise TypeError(f"cannot encode {type(msg).__name__}")
 
 
@@ -264,7 +271,7 @@ def peek_type(payload: bytes) -> int:
         raise DecodeError(f"bad magic {magic!r} (expected b'LP')")
     if ver != VERSION:
         raise DecodeError(f"unsupported version {ver} (this is version {VERSION})")
-    if t not in TYPE_NAMES:
+    if t not in CORE_TYPE_NAMES and registry.of_wire(t) is None:
         raise DecodeError(f"unknown message type {t}")
     return t
 
@@ -280,55 +287,6 @@ def decode(payload) -> object:
             v = _IMU.unpack(body)
             _finite("imu", *v)
             return ImuSample(v[0], np.array(v[1:4]), np.array(v[4:7]))
-        if t == CCD:
-            if len(body) < _CCD.size:
-                raise DecodeError(f"ccd: body is {len(body)} bytes, shorter than {_CCD.size}")
-            ts, aid, sigma, n = _CCD.unpack_from(body)
-            _size("ccd", len(body), _CCD.size + 8 * n)
-            if n == 0:
-                raise DecodeError("ccd: no readings")
-            _finite("ccd", ts, sigma)
-            r = np.frombuffer(body, "<f8", n, _CCD.size).copy()
-            if np.any(np.isinf(r)):
-                raise DecodeError("ccd: infinite reading")
-            if not np.isfinite(r).any():
-                raise DecodeError("ccd: every reading is NaN")
-            if not sigma > 0:
-                raise DecodeError(f"ccd: sigma_m must be positive, got {sigma}")
-            return CcdDetection(ts, aid, r, sigma)
-        if t == PSD:
-            if len(body) < _PSD_HEAD.size:
-                raise DecodeError("psd: truncated header")
-            ts, k = _PSD_HEAD.unpack_from(body)
-            _size("psd", len(body), _PSD_HEAD.size + k * _PSD_ITEM.size)
-            _finite("psd", ts)
-            ids, m, c = [], [], []
-            for j in range(k):
-                i, x, y, cxx, cxy, cyy = _PSD_ITEM.unpack_from(
-                    body, _PSD_HEAD.size + j * _PSD_ITEM.size
-                )
-                _finite("psd", x, y, cxx, cxy, cyy)
-                if not (cxx > 0 and cyy > 0 and cxx * cyy - cxy * cxy > 0):
-                    raise DecodeError(f"psd: covariance of emitter {i} is not positive definite")
-                ids.append(i)
-                m.append((x, y))
-                c.append(((cxx, cxy), (cxy, cyy)))
-            return PsdObservation(
-                ts,
-                np.array(ids, np.int64),
-                np.array(m).reshape(-1, 2),
-                np.array(c).reshape(-1, 2, 2),
-            )
-        if t == SWEEP:
-            if len(body) < _SWEEP_HEAD.size:
-                raise DecodeError("sweep: truncated header")
-            ts, bs, sigma, k = _SWEEP_HEAD.unpack_from(body)
-            _size("sweep", len(body), _SWEEP_HEAD.size + k * _SWEEP_ITEM.itemsize)
-            if k == 0:
-                raise DecodeError("sweep: no readings")
-            _finite("sweep", ts, sigma)
-            a = np.frombuffer(body, _SWEEP_ITEM, k, _SWEEP_HEAD.size)
-            return LighthouseSweep(ts, bs, a["sensor"], a["sweep"], a["angle"], sigma)
         if t == POSE:
             _size("pose", len(body), _POSE.size)
             return _pose(_POSE.unpack(body))
@@ -353,9 +311,9 @@ def decode(payload) -> object:
             try:
                 doc = json.loads(bytes(body).decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise DecodeError(f"{TYPE_NAMES[t]}: invalid JSON ({exc})") from None
+                raise DecodeError(f"{type_name(t)}: invalid JSON ({exc})") from None
             if not isinstance(doc, dict):
-                raise DecodeError(f"{TYPE_NAMES[t]}: expected a JSON object")
+                raise DecodeError(f"{type_name(t)}: expected a JSON object")
             return doc
         if t == RAWCCD:
             if len(body) < _RAWCCD.size:
@@ -374,10 +332,13 @@ def decode(payload) -> object:
             if not np.all(np.isfinite(s)):
                 raise DecodeError("rawpsd: non-finite sample")
             return RawPsdBlock(t0, fs, s)
+        return registry.of_wire(t).decode(body)  # type: ignore[union-attr]  # peek_type: known
     except struct.error as exc:
-        raise DecodeError(f"{TYPE_NAMES[t]}: {exc}") from None
-    except LumenposeError as exc:
+        raise DecodeError(f"{type_name(t)}: {exc}") from None
+    except (LumenposeError, ValueError) as exc:
         if isinstance(exc, DecodeError):
             raise
-        raise DecodeError(f"{TYPE_NAMES[t]}: {exc}") from None
-    raise DecodeError(f"unhandled type {t}")  # pragma: no cover
+        raise DecodeError(f"{type_name(t)}: {exc}") from None
+
+
+_check_kinds()

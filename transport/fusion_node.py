@@ -32,10 +32,11 @@ from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator, StateNow
 from lumenpose.fusion.graph import FixedLagEstimator
 from lumenpose.fusion.ordering import ReorderWindow
+from lumenpose.sensors import registry
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE
-from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
+from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 
 from . import codec
@@ -43,7 +44,7 @@ from .anchors import config_from_doc, load_map, map_hash
 from .clocks import SourceClock
 from .ratelog import RateLimitedLog, TokenBucket
 from .session import announce_ready, reliable_publisher, session_from_args, stop_event
-from .topics import RECORD_KINDS, agent_of, key, node_key
+from .topics import agent_of, key, node_key, record_kinds
 
 log = logging.getLogger("lumenpose")
 
@@ -87,13 +88,15 @@ GATE_WINDOW_S = 0.25
 CONVERGE_REJECTS = 0.1
 DEGRADED_REJECTS = 0.5
 NODE_COUNTS = ("queue_dropped", "agents_refused", "agents_expired")
-#: what each key accepts: anything else on it is refused and counted, however well-formed
-_ACCEPTS = {
-    "imu": (ImuSample, codec.ImuBatch),
-    "ccd": (CcdDetection,),
-    "psd": (PsdObservation,),
-    "lighthouse": (LighthouseSweep,),
-}
+
+
+def _accepts() -> dict[str, tuple[type, ...]]:
+    """What each key accepts: anything else on it is refused and counted, however
+    well-formed (``imu``: samples and batches; a sensor kind's key: its records)."""
+    return {"imu": (ImuSample, codec.ImuBatch),
+            **{k.name: (k.record_type,) for k in registry.kinds()}}  # fmt: skip
+
+
 MAX_LEAD_S = 10.0  # a record this far ahead of the agent's newest is refused (a bad clock)
 MAX_BACK_S = 2.0  # ... or this far behind (no estimator takes it: the EKF's history is 0.5 s)
 REBASE_S = 0.5  # a new clock without a new session: records on it alone for this long
@@ -242,9 +245,10 @@ class FusionNode:
         self.latency: deque[float] = deque(maxlen=5000)  # the status's window
         self.received: list | None = [] if os.environ.get("LUMENPOSE_DUMP_ORDER") else None
         self._out: list = []  # (agent, PoseMsg, t_rx) made while handling one message
+        self._accepts = _accepts()
         self._subs = [
             session.declare_subscriber(f"{prefix}/{agent}/{k}", self._on_sample)
-            for k in (*RECORD_KINDS, "anchors")
+            for k in (*record_kinds(), "anchors")
         ]
 
     def _on_sample(self, sample) -> None:  # zenoh thread: next to no work here
@@ -366,7 +370,7 @@ class FusionNode:
             msg = codec.decode(payload)
             if kind == "anchors" and codec.peek_type(payload) != codec.ANCHORS:
                 raise codec.DecodeError("anchors: not an ANCHORS message")
-            if kind != "anchors" and not isinstance(msg, _ACCEPTS[kind]):
+            if kind != "anchors" and not isinstance(msg, self._accepts[kind]):
                 raise codec.DecodeError(f"{kind}: a {type(msg).__name__} is not accepted here")
         except codec.DecodeError as exc:
             a.refused_payloads += 1
@@ -733,9 +737,7 @@ class FusionNode:
             "withheld_poses": a.withheld,
             "imu_out_of_range": c.out_of_range,
             "imu": c.imu,
-            "ccd": c.ccd,
-            "psd": c.psd,
-            "lighthouse": c.optical["lighthouse"],
+            **{k: c.optical[k] for k in registry.names()},
             "readings_fused": c.readings_fused,
             "gate_rejects": c.gate_rejects,
             "replays": c.replays,

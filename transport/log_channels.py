@@ -52,7 +52,8 @@ ANCHOR_MAP_SCHEMA = {
     "type": "object",
     "required": ["sensor", "imu", "imu_semantics", "anchors"],
     "properties": {
-        "sensor": {"type": "string", "enum": ["ccd", "psd", "lighthouse"]},
+        "sensor": {"type": "string"},  # a sensor kind's name (lumenpose.sensors.registry)
+        "sensors": {"type": "object"},  # the agent's other kinds' sections, by name
         "imu": {"type": "object"},
         "imu_semantics": {"type": "string"},
         "session": {"type": "string"},

@@ -4,12 +4,13 @@ sensor agent declares (the device publishers use them too)."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
+from lumenpose.sensors import registry
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import quat_wxyz
-from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
@@ -17,26 +18,29 @@ from .anchors import MAX_TIME_OFFSET_S, map_doc, new_session
 from .session import reliable_publisher, session_from_args, stop_event
 from .topics import key
 
-_KIND = {ImuSample: "imu", CcdDetection: "ccd", PsdObservation: "psd",
-         LighthouseSweep: "lighthouse"}  # fmt: skip
 _ZERO6 = np.zeros((6, 6))
 
 
 def agent_publishers(
     session, prefix: str, agent: str, anchors, extra: dict[str, int] | None = None
 ) -> dict:
-    """A sensor agent's publishers (``imu``, ``ccd``, ``psd``, ``lighthouse``, ``anchors``
-    and the ``extra``
-    kinds with their message types), and its anchor map served as a queryable: ``anchors``
-    is the map's payload, or a function giving the current one (a new session's)."""
-    kinds = {"imu": codec.IMU, "ccd": codec.CCD, "psd": codec.PSD, "lighthouse": codec.SWEEP,
-             "anchors": codec.ANCHORS}  # fmt: skip
-    kinds.update(extra or {})
+    """A sensor agent's publishers (``imu``, one per sensor kind, ``anchors`` and the
+    ``extra`` keys with their message types), and its anchor map served as a queryable:
+    ``anchors`` is the map's payload, or a function giving the current one (a new
+    session's)."""
+    kinds = {"imu": codec.IMU, **{k.name: k.wire_id for k in registry.kinds()},
+             "anchors": codec.ANCHORS, **(extra or {})}  # fmt: skip
     pubs = {k: reliable_publisher(session, key(prefix, agent, k), t) for k, t in kinds.items()}
     k_map = key(prefix, agent, "anchors")
     current = anchors if callable(anchors) else lambda: anchors
     session.declare_queryable(k_map, lambda q: q.reply(k_map, current()))
     return pubs
+
+
+def key_of(record) -> str:
+    """The key suffix a record travels on: ``imu`` or its sensor kind's name."""
+    kind = registry.of_record(record)
+    return kind.name if kind is not None else "imu"
 
 
 def mounting_from_args(args) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +71,10 @@ def scenario_from_args(args):
     cfg = preset(
         args.scenario, args.sensor, args.duration, body_R_sensor=R, body_t_sensor_m=t, **kw
     )
+    others = getattr(args, "with_sensor", None) or ()
+    if others:  # the room about the trajectory's start
+        specs = registry.default_specs(others, cfg.trajectory.state(0.0).p_m)
+        cfg = replace(cfg, sensors=specs)
     return simulate(cfg, args.seed)
 
 
@@ -77,7 +85,7 @@ def scenario_map(sc, session: str, **time_offset) -> dict:
     model = {"ccd": sc.ccd_sensor, "psd": sc.psd_camera}.get(c.sensor)
     return map_doc(sc.layout, c.sensor, c.imu, c.imu_semantics, session, model,
                    c.body_R_sensor, c.body_t_sensor_m, **time_offset,
-                   lighthouse=sc.lighthouse)  # fmt: skip
+                   lighthouse=sc.lighthouse, sensors=c.sensors)  # fmt: skip
 
 
 def paced(records, speed: float, stop, start_s: float | None = None):
@@ -111,9 +119,7 @@ def run_simulated_publisher(args) -> int:
         batcher = codec.ImuBatcher(getattr(args, "imu_batch", 1))
         for r in paced(sc.records, args.speed, stop, args.start_s):
             for m in batcher.add(r):
-                pubs["imu" if isinstance(m, codec.ImuBatch) else _KIND[type(m)]].put(
-                    codec.encode(m)
-                )
+                pubs[key_of(m)].put(codec.encode(m))
             if r.t_s >= next_truth:
                 st = sc.trajectory.state(r.t_s)
                 truth = codec.PoseMsg(r.t_s, st.p_m, quat_wxyz(st.R), st.v_m_s, _ZERO6, codec.TRUTH)

@@ -7,7 +7,7 @@ event log (:func:`smooth_usd_log`: its IMU and Lighthouse sweeps, the stations f
 from __future__ import annotations
 
 import json
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +16,9 @@ from scipy.spatial.transform import Rotation
 from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.results import EstimatedTrajectory
+from lumenpose.sensors import registry
 from lumenpose.sensors.frames import quat_wxyz_to_matrix
-from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
+from lumenpose.sensors.records import ImuSample, LighthouseSweep
 
 from . import codec
 from .anchors import config_from_doc
@@ -68,7 +69,7 @@ def records_from_log(log, prefix: str | None = None):
             a["status"] = msg
         elif isinstance(msg, codec.ImuBatch):
             a["records"].extend(msg.samples)
-        elif isinstance(msg, ImuSample | CcdDetection | PsdObservation | LighthouseSweep):
+        elif isinstance(msg, ImuSample) or registry.of_record(msg) is not None:
             a["records"].append(msg)
     return dict(agents)
 
@@ -181,6 +182,13 @@ def smooth_log(
         out, tum, states_tum = _write_batch(batch, traj, out_dir / f"{stem}_{agent}", rate_hz)
         entry = {
             "records": len(a["records"]),
+            "readings": dict(
+                Counter(
+                    registry.of_record(r).name
+                    for r in a["records"]
+                    if registry.of_record(r) is not None
+                )
+            ),  # fmt: skip
             "refused_payloads": a["refused"],
             "states": len(traj),
             # the optical records that are no state, by reason (the epoch rule)

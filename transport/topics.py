@@ -1,6 +1,9 @@
 """Key expressions: everything under one prefix, per agent.
 
-    <prefix>/<agent>/imu | ccd | psd | lighthouse          sensor records (publishers)
+    <prefix>/<agent>/imu                                   IMU samples and batches
+    <prefix>/<agent>/<kind>                                each sensor kind's records
+                                                           (ccd, psd, lighthouse, uwb, ...:
+                                                           lumenpose.sensors.registry)
     <prefix>/<agent>/raw/ccd | raw/psd                     raw sensor data
     <prefix>/<agent>/pose                                  EKF pose at IMU rate (fusion node)
     <prefix>/<agent>/pose/smoothed                         fixed-lag smoother's pose
@@ -20,9 +23,14 @@ standard channels (:mod:`.log_channels`) and ``--ros2`` puts rmw_zenoh keys
 
 from __future__ import annotations
 
+from lumenpose.sensors import registry
+
 DEFAULT_PREFIX = "lumenpose"
-SENSOR_KINDS = ("imu", "ccd", "psd", "lighthouse", "raw/ccd", "raw/psd")
-RECORD_KINDS = ("imu", "ccd", "psd", "lighthouse")  # the keys whose records the fusion node fuses
+
+
+def record_kinds() -> tuple[str, ...]:
+    """The keys whose records the fusion node fuses: ``imu`` and every sensor kind's."""
+    return ("imu", *registry.names())
 
 
 def key(prefix: str, agent: str, kind: str) -> str:

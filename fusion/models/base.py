@@ -13,8 +13,14 @@ owns everything about its records, as a Crazyflie ``mm_*.c`` file does:
 - ``anchor_symbol(anchor_id)``, ``anchor_value(anchor_id)``, ``anchor_prior(key, anchor_id)``:
   that variable (a CCD or PSD anchor: a ``Point3``; a Lighthouse station: a ``Pose3``).
 
+- ``starts`` and ``snapshots(records, ctx)``: the sensor poses a window of its records fits
+  alone (:class:`Snapshot`), from which the start-up graph starts the filter; a model that
+  cannot start it (``starts = False``: a range, an altitude) waits for one that can.
+
 The EKF and the graphs look the model up by record type (:func:`models_for`) and know
-nothing else of the sensor: a new sensor is a model module, a record type and a wire type.
+nothing else of the sensor: a new sensor is a model module that registers itself
+(:mod:`~lumenpose.fusion.models.registry`) beside its kind's physical module
+(:mod:`lumenpose.sensors.registry`).
 """
 
 from __future__ import annotations
@@ -51,6 +57,29 @@ class EkfRows:
     H_anchor: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Snapshot:
+    """A sensor pose that a window of one kind's records fits alone."""
+
+    R: np.ndarray  # world_R_sensor
+    t: np.ndarray
+    cost: float  # the snapshot's whitened squared residual
+    n: int  # its scalar readings
+    covariance: np.ndarray  # (6, 6) in the sensor's [omega, v] tangent, as stated
+
+
+@dataclass(frozen=True)
+class SnapshotContext:
+    """What the start-up gives a snapshot solver: the world's up axis in the sensor frame
+    (None: no IMU), the start-up prior's motion sigmas (rad, m), how many hypotheses it
+    keeps and the outlier threshold (x the residuals' robust scale)."""
+
+    up: np.ndarray | None
+    motion_sigmas: tuple[float, float]
+    max_hypotheses: int
+    outlier_sigma: float
+
+
 class MeasurementModel:
     """What every model shares: the anchors' positions and survey sigma, the sensor's
     mounting on the body (``body_T_sensor``) and the graphs' robust kernel. A subclass
@@ -59,6 +88,10 @@ class MeasurementModel:
     record_type: type
     kind: str
     dof: int  # rows per gated block (EkfRows.dof)
+    starts = False  # its records alone can start the filter (``snapshots``)
+    #: its rows carry ``H_anchor`` in the layout's anchors (the EKF's anchors block refines
+    #: them); False: its landmarks are its own (Lighthouse stations, UWB anchors)
+    anchor_block = True
 
     def __init__(self, config):
         import gtsam
@@ -71,6 +104,15 @@ class MeasurementModel:
         self.robust_k = config.robust_k
         sigma = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)
         self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+
+    @classmethod
+    def of(cls, config) -> MeasurementModel | None:
+        """The model for ``config``, or None if it has no such sensor."""
+        raise NotImplementedError
+
+    def snapshots(self, records: list, ctx: SnapshotContext) -> list[Snapshot]:
+        """The sensor poses ``records`` fit as a snapshot (``starts`` models only)."""
+        raise NotImplementedError(f"the {self.kind} sensor cannot start the filter")
 
     # -- the anchor's variable in the graphs: a Point3 pinned by its survey sigma --------
     def anchor_symbol(self, anchor_id: int) -> int:
@@ -109,13 +151,11 @@ def check_anchors(ids, positions: dict) -> None:
 
 
 def models_for(config) -> dict:
-    """``{record type: model}`` for the sensors ``config`` has."""
-    from .ccd_reading import CcdReadingModel
-    from .lighthouse_sweep import LighthouseSweepModel
-    from .psd_impact import PsdImpactModel
+    """``{record type: model}`` for the sensors ``config`` has, in the registry's order."""
+    from .registry import model_classes
 
     out = {}
-    for cls in (CcdReadingModel, PsdImpactModel, LighthouseSweepModel):
+    for cls in model_classes():
         model = cls.of(config)
         if model is not None:
             out[cls.record_type] = model

@@ -23,8 +23,10 @@ from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.lccd import Odiu, odiu_gradient, odiu_reading
 from lumenpose.sensors.records import CcdDetection
 
-from .base import EkfRows, MeasurementModel, anchor_covariance, check_anchors
+from ..errors import DegenerateGeometryError
+from .base import EkfRows, MeasurementModel, Snapshot, anchor_covariance, check_anchors
 from .chain import chain_row, point_in_sensor, robust_noise
+from .registry import register
 
 _reading = njit(cache=True)(odiu_reading)  # the sensor's own formulas, compiled
 _gradient = njit(cache=True)(odiu_gradient)
@@ -187,6 +189,7 @@ def custom_factor(
     return gtsam.CustomFactor(noise, [pose_key, anchor_key], error)
 
 
+@register
 class CcdReadingModel(MeasurementModel):
     """Everything the estimators need of a :class:`CcdDetection`: one row (and one factor)
     per unit that read the anchor; a unit with no reading is absent."""
@@ -194,6 +197,7 @@ class CcdReadingModel(MeasurementModel):
     record_type = CcdDetection
     kind = "ccd"
     dof = 1  # rows per gated block: one unit's reading
+    starts = True
 
     def __init__(self, config, custom_factors: bool = False):
         super().__init__(config)
@@ -206,6 +210,67 @@ class CcdReadingModel(MeasurementModel):
     @classmethod
     def of(cls, config, **kw) -> CcdReadingModel | None:
         return None if config.ccd_sensor is None else cls(config, **kw)
+
+    # -- the start-up's snapshot ---------------------------------------------------------
+    def snapshots(self, ccd: list[CcdDetection], ctx) -> list[Snapshot]:
+        """The ML snapshot (seed 000's triangulation) and, with gravity, the levelled
+        poses (``ccd_levelled_poses``) each refined with outlier rejection."""
+        from ..snapshot import ccd_levelled_poses
+
+        X = np.array([self.positions[r.anchor_id] for r in ccd])
+        U = np.array([r.readings_m for r in ccd])
+        sig = np.array([[r.sigma_m] * U.shape[1] for r in ccd])
+        seeds: list = [None]  # None: triangulation's seed inside ccd_ml_pose
+        if ctx.up is not None:
+            try:
+                seeds += ccd_levelled_poses(self.sensor, X, U, ctx.up, ctx.max_hypotheses)
+            except DegenerateGeometryError:
+                pass
+        out = []
+        for seed in seeds:
+            try:
+                out.append(self._robust_snapshot(X, U, sig, seed, ctx.outlier_sigma))
+            except (DegenerateGeometryError, np.linalg.LinAlgError):
+                if seed is not None:  # the readings leave the snapshot singular, but
+                    R0, t0 = seed
+                    out.append(self._seed_snapshot(X, U, sig, R0, t0, ctx))  # not the graph
+        if not out:
+            raise DegenerateGeometryError("start-up: no CCD snapshot fits the window")
+        return out
+
+    def _robust_snapshot(self, X, U, sig, seed, outlier_sigma, max_rounds: int = 5) -> Snapshot:
+        """ML snapshot with outlier rejection: a detection whose worst whitened reading
+        residual exceeds ``outlier_sigma`` times the residuals' robust scale (MAD, at least
+        1: motion in the window inflates every residual) is dropped and the pose solved
+        again."""
+        from lumenpose.sensors.frames import transform_to
+
+        from ..snapshot import ccd_ml_pose
+
+        keep = np.ones(len(X), dtype=bool)
+        for _ in range(max_rounds):
+            sol = ccd_ml_pose(self.sensor, X[keep], U[keep], sig[keep], init=seed)
+            p = transform_to(sol.R, sol.t, X)
+            r = np.abs(U - self.sensor.project_raw(p)) / sig
+            worst = np.nanmax(np.where(np.isfinite(U), r, 0.0), axis=1)
+            scale = max(1.0, 1.4826 * float(np.median(r[keep][np.isfinite(r[keep])])))
+            bad = keep & (worst > outlier_sigma * scale)
+            if not bad.any():
+                n = int(np.isfinite(U[keep]).sum())
+                return Snapshot(sol.R, sol.t, sol.cost, n, sol.covariance)
+            keep &= ~bad
+        raise DegenerateGeometryError("start-up snapshot: too many outliers")
+
+    def _seed_snapshot(self, X, U, sig, R, t, ctx) -> Snapshot:
+        """A levelled seed as it is, where the ML snapshot is singular (two or three
+        anchors, none read by three units): gravity fixes the tilt, and the IMU in the
+        graph the rest. Its covariance is the start-up prior's motion sigmas."""
+        from lumenpose.sensors.frames import transform_to
+
+        r = (U - self.sensor.project_raw(transform_to(R, t, X))) / sig
+        ok = np.isfinite(r)
+        cov = np.diag(np.repeat(np.square(ctx.motion_sigmas), 3))
+        return Snapshot(R, t, float(np.sum(r[ok] ** 2)), int(ok.sum()), cov)
 
     def check(self, det: CcdDetection) -> None:
         if det.readings_m.shape != (self.sensor.n_units,):

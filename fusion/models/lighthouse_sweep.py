@@ -66,8 +66,9 @@ from lumenpose.sensors.lighthouse import (
 from lumenpose.sensors.records import LighthouseSweep
 
 from ..errors import UnknownAnchorError
-from .base import EkfRows, MeasurementModel
+from .base import EkfRows, MeasurementModel, Snapshot
 from .chain import robust_noise
+from .registry import register
 
 
 def wrap(a):
@@ -145,6 +146,7 @@ def _rows(R_st, o_st, d_body, tilt_rad, R, t):
     return S, G, alpha, H
 
 
+@register
 class LighthouseSweepModel(MeasurementModel):
     """Everything the estimators need of a :class:`LighthouseSweep`: one row (and one
     factor) per photodiode crossing."""
@@ -152,6 +154,8 @@ class LighthouseSweepModel(MeasurementModel):
     record_type = LighthouseSweep
     kind = "lighthouse"
     dof = 1
+    starts = True
+    anchor_block = False  # the stations: a block of their own (fusion.blocks.Stations)
 
     def __init__(self, config):
         super().__init__(config)
@@ -193,6 +197,15 @@ class LighthouseSweepModel(MeasurementModel):
     @classmethod
     def of(cls, config) -> LighthouseSweepModel | None:
         return None if getattr(config, "lighthouse", None) is None else cls(config)
+
+    def snapshots(self, sweeps: list[LighthouseSweep], ctx) -> list[Snapshot]:
+        """The Gauss-Newton snapshot of the window's sweeps (:func:`snapshot_pose`), as
+        the sensor (deck) pose."""
+        up_body = None if ctx.up is None else self.R_bs @ ctx.up
+        R_b, t_b, cost, n, cov_b = snapshot_pose(self, sweeps, up_body)
+        Ad_inv = self.body_P_sensor.inverse().AdjointMap()  # body tangent -> sensor tangent
+        R_s, t_s = R_b @ self.R_bs, t_b + R_b @ self.t_bs
+        return [Snapshot(R_s, t_s, cost, n, Ad_inv @ cov_b @ Ad_inv.T)]
 
     def check(self, rec: LighthouseSweep) -> None:
         if rec.base_station not in self.system.stations:

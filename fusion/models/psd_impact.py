@@ -17,8 +17,9 @@ from numba import njit
 from lumenpose.sensors.psd import PsdCamera
 from lumenpose.sensors.records import PsdObservation
 
-from .base import EkfRows, MeasurementModel, anchor_covariance, check_anchors
+from .base import EkfRows, MeasurementModel, Snapshot, anchor_covariance, check_anchors
 from .chain import chain_row, point_in_sensor, robust_noise
+from .registry import register
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ def builtin_factor(
     )
 
 
+@register
 class PsdImpactModel(MeasurementModel):
     """Everything the estimators need of a :class:`PsdObservation`: two rows (and one
     factor) per emitter seen."""
@@ -106,6 +108,7 @@ class PsdImpactModel(MeasurementModel):
     record_type = PsdObservation
     kind = "psd"
     dof = 2  # rows per gated block: one emitter's impact point
+    starts = True
 
     def __init__(self, config):
         super().__init__(config)
@@ -114,6 +117,21 @@ class PsdImpactModel(MeasurementModel):
     @classmethod
     def of(cls, config) -> PsdImpactModel | None:
         return None if config.psd_camera is None else cls(config)
+
+    def snapshots(self, psd: list[PsdObservation], ctx) -> list[Snapshot]:
+        """PnP (seed 001) on each emitter's mean impact point over the window."""
+        from ..snapshot import pnp
+
+        acc: dict[int, list] = {}
+        for r in psd:
+            for i, m in zip(r.emitter_ids, r.impacts_m, strict=True):
+                acc.setdefault(int(i), []).append(m)
+        ids = sorted(acc)
+        E = np.array([self.positions[i] for i in ids])
+        M = np.array([np.mean(acc[i], axis=0) for i in ids])
+        sigma = float(np.sqrt(np.mean([r.covariances_m2[:, 0, 0].mean() for r in psd])))
+        sol = pnp(E, M, self.camera, sigma_m=sigma, full=True)
+        return [Snapshot(sol.R, sol.t, sol.cost, 2 * len(ids), sol.covariance)]
 
     def check(self, obs: PsdObservation) -> None:
         check_anchors(obs.emitter_ids.tolist(), self.positions)

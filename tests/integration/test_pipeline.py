@@ -768,7 +768,7 @@ def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
     from lumenpose.sensors.records import ImuSample, LighthouseSweep
     from lumenpose.sensors.scenario import preset, simulate
     from lumenpose.transport.fusion_node import FusionNode
-    from lumenpose.transport.publisher import _KIND, scenario_map
+    from lumenpose.transport.publisher import key_of, scenario_map
 
     sc = simulate(preset("walk", "lighthouse", 3.0), seed=2)
     doc = scenario_map(sc, "s1")
@@ -786,7 +786,7 @@ def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
         sweep = next(r for r in sc.records if isinstance(r, LighthouseSweep))
         node.q.put((f"{prefix}/a/ccd", codec.encode(sweep), None))  # the wrong key
         for r in sc.records:
-            node.q.put((f"{prefix}/a/{_KIND[type(r)]}", codec.encode(r), None))
+            node.q.put((f"{prefix}/a/{key_of(r)}", codec.encode(r), None))
         while node.step(0.0):
             pass
         node.flush()

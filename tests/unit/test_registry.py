@@ -1,0 +1,108 @@
+"""The sensor registry: every layer reads the kinds from it, and the layers stay apart."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lumenpose.fusion.models import models_for
+from lumenpose.fusion.models.registry import model_classes
+from lumenpose.sensors import registry
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.layouts import ccd_paper_layout
+from lumenpose.sensors.lccd import LinearCcdSensor
+from lumenpose.sensors.records import CcdDetection
+from lumenpose.sensors.uwb import UwbRange, UwbSystem
+from lumenpose.transport import codec
+from lumenpose.transport.anchors import config_from_doc, map_doc
+from lumenpose.transport.topics import record_kinds
+
+_LAYERS = """
+import importlib, pkgutil, sys
+pkg = importlib.import_module("lumenpose.{layer}")
+for m in pkgutil.walk_packages(pkg.__path__, "lumenpose.{layer}."):
+    importlib.import_module(m.name)
+from lumenpose.sensors import registry
+registry.load()
+print(" ".join(sorted(m for m in sys.modules if m.startswith(("lumenpose.fusion",
+                                                               "lumenpose.transport")))))
+"""
+
+
+def _loaded_by(layer: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", _LAYERS.format(layer=layer)],
+                         capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
+    return set(out.stdout.split())
+
+
+def test_sensors_import_neither_fusion_nor_transport_and_fusion_not_transport():
+    assert _loaded_by("sensors") == set()
+    assert not any(m.startswith("lumenpose.transport") for m in _loaded_by("fusion"))
+
+
+def test_every_kind_has_one_name_type_and_wire_id_and_an_estimator_model():
+    kinds = registry.kinds()
+    assert [k.name for k in kinds][:4] == ["ccd", "psd", "lighthouse", "uwb"]
+    for field in ("name", "record_type", "wire_id"):
+        values = [getattr(k, field) for k in kinds]
+        assert len(set(values)) == len(values), field
+    assert {k.wire_id for k in kinds}.isdisjoint(codec.CORE_TYPE_NAMES)
+    assert [c.kind for c in model_classes()] == [k.name for k in kinds]
+    assert record_kinds() == ("imu", *registry.names())
+    assert registry.of_record(UwbRange(0.0, 1, 2.0)).name == "uwb"
+    assert codec.type_name(codec.SWEEP) == "sweep" and codec.encoding_schema(12) == (
+        "lumenpose/uwb/v1"
+    )
+
+
+def test_register_refuses_a_taken_name_type_or_wire_id():
+    ccd = registry.get("ccd")
+    new = registry.SensorKind("other", type("Other", (), {}), ccd.wire_id, ccd.encode, ccd.decode)
+    with pytest.raises(InputError, match="wire id is taken by kind 'ccd'"):
+        registry.register(new)
+    with pytest.raises(InputError, match="record type is taken"):
+        registry.register(registry.SensorKind("other", CcdDetection, 200, ccd.encode, ccd.decode))
+    with pytest.raises(InputError, match="unknown sensor kind 'nope'.*known: ccd, psd"):
+        registry.get("nope")
+    with pytest.raises(InputError, match="without '/'"):
+        registry.SensorKind("raw/x", object, 201, ccd.encode, ccd.decode)
+    assert registry.of_wire(200) is None and "other" not in registry.names()
+
+
+def test_uwb_range_on_the_wire_and_its_refusals():
+    r = UwbRange(12.5, 3, 4.25, 0.12)
+    back = codec.decode(codec.encode(r))
+    assert (back.t_s, back.anchor_id, back.range_m, back.sigma_m) == (12.5, 3, 4.25, 0.12)
+    payload = codec.encode(r)
+    assert len(payload) == 4 + 28
+    with pytest.raises(codec.DecodeError, match="^uwb: body is 27 bytes, expected 28"):
+        codec.decode(payload[:-1])
+    bad = bytearray(payload)
+    bad[-8:] = np.float64(-1.0).tobytes()  # sigma
+    with pytest.raises(codec.DecodeError, match="^uwb: sigma_m must be positive"):
+        codec.decode(bytes(bad))
+    bad[-16:-8] = np.float64(np.nan).tobytes()  # range
+    with pytest.raises(codec.DecodeError, match="^uwb: range_m"):
+        codec.decode(bytes(bad))
+
+
+def test_a_map_carries_other_kinds_sections_and_names_a_bad_one():
+    uwb = UwbSystem.loco(body_t_tag_m=(0.0, 0.0, 0.05), bias_m=0.1)
+    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), "interval_average",
+                  sensors={"uwb": uwb})  # fmt: skip
+    cfg = config_from_doc(doc)
+    got = cfg.sensors["uwb"]
+    assert np.array_equal(got.anchors.positions_m, uwb.anchors.positions_m)
+    assert got.bias_m == 0.1 and np.array_equal(got.body_t_tag_m, [0.0, 0.0, 0.05])
+    assert [type(m).kind for m in models_for(cfg).values()] == ["ccd", "uwb"]
+    with pytest.raises(codec.DecodeError, match=r"sensors\.uwb: unknown field\(s\) colour"):
+        config_from_doc({**doc, "sensors": {"uwb": {**doc["sensors"]["uwb"], "colour": 1}}})
+    with pytest.raises(codec.DecodeError, match="unknown sensor kind 'sonar'"):
+        config_from_doc({**doc, "sensors": {"sonar": {}}})
+    with pytest.raises(codec.DecodeError, match="sensors.ccd: the ccd kind takes no section"):
+        config_from_doc({**doc, "sensors": {"ccd": {}}})
+    with pytest.raises(codec.DecodeError, match="sensor 'uwb' has no section in 'sensors'"):
+        config_from_doc({**doc, "sensor": "uwb", "sensors": {}})
+    assert LinearCcdSensor.paper().n_units == 4  # the map's CCD model: the paper's

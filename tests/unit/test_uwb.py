@@ -1,0 +1,112 @@
+"""UWB two-way ranging, the fourth sensor: its physics, row, factor and its place in fusion."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.ekf import EkfEstimator
+from lumenpose.fusion.evaluation import ate
+from lumenpose.fusion.graph import BatchEstimator
+from lumenpose.fusion.models.uwb_range import UwbRangeModel, predict
+from lumenpose.fusion.numerical import numerical_jacobian
+from lumenpose.sensors.errors import InputError
+from lumenpose.sensors.frames import so3_exp
+from lumenpose.sensors.imu import ImuSpec
+from lumenpose.sensors.layouts import Layout
+from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.sensors.trajectory import hover
+from lumenpose.sensors.uwb import UwbRange, UwbSystem, simulate_ranges
+
+TAG = np.array([0.03, -0.02, 0.05])
+
+
+def _system(**kw) -> UwbSystem:
+    return UwbSystem.loco(body_t_tag_m=TAG, bias_m=0.08, **kw)
+
+
+def test_loco_layout_is_eight_corners_of_a_4_by_4_by_2p5_m_room():
+    a = UwbSystem.loco().anchors.positions_m
+    assert a.shape == (8, 3)
+    assert np.ptp(a, axis=0).tolist() == [4.0, 4.0, 2.5]
+    assert len({tuple(p) for p in a}) == 8
+
+
+def test_the_row_is_the_numerical_derivative_of_the_range_with_a_lever_arm():
+    s = _system()
+    R, p = so3_exp(np.array([0.3, -0.2, 1.1])), np.array([1.2, 2.9, 0.8])
+    x_a = s.anchors.position(5)
+    h, H, Ha = predict(s, R, p, x_a)
+    assert h == pytest.approx(np.linalg.norm(p + R @ TAG - x_a) + 0.08, abs=1e-12)
+
+    def at(dx):  # GTSAM's right perturbation (R Exp(w), p + R v)
+        return np.array([predict(s, R @ so3_exp(dx[:3]), p + R @ dx[3:], x_a)[0]])
+
+    assert np.allclose(H, numerical_jacobian(at, np.zeros(6))[0], atol=1e-7)
+    J_a = numerical_jacobian(lambda d: np.array([predict(s, R, p, x_a + d)[0]]), np.zeros(3))
+    assert np.allclose(Ha, J_a[0], atol=1e-7)
+
+
+def test_the_gtsam_factor_agrees_with_the_ekf_row():
+    s = _system()
+    cfg = FusionConfig(Layout(np.zeros(0), np.zeros((0, 3)), np.zeros(0)), ImuSpec.bmi088(),
+                       sensors={"uwb": s}, robust_k=None)  # fmt: skip
+    model = UwbRangeModel.of(cfg)
+    R, p = so3_exp(np.array([-0.4, 0.1, 2.0])), np.array([3.1, 1.4, 1.7])
+    rec = UwbRange(1.0, 6, 2.2, 0.1)
+    rows = model.ekf_rows(rec, R, p)
+    (f,) = model.factors(rec, 1, lambda a: model.anchor_symbol(a))
+    v = gtsam.Values()
+    v.insert(1, gtsam.Pose3(gtsam.Rot3(R), p))
+    v.insert(model.anchor_symbol(6), model.anchor_value(6))
+    assert f.unwhitenedError(v)[0] == pytest.approx(rows.h[0] - rows.z[0], abs=1e-12)
+    J = f.linearize(v).jacobian()[0] * 0.1  # whitened by 1 / sigma
+    assert np.allclose(J[:, :6], rows.H, atol=1e-9)  # A = H / sigma, pose block first
+    assert model.anchor_symbol(6) != gtsam.symbol("l", 6)  # never an LED anchor's variable
+
+
+def test_simulated_ranges_are_round_robin_at_100_hz_with_5_percent_nlos():
+    s = _system()
+    traj = hover((2.5, 2.5, 1.0), 60.0)
+    r = simulate_ranges(traj, s, np.random.default_rng(4), 60.0)
+    assert len(r) == 6000 and [x.anchor_id for x in r[:9]] == [0, 1, 2, 3, 4, 5, 6, 7, 0]
+    st = traj.state(0.0)
+    err = np.array([x.range_m - s.true_range(x.anchor_id, st.R, st.p_m) - s.bias_m for x in r])
+    nlos = err > 0.3 + 4 * 0.1  # beyond any Gaussian draw: the NLOS excess of U(0.3, 1)
+    assert np.mean(nlos) == pytest.approx(0.05 * 0.6, abs=0.01)  # the share above 0.7 m
+    clean = err[np.abs(err) < 0.25]
+    assert np.std(clean) == pytest.approx(0.1, rel=0.05)
+    assert np.mean(clean) == pytest.approx(0.0, abs=0.01)
+
+
+def test_bad_systems_and_ranges_are_refused():
+    with pytest.raises(InputError, match="sigma_m must be finite and > 0"):
+        UwbSystem.loco(sigma_m=0.0)
+    with pytest.raises(InputError, match="body_t_tag_m"):
+        UwbSystem.loco(body_t_tag_m=(2.0, 0.0, 0.0))
+    with pytest.raises(InputError, match="range_m must be in"):
+        UwbRange(0.0, 1, -0.5)
+
+
+@pytest.mark.parametrize("sensor", ["ccd", "lighthouse"])
+def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
+    """The optical sensor starts the filter (a range cannot), the tag's ranges join it:
+    every range is fused or refused by the gate, the NLOS ones refused (their excess is
+    3 to 10 sigma), and the estimate stays as good as the optical sensor's alone."""
+    center = (2.5, 2.5, 0.0) if sensor == "ccd" else (0.0, 0.0, 0.0)
+    uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=TAG)}
+    out = {}
+    for extra in ({}, uwb):
+        sc = simulate(preset("walk", sensor, 12.0, sensors=extra), 3)
+        cfg = FusionConfig.from_scenario(sc)
+        ekf = EkfEstimator(cfg)
+        tr = ekf.run(sc.records)
+        batch = BatchEstimator(cfg).run(sc.records)
+        out[bool(extra)] = (ekf, ate(tr, sc.truth_at, 2.0), ate(batch, sc.truth_at, 2.0))
+    ekf, a_ekf, a_batch = out[True]
+    n = sum(isinstance(r, UwbRange) for r in sc.records)
+    assert ekf.counters.optical["uwb"] > 0.99 * n - 100  # all but the start-up's
+    rejected = sum(st.rejected for k, st in ekf.status.items() if k[0] == "uwb")
+    assert 0.02 < rejected / ekf.counters.optical["uwb"] < 0.06  # ~ the NLOS share
+    assert a_ekf.pos_rmse_m < 1.2 * out[False][1].pos_rmse_m
+    assert a_batch.pos_rmse_m < 1.2 * out[False][2].pos_rmse_m
