@@ -11,7 +11,7 @@ and flight, EKF / fixed-lag / batch as in ``fusion_accuracy.py``: RMSE after 4 s
 to the smoothing bound (CRB) and to the filtering bound, NEES, times real time.
 
 Real:
-``DIR`` (default ``../shared/datasets/bitcraze-lh2``, beside the checkout) holds the
+``DIR`` (default ``$LUMENPOSE_DATA/bitcraze-lh2``; the real part is skipped without it) holds the
 dataset's folders; the logs of ``LOGS`` there are run. Per log and estimator: mean,
 median, RMSE, p95, max (mm) and coverage on the dataset's own subset and on every
 mocap-valid sample, and the run time. The dataset is not ours to redistribute: it is read from
@@ -21,6 +21,7 @@ where it is, never copied. Results: benchmarks/results/lighthouse.json.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -33,7 +34,7 @@ except ModuleNotFoundError:  # run as a script
 
 from lumenpose.transport.bitcraze import evaluate
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "bitcraze-lh2"
+DEFAULT_DATA = Path(os.environ.get("LUMENPOSE_DATA", "/nonexistent")) / "bitcraze-lh2"
 #: the flight, the two hand-held crossing-beam moves (scored at the fixes:
 #: bitcraze.dataset_mask) and 12 s standing still (scored, its rigid fit takes the
 #: position: the jitter about it)

@@ -3,9 +3,9 @@
 State: ``gtsam.NavState`` (pose, world velocity) + ``gtsam.imuBias.ConstantBias``; error
 state (15) in GTSAM's tangent order ``[omega, p, v, b_acc, b_gyro]`` - ``Pose3`` local
 coordinates (body-frame increments), world-frame velocity (the ``CombinedImuFactor``'s
-velocity variable), bias in ``ConstantBias`` order. (DESIGN.md says "NavState tangent":
-the order is NavState's; the velocity increment is world-frame here so that the EKF and
-the factor graphs share one tangent space, and ``P`` is comparable to GTSAM marginals.)
+velocity variable), bias in ``ConstantBias`` order (docs/design.md: Frames). The order is
+NavState's; the velocity increment is world-frame here so that the EKF and the factor
+graphs share one tangent space, and ``P`` is comparable to GTSAM marginals.
 
 Predict (:meth:`EkfEstimator._predict`). IMU samples go into the compiled preintegration
 (:mod:`lumenpose.fusion.propagation`, GTSAM's ``PreintegratedCombinedMeasurements``

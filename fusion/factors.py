@@ -4,7 +4,7 @@ A state ``X(k), V(k), B(k)`` (pose, world velocity, IMU bias) per optical record
 ``CombinedImuFactor`` (IMU preintegration, bias random walk). Every record is then fused at
 its own time exactly, with no interpolation model.
 
-Optical factors are GTSAM built-ins (DESIGN.md: Python CustomFactors are far slower):
+Optical factors are GTSAM built-ins (docs/design.md: Python CustomFactors are far slower):
 each CCD reading is a ``GenericProjectionFactorCal3_S2`` of its 1-D pinhole with the second
 image coordinate unweighted, each PSD impact point the same factor with the PSD's
 intrinsics (``lumenpose.fusion.models``; exactness is tested). Anchors are ``Point3``
@@ -71,7 +71,7 @@ class Factors:
         as the EKF adds it), plus a filtered IMU's lag's (``lag_var``,
         :func:`~lumenpose.fusion.imu.lag_covariance`). GTSAM's constructor takes a "smart"
         Gaussian, which turns Diagonal when every off-diagonal entry is below 1e-9
-        (absolute), as over a few ms of IMU: the theta-p-v correlations were lost (DESIGN.md
+        (absolute), as over a few ms of IMU: the theta-p-v correlations were lost (docs/design.md
         pitfall); this keeps them."""
         c = self.config
         f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)

@@ -2,7 +2,7 @@
 
 GTSAM's covariances are continuous-time densities squared: gyroscope (rad/s)^2/Hz,
 accelerometer (m/s^2)^2/Hz, bias random walks per second. ``MakeSharedU(9.81)``: z-up
-world with gravity 9.81 m/s^2 along -z (DESIGN.md).
+world with gravity 9.81 m/s^2 along -z (docs/design.md).
 """
 
 from __future__ import annotations

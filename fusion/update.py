@@ -12,7 +12,7 @@ the update is
     P+ = (I - K H) P (I - K H)^T + K R K^T              Joseph form
        = P - K A^T - A K^T + K S K^T
 
-- filterpy's ``kalman.update`` algebra (DESIGN.md: Joseph form) at rank k instead of
+- filterpy's ``kalman.update`` algebra (docs/design.md: Joseph form) at rank k instead of
   through dense 15 x 15 products, and compiled: the same numbers to 1e-10 (tested against
   filterpy); what that is worth is in ``benchmarks/fusion_speed.py``.
 - ``K S K^T`` is computed as written, not folded into ``A K^T``: the Joseph form's

@@ -1,6 +1,6 @@
 """Rotations, frames and the CCD paper's Euler convention.
 
-Conventions (DESIGN.md): ``world_T_body`` maps body points to the world, ``X = R x + t``
+Conventions (docs/design.md): ``world_T_body`` maps body points to the world, ``X = R x + t``
 (seed 000 Eq. 8, same as ``gtsam.Pose3``); a world point in the sensor frame is
 ``R^T (X - t)``. Tangent order is GTSAM's: ``[omega, v]`` with the right perturbation
 ``R <- R Exp(omega)``, ``t <- t + R v``.

@@ -8,7 +8,7 @@ Continuous-time noise model (the Kalibr / GTSAM convention):
   ``accel_bias_rw_m_s3_rthz`` (m/s^3/sqrt(Hz)): ``b += rw * sqrt(dt) * N(0, 1)``;
 - turn-on bias 1-sigma ``gyro_bias_sigma_rad_s``, ``accel_bias_sigma_m_s2``.
 
-Specific force: ``f = R^T (a_world - g)`` with ``g = (0, 0, -9.81)`` m/s^2 (DESIGN.md), so an
+Specific force: ``f = R^T (a_world - g)`` with ``g = (0, 0, -9.81)`` m/s^2 (docs/design.md), so an
 IMU at rest reads +9.81 on its up axis.
 """
 

@@ -8,7 +8,7 @@ reading and the lens axis span a plane that contains the LED (seed 000 Sec. 2.1)
 Forward model, unit 1 of the paper's Table 1 (CCD on +x, lens axis through (75, ., 50)
 along y, f = 50 mm) for a point p in the sensor frame::
 
-    u1 = 75 - 50 (p_x - 75) / (p_z - 50)                      (DESIGN.md; Table 3)
+    u1 = 75 - 50 (p_x - 75) / (p_z - 50)                      (docs/design.md; Table 3)
 
 which is the first image coordinate of a 1-D pinhole centred on the lens axis, image
 inverted. Units 2-4 alike on +y, -x, -y. In general, with lens-axis point ``a`` and

@@ -1,7 +1,7 @@
 """The papers' own numbers, transcribed once, for reproductions, tests and benchmarks.
 
 Seed 000 (CCD): Tables 3-8 in millimetres and degrees, as printed. Seed 001 (PSD):
-the reference figures of Tables 2-5 and Sec. 5.2. Erratum (DESIGN.md): seed 000's text puts
+the reference figures of Tables 2-5 and Sec. 5.2. Erratum (docs/design.md): seed 000's text puts
 P1 at z = 1000 mm, but its Table 4 (anchor z in POSCS = 2500 mm under a 3000 mm ceiling)
 and Table 6 put it at z = 500 mm; Table 6 is right and is what is used here.
 """

@@ -11,7 +11,7 @@ Lens: the pinhole of seed 001 Eq. (3) with the sensor frame's +z towards the cei
 plus Brown-Conrady radial (k1, k2, k3) and tangential (p1, p2) distortion on the normalised
 coordinates, as in OpenCV. ``undistort`` inverts it by fixed-point iteration.
 
-Anodes (DESIGN.md erratum: the printed Eqs. (1)-(2) lost their brackets). With
+Anodes (docs/design.md erratum: the printed Eqs. (1)-(2) lost their brackets). With
 ``u = 2x/L_X``, ``v = 2y/L_Y`` the forward split used here is::
 
     I_X2 = (1+u)(1+v)/4,  I_Y1 = (1+u)(1-v)/4,  I_X1 = (1-u)(1-v)/4,  I_Y2 = (1-u)(1+v)/4

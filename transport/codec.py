@@ -16,6 +16,12 @@ then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
    10 POSEBATCH n u2 | n x POSE body                                             2+257n
    11 SWEEP    t f8 | station u1 | sigma_rad f8 | k u1 |
                k x (photodiode u1 | sweep u1 | angle f8 (rad))                   18+10k
+   12 UWB      t f8 | anchor u4 | range_m f8 | sigma_m f8                           28
+
+Types 2, 3, 11 and 12 are sensor kinds' records: their bodies are written and read by the
+kind's own module (``lumenpose.sensors.lccd``, ``.psd``, ``.lighthouse``, ``.uwb``), which
+the codec finds in the registry (:mod:`lumenpose.sensors.registry`), as it finds a
+plugin's kind under its own id; the codec owns the rest.
 
 Batches carry exactly the single messages' bodies: a publisher may send its IMU in batches
 (``--imu-batch N``) to cut the per-message cost on the network and in the node, and the

@@ -14,7 +14,7 @@ For each raw payload the recorder writes (:class:`StandardChannels.add`)::
 Foxglove channels are protobuf (``foxglove-schemas-protobuf``, the schema a
 ``FileDescriptorSet``); status and anchor maps are plain JSON with a JSON schema.
 
-Frames: ``world`` (DESIGN.md: the room, z up); ``<agent>`` its body (the IMU frame), from
+Frames: ``world`` (docs/design.md: the room, z up); ``<agent>`` its body (the IMU frame), from
 ``world`` at every EKF pose; ``<agent>/sensor`` its optical sensor, from the body by the
 map's ``body_T_sensor`` (identity without one), once per map. Each
 message's ``timestamp`` is its log time (wall clock), the clock Foxglove plays the log on;

@@ -1,7 +1,7 @@
 """MCAP logs: writing every payload with its schema, reading (even truncated files), smoothing.
 
 Chunks of 128 KiB, flushed about once a second, so a recorder killed with SIGKILL leaves a
-file readable up to its last complete chunk (DESIGN.md: mcap 1.6 keeps the open chunk in
+file readable up to its last complete chunk (docs/design.md: mcap 1.6 keeps the open chunk in
 memory). Reading uses the stream reader (no footer needed) and stops at the first damage.
 """
 

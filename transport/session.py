@@ -162,7 +162,7 @@ def session_flags(args) -> list[str]:
 
 def stop_event() -> threading.Event:
     """An event set by SIGINT/SIGTERM, so a node leaves its loop and closes its session
-    (a process exiting with a live subscriber and no ``close()`` hangs - DESIGN.md)."""
+    (a process exiting with a live subscriber and no ``close()`` hangs - docs/design.md)."""
     ev = threading.Event()
 
     def handler(signum, frame):  # noqa: ARG001
@@ -179,7 +179,7 @@ def octet(schema: str) -> zenoh.Encoding:
 
 def reliable_publisher(session, key_expr: str, msg_type: int):
     """A publisher of one lumenpose message type: reliable, and blocking rather than
-    dropping under congestion (DESIGN.md: ``DROP`` lost up to half the messages)."""
+    dropping under congestion (docs/design.md: ``DROP`` lost up to half the messages)."""
     from .codec import encoding_schema
 
     return session.declare_publisher(

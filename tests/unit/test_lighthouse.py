@@ -1,6 +1,7 @@
 """Lighthouse: the uSD log reader, the LH2 sweep model and its Jacobians, the dataset's
-clock map (the dataset tests skip without ../shared/datasets/bitcraze-lh2)."""
+clock map (the dataset tests read ``$LUMENPOSE_DATA/bitcraze-lh2`` and skip without it)."""
 
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -22,8 +23,8 @@ from lumenpose.sensors.lighthouse import (
 from lumenpose.sensors.records import LighthouseSweep
 from lumenpose.sensors.usdlog import read_usd_log
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "bitcraze-lh2"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"no dataset at {DATA}")
+DATA = Path(os.environ.get("LUMENPOSE_DATA", "/nonexistent")) / "bitcraze-lh2"
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="no $LUMENPOSE_DATA/bitcraze-lh2")
 
 
 def _log_bytes(n_imu: int = 5, n_angle: int = 3) -> tuple[bytes, list[int]]:
