@@ -16,9 +16,15 @@ Foxglove channels are protobuf (``foxglove-schemas-protobuf``, the schema a
 
 Frames: ``world`` (docs/design.md: the room, z up); ``<agent>`` its body (the IMU frame), from
 ``world`` at every EKF pose; ``<agent>/sensor`` its optical sensor, from the body by the
-map's ``body_T_sensor`` (identity without one), once per map. Each
-message's ``timestamp`` is its log time (wall clock), the clock Foxglove plays the log on;
-the pose's own record time stays in the raw channel.
+map's ``body_T_sensor`` (identity without one), once per map.
+
+Time: a pose's ``timestamp`` is the time it estimates, on the agent's clock (the records'
+``t_s``, as integer nanoseconds ``round(t_s * 1e9)``): the same stamp as the raw POSE, the
+ROS 2 bag's header and the TUM files. A map's scene and mounting are stamped 0 (valid from
+the start of the agent's clock). MCAP's ``log_time`` stays the receive time (UTC, ns), the
+clock Foxglove plays the log on; the metadata record ``lumenpose.clock`` gives per agent
+``<agent>.utc_minus_record_ns``: the receive time less the estimate's time of its first pose
+(the mapping of its clock to UTC, once).
 """
 
 from __future__ import annotations
@@ -101,6 +107,8 @@ class StandardChannels:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.skipped = 0
+        #: per agent: its first pose's receive time less its estimate time (ns)
+        self.utc_minus_record_ns: dict[str, int] = {}
 
     def add(self, key: str, payload: bytes, t_ns: int) -> None:
         try:
@@ -151,17 +159,26 @@ class StandardChannels:
         if kind not in _POSE_KINDS:
             return
         for pose in msg.poses if isinstance(msg, codec.PoseBatch) else (msg,):
-            self._put(f"/foxglove/{key}", pose_in_frame(pose.p_m, pose.q_wxyz, t_ns), t_ns)
+            at_ns = time_ns(pose.t_s)
+            self._put(f"/foxglove/{key}", pose_in_frame(pose.p_m, pose.q_wxyz, at_ns), t_ns)
             if kind == "pose":
-                tf = frame_transform(WORLD, agent, pose.p_m, pose.q_wxyz, t_ns)
+                self.utc_minus_record_ns.setdefault(agent, t_ns - at_ns)
+                tf = frame_transform(WORLD, agent, pose.p_m, pose.q_wxyz, at_ns)
                 self._put(f"/foxglove/{key.rsplit('/', 1)[0]}/tf", tf, t_ns)
+
+    def clock_metadata(self) -> dict[str, str]:
+        """The ``lumenpose.clock`` metadata record (module docstring)."""
+        out = {"stamps": "each agent's record clock (the estimate's time), ns"}
+        for agent, d in self.utc_minus_record_ns.items():
+            out[f"{agent}.utc_minus_record_ns"] = str(d)
+        return out
 
     def _anchors(self, key: str, doc: dict, cfg, body: bytes, t_ns: int) -> None:
         agent, _ = _agent_kind(key)
         self._json(f"/json/{key}", ANCHOR_MAP_SCHEMA, body, t_ns)
-        self._put(f"/foxglove/{key}", anchor_scene(agent, doc["anchors"], t_ns), t_ns)
+        self._put(f"/foxglove/{key}", anchor_scene(agent, doc["anchors"], 0), t_ns)
         q_bs = quat_wxyz(cfg.body_R_sensor)
-        body_t_sensor = frame_transform(agent, f"{agent}/sensor", cfg.body_t_sensor_m, q_bs, t_ns)
+        body_t_sensor = frame_transform(agent, f"{agent}/sensor", cfg.body_t_sensor_m, q_bs, 0)
         self._put(f"/foxglove/{key.rsplit('/', 1)[0]}/tf", body_t_sensor, t_ns)
 
 
@@ -172,6 +189,11 @@ def _agent_kind(key: str) -> tuple[str, str]:
         if key.endswith("/" + kind):
             return key[: -len(kind) - 1].rsplit("/", 1)[-1], kind
     return "", ""
+
+
+def time_ns(t_s: float) -> int:
+    """A record time (float s) as the integer nanoseconds every output carries."""
+    return int(round(t_s * 1e9))
 
 
 def _stamp(m, t_ns: int) -> None:

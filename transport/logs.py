@@ -77,6 +77,8 @@ class McapLogWriter:
             self._last_flush = time.monotonic()
 
     def close(self) -> None:
+        if self._standard is not None:
+            self._w.add_metadata("lumenpose.clock", self._standard.clock_metadata())
         self._w.finish()
         self._f.close()
 

@@ -55,6 +55,7 @@ from lumenpose.sensors.frames import quat_wxyz_to_matrix
 from lumenpose.sensors.records import ImuSample
 
 from . import codec
+from .log_channels import time_ns
 from .logs import log_prefix, read_log
 from .topics import agent_of
 
@@ -105,7 +106,7 @@ class Ros2Messages:
         self._TFM = t["tf2_msgs/msg/TFMessage"]
 
     def _header(self, t_s: float):
-        sec, nanosec = divmod(int(round(t_s * 1e9)), 10**9)
+        sec, nanosec = divmod(time_ns(t_s), 10**9)
         return self._Header(self._Time(sec, nanosec), self.frame_id)
 
     def _pose(self, m: codec.PoseMsg):

@@ -12,6 +12,10 @@ Channels (protobuf Foxglove schemas), per agent under ``<prefix>``:
                                                 since its last status (``anchor_gate``):
                                                 red a reading rejected, green accepted
                                                 only, grey none
+
+Time: each pose is stamped with the time it estimates, its agent's clock mapped to UTC
+once (at the agent's first pose: ``utc_minus_record_ns``), so that a live session plays on
+the wall clock and the stamps keep the estimate's spacing.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from .log_channels import (
     file_descriptor_set,
     frame_transform,
     pose_in_frame,
+    time_ns,
 )
 from .topics import agent_of
 
@@ -131,6 +136,7 @@ class LiveView:
                 "next_scene_s": 0.0,
                 "map": None,
                 "gate": {},  # the last status's anchor_gate
+                "utc_minus_record_ns": None,  # its clock mapped to UTC, at its first pose
             }
         return a
 
@@ -158,8 +164,11 @@ class LiveView:
                     self._anchors(name, a, since, t_ns)
 
     def _on_pose(self, name: str, a: dict, m: codec.PoseMsg, t_ns: int) -> None:
-        self._log(f"/{name}/pose", pose_in_frame(m.p_m, m.q_wxyz, t_ns), t_ns)
-        self._log("/tf", frame_transform(WORLD, name, m.p_m, m.q_wxyz, t_ns), t_ns)
+        if a["utc_minus_record_ns"] is None:
+            a["utc_minus_record_ns"] = t_ns - time_ns(m.t_s)
+        at_ns = time_ns(m.t_s) + a["utc_minus_record_ns"]
+        self._log(f"/{name}/pose", pose_in_frame(m.p_m, m.q_wxyz, at_ns), t_ns)
+        self._log("/tf", frame_transform(WORLD, name, m.p_m, m.q_wxyz, at_ns), t_ns)
         self.counts["poses"] += 1
         trail = a["trail"]
         trail.append((m.t_s, m.p_m))
@@ -168,7 +177,7 @@ class LiveView:
         if time.monotonic() < a["next_scene_s"]:
             return
         a["next_scene_s"] = time.monotonic() + 1.0 / SCENE_HZ
-        self._log(f"/{name}/scene", track_scene(name, m, trail, t_ns), t_ns)
+        self._log(f"/{name}/scene", track_scene(name, m, trail, at_ns), t_ns)
 
     def _anchors(self, name: str, a: dict, gate: dict, t_ns: int) -> None:
         anchors = [e for e in a["map"].get("anchors", []) if isinstance(e, dict)]

@@ -742,8 +742,15 @@ def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
     log = tmp_path / "o" / "demo.mcap"
     with open(log, "rb") as f:
         reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory(), DecoderFactory()])
-        schemas = Counter(sc.name for sc, _, _, _ in reader.iter_decoded_messages())
+        decoded = [(sc.name, ch.topic, m) for sc, ch, _, m in reader.iter_decoded_messages()]
+    schemas = Counter(name for name, _, _ in decoded)
     assert schemas["foxglove.PoseInFrame"] > 100 and schemas["foxglove.SceneUpdate"] >= 2
+    # one time base: each Foxglove pose carries its raw pose's own time, to the nanosecond
+    raw = [round(p.t_s * 1e9) for _, t, m in decoded if t.endswith("/psd1/pose") and t[0] != "/"
+           for p in (m.poses if isinstance(m, codec.PoseBatch) else [m])]  # fmt: skip
+    fox = [m.timestamp.seconds * 10**9 + m.timestamp.nanos for _, t, m in decoded
+           if t.startswith("/foxglove/") and t.endswith("/psd1/pose")]  # fmt: skip
+    assert len(raw) > 100 and fox == raw
     assert schemas["lumenpose.Status"] >= 1 and schemas["lumenpose/imu/v1"] > 100
     from rosbags.highlevel import AnyReader
 

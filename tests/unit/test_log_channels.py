@@ -91,7 +91,7 @@ def test_every_channel_decodes_with_mcaps_reader_and_foxglove_schemas(tmp_path, 
     sensor = [m for m in tfs if m.child_frame_id == "a1/sensor"]
     assert len(sensor) == 1 and sensor[0].parent_frame_id == "a1"
     assert sensor[0].rotation.w == 1.0 and sensor[0].translation.x == 0.0
-    assert body[3].timestamp.seconds * 10**9 + body[3].timestamp.nanos > _T0_NS
+    assert _ns(body[3].timestamp) == round(poses[3].t_s * 1e9) and _ns(sensor[0].timestamp) == 0
 
     ((name, scene),) = got[f"{P}/anchors"]
     assert name == "foxglove.SceneUpdate" and len(scene.entities) == 1
@@ -106,6 +106,46 @@ def test_every_channel_decodes_with_mcaps_reader_and_foxglove_schemas(tmp_path, 
     assert got["/json/p/x/a1/status"] == [("lumenpose.Status", {"agent": "a1"})]
     # lumenpose's own reader sees the raw channels only
     assert all(not k.startswith("/") for k, _, _ in read_log(log))
+
+
+def _ns(stamp) -> int:
+    return stamp.seconds * 10**9 + stamp.nanos
+
+
+def test_every_output_stamps_a_pose_with_the_time_it_estimates(tmp_path, flight):
+    """One time base: the raw POSE, the Foxglove pose and transform, the ROS 2 bag's
+    header and the TUM file give each pose the same stamp (the records' clock; ns, TUM to
+    the microsecond); MCAP's log time stays the receive time, and the log's metadata maps
+    the agent's clock to it."""
+    from mcap.reader import make_reader as reader_of
+    from rosbags.highlevel import AnyReader
+
+    from lumenpose.transport.ros2 import export_ros2_bag
+    from lumenpose.transport.smooth import poses_to_traj
+
+    sc, doc = flight
+    log = tmp_path / "run.mcap"
+    poses = _write(log, sc, doc)
+    want = [round(p.t_s * 1e9) for p in poses]
+    got = _decoded(log)
+    assert [_ns(m.timestamp) for _, m in got["/foxglove/p/x/a1/pose"]] == want
+    body = [m for _, m in got["/foxglove/p/x/a1/tf"] if m.child_frame_id == "a1"]
+    assert [_ns(m.timestamp) for m in body] == want
+    export_ros2_bag(log, tmp_path / "bag")
+    with AnyReader([tmp_path / "bag"]) as bag:
+        conns = [c for c in bag.connections if c.topic == "/lumenpose/a1/pose"]
+        header = [bag.deserialize(raw, c.msgtype).header.stamp
+                  for c, _, raw in bag.messages(connections=conns)]  # fmt: skip
+    assert [h.sec * 10**9 + h.nanosec for h in header] == want
+    tum = poses_to_traj(poses).to_tum(tmp_path / "live.tum")
+    t_tum = [float(line.split()[0]) for line in tum.splitlines()]
+    assert np.allclose(t_tum, np.array(want) * 1e-9, atol=1e-6, rtol=0)
+    with open(log, "rb") as f:
+        r = reader_of(f)
+        (meta,) = [m for m in r.iter_metadata() if m.name == "lumenpose.clock"]
+        log_times = [m.log_time for _, ch, m in r.iter_messages() if ch.topic == "p/x/a1/pose"]
+    assert int(meta.metadata["a1.utc_minus_record_ns"]) == log_times[0] - want[0]
+    assert min(log_times) > _T0_NS > max(want)  # log time: the receive time
 
 
 def test_a_killed_recorders_log_is_recovered_for_any_reader(tmp_path, flight, capsys):
