@@ -1,6 +1,6 @@
 """Lighthouse: a simulated agent against the bounds, and real flights: lumenpose's
 estimators and the Crazyflie's own on the Bitcraze positioning dataset, scored by one
-procedure (``lumenpose.transport.bitcraze``).
+procedure (``lumenpose.fusion.mocap``).
 
     python benchmarks/lighthouse.py [--data DIR] [--estimators ekf onboard batch]
                                     [--parts simulated real] [--duration 60]
@@ -32,11 +32,11 @@ except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results
     from fusion_accuracy import run_scenario
 
-from lumenpose.transport.bitcraze import evaluate
+from lumenpose.transport.dataset import evaluate
 
 DEFAULT_DATA = Path(os.environ.get("LUMENPOSE_DATA", "/nonexistent")) / "bitcraze-lh2"
 #: the flight, the two hand-held crossing-beam moves (scored at the fixes:
-#: bitcraze.dataset_mask) and 12 s standing still (scored, its rigid fit takes the
+#: lumenpose.fusion.mocap.dataset_mask) and 12 s standing still (scored, its rigid fit takes the
 #: position: the jitter about it)
 LOGS = (("lh2_kalman_flight", 0), ("lh2_crossingBeam_move", 0), ("lh2_crossingBeam_move", 1),
         ("lh2_kalman_jitter", 0))  # fmt: skip

@@ -602,7 +602,7 @@ def _run(argv: list[str]) -> int:
     if args.cmd == "dataset":
         import json
 
-        from .bitcraze import evaluate
+        from .dataset import evaluate
 
         rep = evaluate(
             args.dir,

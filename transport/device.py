@@ -452,7 +452,7 @@ def run_device_publisher(args) -> int:
     from .session import announce_ready, session_from_args, stop_event
 
     if args.source.startswith("usdlog:"):
-        from .bitcraze import run_log_publisher
+        from .usdlog_publisher import run_log_publisher
 
         return run_log_publisher(args)
     stop = stop_event()

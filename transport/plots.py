@@ -162,7 +162,7 @@ def _against_truth(ax, batch: EstimatedTrajectory, truth, span, live: dict) -> d
 
 def lighthouse_plots(fl, runs: dict, out: Path) -> None:
     """The three plots of a scored flight (module docstring); ``runs``: name to
-    :class:`~lumenpose.transport.bitcraze.EstimatorRun`, aligned (its ``aligned["all"]``)."""
+    :class:`~lumenpose.transport.dataset.EstimatorRun`, aligned (its ``aligned["all"]``)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -244,10 +244,10 @@ def smooth_usd_log(
     between the states; 0: the states only), ``<log>_batch_states.tum``, ``<log>.png`` and
     ``<log>_report.json``. Times are the log's own (us stamps / 1e6), positions in the
     Lighthouse frame; the report says what the reader found (CRC, truncation)."""
+    from lumenpose.fusion.crazyflie import log_config
+    from lumenpose.sensors.bitcraze import log_records
     from lumenpose.sensors.lighthouse import load_system_config
     from lumenpose.sensors.usdlog import read_usd_log
-
-    from .bitcraze import log_config, log_records
 
     path = Path(path)
     log = read_usd_log(path)

@@ -316,10 +316,10 @@ def test_publish_device_reads_a_crazyflie_log_as_if_live(net, tmp_path):
     """``--source usdlog:PATH``: a Crazyflie log (a simulated flight written as one) is
     published to its end, every IMU sample and sweep on its key, with a map whose stations
     and IMU make an EKF of the received records land on the truth."""
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.records import LighthouseSweep
     from lumenpose.transport.anchors import config_from_doc
-    from lumenpose.transport.bitcraze import FIRMWARE_IMU, write_simulated_flight
 
     sc = simulate(preset("walk", "lighthouse", 5.0, imu_rate_hz=100.0,
                          imu_semantics=INSTANTANEOUS, imu_errors=FIRMWARE_IMU), 6)  # fmt: skip

@@ -208,7 +208,7 @@ def test_a_filter_the_simulator_cannot_run_is_refused_naming_why():
 def test_a_simulated_usd_log_needs_the_firmwares_filters(tmp_path):
     """``write_simulated_flight`` writes what the reader undoes: an IMU that is not filtered
     as the firmware filters it is refused, naming the filters."""
-    from lumenpose.transport.bitcraze import write_simulated_flight
+    from lumenpose.sensors.bitcraze import write_simulated_flight
 
     sc = simulate(preset("hover", "lighthouse", 0.2, imu_rate_hz=100.0,
                          imu_semantics=INSTANTANEOUS), 0)  # fmt: skip

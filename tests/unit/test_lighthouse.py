@@ -218,7 +218,7 @@ def test_the_dataset_log_reads_whole_and_its_angles_fit_the_ideal_planes():
     README measured; the LED events' clock map gives the README's scale (1.0110-1.0112,
     refined there on a +-100 ms grid) to 2e-4: the first and last mocap samples are 3.3 ms
     apart."""
-    from lumenpose.transport.bitcraze import load_flight
+    from lumenpose.sensors.bitcraze import load_flight
 
     fl = load_flight(DATA / "lh2_kalman_flight", 0)
     assert fl.log.crc_ok and fl.log.truncated_at is None
@@ -320,8 +320,8 @@ def _synthetic_flight(scale=1.011, lag_s=0.02):
     """A flight whose estimate is the truth in another frame: mocap at 300 Hz on a clock
     ``scale`` times the log's and ``lag_s`` behind the LED events' map; sweeps with one
     0.5 s gap at 10 s."""
+    from lumenpose.sensors.bitcraze import Flight
     from lumenpose.sensors.usdlog import UsdLog
-    from lumenpose.transport.bitcraze import Flight
 
     def circle(t):
         return np.c_[np.cos(0.7 * t), np.sin(0.7 * t), 1.0 + 0.2 * np.sin(1.3 * t)]
@@ -342,7 +342,7 @@ def _synthetic_flight(scale=1.011, lag_s=0.02):
 
 
 def test_the_score_finds_the_clock_and_the_frame_and_applies_the_datasets_subset():
-    from lumenpose.transport.bitcraze import score
+    from lumenpose.fusion.mocap import score
 
     fl, t_est, p_est = _synthetic_flight()
     everything = score(fl, t_est, p_est, "all")
@@ -415,7 +415,7 @@ def test_the_batch_refines_a_misplaced_station():
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.layouts import Layout
     from lumenpose.sensors.lighthouse import LighthouseSystem
-    from lumenpose.transport.bitcraze import station_corrections
+    from lumenpose.transport.dataset import station_corrections
 
     a = BaseStation(np.array([-2.0, -1.5, 2.6]), so3_exp(np.array([0.0, 0.5, 0.6])))
     b = BaseStation(np.array([2.0, -1.8, 2.6]), so3_exp(np.array([0.0, 0.5, 2.4])))
@@ -509,9 +509,10 @@ def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
     its TUM file is on the log's own clock, and the report and the plots are written."""
     import json
 
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import FIRMWARE_IMU, evaluate, write_simulated_flight
+    from lumenpose.transport.dataset import evaluate
 
     cfg = preset("walk", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
                  imu_errors=FIRMWARE_IMU)  # fmt: skip
@@ -537,9 +538,9 @@ def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, caps
     """``lumenpose smooth LOG`` on a Crazyflie log (a simulated flight written as one): the
     batch's TUM file on the log's clock is on the truth; cut short, the log still smooths,
     and one line on stderr names the byte where it was cut."""
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.transport.cli import main
 
     sc = simulate(preset("walk", "lighthouse", 6.0, imu_rate_hz=100.0,
@@ -567,7 +568,7 @@ def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, caps
 def test_a_crossing_beam_run_is_scored_at_its_fixes():
     """The dataset's subset of a crossing-beam run: the mocap samples within 5 ms of a fix
     whose beams missed by less than 0.1 - not an estimate interpolated across the gaps."""
-    from lumenpose.transport.bitcraze import dataset_mask
+    from lumenpose.fusion.mocap import dataset_mask
 
     fl, _, _ = _synthetic_flight()
     beams = np.zeros(3, [("t_us", "<u8"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
@@ -581,7 +582,8 @@ def test_a_crossing_beam_run_is_scored_at_its_fixes():
 @needs_data
 def test_the_on_board_crossing_beam_fixes_score_the_datasets_own_figures():
     """The dataset's procedure reproduced on its crossing-beam runs: 27.0 and 23.8 mm."""
-    from lumenpose.transport.bitcraze import load_flight, onboard_estimate, score
+    from lumenpose.fusion.mocap import onboard_estimate, score
+    from lumenpose.sensors.bitcraze import load_flight
 
     for nn, mean_mm in ((0, 27.0), (1, 23.8)):
         fl = load_flight(DATA / "lh2_crossingBeam_move", nn)
@@ -634,7 +636,7 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
     from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
     from lumenpose.sensors.lighthouse import LighthouseSystem
     from lumenpose.sensors.records import LighthouseSweep
-    from lumenpose.transport.bitcraze import station_corrections
+    from lumenpose.transport.dataset import station_corrections
 
     a = BaseStation(np.array([-2.0, -1.5, 2.6]), so3_exp(np.array([0.0, 0.5, 0.6])))
     b = BaseStation(np.array([2.0, -1.8, 2.6]), so3_exp(np.array([0.0, 0.5, 2.4])))
@@ -665,9 +667,10 @@ def test_the_lever_arm_to_the_markers_is_fitted_with_its_sigma(tmp_path):
     """Mocap markers 10, -20, 30 mm off the deck (body frame): the EKF's lever-arm fit
     finds them within 2 mm (and within 3 of its sigmas), each sigma under 2 mm, and its
     errors after the fit are under half the rigid fit's (10.8 mm: the markers swing)."""
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import FIRMWARE_IMU, evaluate, write_simulated_flight
+    from lumenpose.transport.dataset import evaluate
 
     cfg = preset("flight", "lighthouse", 8.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
                  imu_errors=FIRMWARE_IMU)  # fmt: skip
@@ -685,8 +688,8 @@ def test_log_records_group_a_burst_by_station_and_drop_stale_repeats():
     """A crossing-beam run logs both stations' angles in one interleaved burst whenever
     either is processed, the other's again as it was: each station's rotation is one
     record per sweep, and a rotation repeating its station's previous one is dropped."""
+    from lumenpose.sensors.bitcraze import log_records
     from lumenpose.sensors.usdlog import UsdLog
-    from lumenpose.transport.bitcraze import log_records
 
     ff = np.zeros(3, [("t_us", "<u8")] + [(f"{q}.{ax}", "<f4") for q in ("gyro", "acc")
                                             for ax in "xyz"])  # fmt: skip
@@ -717,15 +720,11 @@ def test_the_calibrated_batch_reports_each_sweeps_correction_with_its_sigma(tmp_
     """``batch_calibrated`` on a simulated log whose stations and sweeps are as configured:
     each station's and each sweep's phase and tilt correction is reported with its sigma,
     and each is zero within three of them; the command offers every estimator there is."""
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, write_simulated_flight
     from lumenpose.sensors.imu import INSTANTANEOUS
     from lumenpose.sensors.scenario import preset, simulate
-    from lumenpose.transport.bitcraze import (
-        ESTIMATORS,
-        FIRMWARE_IMU,
-        evaluate,
-        write_simulated_flight,
-    )
     from lumenpose.transport.cli import build_parser
+    from lumenpose.transport.dataset import ESTIMATORS, evaluate
 
     cfg = preset("walk", "lighthouse", 4.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
                  imu_errors=FIRMWARE_IMU)  # fmt: skip
