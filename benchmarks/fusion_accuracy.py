@@ -11,6 +11,10 @@ Table 2 - faults on the CCD flight: one unit dead, 30 % dropped, 5 % outliers, a
 gap (also on the walk), 20 % of detections up to 50 ms late.
 Table 3 - Monte-Carlo NEES (``--mc`` seeds, 10 s each) of the EKF and the batch, with the
 95 % band of the average over runs.
+Table 4 - agents with several sensors: a CCD unit or a Lighthouse deck with a UWB tag (the
+Loco layout: 8 anchors, 100 Hz, 0.1 m, 5 % NLOS), the optical sensor out of view 2 s in
+every 6; each estimate scored at the ranges' times (100 Hz: through the outages too), the
+fused agent's CRB at the same times.
 Results: benchmarks/results/fusion_accuracy.json. Errors are taken after t = 4 s (the
 scenarios ramp up from rest over 3 s; the start-up uses the first 0.2 s).
 """
@@ -30,6 +34,7 @@ except ModuleNotFoundError:  # run as a script
 
 from lumenpose.fusion.baselines import dead_reckoning, sequential_snapshot
 from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.continuous import poses_at
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import (
     ate,
@@ -42,7 +47,9 @@ from lumenpose.fusion.evaluation import (
 from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.startup import InitialState
 from lumenpose.sensors import faults
+from lumenpose.sensors.records import CcdDetection, LighthouseSweep
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
+from lumenpose.sensors.uwb import UwbRange, UwbSystem
 
 T_MIN = 4.0
 
@@ -164,6 +171,56 @@ def run_faults(duration: float, seed: int = 2) -> list[dict]:
     return out
 
 
+def _grid_errors(t_grid, t_est, p_est, truth_at) -> np.ndarray:
+    """Position errors (m) at ``t_grid`` of an estimate given at ``t_est`` (the newest
+    estimate at or before each time: what a live output holds)."""
+    k = np.clip(np.searchsorted(t_est, t_grid, side="right") - 1, 0, len(t_est) - 1)
+    return np.linalg.norm(p_est[k] - np.array([truth_at(t)[1] for t in t_grid]), axis=1)
+
+
+def run_multi(duration: float, seed: int = 1) -> list[dict]:
+    """Table 4 (module docstring)."""
+    out = []
+    for sensor, rtype, center in (("ccd", CcdDetection, (2.5, 2.5, 0.0)),
+                                  ("lighthouse", LighthouseSweep, (0.0, 0.0, 0.0))):  # fmt: skip
+        uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=(0.03, -0.02, 0.05))}
+        sc = simulate(preset("walk", sensor, duration, sensors=uwb), seed)
+        cfg = FusionConfig.from_scenario(sc)
+        both = faults.outages(sc.records, rtype, 6.0, 2.0, 5.0)
+        grid = np.array([r.t_s for r in both if type(r) is UwbRange and r.t_s >= T_MIN])
+        crb = cramer_rao(cfg, both, EkfEstimator(cfg).run(both).t_s, sc.truth_at, np.eye(15))
+        on_grid = np.isin(np.round(crb.times, 9), np.round(grid, 9))
+        C = crb.pose_covariances()[on_grid]
+        crb_mm = 1e3 * float(np.sqrt(np.mean(np.trace(C[:, 3:, 3:], axis1=1, axis2=2))))
+        cases = {
+            f"{sensor} alone": [r for r in both if type(r) is not UwbRange],
+            f"{sensor} + uwb": both,
+            "uwb alone": [r for r in both if type(r) is not rtype],
+        }
+        for label, recs in cases.items():
+            row = {"agent": f"walk-{sensor}+uwb", "case": label, "crb_fused_mm": crb_mm}
+            ekf = EkfEstimator(cfg, record_imu_rate=True)
+            t0 = time.perf_counter()
+            ekf.run(recs)
+            el = time.perf_counter() - t0
+            if not ekf.initialized:  # the ranges fix no heading: another sensor must start it
+                row.update(ekf_rmse_mm=np.nan, note="no start: a range fixes no attitude")
+                out.append(row)
+                continue
+            t_e = np.array([t for t, _ in ekf.imu_rate])
+            p_e = np.array([n.pose().translation() for _, n in ekf.imu_rate])
+            e = _grid_errors(grid, t_e, p_e, sc.truth_at)
+            batch = BatchEstimator(cfg)
+            cont = poses_at(batch.run(recs), recs, cfg, grid)
+            eb = _grid_errors(grid, np.asarray(cont.t_s), cont.positions, sc.truth_at)
+            row.update(ekf_rmse_mm=1e3 * float(np.sqrt(np.mean(e**2))), ekf_max_mm=1e3 * e.max(),
+                       batch_rmse_mm=1e3 * float(np.sqrt(np.mean(eb**2))),
+                       batch_max_mm=1e3 * eb.max(), ekf_resets=ekf.counters.resets,
+                       ekf_realtime=duration / el, note="")  # fmt: skip
+            out.append(row)
+    return out
+
+
 def run_nees(n_runs: int, duration: float = 10.0) -> list[dict]:
     out = []
     lo, hi = nees_band(n_runs)
@@ -279,6 +336,18 @@ def main(argv=None) -> int:
             ],
         )
     )
+    multi = run_multi(args.fault_duration)
+    print(f"\nSeveral sensors ({args.fault_duration:g} s walk; the optical sensor out of view "
+          "2 s in every 6; scored at 100 Hz through the outages)")  # fmt: skip
+    print(
+        fmt_table(
+            ["agent", "case", "EKF mm", "EKF max mm", "batch mm", "batch max mm",
+             "fused CRB mm", "note"],
+            [[m["agent"], m["case"], m["ekf_rmse_mm"], m.get("ekf_max_mm", np.nan),
+              m.get("batch_rmse_mm", np.nan), m.get("batch_max_mm", np.nan), m["crb_fused_mm"],
+              m["note"]] for m in multi],
+        )
+    )  # fmt: skip
     nees = run_nees(args.mc)
     print(f"\nMonte-Carlo NEES ({args.mc} runs x 10 s; 6-dof pose; 95 % band of the mean)")
     print(
@@ -304,6 +373,7 @@ def main(argv=None) -> int:
             "t_min_s": T_MIN,
             "scenarios": scen,
             "faults": fl,
+            "multi_sensor": multi,
             "nees": nees,
             "wall_s": time.perf_counter() - t_start,
         },

@@ -64,7 +64,16 @@ def fusion_accuracy(d: dict) -> str:
         )
     head = ["scenario", "snapshot", "EKF", "fixed-lag", "batch", "smoothing CRB",
             "filtering bound", "EKF NEES"]  # fmt: skip
-    return f"## fusion_accuracy ({d['written']})\n\nPosition RMSE (mm).\n\n" + _table(head, rows)
+    out = f"## fusion_accuracy ({d['written']})\n\nPosition RMSE (mm).\n\n" + _table(head, rows)
+    multi = d.get("multi_sensor")
+    if multi:
+        rows = [[m["agent"], m["case"], m["ekf_rmse_mm"], m.get("ekf_max_mm"),
+                 m.get("batch_rmse_mm"), m.get("batch_max_mm"), m["crb_fused_mm"],
+                 m["note"] or "-"] for m in multi]  # fmt: skip
+        head = ["agent", "case", "EKF", "EKF max", "batch", "batch max", "fused CRB", "note"]
+        out += ("\n\nSeveral sensors: the optical sensor out of view 2 s in every 6, scored at "
+                "the ranges' times (mm).\n\n" + _table(head, rows))  # fmt: skip
+    return out
 
 
 def robustness(d: dict) -> str:

@@ -46,7 +46,7 @@ def chain_marginals(
     ``seg``: states per segment of the anchor term's checkpoints (0: ``sqrt(n_states)``;
     the result does not depend on it)."""
     lin = graph.linearize(values)
-    col_to, n_anchor_dims = _columns(lin.keys(), n_states)
+    col_to, n_anchor_dims = _columns(lin.keys(), n_states, values)
     S = lin.sparseJacobian_()  # [row, col, value], 1-based; the last column is b
     keep = S[1] <= col_to.size
     rows = S[0, keep].astype(np.int64) - 1
@@ -59,8 +59,9 @@ def chain_marginals(
     return _sweeps(D, Bk, C.indptr, C.indices, C.data, Aa, seg)
 
 
-def _columns(keys, n_states: int) -> tuple[np.ndarray, int]:
-    """The new column (state-major, anchors last) of each of GTSAM's (sorted keys)."""
+def _columns(keys, n_states: int, values) -> tuple[np.ndarray, int]:
+    """The new column (state-major, anchors last) of each of GTSAM's (sorted keys); an
+    anchor is any ``Point3`` variable (an LED anchor ``l``, a UWB anchor ``u``, ...)."""
     new: list[np.ndarray] = []
     anchors = 0
     base = n_states * _NS
@@ -72,12 +73,20 @@ def _columns(keys, n_states: int) -> tuple[np.ndarray, int]:
                 raise NotAChainError(f"state {k} beyond the {n_states} states")
             off, d = _STATE[c]
             new.append(k * _NS + off + np.arange(d))
-        elif c == ord("l"):
+        elif _is_point3(values, key):
             new.append(base + 3 * anchors + np.arange(3))
             anchors += 1
         else:
             raise NotAChainError(f"unexpected key {gtsam.DefaultKeyFormatter(key)}")
     return np.concatenate(new), 3 * anchors
+
+
+def _is_point3(values, key: int) -> bool:
+    try:
+        values.atPoint3(key)
+    except RuntimeError:
+        return False
+    return True
 
 
 def _blocks(i, j, v, n: int, na: int):

@@ -66,6 +66,17 @@ def outliers(
     return out, bad
 
 
+def outages(records, record_type: type, every_s: float, length_s: float, first_s: float):
+    """No records of ``record_type`` in ``[first_s + k every_s, first_s + k every_s +
+    length_s)`` for k = 0, 1, ...: a sensor that loses its view for ``length_s`` seconds
+    at a time (the agent under a shelf, a hand over the deck)."""
+
+    def out(t: float) -> bool:
+        return t >= first_s and (t - first_s) % every_s < length_s
+
+    return [r for r in records if not (type(r) is record_type and out(r.t_s))]
+
+
 def imu_gap(records, t_start_s: float, duration_s: float):
     """No IMU samples in ``[t_start_s, t_start_s + duration_s)``."""
     return [

@@ -62,7 +62,10 @@ class UwbRangeModel(MeasurementModel):
         self.robust_k = config.robust_k
         self.R_bs, self.t_bs = np.eye(3), self.system.body_t_tag_m
         self.body_P_sensor = gtsam.Pose3(gtsam.Rot3(), self.t_bs)
-        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.anchor_sigma_floor_m)
+        # a known anchor pinned a thousand times tighter than a range: tighter (the LED
+        # anchors' 1 um floor) leaves the graphs' Hessian needlessly ill-conditioned
+        pin = max(config.anchor_sigma_floor_m, 1e-3 * self.system.sigma_m)
+        self.anchor_noise = gtsam.noiseModel.Isotropic.Sigma(3, pin)
 
     @classmethod
     def of(cls, config) -> UwbRangeModel | None:
