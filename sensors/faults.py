@@ -71,10 +71,11 @@ def outages(records, record_type: type, every_s: float, length_s: float, first_s
     length_s)`` for k = 0, 1, ...: a sensor that loses its view for ``length_s`` seconds
     at a time (the agent under a shelf, a hand over the deck)."""
 
-    def out(t: float) -> bool:
-        return t >= first_s and (t - first_s) % every_s < length_s
+    def out(r) -> bool:
+        t = float(r.t_s)
+        return isinstance(r, record_type) and t >= first_s and (t - first_s) % every_s < length_s
 
-    return [r for r in records if not (type(r) is record_type and out(r.t_s))]
+    return [r for r in records if not out(r)]
 
 
 def imu_gap(records, t_start_s: float, duration_s: float):
