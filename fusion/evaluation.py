@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-from lumenpose.sensors.frames import so3_log, transform_to
+from lumenpose.sensors.frames import so3_log
 from lumenpose.sensors.records import Record, time_order
 
 from .config import FusionConfig
@@ -164,42 +164,25 @@ def filtering_bound(scenario_config, seed: int, config: FusionConfig) -> Estimat
     Cramer-Rao bound (Gaussian case; Tichavsky, Muravchik & Nehorai 1998) of any estimator
     that uses only past records. :func:`cramer_rao` (the batch graph) is the smoothing
     bound, which a filter cannot reach: the EKF's RMSE is judged against this one."""
+    from lumenpose.sensors import registry
     from lumenpose.sensors.imu import ImuSpec
-    from lumenpose.sensors.records import (
-        CcdDetection,
-        ImuSample,
-        LighthouseSweep,
-        PsdObservation,
-    )
-    from lumenpose.sensors.scenario import sensor_pose, simulate
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import simulate
 
     from .ekf import EkfEstimator
     from .imu import bias_prior_sigmas
     from .startup import initial_state_from_truth
 
     sc = simulate(replace(scenario_config, imu=ImuSpec.ideal()), seed)
-    lay = sc.layout
     exact: list[Record] = []
-    for r in sc.records:
+    for r in sc.records:  # each reading as its kind predicts it at the true pose
         if isinstance(r, ImuSample):
             exact.append(r)
             continue
-        R, p = sensor_pose(scenario_config, r.t_s)
-        if isinstance(r, CcdDetection):
-            assert sc.ccd_sensor is not None  # the scenario made CCD detections
-            s, _ = sc.ccd_sensor.project(transform_to(R, p, lay.position(r.anchor_id)[None]))
-            exact.append(
-                CcdDetection(r.t_s, r.anchor_id, np.where(r.valid, s[0], np.nan), r.sigma_m)
-            )
-        elif isinstance(r, PsdObservation):
-            E = np.array([lay.position(int(i)) for i in r.emitter_ids])
-            assert sc.psd_camera is not None  # the scenario made PSD observations
-            m = sc.psd_camera.project(transform_to(R, p, E))
-            exact.append(PsdObservation(r.t_s, r.emitter_ids, m, r.covariances_m2))
-        elif isinstance(r, LighthouseSweep):
-            assert sc.lighthouse is not None  # the scenario made sweeps
-            a = sc.lighthouse.angles(r.base_station, R, p, r.sensors, r.sweeps)
-            exact.append(replace(r, angles_rad=a))
+        kind = registry.of_record(r)
+        if kind is None or kind.exact is None:
+            raise TypeError(f"{type(r).__name__}: its kind has no noise-free reading")
+        exact.append(kind.exact(r, sc, *scenario_config.trajectory.pose(r.t_s)))
     t0 = next(r.t_s for r in exact if not isinstance(r, ImuSample))
     st = scenario_config.trajectory.state(t0)
     c = config

@@ -369,7 +369,18 @@ def _decode(body: memoryview) -> CcdDetection:
     return CcdDetection(ts, aid, r, sigma)
 
 
+def _exact(d: CcdDetection, scenario, R, p) -> CcdDetection:
+    """The detection's valid units' readings, noise-free, at body pose ``(R, p)``."""
+    from dataclasses import replace
+
+    c = scenario.config
+    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    x = R_s.T @ (scenario.layout.position(d.anchor_id) - p_s)
+    s, _ = scenario.ccd_sensor.project(x[None])
+    return replace(d, readings_m=np.where(d.valid, s[0], np.nan))
+
+
 register(SensorKind(
-    "ccd", CcdDetection, 2, _encode, _decode,
+    "ccd", CcdDetection, 2, _encode, _decode, exact=_exact,
     summary="linear-CCD position-orientation sensor: one anchor's readings on each unit",
 ))  # fmt: skip

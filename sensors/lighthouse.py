@@ -300,7 +300,17 @@ def _decode(body: memoryview) -> LighthouseSweep:
     return LighthouseSweep(ts, bs, a["sensor"], a["sweep"], a["angle"], sigma)
 
 
+def _exact(s: LighthouseSweep, scenario, R, p) -> LighthouseSweep:
+    """The sweep's angles, noise-free, at body pose ``(R, p)``."""
+    from dataclasses import replace
+
+    c = scenario.config
+    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    a = scenario.lighthouse.angles(s.base_station, R_s, p_s, s.sensors, s.sweeps)
+    return replace(s, angles_rad=a)
+
+
 register(SensorKind(
-    "lighthouse", LighthouseSweep, 11, _encode, _decode, wire_name="sweep",
+    "lighthouse", LighthouseSweep, 11, _encode, _decode, wire_name="sweep", exact=_exact,
     summary="Lighthouse deck: one base station's rotation, its planes' angles at the diodes",
 ))  # fmt: skip

@@ -235,7 +235,17 @@ def _decode(body: memoryview) -> PsdObservation:
     return PsdObservation(ts, a["id"].astype(np.int64), m.reshape(-1, 2), c.reshape(-1, 2, 2))
 
 
+def _exact(o: PsdObservation, scenario, R, p) -> PsdObservation:
+    """The window's impact points, noise-free, at body pose ``(R, p)``."""
+    from dataclasses import replace
+
+    c = scenario.config
+    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    E = np.array([scenario.layout.position(int(i)) for i in o.emitter_ids])
+    return replace(o, impacts_m=scenario.psd_camera.project((E - p_s) @ R_s))
+
+
 register(SensorKind(
-    "psd", PsdObservation, 3, _encode, _decode,
+    "psd", PsdObservation, 3, _encode, _decode, exact=_exact,
     summary="PSD angle-of-arrival receiver: the emitters of one FDMA window, impact points",
 ))  # fmt: skip

@@ -61,6 +61,9 @@ class SensorKind:
       a :class:`lumenpose.sensors.trajectory.Trajectory` (None: no simulator);
       ``default_spec(center_m) -> spec``: an installation about a room's centre (m) for
       a simulated agent (``lumenpose simulate --with-sensor NAME``);
+    - ``exact(record, scenario, R, p) -> record``: the record with its values as the
+      scenario's sensor would read them, noise-free, at body pose ``(R, p)`` (the
+      evaluation's filtering bound: :func:`lumenpose.fusion.evaluation.filtering_bound`);
     - ``summary``: one line for ``lumenpose info`` and the docs.
     """
 
@@ -74,6 +77,7 @@ class SensorKind:
     spec_doc: Callable[[Any], dict] | None = None
     simulate: Callable[..., list] | None = None
     default_spec: Callable[[Any], Any] | None = None
+    exact: Callable[..., Any] | None = None
     summary: str = ""
 
     def __post_init__(self) -> None:

@@ -153,6 +153,15 @@ def system_from_doc(d) -> UwbSystem:
     return UwbSystem(layout, **kw)
 
 
+def _exact(r: UwbRange, scenario, R, p) -> UwbRange:
+    """The exchange's range, line of sight and noise-free (bias included), at body pose
+    ``(R, p)``."""
+    from dataclasses import replace
+
+    system = scenario.config.sensors["uwb"]
+    return replace(r, range_m=system.true_range(r.anchor_id, R, p) + system.bias_m)
+
+
 # -- the kind: its record on the wire ------------------------------------------------------
 _WIRE = struct.Struct("<dIdd")  # t f8 | anchor u4 | range_m f8 | sigma_m f8       28 bytes
 
@@ -171,5 +180,6 @@ register(SensorKind(
     "uwb", UwbRange, 12, _encode, _decode,
     spec_from_doc=system_from_doc, spec_doc=system_doc, simulate=simulate_ranges,
     default_spec=lambda c: UwbSystem.loco(center_m=(float(c[0]), float(c[1]), 0.0)),
+    exact=_exact,
     summary="UWB two-way ranging (Loco TWR): the tag's range to one anchor",
 ))  # fmt: skip

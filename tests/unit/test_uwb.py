@@ -124,3 +124,27 @@ def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     assert 0.02 < rejected / ekf.counters.optical["uwb"] < 0.06  # ~ the NLOS share
     assert a_ekf.pos_rmse_m < 1.2 * out[False][1].pos_rmse_m
     assert a_batch.pos_rmse_m < 1.2 * out[False][2].pos_rmse_m
+
+
+def test_the_filtering_bound_takes_the_tags_ranges_noise_free_and_is_no_worse_with_them():
+    from lumenpose.fusion.evaluation import filtering_bound
+    from lumenpose.sensors import registry
+
+    uwb = UwbSystem.loco(body_t_tag_m=TAG, bias_m=0.08)
+    sc = simulate(preset("walk", "ccd", 4.0, sensors={"uwb": uwb}), 1)
+    r = next(x for x in sc.records if isinstance(x, UwbRange))
+    st = sc.trajectory.state(r.t_s)
+    exact = registry.get("uwb").exact(r, sc, st.R, st.p_m)
+    assert exact.range_m == pytest.approx(uwb.true_range(r.anchor_id, st.R, st.p_m) + 0.08)
+    plain = preset("walk", "ccd", 4.0)
+    plain_cfg = FusionConfig.from_scenario(simulate(plain, 1))
+    tagged = filtering_bound(sc.config, 1, FusionConfig.from_scenario(sc))
+    alone = filtering_bound(plain, 1, plain_cfg)
+    # at the epochs both have (the CCD's): each position sigma no larger with the ranges
+    t_a, t_t = np.round(alone.times, 9), np.round(tagged.times, 9)
+    common = np.intersect1d(t_a[t_a > 3.0], t_t)
+    assert len(common) > 150  # the last second
+    var = {id(tr): np.trace(tr.pose_covariances()[np.isin(t, common)][:, 3:, 3:], axis1=1, axis2=2)
+           for tr, t in ((alone, t_a), (tagged, t_t))}  # fmt: skip
+    assert np.all(var[id(tagged)] <= var[id(alone)] * (1 + 1e-6))
+    assert np.mean(var[id(tagged)]) < np.mean(var[id(alone)])
