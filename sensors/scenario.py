@@ -297,6 +297,8 @@ CCD_CENTER_M = (2.5, 2.5, 1.0)  # seed 000's room, 2 m below the anchors
 PSD_CENTER_M = (3.73, 4.87, 2.274 - 2.0)  # under seed 001's emitters, 2 m below
 LIGHTHOUSE_CENTER_M = (0.0, 0.0, 1.0)  # a two-station room, the stations 1.6 m above
 _CENTERS = {"ccd": CCD_CENTER_M, "psd": PSD_CENTER_M, "lighthouse": LIGHTHOUSE_CENTER_M}
+#: the sensors a scenario can carry as its main one (others: ScenarioConfig.sensors)
+MAIN_SENSORS = tuple(_CENTERS)
 
 
 def preset(name: str, sensor: str = "ccd", duration_s: float = 60.0, **overrides) -> ScenarioConfig:

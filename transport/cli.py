@@ -24,6 +24,7 @@ import zenoh
 
 from lumenpose.sensors import registry
 from lumenpose.sensors.errors import LumenposeError
+from lumenpose.sensors.scenario import MAIN_SENSORS
 
 from .. import __version__
 from .session import RENDEZVOUS, add_session_args, session_from_args, stop_event, zenoh_message
@@ -178,7 +179,7 @@ def _global_flags(argv: list[str]) -> tuple[list[str], str | None, bool]:
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", type=_agent_name, default="agent1")
-    p.add_argument("--sensor", choices=("ccd", "psd", "lighthouse"), default="ccd")
+    p.add_argument("--sensor", choices=MAIN_SENSORS, default="ccd")
     p.add_argument("--scenario", choices=("hover", "walk", "flight"), default="flight")
     p.add_argument("--psd-mode", choices=("fdma", "sequential"), default="fdma")
     p.add_argument(

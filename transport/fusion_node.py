@@ -37,7 +37,7 @@ from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE
 from lumenpose.sensors.records import ImuSample
-from lumenpose.sensors.scenario import preset, simulate
+from lumenpose.sensors.scenario import MAIN_SENSORS, preset, simulate
 
 from . import codec
 from .anchors import config_from_doc, load_map, map_hash
@@ -824,7 +824,7 @@ def warm_up_estimators() -> float:
     loaded (or, on a fresh install, compiled: seconds) before the first record arrives
     instead of stalling it. Returns the seconds it took."""
     t0 = time.perf_counter()
-    for sensor in ("ccd", "psd", "lighthouse"):
+    for sensor in MAIN_SENSORS:
         semantics = INSTANTANEOUS if sensor == "lighthouse" else INTERVAL_AVERAGE
         sc = simulate(preset("hover", sensor, 0.5, imu_semantics=semantics), 0)
         ekf = EkfEstimator(FusionConfig.from_scenario(sc))
