@@ -408,26 +408,25 @@ def build_parser() -> argparse.ArgumentParser:
         "(about a minute on 2 cores).",
     )
 
-    p = sub.add_parser("mavlink", help="an agent's pose to PX4/ArduPilot as MAVLink ODOMETRY")
-    add_session_args(p)
-    p.add_argument("--agent", type=_agent_name, required=True)
-    p.add_argument("--url", default="udpout:127.0.0.1:14540",
-                   help="pymavlink URL: udpout:HOST:PORT, /dev/ttyACM0,921600, ...")  # fmt: skip
-    p.add_argument("--rate", type=_positive, default=30.0, help="Hz (the newest pose each time)")
-    p.add_argument("--system-id", type=int, default=1)
-    p.add_argument("--component-id", type=int, default=197,
-                   help="197: MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY")  # fmt: skip
-    p.add_argument("--max-s", type=_nonneg, default=0.0)
-
-    p = sub.add_parser("crazyflie", help="an agent's pose to a Crazyflie as its external pose")
-    add_session_args(p)
-    p.add_argument("--agent", type=_agent_name, required=True)
-    p.add_argument("--uri", default="radio://0/80/2M/E7E7E7E7E7",
-                   help="cflib link URI: radio://..., usb://0, udp://HOST:PORT")  # fmt: skip
-    p.add_argument("--rate", type=_positive, default=30.0, help="Hz (the newest pose each time)")
-    p.add_argument("--max-age-ms", type=_nonneg, default=100.0,
-                   help="a pose older than this when its turn comes is not sent")  # fmt: skip
-    p.add_argument("--max-s", type=_nonneg, default=0.0)
+    for cmd, what, link, default, link_help in (
+        ("mavlink", "PX4/ArduPilot as MAVLink ODOMETRY", "--url", "udpout:127.0.0.1:14540",
+         "pymavlink URL: udpout:HOST:PORT, /dev/ttyACM0,921600, ..."),
+        ("crazyflie", "a Crazyflie as its external pose", "--uri", "radio://0/80/2M/E7E7E7E7E7",
+         "cflib link URI: radio://..., usb://0, udp://HOST:PORT"),
+    ):  # fmt: skip
+        p = sub.add_parser(cmd, help=f"an agent's pose to {what} (transport/vehicle.py)")
+        add_session_args(p)
+        p.add_argument("--agent", type=_agent_name, required=True)
+        p.add_argument(link, default=default, help=link_help)
+        p.add_argument("--rate", type=_positive, default=30.0, help="Hz (the newest pose)")
+        p.add_argument("--max-s", type=_nonneg, default=0.0)
+        if cmd == "mavlink":
+            p.add_argument("--system-id", type=int, default=1)
+            p.add_argument("--component-id", type=int, default=197,
+                           help="197: MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY")  # fmt: skip
+        else:
+            p.add_argument("--max-age-ms", type=_nonneg, default=100.0,
+                           help="a pose older than this at its turn is not sent")  # fmt: skip
 
     p = sub.add_parser("relay", help="benchmark baseline: republish <agent>/imu as <agent>/pose")
     add_session_args(p)
