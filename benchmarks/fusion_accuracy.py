@@ -178,46 +178,51 @@ def _grid_errors(t_grid, t_est, p_est, truth_at) -> np.ndarray:
     return np.linalg.norm(p_est[k] - np.array([truth_at(t)[1] for t in t_grid]), axis=1)
 
 
-def run_multi(duration: float, seed: int = 1) -> list[dict]:
+def run_multi(duration: float, seed: int = 1, sensors=("ccd", "lighthouse")) -> list[dict]:
     """Table 4 (module docstring)."""
     out = []
-    for sensor, rtype, center in (("ccd", CcdDetection, (2.5, 2.5, 0.0)),
-                                  ("lighthouse", LighthouseSweep, (0.0, 0.0, 0.0))):  # fmt: skip
+    rooms = {
+        "ccd": (CcdDetection, (2.5, 2.5, 0.0)),
+        "lighthouse": (LighthouseSweep, (0.0, 0.0, 0.0)),
+    }
+    for sensor in sensors:
+        rtype, center = rooms[sensor]
         uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=(0.03, -0.02, 0.05))}
         sc = simulate(preset("walk", sensor, duration, sensors=uwb), seed)
         cfg = FusionConfig.from_scenario(sc)
         both = faults.outages(sc.records, rtype, 6.0, 2.0, 5.0)
         grid = np.array([r.t_s for r in both if type(r) is UwbRange and r.t_s >= T_MIN])
-        crb = cramer_rao(cfg, both, EkfEstimator(cfg).run(both).t_s, sc.truth_at, np.eye(15))
-        on_grid = np.isin(np.round(crb.times, 9), np.round(grid, 9))
-        C = crb.pose_covariances()[on_grid]
-        crb_mm = 1e3 * float(np.sqrt(np.mean(np.trace(C[:, 3:, 3:], axis1=1, axis2=2))))
         cases = {
+            f"{sensor} + uwb": both,  # first: its epochs are the fused CRB's
             f"{sensor} alone": [r for r in both if type(r) is not UwbRange],
-            f"{sensor} + uwb": both,
             "uwb alone": [r for r in both if type(r) is not rtype],
         }
+        rows, crb_mm = [], np.nan
         for label, recs in cases.items():
-            row = {"agent": f"walk-{sensor}+uwb", "case": label, "crb_fused_mm": crb_mm}
+            row = {"agent": f"walk-{sensor}+uwb", "case": label}
             ekf = EkfEstimator(cfg, record_imu_rate=True)
             t0 = time.perf_counter()
             ekf.run(recs)
             el = time.perf_counter() - t0
             if not ekf.initialized:  # the ranges fix no heading: another sensor must start it
                 row.update(ekf_rmse_mm=np.nan, note="no start: a range fixes no attitude")
-                out.append(row)
+                rows.append(row)
                 continue
+            if label == f"{sensor} + uwb":  # the fused agent's CRB at the grid's times
+                crb = cramer_rao(cfg, recs, ekf.trajectory().t_s, sc.truth_at, np.eye(15))
+                C = crb.pose_covariances()[np.isin(np.round(crb.times, 9), np.round(grid, 9))]
+                crb_mm = 1e3 * float(np.sqrt(np.mean(np.trace(C[:, 3:, 3:], axis1=1, axis2=2))))
             t_e = np.array([t for t, _ in ekf.imu_rate])
             p_e = np.array([n.pose().translation() for _, n in ekf.imu_rate])
             e = _grid_errors(grid, t_e, p_e, sc.truth_at)
-            batch = BatchEstimator(cfg)
-            cont = poses_at(batch.run(recs), recs, cfg, grid)
+            cont = poses_at(BatchEstimator(cfg).run(recs), recs, cfg, grid)
             eb = _grid_errors(grid, np.asarray(cont.t_s), cont.positions, sc.truth_at)
             row.update(ekf_rmse_mm=1e3 * float(np.sqrt(np.mean(e**2))), ekf_max_mm=1e3 * e.max(),
                        batch_rmse_mm=1e3 * float(np.sqrt(np.mean(eb**2))),
                        batch_max_mm=1e3 * eb.max(), ekf_resets=ekf.counters.resets,
                        ekf_realtime=duration / el, note="")  # fmt: skip
-            out.append(row)
+            rows.append(row)
+        out += [{**r, "crb_fused_mm": crb_mm} for r in (rows[1], rows[0], rows[2])]
     return out
 
 

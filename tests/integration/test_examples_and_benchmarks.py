@@ -69,19 +69,21 @@ def test_fusion_accuracy_benchmark_small(script):
     assert 2.0 < rows["ekf"]["nees"] < 12.0
 
 
-def test_fusion_accuracy_several_sensors_the_tag_carries_the_outages(script):
+@pytest.mark.parametrize(
+    "sensor", ["ccd", pytest.param("lighthouse", marks=pytest.mark.long)]
+)  # fmt: skip
+def test_fusion_accuracy_several_sensors_the_tag_carries_the_outages(script, sensor):
     """Table 4 small: with the optical sensor out of view 2 s in every 6, the UWB tag
     bounds the smoother's worst error (the optical sensor alone drifts through the
     outage), the fused batch stays within twice its CRB, and ranges alone start nothing."""
     mod = script("benchmarks/fusion_accuracy.py")
-    rows = {(r["agent"], r["case"]): r for r in mod.run_multi(9.0)}
-    for s in ("ccd", "lighthouse"):
-        alone, fused = rows[(f"walk-{s}+uwb", f"{s} alone")], rows[(f"walk-{s}+uwb", f"{s} + uwb")]
-        assert fused["batch_max_mm"] < 0.5 * alone["batch_max_mm"], s
-        assert fused["batch_rmse_mm"] < alone["batch_rmse_mm"], s
-        assert fused["ekf_rmse_mm"] < 1.1 * alone["ekf_rmse_mm"], s
-        assert fused["batch_rmse_mm"] < 2.0 * fused["crb_fused_mm"], s
-        assert np.isnan(rows[(f"walk-{s}+uwb", "uwb alone")]["ekf_rmse_mm"])
+    rows = {r["case"]: r for r in mod.run_multi(8.0, sensors=(sensor,))}
+    alone, fused = rows[f"{sensor} alone"], rows[f"{sensor} + uwb"]
+    assert fused["batch_max_mm"] < 0.5 * alone["batch_max_mm"]
+    assert fused["batch_rmse_mm"] < alone["batch_rmse_mm"]
+    assert fused["ekf_rmse_mm"] < 1.1 * alone["ekf_rmse_mm"]
+    assert fused["batch_rmse_mm"] < 2.0 * fused["crb_fused_mm"]
+    assert np.isnan(rows["uwb alone"]["ekf_rmse_mm"])
 
 
 def test_fusion_speed_benchmark_small_builtin_factor_is_exact(script):

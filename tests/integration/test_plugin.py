@@ -42,11 +42,11 @@ def test_a_plugin_sensor_flows_from_publisher_through_node_to_log_and_smooth(
         net.wait_ready(s, {"fuse": 1, "record": 1})
         pub = net.spawn(
             "simulate", "--agent", "a1", "--sensor", "ccd", "--scenario", "walk",
-            "--duration", "5", "--startup-s", "2.0", "--imu-batch", "10",
+            "--duration", "4", "--startup-s", "2.0", "--imu-batch", "10",
             "--with-sensor", "altimeter", *net.flags(),
         )  # fmt: skip
         assert wait_done(pub, DEADLINE_S) == 0
-        wait_until(lambda: statuses and statuses[-1].get("altimeter", 0) >= 240,
+        wait_until(lambda: statuses and statuses[-1].get("altimeter", 0) >= 190,
                    "the node fused the altimeter's readings")  # fmt: skip
         fuse.send_signal(signal.SIGTERM)
         wait_done(fuse, 10)
@@ -54,15 +54,15 @@ def test_a_plugin_sensor_flows_from_publisher_through_node_to_log_and_smooth(
     assert wait_done(rec, 10) == 0
     last = statuses[-1]
     assert last["refused_payloads"] == 0 and last["refused_records"] == 0
-    assert 240 <= last["altimeter"] <= 250  # 5 s at 50 Hz: all but the start-up window
+    assert 190 <= last["altimeter"] <= 200  # 4 s at 50 Hz: all but the start-up window
     assert last["initialized"] and last["ccd"] > 0
     keys = [k for k, _, _ in read_log(log)]
-    assert keys.count(f"{net.prefix}/a1/altimeter") == 250  # the recorder lost none
+    assert keys.count(f"{net.prefix}/a1/altimeter") == 200  # the recorder lost none
     out = subprocess.run(
         [sys.executable, "-m", "lumenpose.transport.cli", "smooth", str(log),
          "--out", str(tmp_path / "out"), "--no-plot"],
         capture_output=True, text=True, timeout=DEADLINE_S, check=True,
     ).stdout  # fmt: skip
     a = json.loads(out)["agents"]["a1"]
-    assert a["readings"]["altimeter"] == 250 and a["left_out"]["refused"] == 0
+    assert a["readings"]["altimeter"] == 200 and a["left_out"]["refused"] == 0
     assert a["batch"]["pos_rmse_mm"] < 3.0
