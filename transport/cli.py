@@ -361,6 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="what a log holds: agents, channels, counts, rates, span")
     p.add_argument("log")
 
+    sub.add_parser(
+        "sensors",
+        help="the sensor kinds this install knows (built-in and plugins): name, wire id, record",
+        description="lumenpose.sensors.registry; plugins load through the lumenpose.sensors "
+        "entry-point group (docs/sensors.md).",
+    )
+
     p = sub.add_parser(
         "recover", help="rewrite a log a killed recorder left, with the index readers need"
     )
@@ -603,6 +610,13 @@ def _run(argv: list[str]) -> int:
         import json
 
         print(json.dumps(rep, indent=1))
+        return 0
+    if args.cmd == "sensors":
+        from lumenpose.fusion.models.registry import model_classes
+
+        fused = {c.kind for c in model_classes()}
+        for kind, line in zip(registry.kinds(), registry.describe(), strict=True):
+            print(line + ("" if kind.name in fused else "  (no estimator model)"))
         return 0
     if args.cmd in ("info", "recover"):
         import json

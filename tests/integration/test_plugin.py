@@ -66,3 +66,11 @@ def test_a_plugin_sensor_flows_from_publisher_through_node_to_log_and_smooth(
     a = json.loads(out)["agents"]["a1"]
     assert a["readings"]["altimeter"] == 200 and a["left_out"]["refused"] == 0
     assert a["batch"]["pos_rmse_mm"] < 3.0
+
+
+def test_the_sensors_command_lists_the_plugin_beside_the_built_in_kinds(plugin_env):
+    out = subprocess.run([sys.executable, "-m", "lumenpose.transport.cli", "sensors"],
+                         capture_output=True, text=True, timeout=60, check=True).stdout  # fmt: skip
+    names = [line.split()[0] for line in out.splitlines()]
+    assert names == ["ccd", "psd", "lighthouse", "uwb", "altimeter"]
+    assert "toy altimeter" in out and "no estimator model" not in out

@@ -106,3 +106,13 @@ def test_a_map_carries_other_kinds_sections_and_names_a_bad_one():
     with pytest.raises(codec.DecodeError, match="sensor 'uwb' has no section in 'sensors'"):
         config_from_doc({**doc, "sensor": "uwb", "sensors": {}})
     assert LinearCcdSensor.paper().n_units == 4  # the map's CCD model: the paper's
+
+
+def test_the_sensors_command_lists_every_kind_with_its_wire_id(capsys):
+    from lumenpose.transport.cli import main
+
+    assert main(["sensors"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines] == list(registry.names())
+    assert lines[3].split()[:4] == ["uwb", "wire", "12", "UwbRange"]
+    assert not any("no estimator model" in line for line in lines)
