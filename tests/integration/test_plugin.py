@@ -27,6 +27,7 @@ def plugin_env(monkeypatch):
     monkeypatch.setenv("PYTHONPATH", str(PLUGINS))
 
 
+@pytest.mark.long  # four processes for ~20 s: make test-long (CI runs it)
 def test_a_plugin_sensor_flows_from_publisher_through_node_to_log_and_smooth(
     net, tmp_path, plugin_env
 ):

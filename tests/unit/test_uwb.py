@@ -90,19 +90,20 @@ def test_bad_systems_and_ranges_are_refused():
 
 def test_outages_drop_one_kind_in_windows_and_nothing_else():
     from lumenpose.sensors import faults
-    from lumenpose.sensors.records import CcdDetection
+    from lumenpose.sensors.records import CcdDetection, ImuSample
 
-    sc = simulate(preset("hover", "ccd", 14.0, sensors={"uwb": UwbSystem.loco()}), 2)
-    cut = faults.outages(sc.records, CcdDetection, 6.0, 2.0, 5.0)
-    gone = [r for r in sc.records if r not in cut]
+    t = np.arange(0.0, 14.0, 0.01)
+    recs = [CcdDetection(x, 1, np.zeros(4)) for x in t] + [UwbRange(x, 1, 2.0) for x in t]
+    recs += [ImuSample(x, np.zeros(3), np.zeros(3)) for x in t]
+    cut = faults.outages(recs, CcdDetection, 6.0, 2.0, 5.0)
+    gone = [r for r in recs if r not in cut]
     assert gone and all(type(r) is CcdDetection for r in gone)
-    t = np.array([r.t_s for r in gone])
-    assert set(np.floor((t - 5.0) / 6.0)) == {0.0, 1.0} and np.all((t - 5.0) % 6.0 < 2.0)
-    kept = np.array([r.t_s for r in cut if type(r) is CcdDetection])
-    assert np.sum((kept > 5.0) & (kept < 7.0)) == 0 and np.sum((kept > 7.0) & (kept < 11.0)) > 100
+    t_gone = np.array([r.t_s for r in gone])
+    assert set(np.floor((t_gone - 5.0) / 6.0)) == {0.0, 1.0}
+    assert np.all((t_gone - 5.0) % 6.0 < 2.0) and len(gone) == 400  # [5, 7) and [11, 13)
 
 
-@pytest.mark.parametrize("sensor", ["ccd", "lighthouse"])
+@pytest.mark.parametrize("sensor", ["ccd", pytest.param("lighthouse", marks=pytest.mark.long)])
 def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     """The optical sensor starts the filter (a range cannot), the tag's ranges join it:
     every range is fused or refused by the gate, the NLOS ones refused (their excess is
@@ -111,7 +112,7 @@ def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=TAG)}
     out = {}
     for extra in ({}, uwb):
-        sc = simulate(preset("walk", sensor, 8.0, sensors=extra), 3)
+        sc = simulate(preset("walk", sensor, 6.0, sensors=extra), 3)
         cfg = FusionConfig.from_scenario(sc)
         ekf = EkfEstimator(cfg)
         tr = ekf.run(sc.records)
