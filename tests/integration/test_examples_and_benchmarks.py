@@ -69,9 +69,8 @@ def test_fusion_accuracy_benchmark_small(script):
     assert 2.0 < rows["ekf"]["nees"] < 12.0
 
 
-@pytest.mark.parametrize(
-    "sensor", ["ccd", pytest.param("lighthouse", marks=pytest.mark.long)]
-)  # fmt: skip
+@pytest.mark.long  # a benchmark's table, 8-10 s each: make test-long (CI runs it)
+@pytest.mark.parametrize("sensor", ["ccd", "lighthouse"])
 def test_fusion_accuracy_several_sensors_the_tag_carries_the_outages(script, sensor):
     """Table 4 small: with the optical sensor out of view 2 s in every 6, the UWB tag
     bounds the smoother's worst error (the optical sensor alone drifts through the
