@@ -21,25 +21,26 @@ from lumenpose.transport.topics import record_kinds
 
 _LAYERS = """
 import importlib, pkgutil, sys
-pkg = importlib.import_module("lumenpose.{layer}")
-for m in pkgutil.walk_packages(pkg.__path__, "lumenpose.{layer}."):
-    importlib.import_module(m.name)
-from lumenpose.sensors import registry
-registry.load()
-print(" ".join(sorted(m for m in sys.modules if m.startswith(("lumenpose.fusion",
-                                                               "lumenpose.transport")))))
+def loaded():
+    return sorted(m for m in sys.modules if m.startswith(("lumenpose.fusion",
+                                                          "lumenpose.transport")))
+for layer in ("sensors", "fusion"):
+    pkg = importlib.import_module(f"lumenpose.{layer}")
+    for m in pkgutil.walk_packages(pkg.__path__, f"lumenpose.{layer}."):
+        importlib.import_module(m.name)
+    if layer == "sensors":
+        from lumenpose.sensors import registry
+        registry.load()
+    print(" ".join(loaded()))
 """
 
 
-def _loaded_by(layer: str) -> set[str]:
-    out = subprocess.run([sys.executable, "-c", _LAYERS.format(layer=layer)],
-                         capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
-    return set(out.stdout.split())
-
-
 def test_sensors_import_neither_fusion_nor_transport_and_fusion_not_transport():
-    assert _loaded_by("sensors") == set()
-    assert not any(m.startswith("lumenpose.transport") for m in _loaded_by("fusion"))
+    out = subprocess.run([sys.executable, "-c", _LAYERS], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split("\n")  # fmt: skip
+    after_sensors, after_fusion = set(out[0].split()), set(out[1].split())
+    assert after_sensors == set()
+    assert after_fusion and not any(m.startswith("lumenpose.transport") for m in after_fusion)
 
 
 def test_every_kind_has_one_name_type_and_wire_id_and_an_estimator_model():

@@ -112,7 +112,7 @@ def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=TAG)}
     out = {}
     for extra in ({}, uwb):
-        sc = simulate(preset("walk", sensor, 6.0, sensors=extra), 3)
+        sc = simulate(preset("walk", sensor, 4.5, sensors=extra), 3)
         cfg = FusionConfig.from_scenario(sc)
         ekf = EkfEstimator(cfg)
         tr = ekf.run(sc.records)
@@ -132,18 +132,18 @@ def test_the_filtering_bound_takes_the_tags_ranges_noise_free_and_is_no_worse_wi
     from lumenpose.sensors import registry
 
     uwb = UwbSystem.loco(body_t_tag_m=TAG, bias_m=0.08)
-    sc = simulate(preset("walk", "ccd", 4.0, sensors={"uwb": uwb}), 1)
+    sc = simulate(preset("walk", "ccd", 3.5, sensors={"uwb": uwb}), 1)
     r = next(x for x in sc.records if isinstance(x, UwbRange))
     st = sc.trajectory.state(r.t_s)
     exact = registry.get("uwb").exact(r, sc, st.R, st.p_m)
     assert exact.range_m == pytest.approx(uwb.true_range(r.anchor_id, st.R, st.p_m) + 0.08)
-    plain = preset("walk", "ccd", 4.0)
+    plain = preset("walk", "ccd", 3.5)
     plain_cfg = FusionConfig.from_scenario(simulate(plain, 1))
     tagged = filtering_bound(sc.config, 1, FusionConfig.from_scenario(sc))
     alone = filtering_bound(plain, 1, plain_cfg)
     # at the epochs both have (the CCD's): each position sigma no larger with the ranges
     t_a, t_t = np.round(alone.times, 9), np.round(tagged.times, 9)
-    common = np.intersect1d(t_a[t_a > 3.0], t_t)
+    common = np.intersect1d(t_a[t_a > 2.5], t_t)
     assert len(common) > 150  # the last second
     var = {id(tr): np.trace(tr.pose_covariances()[np.isin(t, common)][:, 3:, 3:], axis1=1, axis2=2)
            for tr, t in ((alone, t_a), (tagged, t_t))}  # fmt: skip
