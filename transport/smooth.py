@@ -182,13 +182,7 @@ def smooth_log(
         out, tum, states_tum = _write_batch(batch, traj, out_dir / f"{stem}_{agent}", rate_hz)
         entry = {
             "records": len(a["records"]),
-            "readings": dict(
-                Counter(
-                    registry.of_record(r).name
-                    for r in a["records"]
-                    if registry.of_record(r) is not None
-                )
-            ),  # fmt: skip
+            "readings": dict(Counter(k.name for k in map(registry.of_record, a["records"]) if k)),
             "refused_payloads": a["refused"],
             "states": len(traj),
             # the optical records that are no state, by reason (the epoch rule)
