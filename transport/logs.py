@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from pathlib import Path
 
@@ -145,8 +146,8 @@ def _scan(path, out: list) -> tuple[int, int]:
                 good = src.count
                 out.append(rec)
             good = total
-        except (McapError, EOFError, ValueError, OSError):
-            pass  # truncated: keep what was read
+        except (McapError, EOFError, ValueError, OSError, struct.error):
+            pass  # truncated (a record's fields cut short: struct.error): keep what was read
     return total, total - good
 
 
