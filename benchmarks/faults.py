@@ -33,6 +33,7 @@ except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results  # noqa: I001
     from transport import Bench
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.records import CcdDetection, ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
@@ -82,7 +83,7 @@ class Cell:
     def __init__(self, b: Bench, seconds: float, node_args=(), sensor: str = "ccd"):
         self.b, self.seconds, self.node_args, self.sensor = b, seconds, list(node_args), sensor
         self.sc = simulate(preset("flight", sensor, seconds + 1.0), 1)
-        self.doc = map_doc(self.sc.layout, sensor, self.sc.config.imu, self.sc.config.imu_semantics)
+        self.doc = map_doc(FusionConfig.from_scenario(self.sc))
         self.poses: list[tuple[float, codec.PoseMsg]] = []  # (wall time received, pose)
         self.status: dict = {}
         self.node_status: dict = {}

@@ -47,6 +47,7 @@ from lumenpose.fusion.evaluation import (
 from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 from lumenpose.fusion.startup import InitialState
 from lumenpose.sensors import faults
+from lumenpose.sensors.agent import Mounting, SensorSetup
 from lumenpose.sensors.records import CcdDetection, LighthouseSweep
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 from lumenpose.sensors.uwb import UwbRange, UwbSystem
@@ -187,7 +188,8 @@ def run_multi(duration: float, seed: int = 1, sensors=("ccd", "lighthouse")) -> 
     }
     for sensor in sensors:
         rtype, center = rooms[sensor]
-        uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=(0.03, -0.02, 0.05))}
+        tag = Mounting(t_m=(0.03, -0.02, 0.05))  # the tag 6 cm from the IMU
+        uwb = (SensorSetup("uwb", UwbSystem.loco(center_m=center), tag),)
         sc = simulate(preset("walk", sensor, duration, sensors=uwb), seed)
         cfg = FusionConfig.from_scenario(sc)
         both = faults.outages(sc.records, rtype, 6.0, 2.0, 5.0)

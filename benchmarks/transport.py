@@ -37,6 +37,7 @@ try:
 except ModuleNotFoundError:  # run as a script
     from _common import fmt_table, write_results  # noqa: I001
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
@@ -101,9 +102,7 @@ def run_agents(
     node processes split the agents by name (``--agent s<i>a$*``: zenoh's in-chunk wildcard).
     ``imu_batch``: IMU samples per message (IMUBATCH; the node answers with POSEBATCH)."""
     sc = simulate(preset("flight", "ccd", seconds + 1.0), 1)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     conf = open_session(listen=[b.hub])
     sent: dict[tuple[str, float], float] = {}
     lat, lock = [], threading.Lock()
@@ -244,9 +243,7 @@ def node_ceiling(seconds: float) -> dict:
 
     warm_up_estimators()  # as the node process does before it subscribes (kernels loaded)
     sc = simulate(preset("flight", "ccd", seconds), 1)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, "ceiling", reorder_s=0.0)
         # no arrival times: the whole flight is queued at once, and a node sheds what waited

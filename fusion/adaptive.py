@@ -15,11 +15,12 @@ still be heard), the scale moves by the ratio of the median of ``u`` to the medi
     lambda <- lambda * m,   m = median(u) / (chi2.median(dof) / dof),
 
 whenever ``m`` leaves ``[1 / deadband, deadband]`` (the sample median of a matched window
-wanders by ~10 %: no false moves), clamped to ``[1, lambda_max]``. The median is
+wanders by ~10 %: no false moves), clamped to ``[floor, lambda_max]``. The median is
 robust: up to half the window may be outliers (a 5 % outlier rate moves it by ~6 %, inside
 the deadband), where a mean (Sage-Husa, or a variational-Bayes inverse-Gamma update) would
-take every outlier into the scale. ``lambda`` never goes below 1: a stated sigma is a
-floor, not a guess to be sharpened. When the prediction, not the reading, is the problem
+take every outlier into the scale. ``lambda`` never goes below ``floor`` (1, or the
+sensor's calibrated ``noise_scale``): a stated sigma is a floor, not a guess to be
+sharpened. When the prediction, not the reading, is the problem
 (``H P H^T`` too small), ``lambda`` grows as well and keeps ``S`` honest: the innovation's
 total covariance is what the gate needs.
 """
@@ -36,8 +37,8 @@ class NoiseScale:
 
     MAX_STEP = 4.0  # the most one look may grow the scale by
 
-    __slots__ = ("dof", "window", "every", "deadband", "lambda_max", "value", "_u", "_len",
-                 "_at", "_n")  # fmt: skip
+    __slots__ = ("dof", "window", "every", "deadband", "lambda_max", "floor", "value", "_u",
+                 "_len", "_at", "_n")  # fmt: skip
 
     def __init__(
         self,
@@ -46,10 +47,11 @@ class NoiseScale:
         every: int = 25,
         deadband: float = 1.4,
         lambda_max: float = 1e6,
+        floor: float = 1.0,
     ):
         self.dof, self.window, self.every = dof, window, every
-        self.deadband, self.lambda_max = deadband, lambda_max
-        self.value = 1.0
+        self.deadband, self.lambda_max, self.floor = deadband, lambda_max, floor
+        self.value = floor
         self._u = np.empty(window)  # the last ``window`` u, a ring: the next goes at _at
         self._len = 0
         self._at = 0
@@ -59,6 +61,7 @@ class NoiseScale:
         c = NoiseScale.__new__(NoiseScale)
         c.dof, c.window, c.every = self.dof, self.window, self.every
         c.deadband, c.lambda_max, c.value = self.deadband, self.lambda_max, self.value
+        c.floor = self.floor
         c._u, c._len, c._at, c._n = self._u.copy(), self._len, self._at, self._n
         return c
 
@@ -77,7 +80,7 @@ class NoiseScale:
         if 1.0 / self.deadband <= m <= self.deadband:
             return
         m = min(m, self.MAX_STEP)  # a state error, not the noise, may be behind a burst
-        new = min(max(self.value * m, 1.0), self.lambda_max)
+        new = min(max(self.value * m, self.floor), self.lambda_max)
         step = new / self.value
         if step == 1.0:
             return

@@ -26,7 +26,6 @@ from .startup import InitialState
 def sequential_snapshot(
     config: FusionConfig, records, window_s: float = 0.1, method: str = "rodrigues"
 ) -> EstimatedTrajectory:
-    R_bs, t_bs = config.body_R_sensor, config.body_t_sensor_m
     latest: dict[int, tuple[float, np.ndarray]] = {}
     out = EstimatedTrajectory()
     nan6 = np.full((15, 15), np.nan)
@@ -52,6 +51,8 @@ def sequential_snapshot(
                 continue
         except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError):
             continue
+        m = config.require("ccd" if isinstance(r, CcdDetection) else "psd").mounting
+        R_bs, t_bs = m.R, m.t_m
         Rb = Rs @ R_bs.T
         out.append(r.t_s, Rb, ts - Rb @ t_bs, np.full(3, np.nan), np.full(6, np.nan), nan6)
     return out

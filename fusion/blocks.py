@@ -30,8 +30,9 @@ from .state import StateLayout
 
 
 class TimeOffset:
-    """The optical-IMU time offset ``td`` (1 state, s): a random walk
-    (``time_offset_walk_s_sqrt_s``) from ``N(time_offset_s, time_offset_sigma_s^2)``; a
+    """The estimated sensor's time offset ``td`` (1 state, s; ``config.offset_estimated``): a
+    random walk (``time_offset_walk_s_sqrt_s``) from ``N(its time_offset_s,
+    time_offset_sigma_s^2)``; a
     restart keeps the estimate, with the prior's sigma. (It moves every reading's pose: the
     filter's reading-pose extrapolation, not rows of its own.)"""
 
@@ -40,7 +41,7 @@ class TimeOffset:
     def __init__(self, config, layout: StateLayout):
         self.cols = layout.cols("time_offset")
         self.col = int(self.cols[0])
-        self.value0 = config.time_offset_s
+        self.value0 = config.offset_estimated.time_offset_s  # the stated one
         self.var0 = config.time_offset_sigma_s**2
         self.walk_var = config.time_offset_walk_s_sqrt_s**2
 

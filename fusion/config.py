@@ -1,14 +1,18 @@
-"""One configuration for every estimator: anchor map, optical sensor, IMU spec, tuning.
+"""One configuration for every estimator: the agent (its IMU and its sensors, each with
+its own installation, mounting and clock: :mod:`lumenpose.sensors.agent`), the LED anchor
+layout, and the estimators' tuning.
 
-Defaults live here and nowhere else; ``FusionConfig.describe()`` prints them.
+Defaults live here and nowhere else; ``FusionConfig.describe()`` prints them. The files
+that set them are read in :mod:`lumenpose.transport.anchors` (``docs/configuration.md``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from lumenpose.sensors.agent import SensorSetup, check_setups, setup_of
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.imu import IMU_SEMANTICS, ImuSpec
 from lumenpose.sensors.layouts import Layout
@@ -19,21 +23,17 @@ from lumenpose.sensors.psd import PsdCamera
 
 @dataclass
 class FusionConfig:
-    layout: Layout
+    layout: Layout  # the LED anchors (CCD, PSD); a Lighthouse agent: its stations' origins
     imu: ImuSpec
-    ccd_sensor: LinearCcdSensor | None = None
-    psd_camera: PsdCamera | None = None
-    lighthouse: LighthouseSystem | None = None  # base stations and the deck's photodiodes
-    #: the agent's other sensor kinds, ``{kind name: its spec}`` (a UWB tag's
-    #: ``lumenpose.sensors.uwb.UwbSystem``, a plugin's): each kind's model reads its own
-    sensors: dict = field(default_factory=dict)
+    #: the agent's sensors, one per kind, each with its spec, mounting, time offset and
+    #: noise scale (:class:`lumenpose.sensors.agent.SensorSetup`); each kind's model reads
+    #: its own
+    sensors: tuple[SensorSetup, ...] = ()
     station_sigma_m: float = 0.0  # the batch refines each station's pose about its config
     station_sigma_rad: float = 0.0  # ... with these prior sigmas (0, 0: taken as exact)
     #: > 0: the batch refining the stations also refines, per station and sweep, a phase
     #: and a tilt correction of the light plane, with this prior sigma
     sweep_sigma_rad: float = 0.0
-    body_R_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
-    body_t_sensor_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_sigma_m: float = 0.0  # survey uncertainty of each anchor coordinate (1-sigma)
     anchor_sigma_floor_m: float = 1e-6  # graphs: prior sigma of a perfectly known anchor
     #: the EKF refines each anchor's position (3 states each, prior anchor_sigma_m) instead
@@ -63,9 +63,8 @@ class FusionConfig:
     reset_after_rejects: int = 40  # consecutive gate rejects: evidence of divergence ...
     divergence_s: float = 0.5  # ... once the run has lasted this long
     restart_holdoff_s: float = 2.0  # no divergence declared this soon after a (re)start
-    estimate_time_offset: bool = False  # the optical-IMU time offset as a 16th state
-    time_offset_s: float = 0.0  # a reading stamped t was taken at t + this (IMU clock)
-    time_offset_sigma_s: float = 0.01  # ... its prior sigma, when estimated
+    #: a sensor's time offset, when it is estimated (SensorSetup.estimate_time_offset):
+    time_offset_sigma_s: float = 0.01  # its prior sigma about the stated offset
     time_offset_walk_s_sqrt_s: float = 1e-5  # ... and its random walk
     adapt_noise: bool = True  # each sensor's noise scale follows its innovations
     noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
@@ -91,6 +90,9 @@ class FusionConfig:
     integration_sigma: float = 1e-5  # GTSAM preintegration integration noise
 
     def __post_init__(self) -> None:
+        if isinstance(self.sensors, dict):
+            raise InputError("sensors: a list of SensorSetup (lumenpose.sensors.agent), not a dict")
+        self.sensors = check_setups(self.sensors)
         if self.imu_semantics not in IMU_SEMANTICS:
             raise InputError(
                 f"imu_semantics must be one of {', '.join(IMU_SEMANTICS)}, "
@@ -111,35 +113,78 @@ class FusionConfig:
 
     @classmethod
     def from_scenario(cls, scenario, **overrides) -> FusionConfig:
-        """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`
-        (its IMU's errors unstated but a low-pass filter's lag, which a firmware states)."""
+        """The configuration matching a simulated :class:`lumenpose.sensors.scenario.Scenario`:
+        its sensors as installed (:attr:`~lumenpose.sensors.scenario.Scenario.setups`), its
+        IMU's errors unstated but a low-pass filter's lag, which a firmware states."""
         c = scenario.config
         e = c.imu_errors
         kwargs = {
             "layout": scenario.layout,
             "imu": c.imu,
-            "ccd_sensor": scenario.ccd_sensor,
-            "psd_camera": scenario.psd_camera,
-            "lighthouse": scenario.lighthouse,
-            "sensors": dict(scenario.config.sensors),
-            "body_R_sensor": c.body_R_sensor,
-            "body_t_sensor_m": c.body_t_sensor_m,
+            "sensors": scenario.setups,
             "imu_semantics": c.imu_semantics,
         }
         if e is not None:
             kwargs["imu_lag_gyro_s"], kwargs["imu_lag_accel_s"] = e.lag_s
         return cls(**{**kwargs, **overrides})
 
+    # -- the agent's sensors ---------------------------------------------------------------
+    def sensor(self, kind: str) -> SensorSetup | None:
+        """The agent's ``kind`` sensor, or None."""
+        return setup_of(self.sensors, kind)
+
+    def require(self, kind: str) -> SensorSetup:
+        """The agent's ``kind`` sensor; :class:`InputError` if it has none."""
+        s = setup_of(self.sensors, kind)
+        if s is None:
+            raise InputError(f"no {kind} sensor is configured (sensors: {', '.join(self.kinds)})")
+        return s
+
+    def spec(self, kind: str):
+        """The spec of the agent's ``kind`` sensor, or None."""
+        s = setup_of(self.sensors, kind)
+        return None if s is None else s.spec
+
+    def with_sensor(self, kind: str, **changes) -> FusionConfig:
+        """This configuration with the ``kind`` sensor's fields changed (``InputError`` if
+        the agent has none)."""
+        if self.sensor(kind) is None:
+            raise InputError(f"no {kind} sensor to change (sensors: {self.kinds})")
+        setups = tuple(replace(s, **changes) if s.kind == kind else s for s in self.sensors)
+        return replace(self, sensors=setups)
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return tuple(s.kind for s in self.sensors)
+
+    @property
+    def ccd_sensor(self) -> LinearCcdSensor | None:
+        return self.spec("ccd")
+
+    @property
+    def psd_camera(self) -> PsdCamera | None:
+        return self.spec("psd")
+
+    @property
+    def lighthouse(self) -> LighthouseSystem | None:
+        """The base stations and the deck's photodiodes (a Lighthouse agent)."""
+        return self.spec("lighthouse")
+
+    @property
+    def offset_estimated(self) -> SensorSetup | None:
+        """The sensor whose time offset the EKF estimates, or None."""
+        return next((s for s in self.sensors if s.estimate_time_offset), None)
+
     def require_ccd(self) -> LinearCcdSensor:
         """The CCD sensor, or :class:`InputError` if this configuration has none."""
         if self.ccd_sensor is None:
-            raise InputError("a CCD detection, but no ccd_sensor is configured")
+            raise InputError("a CCD detection, but no ccd sensor is configured")
         return self.ccd_sensor
 
     def require_psd(self) -> PsdCamera:
         """The PSD camera, or :class:`InputError` if this configuration has none."""
         if self.psd_camera is None:
-            raise InputError("a PSD observation, but no psd_camera is configured")
+            raise InputError("a PSD observation, but no psd sensor is configured")
         return self.psd_camera
 
     @property
@@ -153,10 +198,28 @@ class FusionConfig:
         return replace(self, station_sigma_m=0.0, station_sigma_rad=0.0, sweep_sigma_rad=0.0)
 
     def describe(self) -> str:
-        skip = {"layout", "ccd_sensor", "psd_camera", "lighthouse", "sensors"}
+        skip = {"layout", "sensors"}
         lines = [
             f"{f.name} = {getattr(self, f.name)!r}" for f in fields(self) if f.name not in skip
         ]
         lines.append(f"layout: {len(self.layout)} anchors")
-        lines += [f"sensors.{name}: {type(spec).__name__}" for name, spec in self.sensors.items()]
+        lines += [
+            f"sensors[{i}]: {s.kind} ({type(s.spec).__name__}), t_m {s.mounting.t_m.tolist()}, "
+            f"time offset {s.time_offset_s:g} s{' (estimated)' if s.estimate_time_offset else ''}, "
+            f"noise scale {s.noise_scale:g}"
+            for i, s in enumerate(self.sensors)
+        ]
         return "\n".join(lines)
+
+    def tuning(self) -> dict:
+        """The estimators' tuning: every field but the agent's description (what a
+        configuration file's ``[tuning]`` table sets)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name in TUNING}
+
+
+#: the fields a ``[tuning]`` table may set: all but the agent's description
+TUNING = tuple(
+    f.name for f in fields(FusionConfig)
+    if f.name not in ("layout", "imu", "sensors", "imu_semantics", "imu_lag_gyro_s",
+                      "imu_lag_accel_s")
+)  # fmt: skip

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from lumenpose.sensors.agent import SensorSetup
 from lumenpose.sensors.bitcraze import FIRMWARE_IMU, IMU_GAP_S, Flight, measured_imu_spec
 from lumenpose.sensors.imu import INSTANTANEOUS
 from lumenpose.sensors.lighthouse import LighthouseSystem
@@ -35,9 +36,10 @@ def log_config(log: UsdLog, system: LighthouseSystem):
     position sigma passes :data:`LOST_SIGMA_M`, an iterated update only above
     :data:`ITERATE_ABOVE_M`."""
     lag_gyro_s, lag_accel_s = FIRMWARE_IMU.lag_s
+    deck = SensorSetup("lighthouse", system, estimate_time_offset=True)
     return FusionConfig(
-        layout=system.layout(), imu=measured_imu_spec(log), lighthouse=system,
-        imu_semantics=INSTANTANEOUS, estimate_time_offset=True, imu_gap_s=IMU_GAP_S,
+        layout=system.layout(), imu=measured_imu_spec(log), sensors=(deck,),
+        imu_semantics=INSTANTANEOUS, imu_gap_s=IMU_GAP_S,
         imu_lag_gyro_s=lag_gyro_s, imu_lag_accel_s=lag_accel_s, lost_sigma_m=LOST_SIGMA_M,
         iterate_above_m=ITERATE_ABOVE_M,
     )  # fmt: skip

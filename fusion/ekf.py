@@ -34,21 +34,24 @@ anchor's error correlating the rows as it should; iterated (IEKF) while the prio
 The error state is injected, ``x <- x [+] dx`` (``Pose3.retract``, velocity and bias
 added), and reset to zero.
 
-Optical-IMU time offset (``FusionConfig.estimate_time_offset``; OpenVINS's camera-IMU
-``t_d``). A 16th error state ``td``: a reading stamped ``t`` was taken at ``t + td`` on the
-IMU's clock. The epoch stays at the stamp; the reading is predicted at the pose there,
-extrapolated by ``td`` on the IMU's rates (:meth:`EkfEstimator._reading_pose`),
+Sensor-IMU time offsets (OpenVINS's camera-IMU ``t_d``). Each sensor's reading stamped
+``t`` was taken at ``t + td`` on the IMU's clock, ``td`` its own
+(:class:`~lumenpose.sensors.agent.SensorSetup`): stated (``time_offset_s``) or, for one
+sensor (``estimate_time_offset``), a 16th error state ``td``. The epoch stays at the stamp;
+the reading is predicted at the pose there, extrapolated by ``td`` on the IMU's rates
+(:meth:`EkfEstimator._reading_pose`),
 
     R' = R Exp(omega td + omega' td^2 / 2),   p' = p + v td + a td^2 / 2,
 
 ``omega`` the bias-corrected gyro and ``omega'`` its slope, as the IMU integration takes
 them (:class:`~lumenpose.fusion.imu.ImuCursor`), ``a = R (f - b_a) + g``; its Jacobian
 ``J`` maps the error state ``[dtheta, dp, dv, dtd]`` to the reading pose's tangent, so a
-model's rows ``H6`` become ``H6 J``, and the one sample's noise is added to ``R``. ``td``
-is a random walk (``time_offset_walk_s_sqrt_s``) from a prior ``N(time_offset_s,
-time_offset_sigma_s^2)``; a restart keeps the estimate, with the prior's sigma. The
-batch smoother moves its records by this filter's ``td``; the fixed-lag smoother takes the
-configured ``time_offset_s`` only.
+model's rows ``H6`` become ``H6 J`` (a stated ``td``: the first nine columns), and the one
+sample's noise is added to ``R``. The estimated ``td`` is a random walk
+(``time_offset_walk_s_sqrt_s``) from a prior ``N(time_offset_s, time_offset_sigma_s^2)``;
+a restart keeps the estimate, with the prior's sigma. The batch smoother moves that
+sensor's records by this filter's ``td``, the others' by their stated one; the fixed-lag
+smoother takes the stated offsets only.
 
 Lighthouse stations (``FusionConfig.station_sigma_m`` / ``station_sigma_rad`` > 0, as the
 batch refines them). Each station's pose is 6 more error states ``[dtheta, do]`` after the
@@ -266,19 +269,26 @@ class EkfEstimator:
         positions = config.layout.positions_by_id()
         anchors = sorted(positions) if config.estimate_anchors else []
         #: the error state's blocks (:mod:`lumenpose.fusion.state`)
-        self.layout = L = StateLayout.for_filter(config.estimate_time_offset, refined, anchors)
+        estimated = config.offset_estimated
+        self.layout = L = StateLayout.for_filter(estimated is not None, refined, anchors)
         #: the optional blocks this configuration has, each a component (:mod:`~.blocks`)
         self.blocks = blocks_for(config, L, positions)
         self._offset = next((b for b in self.blocks if isinstance(b, TimeOffset)), None)
         self._pos0 = L.slice("position").start
         #: what the blocks keep across a restart, by field (None: the first start)
         self._kept: dict | None = None
-        # the columns an optical row measures: the pose; with a known time offset the
-        # velocity too (the reading pose is extrapolated), with an estimated one the offset
-        if config.estimate_time_offset:
-            self._cols = L.cols(*POSE, "velocity", "time_offset")
-        else:
-            self._cols = L.cols(*POSE, "velocity") if config.time_offset_s != 0.0 else L.cols(*POSE)
+        #: each sensor's clock, by kind: ``(cols, td)``, the columns its rows measure (the
+        #: pose; with a stated time offset ``td`` the velocity too, the reading pose being
+        #: extrapolated; with the estimated one, the offset: ``td`` None, the state's)
+        self._clocks: dict[str, tuple[np.ndarray, float | None]] = {}
+        for m in self._models.values():
+            setup = config.require(m.kind)
+            if setup.estimate_time_offset:
+                self._clocks[m.kind] = (L.cols(*POSE, "velocity", "time_offset"), None)
+            elif setup.time_offset_s != 0.0:
+                self._clocks[m.kind] = (L.cols(*POSE, "velocity"), setup.time_offset_s)
+            else:
+                self._clocks[m.kind] = (L.cols(*POSE), 0.0)
         #: late records (:mod:`~.replay`); its ``gate`` is :attr:`replay_gate`
         self.replay = Replay(config.history_s, _KEEP_MAX_HISTORIES * config.history_s,
                              self.health)  # fmt: skip
@@ -515,7 +525,7 @@ class EkfEstimator:
             m.kind: self._new_scale(m, init.noise_scales.get(m.kind, 1.0))
             for m in self._models.values()
         }
-        values: dict[str, Any] = {"td_s": self.config.time_offset_s}
+        values: dict[str, Any] = {"td_s": 0.0}
         cov = []
         for blk in self.blocks:  # their estimates: as configured, or kept by a restart
             kept = None if self._kept is None else self._kept[blk.field]
@@ -536,19 +546,24 @@ class EkfEstimator:
             self._on_epoch((None, len(self.traj) - 1))
 
     def _new_scale(self, model, value: float, window: int | None = None) -> NoiseScale:
+        """The kind's noise scale, from ``value`` (the start-up's) but never below its
+        sensor's ``noise_scale`` (1: as stated)."""
         c = self.config
-        scale = NoiseScale(model.dof, window or c.noise_window, lambda_max=c.noise_scale_max)
+        floor = min(c.require(model.kind).noise_scale, c.noise_scale_max)
+        scale = NoiseScale(model.dof, window or c.noise_window, lambda_max=c.noise_scale_max,
+                           floor=floor)  # fmt: skip
         if c.adapt_noise:
-            scale.value = min(max(1.0, value), c.noise_scale_max)
+            scale.value = min(max(floor, value), c.noise_scale_max)
         return scale
 
     @property
     def time_offset_s(self) -> tuple[float, float]:
-        """``(td, sigma)``: the optical-IMU time offset estimate and its sigma, s (``(the
-        configured td, 0)`` when it is not estimated)."""
+        """``(td, sigma)``: the estimated sensor's time offset (``config.offset_estimated``)
+        and its sigma, s; ``(0, 0)`` when none is estimated (each sensor's stated offset is
+        its own: ``SensorSetup.time_offset_s``)."""
         b = self._offset
         if b is None:
-            return self.config.time_offset_s, 0.0
+            return 0.0, 0.0
         if not self.initialized:
             return (b.value0 if self._kept is None else self._kept[b.field]), 0.0
         return self.x.td_s, b.sigma(self.x.P)
@@ -753,10 +768,12 @@ class EkfEstimator:
         propagation.reset(pim, x.b)
 
     # -- updates -------------------------------------------------------------------------
-    def _reading_pose(self, R: np.ndarray, p: np.ndarray, v: np.ndarray, td_s: float):
+    def _reading_pose(self, R: np.ndarray, p: np.ndarray, v: np.ndarray, td_s: float,
+                      n_cols: int):  # fmt: skip
         """``(R', p', J)``: the body pose a reading stamped at the epoch was taken at, and
-        ``J`` (6 x len(cols)), the derivative of its tangent by the error state's columns
-        ``cols``. With no time offset (not estimated, configured 0) it is the epoch's pose,
+        ``J`` (6 x n_cols), the derivative of its tangent by the error state's first
+        ``n_cols`` of ``[dtheta, dp, dv, dtd]`` (the sensor's clock's columns: 6, 9 or 10).
+        With no time offset (not estimated, stated 0: 6 columns) it is the epoch's pose,
         ``J = None`` (I).
 
         With one, the pose ``td`` later on the IMU's rates (module docstring), to first
@@ -769,7 +786,7 @@ class EkfEstimator:
         (the biases' terms, ``-td`` times their error, are left out: ``< 1e-6`` of a
         reading for ``|td| <= 10 ms``). The rates are one sample's, noisy: see
         :meth:`_extrapolation_covariance`."""
-        if len(self._cols) == 6:
+        if n_cols == 6:
             return R, p, None
         cur, b = self.x.imu, self.x.b
         f, w, w_dot = cur.rate if cur.rate is not None else (cur.accel, cur.gyro, np.zeros(3))
@@ -787,7 +804,7 @@ class EkfEstimator:
         J[3:6, 6:9] = td_s * R1.T
         J[0:3, 9] = gtsam.Rot3.ExpmapDerivative(phi) @ (omega + w_dot * td_s)
         J[3:6, 9] = R1.T @ (v + a * td_s)
-        return R1, p1, J[:, : len(self._cols)]
+        return R1, p1, J[:, :n_cols]
 
     def _extrapolation_covariance(self, td_s: float) -> np.ndarray:
         """The covariance (6 x 6, reading pose tangent) the sample's white noise gives the
@@ -808,7 +825,9 @@ class EkfEstimator:
         block gated on its own, the blocks that pass in one Joseph update, each block's
         ``R`` times its noise scale. Sets the epoch's accepted mask."""
         x = self.x
-        R1, p1, J = self._reading_pose(x.R, x.p, x.v, x.td_s)
+        pose_cols, td_stated = self._clocks[model.kind]
+        td = x.td_s if td_stated is None else td_stated
+        R1, p1, J = self._reading_pose(x.R, x.p, x.v, td, len(pose_cols))
         kwargs, taking = {}, []  # the blocks that take part: their values into the rows
         for blk in self.blocks:
             args = blk.rows(model, record, getattr(x, blk.field))
@@ -817,14 +836,13 @@ class EkfEstimator:
                 taking.append(blk)
         rows = model.ekf_rows(record, R1, p1, **kwargs)
         if J is not None:
-            td = self.x.td_s
             rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
             rows.H = rows.H @ J
-        cols, H_extra = self._cols, None
+        cols, H_extra = pose_cols, None
         if taking:  # the rows in the blocks' columns, after the pose's
             parts = [b.extra_rows(model, record, R1, p1, getattr(x, b.field), rows) for b in taking]
             H_extra = np.hstack([h for h, _ in parts])
-            cols = np.concatenate([self._cols] + [c for _, c in parts])
+            cols = np.concatenate([pose_cols] + [c for _, c in parts])
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -833,10 +851,13 @@ class EkfEstimator:
                 self.health.count("behind_sensor")
                 self.health.block(key, False, np.nan, np.inf, record.t_s)
         scales = self._block_scales(model, rows.keys)
-        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra)
+        clock = (len(pose_cols), td_stated)
+        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra,
+                                                       clock)  # fmt: skip
 
     def _gate_and_update(self, rows: EkfRows, t_s: float, scales: list[NoiseScale],
-                         cols: np.ndarray, H_extra: np.ndarray | None) -> np.ndarray:  # fmt: skip
+                         cols: np.ndarray, H_extra: np.ndarray | None,
+                         clock: tuple) -> np.ndarray:  # fmt: skip
         """Gate, then update; returns which blocks were accepted.
 
         Gate: each block of ``dof`` rows on its own, ``y^T S^-1 y <= chi2(dof, p)`` with
@@ -847,7 +868,8 @@ class EkfEstimator:
         (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
         columns ``cols``: optical readings measure the pose, and the time offset; with
         ``H_extra``, the rows in a refined station's or in the anchors' columns, after
-        them)."""
+        them); ``clock``: the sensor's ``(pose columns, stated td or None)``, for the
+        iterated update's repredictions."""
         dof = rows.dof
         y = rows.z - rows.h
         one = scales[0] if all(s is scales[0] for s in scales) else None  # a sensor's
@@ -889,14 +911,15 @@ class EkfEstimator:
             return ok
         if iterate:
             idx = None if n_ok == ok.size else np.flatnonzero(np.repeat(ok, dof))
-            dx, P = self._iterated(rows, idx, Rm, cols, H_extra, dx, P)
+            dx, P = self._iterated(rows, idx, Rm, cols, H_extra, dx, P, clock)
         self.x.P = P
         self._inject(dx)
         self.health.count("readings_fused", n_ok)
         return ok
 
     def _iterated(self, rows: EkfRows, idx, R: np.ndarray, cols: np.ndarray,
-                  H_extra: np.ndarray | None, dx: np.ndarray, P: np.ndarray):  # fmt: skip
+                  H_extra: np.ndarray | None, dx: np.ndarray, P: np.ndarray,
+                  clock: tuple):  # fmt: skip
         """``(dx, P+)`` of the update with the rows ``idx`` (None: all) and noise ``R``,
         iterated from its first step ``(dx, P)`` (IEKF, while the prior position sigma
         exceeds ``config.iterate_above_m``: after a gap, at start-up, a 1 um reading is more
@@ -913,13 +936,15 @@ class EkfEstimator:
         P0 = self.x.P
         for _ in range(1, self.config.iterations_max):
             Rr, p, v, _, td, _, _ = self._retract(dx)
-            R1, p1, J = self._reading_pose(Rr, p, v, td)
+            n_cols, td_stated = clock
+            R1, p1, J = self._reading_pose(Rr, p, v, td if td_stated is None else td_stated,
+                                           n_cols)  # fmt: skip
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if not (np.isfinite(h).all() and np.isfinite(H).all()):
                 break  # a reading the iterate cannot predict (behind, a plane missed)
             if J is not None:
                 H = H @ J
-            h = h - H @ dx[self._cols]  # the prediction at the prior mean, linearised at dx
+            h = h - H @ dx[cols[:n_cols]]  # the prediction at the prior mean, linearised at dx
             new, P = update.joseph_update(P0, full(H), cols, z - h, Rm)
             step, dx = new - dx, new
             if np.abs(step[0:6]).max() < 1e-7:

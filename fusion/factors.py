@@ -88,10 +88,12 @@ class Factors:
         """Factors of one optical record, by its model; ``anchor_key(model, anchor_id) ->
         key`` (the graph adds the model's anchor variable the first time);
         ``accepted``: the readings to use (None: all); ``scales``: each sensor kind's
-        noise scale (:mod:`lumenpose.fusion.adaptive`; None: as stated); ``at``: the body
-        pose ``(R, t)`` of the state's initial value (a model may weigh by it)."""
+        noise scale (:mod:`lumenpose.fusion.adaptive`; None, or a kind not in it: its
+        sensor's ``noise_scale``, 1 as stated); ``at``: the body pose ``(R, t)`` of the
+        state's initial value (a model may weigh by it)."""
         model = self.models[type(record)]
-        scale = 1.0 if scales is None else scales.get(model.kind, 1.0)
+        stated = self.config.require(model.kind).noise_scale
+        scale = stated if scales is None else scales.get(model.kind, stated)
         keys = None if anchor_key is None else (lambda aid: anchor_key(model, aid))
         return model.factors(record, pose_key, keys, accepted, scale, at=at)
 

@@ -36,9 +36,9 @@ from .startup import InitialState
 class BatchEstimator:
     """Offline Levenberg-Marquardt over a whole record list, initialised by the EKF.
 
-    An optical-IMU time offset the EKF estimated (or was given: ``time_offset_s``) moves
-    every optical record to ``t + td`` before the graph is built: the states are at the
-    instants the readings were taken, initialised by the EKF's epochs moved by ``td``
+    Each sensor's time offset (stated, or the one the EKF estimated) moves its records to
+    ``t + td`` before the graph is built: the states are at the instants the readings were
+    taken, initialised by the EKF's epochs moved by their records' ``td``
     (:func:`_moved_by`)."""
 
     def __init__(
@@ -83,11 +83,12 @@ class BatchEstimator:
         # the stations refined as well: taken as given, their error inflates the scales it
         # hands over - a seeded test's sweep calibration ends 1.3 mm off instead of 0.3)
         ekf = self._ekf_pass(self.config, recs)
-        td_s = ekf.time_offset_s[0]
+        offsets = time_offsets(self.config, ekf.time_offset_s[0])
         init_traj = ekf.trajectory()
-        if td_s != 0.0:
-            recs = sorted(shifted(recs, td_s), key=time_order)
-            init_traj = _moved_by(init_traj, td_s)
+        if any(offsets.values()):
+            td_at = {r.t_s: offsets[type(r)] for r in recs if type(r) in offsets}
+            recs = sorted(shifted(recs, offsets), key=time_order)
+            init_traj = _moved_by(init_traj, td_at)
         stage("graph")
         # the states are the records' own (the epoch rule), from the EKF's start on; the
         # EKF gives their initial values, nothing else
@@ -159,7 +160,7 @@ class FixedLagEstimator:
     the update that marginalises it: smoothed over the full lag; states still in the window
     at their newest estimate); ``online`` has the estimate of each state when it was added.
 
-    A configured ``time_offset_s`` moves each optical record to ``t + td`` as it comes (the
+    Each sensor's stated ``time_offset_s`` moves its records to ``t + td`` as they come (the
     EKF alongside then has none); the smoother estimates no offset
     (``estimate_time_offset`` is the EKF's alone).
     """
@@ -178,8 +179,10 @@ class FixedLagEstimator:
         self._first_unharvested = 0
         self._window_t = -np.inf  # the smoother's newest (stepped) timestamp
         self._epochs: list[tuple] = []  # (record, index) of the epochs the EKF just made
-        self._td_s = config.time_offset_s
-        ekf_config = replace(config, time_offset_s=0.0, estimate_time_offset=False)
+        self._offsets = time_offsets(config, None)
+        ekf_config = replace(config, sensors=tuple(
+            replace(s, time_offset_s=0.0, estimate_time_offset=False) for s in config.sensors
+        ))  # fmt: skip
         self.ekf = EkfEstimator(ekf_config, initial, on_epoch=self._epochs.append)
         self.online = EstimatedTrajectory()
         self._smoothed: dict[int, tuple] = {}
@@ -198,8 +201,8 @@ class FixedLagEstimator:
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
-        if self._td_s != 0.0:
-            record = at_instant(record, self._td_s)
+        if self._offsets:
+            record = at_instant(record, self._offsets)
         if record.t_s < self._t_applied:
             self.late_refused += 1
             raise LateRecordError(
@@ -510,13 +513,15 @@ def initial_at(tr: EstimatedTrajectory, times) -> EstimatedTrajectory:
     return out
 
 
-def _moved_by(tr: EstimatedTrajectory, td_s: float) -> EstimatedTrajectory:
-    """The EKF's epochs as initial values of states ``td_s`` later (at the readings'
-    instants): positions moved on by ``v td`` (first order), the rest as they are; the
-    graph's iterations remove what that leaves (``|omega| td`` of attitude)."""
+def _moved_by(tr: EstimatedTrajectory, td_at: dict[float, float]) -> EstimatedTrajectory:
+    """The EKF's epochs as initial values of the states at their readings' instants, each
+    ``td`` later (``td_at``: a stamp's record's offset; 0 elsewhere): positions moved on by
+    ``v td`` (first order), the rest as they are; the graph's iterations remove what that
+    leaves (``|omega| td`` of attitude)."""
     out = EstimatedTrajectory()
     for k in range(len(tr)):
-        out.append(tr.t_s[k] + td_s, tr.R[k], tr.p_m[k] + tr.v_m_s[k] * td_s, tr.v_m_s[k],
+        td = td_at.get(float(tr.t_s[k]), 0.0)
+        out.append(tr.t_s[k] + td, tr.R[k], tr.p_m[k] + tr.v_m_s[k] * td, tr.v_m_s[k],
                    tr.bias[k], tr.cov[k], tr.accepted[k])  # fmt: skip
     return out
 
@@ -555,12 +560,25 @@ def _ordering_last(graph, keys) -> gtsam.Ordering:
     )
 
 
-def at_instant(record, td_s: float):
-    """An optical ``record`` moved to ``t + td_s`` (its IMU-clock instant); an IMU sample
-    as it is."""
-    return record if isinstance(record, ImuSample) else replace(record, t_s=record.t_s + td_s)
+def time_offsets(config: FusionConfig, estimated_s: float | None) -> dict[type, float]:
+    """``{record type: td}`` of the sensors whose offset is not 0: each its stated
+    ``time_offset_s``, the estimated one's ``estimated_s`` (None: its stated one too)."""
+    out = {}
+    for m in models_for(config).values():
+        s = config.require(m.kind)
+        td = estimated_s if s.estimate_time_offset and estimated_s is not None else s.time_offset_s
+        if td != 0.0:
+            out[m.record_type] = td
+    return out
 
 
-def shifted(records, td_s: float) -> list:
+def at_instant(record, offsets: dict[type, float]):
+    """A sensor's ``record`` moved to ``t + td`` (its IMU-clock instant; ``offsets``:
+    :func:`time_offsets`); an IMU sample, or a sensor without an offset, as it is."""
+    td = offsets.get(type(record), 0.0)
+    return record if td == 0.0 else replace(record, t_s=record.t_s + td)
+
+
+def shifted(records, offsets: dict[type, float]) -> list:
     """:func:`at_instant` of each of ``records``."""
-    return [at_instant(r, td_s) for r in records]
+    return [at_instant(r, offsets) for r in records]

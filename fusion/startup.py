@@ -207,10 +207,11 @@ class GraphInitializer:
         opt = [r for r in opt if r.t_s > t0]
         if not opt:
             raise DegenerateGeometryError("start-up: no optical record after the first state")
-        kind, hyps = self._hypotheses_from_start(imu, t0, opt)
-        opt = [r for r in opt if type(r) is kind]  # the others join once the filter runs
+        rtype, hyps = self._hypotheses_from_start(imu, t0, opt)
+        opt = [r for r in opt if type(r) is rtype]  # the others join once the filter runs
         recs = sorted([s for s in imu if s.t_s >= t0] + opt, key=time_order)
-        solved = sorted((self._graph(h, t0, recs, opt) for h in hyps), key=lambda g: g[0])
+        model = self._models[rtype]
+        solved = sorted((self._graph(model, h, t0, recs, opt) for h in hyps), key=lambda g: g[0])
         cost, init = solved[0][0], solved[0][1]
         scale = max(init.noise_scales.values(), default=1.0)
         if len(solved) > 1 and solved[1][0] - cost < self.AMBIGUITY_CHI2 * scale:
@@ -224,7 +225,7 @@ class GraphInitializer:
         w = self.window_s
         while True:
             first = [r for r in opt if r.t_s <= opt[0].t_s + w]
-            up = self._up_sensor([s for s in imu if t0 <= s.t_s <= first[-1].t_s])
+            up = self._up_body([s for s in imu if t0 <= s.t_s <= first[-1].t_s])
             try:
                 return self._hypotheses(first, up)
             except DegenerateGeometryError:
@@ -238,12 +239,12 @@ class GraphInitializer:
         before = [s.t_s for s in imu if s.t_s <= t_first]
         return before[-1] if before else imu[0].t_s
 
-    def _up_sensor(self, imu: list[ImuSample]) -> np.ndarray | None:
-        """The world's up axis in the sensor frame: the mean specific force, normalised."""
+    def _up_body(self, imu: list[ImuSample]) -> np.ndarray | None:
+        """The world's up axis in the body frame: the mean specific force, normalised."""
         if not imu:
             return None
         f = np.mean([s.accel_m_s2 for s in imu], axis=0)
-        return self.config.body_R_sensor.T @ (f / max(np.linalg.norm(f), 1e-12))
+        return f / max(np.linalg.norm(f), 1e-12)
 
     def _hypotheses(self, records, up) -> tuple[type, list[Snapshot]]:
         """``(record type, sensor poses)``: the snapshots of the first sensor kind (in the
@@ -264,7 +265,7 @@ class GraphInitializer:
                 distinct.append(h)
         return rtype, distinct[: self.MAX_HYPOTHESES]
 
-    def _graph(self, h: Snapshot, t0: float, recs: list, opt: list):
+    def _graph(self, model, h: Snapshot, t0: float, recs: list, opt: list):
         """``(cost, InitialState)`` of the start-up graph from hypothesis ``h``; the cost
         is the first (Gaussian, unscaled) solve's ``2 E``, comparable across hypotheses.
 
@@ -275,7 +276,7 @@ class GraphInitializer:
         same reason the second solve centres the pose and velocity prior on the first
         solve's first state, so the snapshot's error does not pull the start."""
         c = self.config
-        R_b, p_b = self._body_pose(h.R, h.t)
+        R_b, p_b = self._body_pose(model, h.R, h.t)
         times = [t0] + [r.t_s for r in opt]
         gauss = replace(c, robust_k=None)
         graph, values, times = build_batch_graph(
@@ -285,7 +286,7 @@ class GraphInitializer:
             raise DegenerateGeometryError("start-up: no optical record after the first state")
         values = self._optimise(graph, _dead_reckoned(graph, values))
         cost = 2.0 * graph.error(values)
-        kind = self._kind(opt[0])
+        kind = model.kind
         n = sum(self._models[type(r)].readings(r) for r in opt if r.t_s <= times[-1])
         scale = max(1.0, _readings_cost(graph, values) / max(n - 6, 1)) if c.adapt_noise else 1.0
         x0 = values.atPose3(X(0))
@@ -342,12 +343,10 @@ class GraphInitializer:
         P[9:15, 9:15] = np.diag(bias_prior_sigmas(self.config.imu) ** 2)
         return P
 
-    def _kind(self, record) -> str:
-        return self._models[type(record)].kind
-
-    def _body_pose(self, R_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``world_T_body = world_T_sensor * sensor_T_body``."""
-        R_bs, t_bs = self.config.body_R_sensor, self.config.body_t_sensor_m
+    @staticmethod
+    def _body_pose(model, R_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``world_T_body = world_T_sensor * sensor_T_body``, the sensor ``model``'s."""
+        R_bs, t_bs = model.R_bs, model.t_bs
         R_b = R_s @ R_bs.T
         return R_b, t_s - R_b @ t_bs
 
@@ -357,13 +356,13 @@ class GraphInitializer:
         rtype, hyps = self._hypotheses(self.optical, None)
         h = hyps[0]
         scale = max(1.0, h.cost / max(1, h.n - 6))
-        R_b, p_b = self._body_pose(h.R, h.t)
-        cfg = self.config
-        Ad = gtsam.Pose3(gtsam.Rot3(cfg.body_R_sensor), cfg.body_t_sensor_m).AdjointMap()
+        model = self._models[rtype]
+        R_b, p_b = self._body_pose(model, h.R, h.t)
+        Ad = model.body_P_sensor.AdjointMap()
         P = self._prior()
         P[:6, :6] += scale * Ad @ h.covariance @ Ad.T  # sensor -> body tangent
         nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_b), p_b), np.zeros(3))
-        kind = self._models[rtype].kind
+        kind = model.kind
         bias = gtsam.imuBias.ConstantBias()
         return InitialState(self.optical[-1].t_s, nav, bias, P, {kind: scale})
 

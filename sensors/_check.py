@@ -37,3 +37,18 @@ def finite_scalar(x, name: str) -> float:
     if not np.isfinite(v):
         raise InputError(f"{name} must be finite, got {x!r}")
     return v
+
+
+def doc_vector(v, n: int, what: str, limit: float) -> np.ndarray:
+    """A document's list of ``n`` numbers (not booleans), finite and within ``limit``;
+    ``ValueError`` naming ``what`` otherwise."""
+    if (
+        not isinstance(v, list)
+        or len(v) != n
+        or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)
+    ):
+        raise ValueError(f"{what} must be a list of {n} numbers, got {v!r}")
+    a = np.array(v, dtype=float)
+    if not (np.isfinite(a).all() and np.abs(a).max() <= limit):
+        raise ValueError(f"{what} must be finite and within {limit:g}, got {v!r}")
+    return a

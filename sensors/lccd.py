@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._check import as_points
+from ._check import as_points, doc_vector
 from .errors import GeometryError, InputError
 from .records import CcdDetection
 from .registry import SensorKind, register
@@ -373,14 +373,51 @@ def _exact(d: CcdDetection, scenario, R, p) -> CcdDetection:
     """The detection's valid units' readings, noise-free, at body pose ``(R, p)``."""
     from dataclasses import replace
 
-    c = scenario.config
-    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    R_s, p_s = scenario.setup("ccd").mounting.sensor_pose(R, p)
     x = R_s.T @ (scenario.layout.position(d.anchor_id) - p_s)
     s, _ = scenario.ccd_sensor.project(x[None])
     return replace(d, readings_m=np.where(d.valid, s[0], np.nan))
 
 
+# -- its spec in a configuration: {"units": [{"ccd_in_m", "ccd_out_m", "lens_a_m",
+#    "lens_b_m": [3], "pixel_pitch_m"?}, ...]}; none: the paper's ---------------------------
+_UNIT_POINTS = ("ccd_in_m", "ccd_out_m", "lens_a_m", "lens_b_m")
+
+
+def spec_doc(sensor: LinearCcdSensor) -> dict:
+    units = []
+    for u in sensor.units:
+        e = {k: getattr(u, k[:-2]).tolist() for k in _UNIT_POINTS}
+        if u.pixel_pitch_m is not None:
+            e["pixel_pitch_m"] = u.pixel_pitch_m
+        units.append(e)
+    return {"units": units}
+
+
+def spec_from_doc(d) -> LinearCcdSensor:
+    if d is None:
+        return LinearCcdSensor.paper()
+    if not isinstance(d, dict) or set(d) != {"units"} or not isinstance(d["units"], list):
+        raise ValueError("the ccd spec is {units = [...]}, one table per unit")
+    units = []
+    for i, u in enumerate(d["units"]):
+        if not isinstance(u, dict):
+            raise ValueError(f"units[{i}] must be a table")
+        unknown = set(u) - {*_UNIT_POINTS, "pixel_pitch_m"}
+        if unknown:
+            raise ValueError(f"units[{i}]: unknown field(s) {', '.join(sorted(unknown))}")
+        pitch = u.get("pixel_pitch_m")
+        if pitch is not None and (isinstance(pitch, bool) or not (
+            isinstance(pitch, (int, float)) and 0 < pitch < 1e-3
+        )):  # fmt: skip
+            raise ValueError(f"units[{i}].pixel_pitch_m must be in (0, 1e-3) m, got {pitch!r}")
+        pts = [doc_vector(u[k], 3, f"units[{i}].{k}", 1.0) for k in _UNIT_POINTS]
+        units.append(Odiu(pts[0], pts[1], pts[2], pts[3], pixel_pitch_m=pitch))
+    return LinearCcdSensor(units)
+
+
 register(SensorKind(
     "ccd", CcdDetection, 2, _encode, _decode, exact=_exact,
+    spec_from_doc=spec_from_doc, spec_doc=spec_doc,
     summary="linear-CCD position-orientation sensor: one anchor's readings on each unit",
 ))  # fmt: skip

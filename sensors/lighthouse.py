@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._check import doc_vector
 from .errors import InputError
 from .layouts import Layout
 from .records import LighthouseSweep
@@ -304,13 +305,47 @@ def _exact(s: LighthouseSweep, scenario, R, p) -> LighthouseSweep:
     """The sweep's angles, noise-free, at body pose ``(R, p)``."""
     from dataclasses import replace
 
-    c = scenario.config
-    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    R_s, p_s = scenario.setup("lighthouse").mounting.sensor_pose(R, p)
     a = scenario.lighthouse.angles(s.base_station, R_s, p_s, s.sensors, s.sweeps)
     return replace(s, angles_rad=a)
 
 
+# -- its spec in a configuration: {"stations": [{"id", "origin_m": [3], "rotation": [[3] x
+#    3]}, ...], "photodiodes_m": [[3], ...]} (rotation: station to world, rows) -------------
+def spec_doc(system: LighthouseSystem) -> dict:
+    stations = [{"id": int(k), "origin_m": st.origin_m.tolist(), "rotation": st.R.tolist()}
+                for k, st in sorted(system.stations.items())]  # fmt: skip
+    return {"stations": stations, "photodiodes_m": np.asarray(system.sensors_m).tolist()}
+
+
+def spec_from_doc(d) -> LighthouseSystem:
+    """Ids 0..15, origins within 100 m, rotations orthonormal to 1e-6, 1..32 photodiodes
+    within 1 m; ``ValueError`` / ``KeyError`` otherwise."""
+    if not isinstance(d, dict):
+        raise ValueError("a lighthouse sensor needs its spec: stations and photodiodes_m")
+    unknown = set(d) - {"stations", "photodiodes_m"}
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(sorted(unknown))}")
+    stations = {}
+    for e in d["stations"]:
+        i = e["id"]
+        if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i <= 15 or i in stations:
+            raise ValueError(f"station id {i!r} is not a new integer in 0..15")
+        rows = e["rotation"]
+        if not isinstance(rows, list) or len(rows) != 3:
+            raise ValueError(f"station {i}: rotation must be 3 rows of 3 numbers")
+        R = np.array([doc_vector(r, 3, f"station {i} rotation", 1.0 + 1e-6) for r in rows])
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError(f"station {i}: rotation is not a rotation")
+        stations[i] = BaseStation(doc_vector(e["origin_m"], 3, f"station {i} origin_m", 100.0), R)
+    pd = d["photodiodes_m"]
+    if not stations or not isinstance(pd, list) or not 1 <= len(pd) <= 32:
+        raise ValueError("lighthouse: 1..16 stations and 1..32 photodiodes")
+    return LighthouseSystem(stations, np.array([doc_vector(x, 3, "photodiode", 1.0) for x in pd]))
+
+
 register(SensorKind(
     "lighthouse", LighthouseSweep, 11, _encode, _decode, wire_name="sweep", exact=_exact,
+    spec_from_doc=spec_from_doc, spec_doc=spec_doc,
     summary="Lighthouse deck: one base station's rotation, its planes' angles at the diodes",
 ))  # fmt: skip

@@ -239,13 +239,33 @@ def _exact(o: PsdObservation, scenario, R, p) -> PsdObservation:
     """The window's impact points, noise-free, at body pose ``(R, p)``."""
     from dataclasses import replace
 
-    c = scenario.config
-    R_s, p_s = R @ c.body_R_sensor, p + R @ c.body_t_sensor_m
+    R_s, p_s = scenario.setup("psd").mounting.sensor_pose(R, p)
     E = np.array([scenario.layout.position(int(i)) for i in o.emitter_ids])
     return replace(o, impacts_m=scenario.psd_camera.project((E - p_s) @ R_s))
 
 
+# -- its spec in a configuration: PsdCamera's fields; none: the paper's ---------------------
+def spec_doc(camera: PsdCamera) -> dict:
+    from dataclasses import asdict
+
+    return asdict(camera)
+
+
+def spec_from_doc(d) -> PsdCamera:
+    if d is None:
+        return PsdCamera.paper()
+    if not isinstance(d, dict) or any(
+        isinstance(v, bool) or not isinstance(v, (int, float)) for v in d.values()
+    ):
+        raise ValueError(f"the psd spec must map PsdCamera's fields to numbers, got {d!r}")
+    unknown = set(d) - set(PsdCamera.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(sorted(unknown))}")
+    return PsdCamera(**d)
+
+
 register(SensorKind(
     "psd", PsdObservation, 3, _encode, _decode, exact=_exact,
+    spec_from_doc=spec_from_doc, spec_doc=spec_doc,
     summary="PSD angle-of-arrival receiver: the emitters of one FDMA window, impact points",
 ))  # fmt: skip

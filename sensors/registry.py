@@ -55,10 +55,13 @@ class SensorKind:
     - ``encode(record) -> bytes``: the record's body; ``decode(body) -> record``: a body
       back, ``InputError`` (or ``ValueError``, ``struct.error``) naming what is wrong;
     - ``spec_from_doc(section) -> spec``, ``spec_doc(spec) -> section``: the kind's own
-      description in an anchor map (its anchors, its model), ``ValueError`` / ``KeyError``
-      on a malformed section; None: the kind has no section of its own;
-    - ``simulate(trajectory, spec, rng, duration_s) -> list[record]``: its readings along
-      a :class:`lumenpose.sensors.trajectory.Trajectory` (None: no simulator);
+      description (its anchors, its model) as a sensor's ``spec`` table in a configuration
+      or an anchor map (``docs/configuration.md``), ``ValueError`` / ``KeyError`` on a
+      malformed one, ``section`` None for the kind's default; None: the kind has no spec;
+    - ``simulate(trajectory, setup, rng, duration_s) -> list[record]``: its readings along
+      a :class:`lumenpose.sensors.trajectory.Trajectory`, the sensor installed as
+      ``setup`` (a :class:`lumenpose.sensors.agent.SensorSetup`: spec, mounting; None: no
+      simulator);
       ``default_spec(center_m) -> spec``: an installation about a room's centre (m) for
       a simulated agent (``lumenpose simulate --with-sensor NAME``);
     - ``exact(record, scenario, R, p) -> record``: the record with its values as the
@@ -183,54 +186,57 @@ def of_wire(wire_id: int) -> SensorKind | None:
     return _by_wire.get(wire_id)
 
 
-def specs_from_doc(sections: dict, where: str = "sensors") -> dict[str, Any]:
-    """``{name: spec}`` of an anchor map's ``sensors`` object, each section read by its
-    kind (``InputError`` naming ``where.<name>`` on an unknown kind or a bad section)."""
-    if not isinstance(sections, dict):
-        raise InputError(f"{where} must be an object of sensor sections")
-    out = {}
-    for name, section in sections.items():
-        kind = get(name)
-        if kind.spec_from_doc is None:
-            raise InputError(f"{where}.{name}: the {name} kind takes no section")
-        try:
-            out[name] = kind.spec_from_doc(section)
-        except (ValueError, TypeError, KeyError) as exc:
-            raise InputError(f"{where}.{name}: {exc}") from None
-    return out
+def spec_from_doc(name: str, section, where: str = "") -> Any:
+    """The ``name`` kind's spec from its section of a configuration (``InputError`` naming
+    ``where`` on an unknown kind or a bad section); without a section (None), the kind's
+    default one if it has one (the papers' CCD unit and PSD camera)."""
+    kind = get(name)
+    at = f"{where}: " if where else ""
+    if kind.spec_from_doc is None:
+        if section is None:
+            return None
+        raise InputError(f"{at}the {name} kind takes no spec")
+    try:
+        spec = kind.spec_from_doc(section)
+    except KeyError as exc:
+        raise InputError(f"{at}missing field {exc}") from None
+    except (ValueError, TypeError, InputError) as exc:
+        raise InputError(f"{at}{exc}") from None
+    return spec
 
 
-def specs_doc(specs: dict[str, Any]) -> dict[str, dict]:
-    """The inverse of :func:`specs_from_doc`."""
-    out = {}
-    for name, spec in specs.items():
-        kind = get(name)
-        if kind.spec_doc is None:
-            raise InputError(f"the {name} kind has no map section to write")
-        out[name] = kind.spec_doc(spec)
-    return out
+def spec_doc(name: str, spec) -> dict | None:
+    """The inverse of :func:`spec_from_doc` (None: the kind writes no section)."""
+    kind = get(name)
+    if spec is None or kind.spec_doc is None:
+        return None
+    return kind.spec_doc(spec)
 
 
-def simulate(specs: dict[str, Any], trajectory, rng, duration_s: float) -> list:
-    """Every kind's readings in ``specs`` along ``trajectory`` (unsorted)."""
+def simulate(setups: Iterable, trajectory, rng, duration_s: float) -> list:
+    """The readings of every :class:`~lumenpose.sensors.agent.SensorSetup` in ``setups``
+    along ``trajectory``, each by its kind's hook at its mounting (unsorted)."""
     out: list = []
-    for name, spec in specs.items():
-        kind = get(name)
+    for setup in setups:
+        kind = get(setup.kind)
         if kind.simulate is None:
-            raise InputError(f"the {name} kind has no simulator")
-        out += kind.simulate(trajectory, spec, rng, duration_s)
+            raise InputError(f"the {setup.kind} kind has no simulator")
+        out += kind.simulate(trajectory, setup, rng, duration_s)
     return out
 
 
-def default_specs(names_: Iterable[str], center_m) -> dict[str, Any]:
-    """``{name: its default installation about center_m}`` for a simulated agent."""
-    out = {}
+def default_setups(names_: Iterable[str], center_m) -> tuple:
+    """A :class:`~lumenpose.sensors.agent.SensorSetup` per name: the kind's default
+    installation about ``center_m``, mounted at the body's origin (a simulated agent)."""
+    from .agent import SensorSetup
+
+    out = []
     for name in names_:
         kind = get(name)
         if kind.default_spec is None or kind.simulate is None:
             raise InputError(f"the {name} kind cannot be simulated beside another sensor")
-        out[name] = kind.default_spec(center_m)
-    return out
+        out.append(SensorSetup(name, kind.default_spec(center_m)))
+    return tuple(out)
 
 
 def simulated() -> tuple[str, ...]:

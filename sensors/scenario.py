@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import registry
+from .agent import Mounting, SensorSetup, setup_of
 from .frames import so3_exp, transform_to
 from .imu import INTERVAL_AVERAGE, ImuErrors, ImuSeries, ImuSpec, synthesize_imu
 from .layouts import Layout, ccd_paper_layout, psd_paper_layout
@@ -92,9 +93,9 @@ class ScenarioConfig:
     clock_offset_s: float = 0.0  # optical stamps later than the measurement by this
     pose_jitter_m: float = 0.0  # readings taken at a perturbed pose (1-sigma per axis)
     pose_jitter_rad: float = 0.0
-    #: the agent's other sensor kinds, ``{kind name: spec}`` (e.g. ``{"uwb": UwbSystem}``),
-    #: each simulated by its kind's hook (lumenpose.sensors.registry.simulate)
-    sensors: dict = field(default_factory=dict)
+    #: the agent's other sensors (lumenpose.sensors.agent.SensorSetup: a UWB tag), each
+    #: simulated by its kind's hook (lumenpose.sensors.registry.simulate) at its mounting
+    sensors: tuple = ()
     name: str = "custom"
 
 
@@ -112,6 +113,22 @@ class Scenario:
     @property
     def trajectory(self) -> Trajectory:
         return self.config.trajectory
+
+    @property
+    def setups(self) -> tuple[SensorSetup, ...]:
+        """The agent's sensors as installed: the main one (its spec, ``body_T_sensor``) and
+        the others (``ScenarioConfig.sensors``)."""
+        c = self.config
+        spec = {"ccd": self.ccd_sensor, "psd": self.psd_camera, "lighthouse": self.lighthouse}
+        main = SensorSetup(c.sensor, spec[c.sensor], Mounting(c.body_R_sensor, c.body_t_sensor_m))
+        return (main, *c.sensors)
+
+    def setup(self, kind: str) -> SensorSetup:
+        """The agent's ``kind`` sensor (``KeyError`` if it has none)."""
+        s = setup_of(self.setups, kind)
+        if s is None:
+            raise KeyError(f"the scenario's agent has no {kind} sensor")
+        return s
 
     def optical_records(self) -> list[Record]:
         return [r for r in self.records if not isinstance(r, ImuSample)]

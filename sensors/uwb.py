@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -60,13 +60,12 @@ MAX_RANGE_M = 300.0  # DW1000 reach, generously
 
 @dataclass(frozen=True)
 class UwbSystem:
-    """A UWB installation and the tag on the agent: the anchors (world, m), the tag's
-    position in the body frame (m), the ranges' bias (m) and stated 1-sigma (m); and, for
-    the simulator, the exchange rate (Hz, all anchors together) and the NLOS share and
-    excess range (m)."""
+    """A UWB installation: the anchors (world, m), the ranges' bias (m) and stated 1-sigma
+    (m); and, for the simulator, the exchange rate (Hz, all anchors together) and the NLOS
+    share and excess range (m). Where the tag sits on the body is its sensor's mounting
+    (:class:`lumenpose.sensors.agent.SensorSetup`: ``body_T_sensor``'s ``t_m``)."""
 
     anchors: Layout
-    body_t_tag_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     bias_m: float = 0.0
     sigma_m: float = 0.1
     rate_hz: float = 100.0
@@ -74,10 +73,6 @@ class UwbSystem:
     nlos_m: tuple[float, float] = (0.3, 1.0)
 
     def __post_init__(self) -> None:
-        t = np.asarray(self.body_t_tag_m, float)
-        if t.shape != (3,) or not np.isfinite(t).all() or np.linalg.norm(t) > 1.0:
-            raise InputError(f"body_t_tag_m must be 3 finite values within 1 m, got {t}")
-        object.__setattr__(self, "body_t_tag_m", t)
         if len(self.anchors) < 1:
             raise InputError("a UWB system needs anchors")
         for name, positive in (("sigma_m", True), ("rate_hz", True), ("bias_m", False),
@@ -101,19 +96,18 @@ class UwbSystem:
                         for sx, sy, sz in corners])  # fmt: skip
         return cls(Layout(np.arange(8), pos, np.full(8, np.nan)), **kw)
 
-    def tag_position(self, R, p) -> np.ndarray:
-        """The tag in the world at body pose ``(R, p)``."""
-        return np.asarray(p, float) + np.asarray(R, float) @ self.body_t_tag_m
-
-    def true_range(self, anchor_id: int, R, p) -> float:
-        """The line-of-sight range, no bias, no noise."""
-        return float(np.linalg.norm(self.tag_position(R, p) - self.anchors.position(anchor_id)))
+    def true_range(self, anchor_id: int, tag_m) -> float:
+        """The line-of-sight range from a tag at ``tag_m`` (world), no bias, no noise."""
+        return float(np.linalg.norm(np.asarray(tag_m, float) - self.anchors.position(anchor_id)))
 
 
-def simulate_ranges(trajectory, system: UwbSystem, rng: np.random.Generator,
+def simulate_ranges(trajectory, setup, rng: np.random.Generator,
                     duration_s: float) -> list[UwbRange]:  # fmt: skip
-    """The tag's exchanges along ``trajectory``: the anchors in turn at ``rate_hz``, each
-    range ``true + bias + N(0, sigma) (+ U(nlos_m) with nlos_probability)``."""
+    """The tag's exchanges along ``trajectory``, the tag at ``setup.mounting.t_m`` on the
+    body: the anchors in turn at ``rate_hz``, each range ``true + bias + N(0, sigma)
+    (+ U(nlos_m) with nlos_probability)``."""
+    system: UwbSystem = setup.spec
+    t_tag = setup.mounting.t_m
     ids = system.anchors.ids
     n = int(math.floor(duration_s * system.rate_hz))
     out = []
@@ -121,23 +115,24 @@ def simulate_ranges(trajectory, system: UwbSystem, rng: np.random.Generator,
         t = k / system.rate_hz
         st = trajectory.state(t)
         a = int(ids[(k - 1) % len(ids)])
-        r = system.true_range(a, st.R, st.p_m) + system.bias_m + rng.normal(0, system.sigma_m)
+        tag = st.p_m + st.R @ t_tag
+        r = system.true_range(a, tag) + system.bias_m + rng.normal(0, system.sigma_m)
         if rng.random() < system.nlos_probability:
             r += rng.uniform(*system.nlos_m)
         out.append(UwbRange(t, a, max(r, 0.0), system.sigma_m))
     return out
 
 
-# -- the map section: {"anchors": [...], "body_t_tag_m": [3], "bias_m", "sigma_m", ...} ----
+# -- its spec in a configuration: {"anchors": [{id, x, y, z}, ...], "bias_m", "sigma_m", ...}
 def system_doc(s: UwbSystem) -> dict:
-    return {"anchors": s.anchors.entries(), "body_t_tag_m": s.body_t_tag_m.tolist(),
+    return {"anchors": s.anchors.entries(),
             "bias_m": s.bias_m, "sigma_m": s.sigma_m, "rate_hz": s.rate_hz,
             "nlos_probability": s.nlos_probability, "nlos_m": list(s.nlos_m)}  # fmt: skip
 
 
 def system_from_doc(d) -> UwbSystem:
     if not isinstance(d, dict):
-        raise ValueError("the uwb section must be an object")
+        raise ValueError("a uwb sensor needs its spec: anchors (and bias_m, sigma_m, ...)")
     unknown = set(d) - set(UwbSystem.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown field(s) {', '.join(sorted(unknown))}")
@@ -158,8 +153,9 @@ def _exact(r: UwbRange, scenario, R, p) -> UwbRange:
     ``(R, p)``."""
     from dataclasses import replace
 
-    system = scenario.config.sensors["uwb"]
-    return replace(r, range_m=system.true_range(r.anchor_id, R, p) + system.bias_m)
+    setup = scenario.setup("uwb")
+    tag = setup.mounting.sensor_pose(R, p)[1]
+    return replace(r, range_m=setup.spec.true_range(r.anchor_id, tag) + setup.spec.bias_m)
 
 
 # -- the kind: its record on the wire ------------------------------------------------------

@@ -27,7 +27,11 @@ from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.scenario import MAIN_SENSORS
 
 from .. import __version__
+from .configfile import AGENT, TUNING_TABLE
 from .session import RENDEZVOUS, add_session_args, session_from_args, stop_event, zenoh_message
+
+#: a configuration file's tables that are not commands
+RESERVED_TABLES = (AGENT, TUNING_TABLE)
 
 
 class UsageError(LumenposeError, ValueError):
@@ -132,7 +136,8 @@ def _load_toml(path: str, cmd: str, commands: dict) -> dict:
     """Flag defaults for ``cmd`` from a TOML file: top-level keys (for every command that has
     the flag), then a table named after the command (``[publish-device]``) over them. Keys
     are long flag names, ``-`` or ``_`` alike. Unknown keys or tables and values of the
-    wrong type raise :class:`UsageError` naming the file and key."""
+    wrong type raise :class:`UsageError` naming the file and key. (``[agent]`` and
+    ``[tuning]`` are the agent's and the estimators': :mod:`.configfile`.)"""
     import tomllib
 
     try:
@@ -140,10 +145,13 @@ def _load_toml(path: str, cmd: str, commands: dict) -> dict:
             doc = tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{path}: {exc}") from None
+    for table in RESERVED_TABLES:
+        if table in doc and not isinstance(doc[table], dict):
+            raise UsageError(f"{path}: {table} must be a table ([{table}])")
     every = {d: a for p in commands.values() for d, a in _settable(p).items()}
     out = {}
     for table, keys in [("", {k: v for k, v in doc.items() if not isinstance(v, dict)})] + [
-        (k, v) for k, v in doc.items() if isinstance(v, dict)
+        (k, v) for k, v in doc.items() if isinstance(v, dict) and k not in RESERVED_TABLES
     ]:
         if table and table not in commands:
             raise UsageError(f"{path}: [{table}] is not a command{_nearest(table, commands)}")
@@ -199,8 +207,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
 
 
 def _mounting_args(p: argparse.ArgumentParser) -> None:
-    """Where the optical sensor sits on the body (the IMU frame), and its clock against the
-    IMU's: into the anchor map."""
+    """Where the main sensor sits on the body (the IMU frame), and its clock against the
+    IMU's: into the anchor map (over ``--config`` and ``--calibration``)."""
     p.add_argument(
         "--body-t-sensor", type=_finite, nargs=3, metavar=("X", "Y", "Z"),
         help="the sensor's origin in the body frame, m (default 0 0 0)",
@@ -211,12 +219,12 @@ def _mounting_args(p: argparse.ArgumentParser) -> None:
         "(as in URDF), degrees (default 0 0 0)",
     )  # fmt: skip
     p.add_argument(
-        "--time-offset-ms", type=_finite, default=0.0, metavar="MS",
+        "--time-offset-ms", type=_finite, default=None, metavar="MS",
         help="a reading stamped t was taken at t + MS on the IMU's clock (default 0)",
     )  # fmt: skip
     p.add_argument(
-        "--estimate-time-offset", action="store_true",
-        help="the fusion node estimates the optical-IMU time offset (from --time-offset-ms)",
+        "--estimate-time-offset", action="store_true", default=None,
+        help="the fusion node estimates the sensor-IMU time offset (from --time-offset-ms)",
     )  # fmt: skip
 
 
@@ -275,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the anchor map (JSON, as on <agent>/anchors) every agent runs on; without it "
         "each agent's first map is pinned. Either way a different map is refused and counted",
     )
+    _calibration_arg(p)
     p.add_argument("--max-agents", type=_count, default=64, help="agents beyond are refused")
     p.add_argument(
         "--converged-mm",
@@ -350,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--out", default="out")
     p.add_argument("--prefix", default=None, help="the agents' prefix (default: the log's)")
+    _calibration_arg(p)
     p.add_argument("--no-plot", action="store_true")
     p.add_argument(
         "--rate",
@@ -396,6 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")
+    _calibration_arg(p)
     p.add_argument(
         "--lever-arm", action="store_true",
         help="also fit the lever arm from the deck to the mocap markers (report, with sigma)",
@@ -455,18 +466,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="usdlog: the Lighthouse stations (default: system-config.yaml beside the log)",
     )  # fmt: skip
     p.add_argument("--agent", type=_agent_name, default="device1")
-    p.add_argument("--sensor", choices=("ccd", "psd"), default="ccd")
+    # the agent: [agent] of --config, under --calibration, then these (None: not given)
+    p.add_argument("--sensor", choices=("ccd", "psd"), default=None,
+                   help="the device's sensor (default: [agent]'s first, else ccd)")  # fmt: skip
     p.add_argument("--layout", help="anchor layout file (CSV/JSON/TOML); default: the paper's")
     p.add_argument(
-        "--imu", default="bmi088",
-        help="bmi088 | adis16470 (datasheet specs), or a JSON file of ImuSpec fields",
+        "--imu", default=None,
+        help="bmi088 (default) | adis16470 (datasheet specs), or a JSON file of ImuSpec fields",
     )  # fmt: skip
     p.add_argument(
         "--imu-semantics",
         choices=IMU_SEMANTICS,
-        default=INSTANTANEOUS,
-        help="what an IMU sample is: the rate at its time (most IMUs) or the interval's mean",
+        default=None,
+        help=f"what an IMU sample is: the rate at its time (most IMUs: {INSTANTANEOUS}, the "
+        "default) or the interval's mean",
     )
+    _calibration_arg(p)
     p.add_argument("--publish-raw", action="store_true", help="also publish raw/ccd, raw/psd")
     p.add_argument(
         "--sensor-model", help="JSON file: the CCD unit geometry or PSD intrinsics and "
@@ -483,6 +498,14 @@ def build_parser() -> argparse.ArgumentParser:
     _sim_args(p)
     p.add_argument("out", help="file to write")
     return ap
+
+
+def _calibration_arg(p) -> None:
+    p.add_argument(
+        "--calibration", metavar="TOML",
+        help="a calibration ([agent] and [tuning], e.g. from lumenpose calibrate) over "
+        "--config; the flags go over both (docs/configuration.md)",
+    )  # fmt: skip
 
 
 def _ros2_args(p) -> None:
@@ -518,15 +541,35 @@ def main(argv=None) -> int:
         return 1
 
 
-def _run(argv: list[str]) -> int:
+def _settings(args):
+    """The ``--config`` and ``--calibration`` files' settings (:mod:`.configfile`)."""
+    from .configfile import Settings
+
+    return Settings.load(args.config, getattr(args, "calibration", None))
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    """The command line, with ``--config``'s flag defaults (:func:`_load_toml`); the
+    values given on the line itself and in the file are kept apart
+    (``flags_on_line``, ``flags_in_config``) for the agent flags' place in the order of
+    precedence (:mod:`.configfile`)."""
     argv, config, verbose = _global_flags(argv)
     ap = build_parser()
     args = ap.parse_args(argv)
+    on_line = vars(args).copy()  # the command line's own values (the files': below)
+    from_file: dict = {}
     if config:  # the command's own parser: a parent's defaults do not reach its flags
         commands = args._commands
-        commands[args.cmd].set_defaults(**_load_toml(config, args.cmd, commands))
+        from_file = _load_toml(config, args.cmd, commands)
+        commands[args.cmd].set_defaults(**from_file)
         args = ap.parse_args(argv)
     args.verbose, args.config = verbose, config
+    args.flags_on_line, args.flags_in_config = on_line, from_file
+    return args
+
+
+def _run(argv: list[str]) -> int:
+    args = parse(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
@@ -576,7 +619,7 @@ def _run(argv: list[str]) -> int:
         from .ros2 import run_ros2_bridge
 
         if bool(args.imu_topic) != bool(args.imu_agent):
-            ap.error("ros2-bridge: --imu-topic and --imu-agent go together")
+            raise UsageError("lumenpose: ros2-bridge: --imu-topic and --imu-agent go together")
         return run_ros2_bridge(args)
     if args.cmd == "router":
         stop = stop_event()
@@ -591,7 +634,7 @@ def _run(argv: list[str]) -> int:
 
         if is_usd_log(args.log):
             rep = smooth_usd_log(args.log, args.out, args.system_config, not args.no_plot,
-                                 args.rate)  # fmt: skip
+                                 args.rate, _settings(args))  # fmt: skip
             if rep["truncated_at"] is not None or not rep["crc_ok"]:
                 print(f"{args.log}: damaged at byte {rep['truncated_at']} (CRC "
                       f"{'ok' if rep['crc_ok'] else 'wrong'}): the records before it were "
@@ -600,7 +643,8 @@ def _run(argv: list[str]) -> int:
 
             print(json.dumps(rep, indent=1))
             return 0
-        rep = smooth_log(args.log, args.out, args.prefix, plot=not args.no_plot, rate_hz=args.rate)
+        rep = smooth_log(args.log, args.out, args.prefix, plot=not args.no_plot, rate_hz=args.rate,
+                         settings=_settings(args))  # fmt: skip
         if rep["read"]["truncated"]:
             print(
                 f"{args.log}: truncated, {rep['read']['bytes_lost']} bytes lost after "
@@ -657,6 +701,7 @@ def _run(argv: list[str]) -> int:
             args.estimators,
             plot=not args.no_plot,
             lever=args.lever_arm,
+            settings=_settings(args),
         )
         if args.json:
             print(json.dumps(rep, indent=1))
@@ -675,7 +720,7 @@ def _run(argv: list[str]) -> int:
         argv = ["--json", args.json] if args.json else []
         if args.trials is not None:
             if args.paper != "psd":
-                ap.error("--trials is for 'reproduce psd'")
+                raise UsageError("lumenpose: --trials is for 'reproduce psd'")
             argv += ["--trials", str(args.trials)]
         return paper.main(argv)
     if args.cmd == "demo":
@@ -686,7 +731,9 @@ def _run(argv: list[str]) -> int:
         from .device import run_device_publisher
 
         if not args.source:
-            ap.error("publish-device needs --source (on the command line or in --config)")
+            raise UsageError(
+                "lumenpose: publish-device needs --source (on the command line or in --config)"
+            )
 
         return run_device_publisher(args)
     if args.cmd == "device-frames":

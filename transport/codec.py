@@ -47,7 +47,12 @@ from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.records import ImuSample
 
 MAGIC = b"LP"
-VERSION = 1
+#: the wire version every payload is written with; 2: the anchor map is an agent
+#: document of version 2 (several sensors: lumenpose.transport.anchors); every other
+#: body as in 1
+VERSION = 2
+#: the versions a payload is read from (docs/design.md: Wire versions)
+READABLE = (1, 2)
 IMU, CCD, PSD, POSE, STATUS, RAWCCD, RAWPSD, ANCHORS, IMUBATCH, POSEBATCH, SWEEP = range(1, 12)
 #: the codec's own message types; a sensor kind's records (CCD 2, PSD 3, SWEEP 11 and
 #: any other kind: lumenpose.sensors.registry) are named by :func:`type_name`
@@ -275,8 +280,8 @@ def peek_type(payload: bytes) -> int:
     magic, ver, t = _HDR.unpack_from(payload)
     if magic != MAGIC:
         raise DecodeError(f"bad magic {magic!r} (expected b'LP')")
-    if ver != VERSION:
-        raise DecodeError(f"unsupported version {ver} (this is version {VERSION})")
+    if ver not in READABLE:
+        raise DecodeError(f"unsupported version {ver} (this reads {', '.join(map(str, READABLE))})")
     if t not in CORE_TYPE_NAMES and registry.of_wire(t) is None:
         raise DecodeError(f"unknown message type {t}")
     return t

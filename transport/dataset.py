@@ -151,12 +151,14 @@ def write_tum(path: Path, t_s: np.ndarray, p: np.ndarray, R) -> None:
 
 
 def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: bool = True,
-             lever: bool = False) -> dict:  # fmt: skip
+             lever: bool = False, settings=None) -> dict:  # fmt: skip
     """``lumenpose dataset bitcraze``: each estimator on ``DIR/logNN``, scored by one
     procedure (:func:`score`) on both subsets; ``OUT/<estimator>.tum`` unaligned (the log's
     own time stamps, the Lighthouse frame), ``OUT/report.json``, and the plots of
     :func:`~lumenpose.transport.plots.lighthouse_plots`; ``lever``: each estimate with an
-    attitude also gets its :func:`lever_arm` fit (the scores stay without it)."""
+    attitude also gets its :func:`lever_arm` fit (the scores stay without it);
+    ``settings``: a calibration and tuning over the flight's configuration
+    (:class:`~.configfile.Settings`: ``--config``, ``--calibration``)."""
     import json
     import time
 
@@ -170,9 +172,10 @@ def evaluate(directory, log_nn: int, out, estimators=("ekf", "onboard"), plot: b
         "estimators": {},
     }
     runs = {}
+    cfg = flight_config(fl) if settings is None else settings.apply(flight_config(fl))
     for name in estimators:
         t0 = time.perf_counter()
-        run = runs[name] = run_estimator(fl, name)
+        run = runs[name] = run_estimator(fl, name, cfg)
         el = time.perf_counter() - t0
         write_tum(out / f"{name}.tum", run.t_log_s, run.p_m, run.R)
         run.aligned = {s: aligned_errors(fl, run.t_log_s, run.p_m, s) for s in ("dataset", "all")}

@@ -211,8 +211,9 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
         tf, t_truth = truth_fn(a["truth"])
         span = (t_truth[0] + 3.0, t_truth[-1])  # after the 3 s ramp, while there is truth
         snap = None  # the papers' snapshot: CCD and PSD only
-        if a["anchors"]["sensor"] != "lighthouse":
-            snap = ate(sequential_snapshot(config_from_doc(a["anchors"]), a["records"]), tf, *span)
+        cfg = config_from_doc(a["anchors"])
+        if cfg.kinds[0] != "lighthouse":
+            snap = ate(sequential_snapshot(cfg, a["records"]), tf, *span)
         live = poses_to_traj(a["pose"])
         live.to_tum(out / f"demo_{agent}_live_ekf.tum")
         truth_at(tf, live.times, span).to_tum(out / f"demo_{agent}_live_ekf_truth.tum")

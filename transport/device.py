@@ -106,7 +106,8 @@ class FrameReader:
             if len(buf) < 12:  # sync, length, and the payload's own 4-byte header
                 return out
             (n,) = _LEN.unpack_from(buf, 4)
-            kind = buf[11] if buf[8:11] == b"LP" + bytes([codec.VERSION]) else None
+            lp = buf[8:10] == codec.MAGIC and buf[10] in codec.READABLE
+            kind = buf[11] if lp else None
             if not 4 <= n <= MAX_PAYLOAD.get(kind, -1):  # type: ignore[arg-type]  # None: none
                 self.bad_lengths += 1
                 self.skipped_bytes += 1
@@ -440,15 +441,33 @@ class DevicePipeline:
         return []
 
 
+def device_config(settings, config_flags: dict, flags: dict, name: str | None = None):
+    """The agent a device publisher serves: ``[agent]`` of ``--config`` (else a CCD or PSD
+    unit, ``--sensor``'s, in the paper's room with a BMI088), the config file's agent
+    flags, the calibration (and agent ``name``'s in it), the command line's flags, in that
+    order (:mod:`.configfile`)."""
+    from dataclasses import asdict
+
+    from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
+    from lumenpose.sensors.layouts import ccd_paper_layout, psd_paper_layout
+
+    base = settings.agent
+    if base is None:
+        kind = flags.get("kind", config_flags.get("kind", "ccd"))
+        layout = ccd_paper_layout() if kind == "ccd" else psd_paper_layout()
+        base = {"imu": asdict(ImuSpec.bmi088()), "imu_semantics": INSTANTANEOUS,
+                "anchors": layout.entries(), "sensors": [{"kind": kind}]}  # fmt: skip
+    return settings.config(base, config_flags, flags, name=name)
+
+
 def run_device_publisher(args) -> int:
     """``lumenpose publish-device``: read the source until its end (file), ``--max-s`` or
     SIGINT/SIGTERM; publish; serve the anchor map; status once a second."""
     import json
 
-    from lumenpose.sensors.layouts import ccd_paper_layout, load_layout, psd_paper_layout
-
-    from .anchors import load_imu, load_sensor_model, map_doc, new_session
-    from .publisher import agent_publishers, mounting_from_args, time_offset_from_args
+    from .anchors import map_doc, new_session
+    from .configfile import ConfigError, from_args
+    from .publisher import agent_publishers
     from .session import announce_ready, session_from_args, stop_event
 
     if args.source.startswith("usdlog:"):
@@ -456,22 +475,15 @@ def run_device_publisher(args) -> int:
 
         return run_log_publisher(args)
     stop = stop_event()
-    if args.layout:
-        layout = load_layout(args.layout)
-    else:
-        layout = ccd_paper_layout() if args.sensor == "ccd" else psd_paper_layout()
-    fe = CcdFrontEnd() if args.sensor == "ccd" else PsdFrontEnd(layout)
-    imu = load_imu(args.imu)
-    pipe = DevicePipeline(fe, imu)
-
-    model = load_sensor_model(args.sensor_model, args.sensor) if args.sensor_model else None
-    R_bs, t_bs = mounting_from_args(args)
-    offset = time_offset_from_args(args)
+    cfg = device_config(*from_args(args), name=args.agent)
+    main = cfg.sensors[0]
+    if main.kind not in ("ccd", "psd"):
+        raise ConfigError(f"publish-device: a {main.kind} device has no front end (ccd, psd)")
+    fe = CcdFrontEnd(main.spec) if main.kind == "ccd" else PsdFrontEnd(cfg.layout, main.spec)
+    pipe = DevicePipeline(fe, cfg.imu)
 
     def session_map() -> bytes:  # a new session: on start, and when the device reboots
-        doc = map_doc(layout, args.sensor, imu, args.imu_semantics, new_session(), model,
-                      R_bs, t_bs, **offset)  # fmt: skip
-        return codec.encode_json(codec.ANCHORS, doc)
+        return codec.encode_json(codec.ANCHORS, map_doc(cfg, new_session()))
 
     anchors = session_map()
     try:

@@ -40,8 +40,9 @@ from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import MAIN_SENSORS, preset, simulate
 
 from . import codec
-from .anchors import config_from_doc, load_map, map_hash
+from .anchors import load_map, map_hash
 from .clocks import SourceClock
+from .configfile import ConfigError, Settings
 from .ratelog import RateLimitedLog, TokenBucket
 from .session import announce_ready, reliable_publisher, session_from_args, stop_event
 from .topics import agent_of, key, node_key, record_kinds
@@ -57,7 +58,8 @@ log = logging.getLogger("lumenpose")
 EKF_REORDER_MS = 0.0
 FIXED_LAG_REORDER_MS = 300.0
 _ZERO6 = np.zeros((6, 6))
-_HEADER = codec.MAGIC + bytes([codec.VERSION])  # every lumenpose payload starts so
+#: the 3 bytes every lumenpose payload starts with, one per readable version
+_HEADERS = frozenset(codec.MAGIC + bytes([v]) for v in codec.READABLE)
 PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
 QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
 #: An agent whose oldest payload has waited this long in the node (wall time) cannot be
@@ -207,6 +209,7 @@ class FusionNode:
         converged_m: float = CONVERGED_M,
         lost_m: float = LOST_M,
         ros2=None,
+        settings: Settings | None = None,
     ):
         """``anchors``: the map every agent runs on (``--anchors FILE``); without it, each
         agent's first valid map is pinned. Either way a map that differs is refused and
@@ -214,7 +217,10 @@ class FusionNode:
         (root of the covariance's trace) under which an agent's poses start to be published
         after a (re)start, and over which they stop again until it is back under
         ``converged_m``; between the two they carry ``DEGRADED``. ``ros2``: a
-        :class:`~.ros2.Ros2Output` that also publishes every pose for ROS 2 (``--ros2``)."""
+        :class:`~.ros2.Ros2Output` that also publishes every pose for ROS 2 (``--ros2``).
+        ``settings``: a calibration and tuning over every agent's map (``--config``'s
+        ``[tuning]``, ``--calibration``: :class:`~.configfile.Settings`); a map it does
+        not fit is refused like a malformed one."""
         if estimator not in ("ekf", "fixed_lag"):
             raise ValueError(f"estimator must be 'ekf' or 'fixed_lag', got {estimator!r}")
         self.s, self.prefix, self.estimator = session, prefix, estimator
@@ -225,6 +231,7 @@ class FusionNode:
         self.reorder_s = reorder_s
         self.map_timeout_s = map_timeout_s
         self.anchors = anchors
+        self.settings = settings or Settings()
         self.max_agents, self.idle_s = max_agents, idle_s
         self.converged_m, self.lost_m = converged_m, lost_m
         self.ros2 = ros2
@@ -253,7 +260,7 @@ class FusionNode:
 
     def _on_sample(self, sample) -> None:  # zenoh thread: next to no work here
         payload = sample.payload.to_bytes()
-        if payload[:3] != _HEADER:  # not a lumenpose message: refused at the door, so that
+        if payload[:3] not in _HEADERS:  # not a lumenpose message: refused at the door, so that
             # a flood of noise costs the loop nothing (counted per agent, logged by status)
             name = agent_of(self.prefix, str(sample.key_expr))[0]
             with self._door_lock:  # by agent name, for at most max_agents names
@@ -275,7 +282,8 @@ class FusionNode:
                 return None
             a = self.agents[name] = Agent(name, ReorderWindow(self.reorder_s))
             if self.anchors is not None:
-                self._start(a, config_from_doc(self.anchors), map_hash(self.anchors))
+                cfg = self.settings.config(self.anchors, name=name)
+                self._start(a, cfg, map_hash(self.anchors))
         a.last_rx_s = time.monotonic()
         return a
 
@@ -545,7 +553,7 @@ class FusionNode:
             return
         try:
             a.session = doc.get("session")
-            self._start(a, config_from_doc(doc), h)
+            self._start(a, self.settings.config(doc, name=a.name), h)
         except Exception as exc:  # noqa: BLE001 - a malformed map, or one no estimator takes
             a.refused_payloads += 1
             a.ekf = a.smoother = None
@@ -846,12 +854,20 @@ def run_fusion_node(args) -> int:
     stop = stop_event()
     if getattr(args, "nice", 0):  # >= 0: the parser's type
         os.nice(args.nice)
+    settings = Settings.load(args.config, args.calibration)  # bad files: exit 2 at once
+    anchors = load_map(args.anchors) if args.anchors else None
+    if settings.agent is not None:  # the site's agent: the map every agent runs on
+        if anchors is not None:
+            raise ConfigError(f"fuse: --anchors {args.anchors} and [agent] in --config "
+                              f"{args.config}: give one map")  # fmt: skip
+        anchors = settings.agent
+    if anchors is not None:
+        settings.config(anchors)  # a map the calibration does not fit: refused now, exit 2
     log.info("estimator kernels ready in %.2f s", warm_up_estimators())
     # what is alive now (gtsam, numba, scipy: ~160 000 objects) lives as long as the node:
     # frozen, the collector's full passes skip it (each one a latency spike)
     gc.collect()
     gc.freeze()
-    anchors = load_map(args.anchors) if args.anchors else None
     with session_from_args(args) as s:
         ros2 = None
         if args.ros2:
@@ -871,6 +887,7 @@ def run_fusion_node(args) -> int:
             converged_m=args.converged_mm * 1e-3,
             lost_m=args.lost_mm * 1e-3,
             ros2=ros2,
+            settings=settings,
         )
         token = announce_ready(s, args.prefix, "fuse")  # noqa: F841 - alive while we run
         next_status = time.monotonic() + 1.0

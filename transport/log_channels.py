@@ -15,8 +15,9 @@ Foxglove channels are protobuf (``foxglove-schemas-protobuf``, the schema a
 ``FileDescriptorSet``); status and anchor maps are plain JSON with a JSON schema.
 
 Frames: ``world`` (docs/design.md: the room, z up); ``<agent>`` its body (the IMU frame), from
-``world`` at every EKF pose; ``<agent>/sensor`` its optical sensor, from the body by the
-map's ``body_T_sensor`` (identity without one), once per map.
+``world`` at every EKF pose; ``<agent>/<kind>`` each of its sensors (``<agent>/ccd``,
+``<agent>/uwb``), from the body by the sensor's ``body_T_sensor`` (identity without one),
+once per map.
 
 Time: a pose's ``timestamp`` is the time it estimates, on the agent's clock (the records'
 ``t_s``, as integer nanoseconds ``round(t_s * 1e9)``): the same stamp as the raw POSE, the
@@ -56,10 +57,24 @@ ANCHOR_MAP_SCHEMA = {
     "title": "lumenpose.AnchorMap",
     "description": "The anchor map a publisher serves (lumenpose.transport.anchors.map_doc).",
     "type": "object",
-    "required": ["sensor", "imu", "imu_semantics", "anchors"],
+    "required": ["version", "imu", "imu_semantics", "anchors", "sensors"],
     "properties": {
-        "sensor": {"type": "string"},  # a sensor kind's name (lumenpose.sensors.registry)
-        "sensors": {"type": "object"},  # the agent's other kinds' sections, by name
+        "version": {"type": "integer"},  # 2 (lumenpose.transport.anchors.VERSION)
+        "sensors": {  # the agent's sensors, one per kind
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["kind"],
+                "properties": {
+                    "kind": {"type": "string"},  # lumenpose.sensors.registry
+                    "spec": {"type": "object"},  # the kind's own
+                    "body_T_sensor": {"type": "object"},
+                    "time_offset_s": {"type": "number"},
+                    "estimate_time_offset": {"type": "boolean"},
+                    "noise_scale": {"type": "number"},
+                },
+            },
+        },
         "imu": {"type": "object"},
         "imu_semantics": {"type": "string"},
         "session": {"type": "string"},
@@ -177,9 +192,10 @@ class StandardChannels:
         agent, _ = _agent_kind(key)
         self._json(f"/json/{key}", ANCHOR_MAP_SCHEMA, body, t_ns)
         self._put(f"/foxglove/{key}", anchor_scene(agent, doc["anchors"], 0), t_ns)
-        q_bs = quat_wxyz(cfg.body_R_sensor)
-        body_t_sensor = frame_transform(agent, f"{agent}/sensor", cfg.body_t_sensor_m, q_bs, 0)
-        self._put(f"/foxglove/{key.rsplit('/', 1)[0]}/tf", body_t_sensor, t_ns)
+        for s in cfg.sensors:  # each sensor's mounting: body_T_<kind>
+            m = s.mounting
+            body_t_sensor = frame_transform(agent, f"{agent}/{s.kind}", m.t_m, quat_wxyz(m.R), 0)
+            self._put(f"/foxglove/{key.rsplit('/', 1)[0]}/tf", body_t_sensor, t_ns)
 
 
 def _agent_kind(key: str) -> tuple[str, str]:

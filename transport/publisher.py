@@ -8,13 +8,14 @@ from dataclasses import replace
 
 import numpy as np
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors import registry
-from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.scenario import PsdSchedule, preset, simulate
 
 from . import codec
-from .anchors import MAX_TIME_OFFSET_S, map_doc, new_session
+from .anchors import map_doc, mounting_from_doc, new_session
+from .configfile import flag_changes
 from .session import reliable_publisher, session_from_args, stop_event
 from .topics import key
 
@@ -43,49 +44,36 @@ def key_of(record) -> str:
     return kind.name if kind is not None else "imu"
 
 
-def mounting_from_args(args) -> tuple[np.ndarray, np.ndarray]:
-    """``(body_R_sensor, body_t_sensor_m)`` from ``--body-rpy-sensor-deg`` (fixed-axis
-    x, y, z, as URDF's rpy) and ``--body-t-sensor``; identity where not given."""
-    from scipy.spatial.transform import Rotation
-
-    rpy = getattr(args, "body_rpy_sensor_deg", None) or (0.0, 0.0, 0.0)
-    t = getattr(args, "body_t_sensor", None) or (0.0, 0.0, 0.0)
-    return Rotation.from_euler("xyz", rpy, degrees=True).as_matrix(), np.array(t, dtype=float)
-
-
-def time_offset_from_args(args) -> dict:
-    """``map_doc``'s time-offset arguments from ``--time-offset-ms`` and
-    ``--estimate-time-offset``."""
-    ms = getattr(args, "time_offset_ms", 0.0) or 0.0
-    if abs(ms) > 1e3 * MAX_TIME_OFFSET_S:
-        raise InputError(f"--time-offset-ms: {ms:g} ms is beyond {1e3 * MAX_TIME_OFFSET_S:g} ms")
-    return {
-        "time_offset_s": ms * 1e-3,
-        "estimate_time_offset": bool(getattr(args, "estimate_time_offset", False)),
-    }
-
-
 def scenario_from_args(args):
+    """The simulated agent of ``simulate`` / ``device-frames``: the preset, its main
+    sensor mounted as ``--body-t-sensor`` / ``--body-rpy-sensor-deg`` say, and a sensor of
+    each ``--with-sensor`` kind about the trajectory's start."""
     kw = {"psd": PsdSchedule(mode=args.psd_mode)} if args.sensor == "psd" else {}
-    R, t = mounting_from_args(args)
+    m = mounting_from_doc(flag_changes(vars(args)).get("body_T_sensor"))
     cfg = preset(
-        args.scenario, args.sensor, args.duration, body_R_sensor=R, body_t_sensor_m=t, **kw
-    )
+        args.scenario, args.sensor, args.duration, body_R_sensor=m.R, body_t_sensor_m=m.t_m,
+        **kw,
+    )  # fmt: skip
     others = getattr(args, "with_sensor", None) or ()
     if others:  # the room about the trajectory's start
-        specs = registry.default_specs(others, cfg.trajectory.state(0.0).p_m)
-        cfg = replace(cfg, sensors=specs)
+        cfg = replace(cfg, sensors=registry.default_setups(others, cfg.trajectory.state(0.0).p_m))
     return simulate(cfg, args.seed)
 
 
-def scenario_map(sc, session: str, **time_offset) -> dict:
-    """The anchor map of a simulated agent: its layout, sensor model and mounting, IMU;
-    ``time_offset``: :func:`time_offset_from_args`'s."""
-    c = sc.config
-    model = {"ccd": sc.ccd_sensor, "psd": sc.psd_camera}.get(c.sensor)
-    return map_doc(sc.layout, c.sensor, c.imu, c.imu_semantics, session, model,
-                   c.body_R_sensor, c.body_t_sensor_m, **time_offset,
-                   lighthouse=sc.lighthouse, sensors=c.sensors)  # fmt: skip
+def scenario_map(sc, session: str, **clock) -> dict:
+    """The anchor map of a simulated agent: its anchors, sensors as installed, IMU;
+    ``clock``: its main sensor's stated ``time_offset_s`` / ``estimate_time_offset``."""
+    cfg = FusionConfig.from_scenario(sc)
+    if clock:
+        cfg = cfg.with_sensor(sc.config.sensor, **clock)
+    return map_doc(cfg, session)
+
+
+def clock_from_args(args) -> dict:
+    """The main sensor's ``time_offset_s`` / ``estimate_time_offset`` from
+    ``--time-offset-ms`` and ``--estimate-time-offset`` (what is given)."""
+    ch = flag_changes(vars(args))
+    return {k: ch[k] for k in ("time_offset_s", "estimate_time_offset") if k in ch}
 
 
 def paced(records, speed: float, stop, start_s: float | None = None):
@@ -109,7 +97,7 @@ def run_simulated_publisher(args) -> int:
     """Publish a simulated agent's records in (scaled) real time; serve its anchor map."""
     stop = stop_event()
     sc = scenario_from_args(args)
-    doc = scenario_map(sc, new_session(), **time_offset_from_args(args))
+    doc = scenario_map(sc, new_session(), **clock_from_args(args))
     anchors_payload = codec.encode_json(codec.ANCHORS, doc)
     with session_from_args(args) as s:
         pubs = agent_publishers(s, args.prefix, args.agent, anchors_payload, {"truth": codec.POSE})

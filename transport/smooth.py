@@ -21,7 +21,7 @@ from lumenpose.sensors.frames import quat_wxyz_to_matrix
 from lumenpose.sensors.records import ImuSample, LighthouseSweep
 
 from . import codec
-from .anchors import config_from_doc
+from .configfile import Settings
 from .logs import LogContents, log_prefix, read_log
 from .plots import plot_agent
 from .progress import progress
@@ -152,14 +152,21 @@ def _write_batch(batch: BatchEstimator, traj: EstimatedTrajectory, stem: Path, r
 
 
 def smooth_log(
-    path, out_dir, prefix: str | None = None, plot: bool = True, rate_hz: float = 200.0
+    path,
+    out_dir,
+    prefix: str | None = None,
+    plot: bool = True,
+    rate_hz: float = 200.0,
+    settings: Settings | None = None,
 ) -> dict:
     """Batch-smooth every agent of the log at ``path`` (under ``prefix``, default the log's
     own): per agent in ``out_dir`` a TUM trajectory (``_batch.tum``: the pose at ``rate_hz``
     between the smoothed states, :meth:`BatchEstimator.poses_at`; 0: the states only), the
     states (``_batch_states.tum``), the truth at those times (``_truth.tum``, for
     ``evo_ape``), a PNG plot, and an entry in the JSON report. The report also says how
-    much of the log was read (``"read"``)."""
+    much of the log was read (``"read"``). ``settings``: a calibration and tuning over each
+    agent's map (:class:`~.configfile.Settings`; ``--config``, ``--calibration``)."""
+    settings = settings or Settings()
     log = read_log(path)
     prefix = log_prefix(log, prefix)
     out_dir = Path(out_dir)
@@ -170,7 +177,7 @@ def smooth_log(
     }
     bar = progress(total=4 * len(agents), desc="smooth", unit="stage")
     for agent, a in agents.items():
-        cfg = config_from_doc(a["anchors"])
+        cfg = settings.config(a["anchors"], name=agent)
 
         def stage(name: str, agent=agent) -> None:
             bar.set_description(f"smooth {agent}: {name}")
@@ -231,7 +238,12 @@ def is_usd_log(path) -> bool:
 
 
 def smooth_usd_log(
-    path, out_dir, system_config=None, plot: bool = True, rate_hz: float = 200.0
+    path,
+    out_dir,
+    system_config=None,
+    plot: bool = True,
+    rate_hz: float = 200.0,
+    settings: Settings | None = None,
 ) -> dict:
     """Batch-smooth a Crazyflie uSD log (``system_config``: its ``system-config.yaml``,
     default the one beside it): in ``out_dir`` ``<log>_batch.tum`` (the pose at ``rate_hz``
@@ -247,7 +259,8 @@ def smooth_usd_log(
     log = read_usd_log(path)
     system = load_system_config(system_config or path.parent / "system-config.yaml")
     records = log_records(log)
-    batch = BatchEstimator(log_config(log, system), covariances=True)
+    cfg = (settings or Settings()).apply(log_config(log, system))
+    batch = BatchEstimator(cfg, covariances=True)
     traj = batch.run(records)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

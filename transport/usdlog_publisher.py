@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lumenpose.sensors.bitcraze import FIRMWARE_IMU, log_records, measured_imu_spec
+from lumenpose.fusion.crazyflie import log_config
+from lumenpose.sensors.bitcraze import log_records
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.lighthouse import load_system_config
 from lumenpose.sensors.usdlog import read_usd_log
@@ -23,10 +24,9 @@ def run_log_publisher(args) -> int:
     import sys
     import time
 
-    from lumenpose.sensors.imu import INSTANTANEOUS
-
     from . import codec
-    from .anchors import map_doc, new_session
+    from .anchors import agent_doc, map_doc, new_session
+    from .configfile import from_args
     from .publisher import agent_publishers, key_of, paced
     from .session import announce_ready, session_from_args, stop_event
 
@@ -38,9 +38,12 @@ def run_log_publisher(args) -> int:
         print(f"publish-device: {exc}", file=sys.stderr)
         return 2
     records = log_records(log)
-    doc = map_doc(system.layout(), "lighthouse", measured_imu_spec(log), INSTANTANEOUS,
-                  new_session(), estimate_time_offset=True, lighthouse=system,
-                  imu_lag_s=FIRMWARE_IMU.lag_s)  # fmt: skip
+    settings, config_flags, flags = from_args(args)  # the log's agent: a Lighthouse deck
+    config_flags.pop("kind", None)
+    flags.pop("kind", None)
+    own = log_config(log, system)
+    cfg = settings.config(agent_doc(own), config_flags, flags, own.tuning(), args.agent)
+    doc = map_doc(cfg, new_session())
     anchors = codec.encode_json(codec.ANCHORS, doc)
     counts = {"imu": 0, "lighthouse": 0}
     stop = stop_event()

@@ -70,7 +70,7 @@ class Snapshot:
 
 @dataclass(frozen=True)
 class SnapshotContext:
-    """What the start-up gives a snapshot solver: the world's up axis in the sensor frame
+    """What the start-up gives a snapshot solver: the world's up axis in the body frame
     (None: no IMU), the start-up prior's motion sigmas (rad, m), how many hypotheses it
     keeps and the outlier threshold (x the residuals' robust scale)."""
 
@@ -81,8 +81,10 @@ class SnapshotContext:
 
 
 class MeasurementModel:
-    """What every model shares: the anchors' positions and survey sigma, the sensor's
-    mounting on the body (``body_T_sensor``) and the graphs' robust kernel. A subclass
+    """What every model shares: its sensor's setup (``setup``: spec, mounting, time offset,
+    noise scale: :class:`lumenpose.sensors.agent.SensorSetup`), the anchors' positions and
+    survey sigma, the mounting on the body (``R_bs``, ``t_bs``: ``body_T_sensor``) and the
+    graphs' robust kernel. A subclass
     sets ``record_type``, ``kind`` and ``dof`` and implements the methods above."""
 
     record_type: type
@@ -96,10 +98,10 @@ class MeasurementModel:
     def __init__(self, config):
         import gtsam
 
+        self.setup = setup = config.require(self.kind)  # its spec, mounting, clock, noise
         self.positions = config.layout.positions_by_id()
         self.anchor_sigma_m = config.anchor_sigma_m
-        self.R_bs = np.asarray(config.body_R_sensor, float)
-        self.t_bs = np.asarray(config.body_t_sensor_m, float)
+        self.R_bs, self.t_bs = setup.mounting.R, setup.mounting.t_m
         self.body_P_sensor = gtsam.Pose3(gtsam.Rot3(self.R_bs), self.t_bs)
         self.robust_k = config.robust_k
         sigma = max(config.anchor_sigma_m, config.anchor_sigma_floor_m)

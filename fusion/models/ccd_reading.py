@@ -223,7 +223,8 @@ class CcdReadingModel(MeasurementModel):
         seeds: list = [None]  # None: triangulation's seed inside ccd_ml_pose
         if ctx.up is not None:
             try:
-                seeds += ccd_levelled_poses(self.sensor, X, U, ctx.up, ctx.max_hypotheses)
+                up = self.R_bs.T @ ctx.up  # in the sensor frame
+                seeds += ccd_levelled_poses(self.sensor, X, U, up, ctx.max_hypotheses)
             except DegenerateGeometryError:
                 pass
         out = []

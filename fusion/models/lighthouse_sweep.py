@@ -201,8 +201,7 @@ class LighthouseSweepModel(MeasurementModel):
     def snapshots(self, sweeps: list[LighthouseSweep], ctx) -> list[Snapshot]:
         """The Gauss-Newton snapshot of the window's sweeps (:func:`snapshot_pose`), as
         the sensor (deck) pose."""
-        up_body = None if ctx.up is None else self.R_bs @ ctx.up
-        R_b, t_b, cost, n, cov_b = snapshot_pose(self, sweeps, up_body)
+        R_b, t_b, cost, n, cov_b = snapshot_pose(self, sweeps, ctx.up)
         Ad_inv = self.body_P_sensor.inverse().AdjointMap()  # body tangent -> sensor tangent
         R_s, t_s = R_b @ self.R_bs, t_b + R_b @ self.t_bs
         return [Snapshot(R_s, t_s, cost, n, Ad_inv @ cov_b @ Ad_inv.T)]

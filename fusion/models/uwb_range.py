@@ -1,6 +1,6 @@
 """One UWB two-way-ranging exchange: the tag's range to one known anchor.
 
-With the tag at ``t_tag`` in the body frame (``UwbSystem.body_t_tag_m``), the body at
+With the tag at ``t_tag`` in the body frame (its sensor's mounting), the body at
 ``(R, p)``, the anchor at ``x_a`` and the system's range bias ``b``
 (:mod:`lumenpose.sensors.uwb`)::
 
@@ -32,15 +32,16 @@ from .chain import robust_noise
 from .registry import register
 
 
-def predict(system: UwbSystem, R, p, x_a):
-    """``(h, H (6,), H_anchor (3,))``: the predicted range (bias included) at body pose
-    ``(R, p)`` to an anchor at ``x_a``, and its rows (module docstring)."""
-    d = p + R @ system.body_t_tag_m - x_a
+def predict(bias_m: float, t_tag, R, p, x_a):
+    """``(h, H (6,), H_anchor (3,))``: the predicted range (bias included) from a tag at
+    ``t_tag`` on the body at pose ``(R, p)`` to an anchor at ``x_a``, and its rows (module
+    docstring)."""
+    d = p + R @ t_tag - x_a
     r = float(np.linalg.norm(d))
     u = d / max(r, 1e-12)
     uR = u @ R
-    H = np.concatenate([-uR @ skew(system.body_t_tag_m), uR])
-    return r + system.bias_m, H, -u
+    H = np.concatenate([-uR @ skew(t_tag), uR])
+    return r + bias_m, H, -u
 
 
 @register
@@ -56,11 +57,12 @@ class UwbRangeModel(MeasurementModel):
     def __init__(self, config):
         import gtsam
 
-        self.system: UwbSystem = config.sensors["uwb"]
+        self.setup = setup = config.require("uwb")
+        self.system: UwbSystem = setup.spec
         self.positions = self.system.anchors.positions_by_id()
         self.anchor_sigma_m = 0.0
         self.robust_k = config.robust_k
-        self.R_bs, self.t_bs = np.eye(3), self.system.body_t_tag_m
+        self.R_bs, self.t_bs = np.eye(3), setup.mounting.t_m  # a tag: a point, no attitude
         self.body_P_sensor = gtsam.Pose3(gtsam.Rot3(), self.t_bs)
         # a known anchor pinned a thousand times tighter than a range: tighter (the LED
         # anchors' 1 um floor) leaves the graphs' Hessian needlessly ill-conditioned
@@ -69,7 +71,7 @@ class UwbRangeModel(MeasurementModel):
 
     @classmethod
     def of(cls, config) -> UwbRangeModel | None:
-        return cls(config) if "uwb" in config.sensors else None
+        return cls(config) if config.sensor("uwb") is not None else None
 
     def check(self, rec: UwbRange) -> None:
         if rec.anchor_id not in self.positions:
@@ -83,10 +85,11 @@ class UwbRangeModel(MeasurementModel):
 
     def ekf_rows(self, rec: UwbRange, R, t, anchors: dict | None = None) -> EkfRows:
         x_a = self.positions[rec.anchor_id]
-        h, H, _ = predict(self.system, R, t, x_a)
+        b, t_tag = self.system.bias_m, self.t_bs
+        h, H, _ = predict(b, t_tag, R, t, x_a)
 
         def repredict(R1, t1):
-            h1, H1, _ = predict(self.system, R1, t1, x_a)
+            h1, H1, _ = predict(b, t_tag, R1, t1, x_a)
             return np.array([h1]), H1[None, :]
 
         tag = t + R @ self.t_bs

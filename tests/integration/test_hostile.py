@@ -7,6 +7,7 @@ import time
 import numpy as np
 from nodes import record_feed, run_node
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.records import CcdDetection, ImuSample
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
@@ -22,7 +23,7 @@ def _hostile(sc, t: float) -> list[tuple[str, bytes]]:
     det = next(r for r in sc.records if type(r) is CcdDetection and r.t_s > t)
     pose = codec.PoseMsg(t, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.eye(6))
     status = codec.encode_json(codec.STATUS, {"agent": "a"})
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     return [
         ("a/imu", status),  # wrong type on each record key
         ("a/ccd", codec.encode_json(codec.ANCHORS, doc)),
@@ -53,7 +54,7 @@ def _hostile(sc, t: float) -> list[tuple[str, bytes]]:
 
 def test_hostile_payloads_are_refused_counted_and_the_agent_goes_on():
     sc = simulate(preset("flight", "ccd", 4.0), seed=2)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     prefix = "h" + os.urandom(4).hex()
     hostile = _hostile(sc, 2.0)
     with open_session(listen=[OWN_PORT]) as s:
@@ -97,7 +98,7 @@ def test_anchor_maps_are_pinned_and_agents_bounded():
     refused and counted; without, the first valid map is pinned. Agents beyond
     ``max_agents`` are refused and counted; idle ones are forgotten."""
     sc = simulate(preset("hover", "ccd", 3.0), seed=3)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     shifted = {**doc, "anchors": [{**e, "x": e["x"] + 0.5} for e in doc["anchors"]]}
     prefix = "m" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
@@ -142,7 +143,7 @@ def test_a_rebooted_publisher_gives_converged_poses_within_a_second(monkeypatch)
 
     monkeypatch.setattr(fusion_node, "REBASE_S", 0.0)
     before, after = (simulate(preset("walk", "ccd", 4.0), seed) for seed in (4, 5))
-    doc = map_doc(before.layout, "ccd", before.config.imu, before.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(before))
     prefix = "r" + os.urandom(4).hex()
     stray = codec.encode(ImuSample(0.5, np.zeros(3), np.array([0.0, 0.0, 9.81])))
     with open_session(listen=[OWN_PORT]) as s:
@@ -174,7 +175,7 @@ def test_late_records_beyond_the_replay_budget_are_skipped_and_counted():
     """Late records are fused by replays only while the agent's budget of re-fused records
     lasts: the rest are skipped and counted."""
     sc = simulate(preset("hover", "ccd", 3.0), seed=4)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     held = [r for r in sc.records if type(r) is CcdDetection and 2.55 <= r.t_s < 2.8]
     skip = {id(r) for r in held}
     prefix = "r" + os.urandom(4).hex()
@@ -221,7 +222,7 @@ def test_a_confident_start_on_a_wrong_pose_publishes_nothing_until_it_is_right()
     from lumenpose.fusion.startup import initial_state_from_truth
 
     sc = simulate(preset("hover", "ccd", 6.0), seed=7)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     prefix = "w" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, prefix, reorder_s=0.0)

@@ -16,10 +16,12 @@ from collections import Counter
 import numpy as np
 import pytest
 import zenoh
+from agents import ccd_agent
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from procs import DEADLINE_S, wait_done, wait_until
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import ate
 from lumenpose.transport import codec
@@ -97,7 +99,7 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
         decoded = [(ch.topic, m) for _, ch, _, m in reader.iter_decoded_messages()]
     topics = Counter(t for t, _ in decoded)
     assert topics[f"/foxglove/{net.prefix}/a1/pose"] == len(a["pose"])
-    mount = [m for t, m in decoded if t.endswith("a1/tf") and m.child_frame_id == "a1/sensor"]
+    mount = [m for t, m in decoded if t.endswith("a1/tf") and m.child_frame_id == "a1/psd"]
     tr = mount[0].translation
     assert np.allclose([tr.x, tr.y, tr.z], _mounted()["body_t_sensor_m"], atol=1e-15)
     assert topics[f"/json/{net.prefix}/a1/status"] == len(status)
@@ -125,8 +127,9 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
 
     sc = simulate(preset("walk", "psd", 6.0, **_mounted()), 1)
     cfg = config_from_doc(a["anchors"])  # the mounting came with the map
-    assert np.allclose(cfg.body_R_sensor, _mounted()["body_R_sensor"], atol=1e-12)
-    assert np.allclose(cfg.body_t_sensor_m, _mounted()["body_t_sensor_m"], atol=0)
+    m = cfg.sensor("psd").mounting
+    assert np.allclose(m.R, _mounted()["body_R_sensor"], atol=1e-12)
+    assert np.allclose(m.t_m, _mounted()["body_t_sensor_m"], atol=0)
     direct = BatchEstimator(cfg, covariances=False).run(sc.records)
     _, p_log, _ = read_tum(e["states_tum"])
     assert p_log.shape == direct.positions.shape
@@ -191,9 +194,7 @@ def test_node_survives_malformed_payloads_and_loses_no_valid_record(net):
     ]
     n_bad = 0
     with net.session() as s:
-        doc = codec.encode_json(
-            codec.ANCHORS, map_doc(sc.layout, "psd", sc.config.imu, sc.config.imu_semantics)
-        )
+        doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
         s.declare_queryable(
             f"{net.prefix}/a2/anchors", lambda q: q.reply(f"{net.prefix}/a2/anchors", doc)
         )
@@ -472,8 +473,6 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
 
 
 def test_node_asks_for_a_missing_map_without_blocking_its_loop():
-    from lumenpose.sensors.imu import ImuSpec
-    from lumenpose.sensors.layouts import ccd_paper_layout
     from lumenpose.sensors.records import ImuSample
     from lumenpose.transport.anchors import map_doc
     from lumenpose.transport.fusion_node import FusionNode
@@ -487,9 +486,7 @@ def test_node_asks_for_a_missing_map_without_blocking_its_loop():
         assert node.step(0.0)
         assert time.monotonic() - t0 < 0.2  # the query is in flight, the loop goes on
         assert node.agents["x"].ekf is None and len(node.agents["x"].pending) == 1
-        doc = codec.encode_json(
-            codec.ANCHORS, map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), "interval_average")
-        )
+        doc = codec.encode_json(codec.ANCHORS, map_doc(ccd_agent("interval_average")))
         s.declare_queryable(f"{prefix}/x/anchors", lambda q: q.reply(f"{prefix}/x/anchors", doc))
         node.agents["x"].map_asked_s = -np.inf  # as if the first query had timed out
         node.q.put((f"{prefix}/x/imu", imu, time.monotonic()))
@@ -506,9 +503,7 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("hover", "ccd", 1.0), seed=3)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     out = {}
     t_last = max(r.t_s for r in sc.records if isinstance(r, ImuSample))
     for batched in (False, True):
@@ -566,9 +561,7 @@ def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     from lumenpose.transport.fusion_node import EKF_REORDER_MS, FIXED_LAG_REORDER_MS, FusionNode
 
     sc = simulate(preset("walk", "ccd", 3.0), seed=2)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
 
     def arrival(r):  # IMU samples arrive behind the detections of 150 ms later
         return r.t_s + (0.15 if isinstance(r, ImuSample) else 0.0)
@@ -606,9 +599,7 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("flight", "ccd", 3.0), seed=2)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     prefix = "e" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
         # each state waits 150 ms for its IMU (sigma ~10 mm): no convergence gate here
@@ -647,9 +638,7 @@ def test_the_node_holds_a_detection_ahead_of_the_imu_instead_of_replaying():
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("flight", "ccd", 3.0), seed=2)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     prefix = "h" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
         node = FusionNode(s, prefix)
@@ -785,7 +774,8 @@ def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
 
     sc = simulate(preset("walk", "lighthouse", 3.0), seed=2)
     doc = scenario_map(sc, "s1")
-    assert doc["sensor"] == "lighthouse" and len(doc["lighthouse"]["stations"]) == 2
+    (deck,) = doc["sensors"]
+    assert deck["kind"] == "lighthouse" and len(deck["spec"]["stations"]) == 2
     ekf = EkfEstimator(FusionConfig.from_scenario(sc))
     offline = ekf.run(sc.records)
     assert ekf.counters.optical["lighthouse"] > 500
@@ -824,9 +814,7 @@ def test_a_held_detection_is_released_when_no_payload_comes(monkeypatch):
     from lumenpose.transport.anchors import map_doc
 
     sc = simulate(preset("hover", "ccd", 2.0), seed=1)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     prefix = "r" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
         node = fn.FusionNode(s, prefix)
@@ -857,9 +845,7 @@ def _node_with_agents(s, prefix: str, names, seed: int = 4):
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("hover", "ccd", 2.0), seed=seed)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     node = FusionNode(s, prefix)
     head = [r for r in sc.records if r.t_s < 1.0]
     for name in names:
@@ -946,9 +932,7 @@ def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sam
     from lumenpose.transport.fusion_node import FusionNode
 
     sc = simulate(preset("walk", "ccd", 1.5), seed=8)
-    doc = codec.encode_json(
-        codec.ANCHORS, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
-    )
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     batcher = codec.ImuBatcher(10)
     wire = [m for r in sc.records for m in batcher.add(r)] + batcher.flush()
     calls = Counter()

@@ -12,6 +12,7 @@ from procs import wait_until
 from rosbags.typesys import Stores, get_typestore
 from zenoh.ext import Int64, z_deserialize
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.records import ImuSample
 from lumenpose.transport import codec
 from lumenpose.transport.ros2 import attachment
@@ -106,7 +107,7 @@ def test_fuse_ros2_publishes_every_pose_for_ros2():
     from lumenpose.transport.session import OWN_PORT, open_session
 
     sc = simulate(preset("hover", "ccd", 1.5), seed=5)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     prefix = "r" + os.urandom(4).hex()
     odom: list = []
     with open_session(listen=[OWN_PORT]) as s:

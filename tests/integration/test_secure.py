@@ -13,6 +13,7 @@ import zenoh
 from certs import make_pki
 from procs import DEADLINE_S, free_port, wait_done, wait_until
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import map_doc
@@ -66,7 +67,7 @@ def test_tls_mtls_and_acl_let_only_the_sensor_feed_and_only_the_node_pose(net, t
     node_cfg = _zenoh_file(tmp_path, "node", hub, mode="peer", acl=_acl(net.prefix))
     fuse = net.spawn("fuse", "--zenoh-config", node_cfg, "--prefix", net.prefix, "--max-s", "300")
     sc = simulate(preset("hover", "ccd", 5.0), 1)
-    shifted = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    shifted = map_doc(FusionConfig.from_scenario(sc))
     shifted["anchors"] = [{**e, "x": e["x"] + 0.5} for e in shifted["anchors"]]
     fake = codec.PoseMsg(1.0, np.full(3, 99.0), np.array([1.0, 0, 0, 0]), np.zeros(3), np.eye(6))
     poses, statuses = [], []

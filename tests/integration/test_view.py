@@ -7,13 +7,12 @@ import struct
 import time
 
 import numpy as np
+from agents import ccd_agent
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from procs import free_port, wait_port, wait_until
 from websockets.sync.client import connect
 
-from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
-from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import map_doc
 from lumenpose.transport.view import ellipsoid
@@ -41,7 +40,7 @@ def test_a_websocket_client_sees_the_channels_and_decodes_a_pose(net):
     view = net.spawn("view", "--port", str(port), *net.flags(listen=True), "--max-s", "120")
     net.listening()
     wait_port(port)
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS)
+    doc = map_doc(ccd_agent())
     first = doc["anchors"][0]["id"]
     cov = np.diag([1e-6, 1e-6, 1e-6, 4e-8, 4e-8, 4e-8])
     with net.session() as s:

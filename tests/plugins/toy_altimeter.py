@@ -45,7 +45,8 @@ def _decode(body) -> Altitude:
     return Altitude(t, z, s)
 
 
-def _simulate(trajectory, spec: Altimeter, rng, duration_s: float) -> list[Altitude]:
+def _simulate(trajectory, setup, rng, duration_s: float) -> list[Altitude]:
+    spec: Altimeter = setup.spec
     ts = np.arange(1, int(duration_s * spec.rate_hz) + 1) / spec.rate_hz
     return [Altitude(float(t), float(trajectory.state(t).p_m[2] + rng.normal(0, spec.sigma_m)),
                      spec.sigma_m) for t in ts]  # fmt: skip
@@ -53,7 +54,7 @@ def _simulate(trajectory, spec: Altimeter, rng, duration_s: float) -> list[Altit
 
 register(SensorKind(
     NAME, Altitude, 200, lambda r: _WIRE.pack(r.t_s, r.z_m, r.sigma_m), _decode,
-    spec_from_doc=lambda d: Altimeter(**d), spec_doc=lambda s: {"rate_hz": s.rate_hz,
+    spec_from_doc=lambda d: Altimeter(**(d or {})), spec_doc=lambda s: {"rate_hz": s.rate_hz,
                                                                  "sigma_m": s.sigma_m},
     simulate=_simulate, default_spec=lambda center: Altimeter(), summary="toy altimeter",
 ))  # fmt: skip
@@ -71,7 +72,7 @@ class AltitudeModel(MeasurementModel):
 
     @classmethod
     def of(cls, config):
-        return cls(config) if NAME in config.sensors else None
+        return cls(config) if config.sensor(NAME) is not None else None
 
     def check(self, rec) -> None:
         pass

@@ -5,6 +5,7 @@ import time
 
 import pytest
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import map_doc
@@ -101,7 +102,7 @@ def test_config_values_are_the_flags_own(tmp_path, monkeypatch):
 
 def _log(path, prefix="p1", seconds=1.0):
     sc = simulate(preset("hover", "ccd", seconds), 2)
-    doc = map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    doc = map_doc(FusionConfig.from_scenario(sc))
     with McapLogWriter(path, chunk_size=4096) as w:
         w.write(f"{prefix}/a1/anchors", codec.encode_json(codec.ANCHORS, doc), 1)
         for i, r in enumerate(sc.records):

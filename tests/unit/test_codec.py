@@ -5,9 +5,11 @@ import struct
 
 import numpy as np
 import pytest
+from agents import ccd_agent
 
+from lumenpose.fusion.config import FusionConfig
+from lumenpose.sensors.agent import SensorSetup
 from lumenpose.sensors.imu import INSTANTANEOUS, INTERVAL_AVERAGE, ImuSpec
-from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.sensors.records import CcdDetection, ImuSample, LighthouseSweep, PsdObservation
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import config_from_doc, map_doc
@@ -70,7 +72,7 @@ def _sweep(k: int, items: bytes, sigma: float = 5e-4) -> bytes:
     [
         (b"", "shorter than the 4-byte header"),
         (b"XX" + GOOD[2:], "bad magic"),
-        (GOOD[:2] + bytes([2]) + GOOD[3:], "unsupported version 2"),
+        (GOOD[:2] + bytes([3]) + GOOD[3:], r"unsupported version 3 \(this reads 1, 2\)"),
         (GOOD[:3] + bytes([99]) + GOOD[4:], "unknown message type 99"),
         (GOOD[:-1], "imu: body is 55 bytes, expected 56"),
         (GOOD + b"\0", "imu: body is 57 bytes"),
@@ -215,7 +217,7 @@ def test_the_anchor_map_carries_the_imu_semantics_and_refuses_an_unknown_one():
     """The map says what its IMU samples mean; a map without the field means instantaneous
     samples (real IMUs); an unknown value is a DecodeError naming the field, which a node
     refuses and counts like any malformed map."""
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INTERVAL_AVERAGE)
+    doc = map_doc(ccd_agent(INTERVAL_AVERAGE))
     assert config_from_doc(doc).imu_semantics == INTERVAL_AVERAGE
     del doc["imu_semantics"]
     assert config_from_doc(doc).imu_semantics == INSTANTANEOUS
@@ -235,7 +237,8 @@ def test_a_lighthouse_map_round_trips_and_a_malformed_one_is_refused_naming_what
     a = BaseStation(np.array([-2.0, -2, 2.6]), so3_exp([0, 0.5, 0.8]))
     b = BaseStation(np.array([2.0, 2, 2.6]), so3_exp([0, 0.5, -2.3]))
     system = LighthouseSystem({0: a, 3: b})
-    doc = map_doc(system.layout(), "lighthouse", ImuSpec.bmi088(), INSTANTANEOUS, lighthouse=system)
+    deck = SensorSetup("lighthouse", system)
+    doc = map_doc(FusionConfig(system.layout(), ImuSpec.bmi088(), (deck,)))
     got = config_from_doc(doc).lighthouse
     assert sorted(got.stations) == [0, 3]
     assert np.allclose(got.stations[3].R, system.stations[3].R, atol=1e-15)
@@ -248,10 +251,11 @@ def test_a_lighthouse_map_round_trips_and_a_malformed_one_is_refused_naming_what
         with pytest.raises(codec.DecodeError, match=match):
             config_from_doc(d)
 
-    bad(lambda d: d.pop("lighthouse"), "needs a 'lighthouse' object")
-    bad(lambda d: d["lighthouse"]["stations"][1].update(id=16), "station id 16")
-    bad(lambda d: d["lighthouse"]["stations"][1].update(id=0), "station id 0 is not a new")
-    bad(lambda d: d["lighthouse"]["stations"][0]["rotation"][0].__setitem__(0, 0.5),
+    spec = lambda d: d["sensors"][0]["spec"]  # noqa: E731
+    bad(lambda d: d["sensors"][0].pop("spec"), r"sensors\[0\]\.spec: a lighthouse sensor needs")
+    bad(lambda d: spec(d)["stations"][1].update(id=16), "station id 16")
+    bad(lambda d: spec(d)["stations"][1].update(id=0), "station id 0 is not a new")
+    bad(lambda d: spec(d)["stations"][0]["rotation"][0].__setitem__(0, 0.5),
         "station 0: rotation is not a rotation")  # fmt: skip
-    bad(lambda d: d["lighthouse"].update(photodiodes_m=[]), "1..32 photodiodes")
-    bad(lambda d: d["lighthouse"]["stations"][0].update(origin_m=[0, 0, 1e3]), "within 100")
+    bad(lambda d: spec(d).update(photodiodes_m=[]), "1..32 photodiodes")
+    bad(lambda d: spec(d)["stations"][0].update(origin_m=[0, 0, 1e3]), "within 100")

@@ -1,13 +1,13 @@
 """The node's guards on their own: plausible clocks, rate-limited logs, anchor-map checks."""
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from agents import ccd_agent, psd_agent
 
-from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
-from lumenpose.sensors.layouts import ccd_paper_layout
+from lumenpose.sensors.imu import ImuSpec
 from lumenpose.transport.anchors import config_from_doc, map_doc, map_hash, new_session
 from lumenpose.transport.clocks import AHEAD, BEHIND, NOT_FINITE, SourceClock
 from lumenpose.transport.codec import DecodeError
@@ -71,7 +71,7 @@ def test_rate_limited_log_says_how_many_lines_it_held(caplog):
 
 
 def _doc(**over):
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS)
+    doc = map_doc(ccd_agent())
     return {**doc, **over}
 
 
@@ -95,32 +95,41 @@ def test_anchor_maps_are_checked_and_their_hash_ignores_the_session():
     config_from_doc(far, room_half_size_m=6000.0)  # a bigger room, when configured
 
 
+def _with_sensor(**over):
+    """The map with its CCD sensor's entry changed."""
+    doc = map_doc(ccd_agent())
+    return {**doc, "sensors": [{**doc["sensors"][0], **over}]}
+
+
 def test_the_map_carries_the_time_offset_and_whether_to_estimate_it():
     import json
 
     from lumenpose.transport.cli import build_parser
-    from lumenpose.transport.publisher import time_offset_from_args
+    from lumenpose.transport.configfile import ConfigError
+    from lumenpose.transport.publisher import clock_from_args
 
-    assert "time_offset" not in _doc()  # 0 and not estimated: nothing to say
-    cfg = config_from_doc(_doc())
-    assert cfg.time_offset_s == 0.0 and not cfg.estimate_time_offset
+    assert "time_offset_s" not in _doc()["sensors"][0]  # 0 and not estimated: nothing to say
+    setup = config_from_doc(_doc()).sensor("ccd")
+    assert setup.time_offset_s == 0.0 and not setup.estimate_time_offset
     args = build_parser().parse_args(
         ["simulate", "--time-offset-ms", "-4.5", "--estimate-time-offset"]
     )
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS,
-                  **time_offset_from_args(args))  # fmt: skip
-    cfg = config_from_doc(json.loads(json.dumps(doc)))
-    assert cfg.time_offset_s == pytest.approx(-4.5e-3, abs=1e-15) and cfg.estimate_time_offset
+    doc = map_doc(ccd_agent(**clock_from_args(args)))
+    setup = config_from_doc(json.loads(json.dumps(doc))).sensor("ccd")
+    assert setup.time_offset_s == pytest.approx(-4.5e-3, abs=1e-15) and setup.estimate_time_offset
     assert map_hash(doc) != map_hash(_doc())
     for bad, says in [
-        ({"s": 0.5}, "within 0.1"),
-        ({"s": "1"}, "within 0.1"),
-        ({"s": 0.0, "estimate": 1}, "true or false"),
+        (
+            {"time_offset_s": 0.5},
+            r"sensors\[0\]\.time_offset_s: must be a number of seconds within 0.1",
+        ),
+        ({"time_offset_s": "1"}, "within 0.1"),
+        ({"estimate_time_offset": 1}, r"sensors\[0\]\.estimate_time_offset: must be true or false"),
     ]:
         with pytest.raises(DecodeError, match=says):
-            config_from_doc(_doc(time_offset=bad))
-    with pytest.raises(InputError, match="beyond 100 ms"):
-        time_offset_from_args(build_parser().parse_args(["simulate", "--time-offset-ms", "200"]))
+            config_from_doc(_with_sensor(**bad))
+    with pytest.raises(ConfigError, match="beyond 100 ms"):
+        clock_from_args(build_parser().parse_args(["simulate", "--time-offset-ms", "200"]))
 
 
 def test_token_bucket_allows_its_burst_then_its_rate():
@@ -138,38 +147,43 @@ def test_the_map_carries_the_sensor_model_and_its_mounting(tmp_path, capsys):
 
     from scipy.spatial.transform import Rotation
 
-    from lumenpose.sensors.layouts import psd_paper_layout
+    from lumenpose.sensors.agent import Mounting
     from lumenpose.sensors.lccd import LinearCcdSensor
     from lumenpose.sensors.psd import PsdCamera
-    from lumenpose.transport.anchors import load_sensor_model, sensor_model_doc
+    from lumenpose.transport.anchors import load_sensor_model
     from lumenpose.transport.cli import main
 
     R = Rotation.from_euler("xyz", [3, -7, 40], degrees=True).as_matrix()
     ccd = LinearCcdSensor.paper(pixel_pitch_m=1e-5)
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS, None, ccd,
-                  R, [0.05, 0.0, -0.02])  # fmt: skip
-    cfg = config_from_doc(json.loads(json.dumps(doc)))  # as it travels
-    assert np.allclose(cfg.body_R_sensor, R, atol=1e-15) and cfg.body_t_sensor_m[0] == 0.05
-    assert [u.pixel_pitch_m for u in cfg.ccd_sensor.units] == [1e-5] * 4
-    assert np.array_equal(cfg.ccd_sensor.units[2].lens_a, ccd.units[2].lens_a)
+    doc = map_doc(ccd_agent(spec=ccd, mounting=Mounting(R, [0.05, 0.0, -0.02])))
+    m = config_from_doc(json.loads(json.dumps(doc))).sensor("ccd")  # as it travels
+    assert np.allclose(m.mounting.R, R, atol=1e-15) and m.mounting.t_m[0] == 0.05
+    assert [u.pixel_pitch_m for u in m.spec.units] == [1e-5] * 4
+    assert np.array_equal(m.spec.units[2].lens_a, ccd.units[2].lens_a)
     assert map_hash(doc) != map_hash(_doc())  # a different sensor is a different map
     cam = PsdCamera.paper(k1=-0.02, p2=1e-4, focal_length_m=7.1e-3)
-    pdoc = map_doc(psd_paper_layout(), "psd", ImuSpec.bmi088(), INSTANTANEOUS, None, cam)
+    pdoc = map_doc(psd_agent(spec=cam))
     assert config_from_doc(pdoc).psd_camera == cam
-    assert np.array_equal(config_from_doc(pdoc).body_R_sensor, np.eye(3))  # none: identity
-    m = doc["body_T_sensor"]
+    assert config_from_doc(pdoc).sensor("psd").mounting.is_identity  # none: identity
+    # by roll, pitch and yaw as a hand-written file gives it: the same rotation
+    rpy = _with_sensor(body_T_sensor={"rpy_deg": [3, -7, 40], "t_m": [0.05, 0, -0.02]})
+    assert np.allclose(config_from_doc(rpy).sensor("ccd").mounting.R, R, atol=1e-12)
+    bt = doc["sensors"][0]["body_T_sensor"]
+    pspec = pdoc["sensors"][0]["spec"]
     for bad, says in [
-        (_doc(body_T_sensor={**m, "q_wxyz": [1.0, 0.1, 0.0, 0.0]}), "unit quaternion"),
-        (_doc(body_T_sensor={**m, "t_m": [0.0, 0.0, 50.0]}), "within 10"),
-        (_doc(body_T_sensor={"q_wxyz": [1, 0, 0, 0]}), "t_m"),
-        ({**pdoc, "psd_camera": {**pdoc["psd_camera"], "focal_length_m": -1.0}}, "positive"),
-        ({**doc, "ccd": {"units": doc["ccd"]["units"][:2]}}, "at least 3"),
-    ]:
+        (_with_sensor(body_T_sensor={**bt, "q_wxyz": [1.0, 0.1, 0.0, 0.0]}),
+         r"sensors\[0\]\.body_T_sensor\.q_wxyz: must be a unit quaternion"),
+        (_with_sensor(body_T_sensor={**bt, "t_m": [0.0, 0.0, 50.0]}), "within 10"),
+        (_with_sensor(body_T_sensor={**bt, "rpy_deg": [0, 0, 0]}), "q_wxyz or rpy_deg"),
+        ({**pdoc, "sensors": [{"kind": "psd", "spec": {**pspec, "focal_length_m": -1.0}}]},
+         "positive"),
+        (_with_sensor(spec={"units": doc["sensors"][0]["spec"]["units"][:2]}), "at least 3"),
+    ]:  # fmt: skip
         with pytest.raises(DecodeError, match=says):
             config_from_doc(bad)
 
     f = tmp_path / "psd.json"
-    f.write_text(json.dumps(sensor_model_doc(cam)))
+    f.write_text(json.dumps({"psd_camera": pspec}))
     assert load_sensor_model(f, "psd") == cam
     with pytest.raises(DecodeError, match="psd.json: not a sensor model"):
         load_sensor_model(f, "ccd")
@@ -210,8 +224,7 @@ def test_the_map_carries_a_filtered_imus_lag():
 
     assert "imu_lag_s" not in _doc()
     assert config_from_doc(_doc()).imu_lag_accel_s == 0.0
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS,
-                  imu_lag_s=(2.8e-3, 7.5e-3))  # fmt: skip
+    doc = map_doc(replace(ccd_agent(), imu_lag_gyro_s=2.8e-3, imu_lag_accel_s=7.5e-3))
     cfg = config_from_doc(json.loads(json.dumps(doc)))
     assert (cfg.imu_lag_gyro_s, cfg.imu_lag_accel_s) == (2.8e-3, 7.5e-3)
     for bad, says in [

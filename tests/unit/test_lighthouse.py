@@ -11,6 +11,7 @@ import pytest
 
 from lumenpose.fusion.models.lighthouse_sweep import predict_sweeps
 from lumenpose.fusion.numerical import numerical_pose_jacobian
+from lumenpose.sensors.agent import SensorSetup
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_exp
 from lumenpose.sensors.lighthouse import (
@@ -25,6 +26,11 @@ from lumenpose.sensors.usdlog import read_usd_log
 
 DATA = Path(os.environ.get("LUMENPOSE_DATA", "/nonexistent")) / "bitcraze-lh2"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="no $LUMENPOSE_DATA/bitcraze-lh2")
+
+
+def _deck(system) -> tuple:
+    """A Lighthouse deck at the body's origin, ``system``'s stations."""
+    return (SensorSetup("lighthouse", system),)
 
 
 def _log_bytes(n_imu: int = 5, n_angle: int = 3) -> tuple[bytes, list[int]]:
@@ -116,7 +122,12 @@ def test_the_plane_factor_is_the_angle_residual_in_sigmas():
     st = _station()
     layout = Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan))
     system = LighthouseSystem({0: st})
-    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=system, robust_k=None)
+    cfg = FusionConfig(
+        layout=layout,
+        imu=ImuSpec.bmi088(),
+        sensors=_deck(system),
+        robust_k=None,
+    )
     model = LighthouseSweepModel(cfg)
     R, t = so3_exp(np.array([0.1, -0.05, 0.7])), st.origin_m + st.R @ [2.0, 0.3, -0.4]
     sensors, sweeps, sigma = np.repeat(np.arange(4), 2), np.tile([0, 1], 4), 5e-4
@@ -165,7 +176,8 @@ def test_the_station_refining_factor_has_the_numerical_jacobians():
 
     st = _station()
     layout = Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan))
-    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=LighthouseSystem({0: st}),
+    system = LighthouseSystem({0: st})
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), sensors=_deck(system),
                        robust_k=None, station_sigma_m=0.01, station_sigma_rad=0.01)  # fmt: skip
     model = LighthouseSweepModel(cfg)
     R, t = so3_exp(np.array([0.1, -0.05, 0.7])), st.origin_m + st.R @ [2.0, 0.3, -0.4]
@@ -265,7 +277,7 @@ def test_the_snapshot_finds_the_pose_from_two_stations():
     b = BaseStation(np.array([0.3, -3.2, 3.2]), so3_exp(np.array([-0.6, 0.0, 1.57])))
     system = LighthouseSystem({0: a, 1: b})
     layout = Layout(np.array([1, 2]), np.array([a.origin_m, b.origin_m]), np.full(2, np.nan))
-    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=system)
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), sensors=_deck(system))
     model = LighthouseSweepModel(cfg)
     R = so3_exp(np.array([0.05, -0.03, 0.0])) @ so3_exp(np.array([0.0, 0.0, np.deg2rad(100)]))
     t = np.array([-0.8, -0.9, 0.6])
@@ -306,7 +318,7 @@ def test_a_malformed_sweep_or_an_unknown_station_is_refused_precisely():
     cfg = FusionConfig(
         layout=Layout(np.array([1]), st.origin_m[None], np.full(1, np.nan)),
         imu=ImuSpec.bmi088(),
-        lighthouse=LighthouseSystem({0: st}),
+        sensors=_deck(LighthouseSystem({0: st})),
     )
     model = LighthouseSweepModel(cfg)
     model.check(LighthouseSweep(0.0, 0, [3], [1], [0.1]))
@@ -424,7 +436,7 @@ def test_the_batch_refines_a_misplaced_station():
     wrong_a = BaseStation(a.origin_m + [0.03, 0.0, 0.0], a.R @ so3_exp(np.array([0.0, 0.0, 0.01])))
     given = LighthouseSystem({0: wrong_a, 1: b})
     layout = Layout(np.array([1, 2]), np.array([a.origin_m, b.origin_m]), np.full(2, np.nan))
-    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), lighthouse=given,
+    cfg = FusionConfig(layout=layout, imu=ImuSpec.bmi088(), sensors=_deck(given),
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
 
     fixed = BatchEstimator(cfg, covariances=False).run(recs)
@@ -609,7 +621,7 @@ def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
     recs, traj = _simulated_flight(LighthouseSystem({0: a, 1: b}), 8.0, seed=3)
     wrong_a = BaseStation(a.origin_m + [0.03, 0.0, 0.0], a.R @ so3_exp(np.array([0.0, 0.0, 0.01])))
     given = LighthouseSystem({0: wrong_a, 1: b})
-    cfg = FusionConfig(layout=given.layout(), imu=ImuSpec.bmi088(), lighthouse=given,
+    cfg = FusionConfig(layout=given.layout(), imu=ImuSpec.bmi088(), sensors=_deck(given),
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1)  # fmt: skip
 
     fixed = EkfEstimator(cfg)
@@ -649,7 +661,7 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
             s = a.in_station(p + DECK_SENSORS_M[r.sensors] @ R.T)
             ang = sweep_angle(s, r.sweeps, 0.004) + 0.003 + rng.normal(0.0, 1e-4, len(s))
             recs[i] = dataclasses.replace(r, angles_rad=ang)
-    cfg = FusionConfig(layout=system.layout(), imu=ImuSpec.bmi088(), lighthouse=system,
+    cfg = FusionConfig(layout=system.layout(), imu=ImuSpec.bmi088(), sensors=_deck(system),
                        imu_semantics=INSTANTANEOUS, imu_gap_s=0.1, station_sigma_m=0.05,
                        station_sigma_rad=0.02)  # fmt: skip
 

@@ -10,6 +10,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
+from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors.frames import quat_wxyz
 from lumenpose.sensors.records import ImuSample
 from lumenpose.sensors.scenario import preset, simulate
@@ -53,7 +54,7 @@ def _write(path, sc, doc, chunk_size=4096) -> list[codec.PoseMsg]:
 @pytest.fixture(scope="module")
 def flight():
     sc = simulate(preset("hover", "ccd", 0.5), 1)
-    return sc, map_doc(sc.layout, "ccd", sc.config.imu, sc.config.imu_semantics)
+    return sc, map_doc(FusionConfig.from_scenario(sc))
 
 
 def _decoded(path) -> dict[str, list]:
@@ -88,7 +89,7 @@ def test_every_channel_decodes_with_mcaps_reader_and_foxglove_schemas(tmp_path, 
     tfs = [m for _, m in got[f"{P}/tf"]]
     body = [m for m in tfs if m.child_frame_id == "a1"]
     assert len(body) == len(poses) and {m.parent_frame_id for m in body} == {"world"}
-    sensor = [m for m in tfs if m.child_frame_id == "a1/sensor"]
+    sensor = [m for m in tfs if m.child_frame_id == "a1/ccd"]  # body_T_ccd
     assert len(sensor) == 1 and sensor[0].parent_frame_id == "a1"
     assert sensor[0].rotation.w == 1.0 and sensor[0].translation.x == 0.0
     assert _ns(body[3].timestamp) == round(poses[3].t_s * 1e9) and _ns(sensor[0].timestamp) == 0

@@ -12,6 +12,7 @@ import pytest
 
 from lumenpose.fusion.results import read_tum
 from lumenpose.transport import codec
+from lumenpose.transport.anchors import config_from_doc
 from lumenpose.transport.logs import read_log
 from lumenpose.transport.smooth import records_from_log, smooth_log, truth_fn
 
@@ -27,12 +28,19 @@ def test_every_wire_version_up_to_this_one_has_its_fixture_log():
 def test_an_old_log_decodes_to_the_same_bytes_smooths_and_exports(log, tmp_path):
     contents = read_log(log)
     assert contents.bytes_lost == 0 and len(contents) > 2000
+    version = int(log.stem.removeprefix("wire-v"))
     for key, payload, _ in contents:
         msg = codec.decode(payload)
-        if codec.peek_type(payload) not in (codec.STATUS, codec.ANCHORS):
-            assert codec.encode(msg) == payload, key
+        assert payload[2] == version, key
+        if codec.peek_type(payload) not in (codec.STATUS, codec.ANCHORS):  # the same body
+            again = codec.encode(msg)
+            assert again[3:] == payload[3:] and again[:2] == payload[:2], key
     agents = records_from_log(contents)
     assert set(agents) == {"ccd1", "lh1"} and all(a["refused"] == 0 for a in agents.values())
+    cfg = config_from_doc(agents["ccd1"]["anchors"])  # a version-1 map upgraded as it is read
+    assert cfg.kinds == ("ccd", "uwb") and config_from_doc(agents["lh1"]["anchors"]).lighthouse
+    lever = cfg.sensor("uwb").mounting.t_m
+    assert np.array_equal(lever, [0.0, 0.0, 0.0] if version == 1 else [0.03, -0.02, 0.05])
     rep = smooth_log(log, tmp_path / "out", plot=False)
     for name, entry in rep["agents"].items():  # the smoothed states against the log's truth
         assert entry["left_out"]["refused"] == 0, name

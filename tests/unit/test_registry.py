@@ -1,17 +1,19 @@
 """The sensor registry: every layer reads the kinds from it, and the layers stay apart."""
 
+import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from agents import ccd_agent
 
 from lumenpose.fusion.models import models_for
 from lumenpose.fusion.models.registry import model_classes
 from lumenpose.sensors import registry
+from lumenpose.sensors.agent import Mounting, SensorSetup
 from lumenpose.sensors.errors import InputError
-from lumenpose.sensors.imu import ImuSpec
-from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.sensors.lccd import LinearCcdSensor
 from lumenpose.sensors.records import CcdDetection
 from lumenpose.sensors.uwb import UwbRange, UwbSystem
@@ -89,23 +91,38 @@ def test_uwb_range_on_the_wire_and_its_refusals():
         codec.decode(bytes(bad))
 
 
-def test_a_map_carries_other_kinds_sections_and_names_a_bad_one():
-    uwb = UwbSystem.loco(body_t_tag_m=(0.0, 0.0, 0.05), bias_m=0.1)
-    doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), "interval_average",
-                  sensors={"uwb": uwb})  # fmt: skip
-    cfg = config_from_doc(doc)
-    got = cfg.sensors["uwb"]
-    assert np.array_equal(got.anchors.positions_m, uwb.anchors.positions_m)
-    assert got.bias_m == 0.1 and np.array_equal(got.body_t_tag_m, [0.0, 0.0, 0.05])
+def test_a_map_carries_several_sensors_and_names_a_bad_one():
+    uwb = SensorSetup("uwb", UwbSystem.loco(bias_m=0.1), Mounting(t_m=[0.0, 0.0, 0.05]))
+    cfg0 = ccd_agent("interval_average")
+    doc = map_doc(replace(cfg0, sensors=(*cfg0.sensors, uwb)))
+    cfg = config_from_doc(json.loads(json.dumps(doc)))  # as it travels
+    got = cfg.sensor("uwb")
+    assert np.array_equal(got.spec.anchors.positions_m, uwb.spec.anchors.positions_m)
+    assert got.spec.bias_m == 0.1 and np.array_equal(got.mounting.t_m, [0.0, 0.0, 0.05])
     assert [type(m).kind for m in models_for(cfg).values()] == ["ccd", "uwb"]
-    with pytest.raises(codec.DecodeError, match=r"sensors\.uwb: unknown field\(s\) colour"):
-        config_from_doc({**doc, "sensors": {"uwb": {**doc["sensors"]["uwb"], "colour": 1}}})
-    with pytest.raises(codec.DecodeError, match="unknown sensor kind 'sonar'"):
-        config_from_doc({**doc, "sensors": {"sonar": {}}})
-    with pytest.raises(codec.DecodeError, match="sensors.ccd: the ccd kind takes no section"):
-        config_from_doc({**doc, "sensors": {"ccd": {}}})
-    with pytest.raises(codec.DecodeError, match="sensor 'uwb' has no section in 'sensors'"):
-        config_from_doc({**doc, "sensor": "uwb", "sensors": {}})
+
+    def refused(edit, match):
+        d = json.loads(json.dumps(doc))
+        edit(d)
+        with pytest.raises(codec.DecodeError, match=match):
+            config_from_doc(d)
+
+    refused(lambda d: d["sensors"][1]["spec"].update(colour=1),
+            r"sensors\[1\]\.spec: unknown field\(s\) colour")  # fmt: skip
+    refused(lambda d: d["sensors"].append({"kind": "sonar"}),
+            r"sensors\[2\]\.kind: unknown sensor kind 'sonar'")  # fmt: skip
+    refused(lambda d: d["sensors"].append({"kind": "ccd"}),
+            r"sensors\[2\]: a second ccd sensor \(sensors\[0\]\)")  # fmt: skip
+    refused(lambda d: d["sensors"][1].pop("spec"), r"sensors\[1\]\.spec: a uwb sensor needs")
+    refused(lambda d: d["sensors"][1]["body_T_sensor"].update(t_m=[0, 0, "x"]),
+            r"sensors\[1\]\.body_T_sensor\.t_m: t_m must be a list of 3 numbers")  # fmt: skip
+    refused(lambda d: d["sensors"][0].update(time_offset_s=0.5),
+            r"sensors\[0\]\.time_offset_s: must be a number of seconds within 0.1")  # fmt: skip
+    refused(lambda d: d["sensors"][0].update(noise_scale=0.5),
+            r"sensors\[0\]\.noise_scale: must be a number >= 1")  # fmt: skip
+    refused(lambda d: [s.update(estimate_time_offset=True) for s in d["sensors"]],
+            r"sensors\[1\]\.estimate_time_offset: sensors\[0\] already estimates")  # fmt: skip
+    refused(lambda d: d["sensors"][0].update(colour=1), r"sensors\[0\]: unknown field\(s\) colour")
     assert LinearCcdSensor.paper().n_units == 4  # the map's CCD model: the paper's
 
 

@@ -113,7 +113,7 @@ def test_the_time_offset_state_finds_a_5_ms_offset(flight_clock_5ms):
     offset (0.15 mm), consistent; without it the EKF is off by centimetres. The batch,
     on the EKF's td, is at its matched accuracy (0.08 mm)."""
     sc = flight_clock_5ms
-    cfg = FusionConfig.from_scenario(sc, estimate_time_offset=True)
+    cfg = FusionConfig.from_scenario(sc).with_sensor("ccd", estimate_time_offset=True)
     ekf = EkfEstimator(cfg)
     acc = ate(ekf.run(sc.records), sc.truth_at, T0, T1)
     td, sigma = ekf.time_offset_s
@@ -130,17 +130,17 @@ def test_the_time_offset_jacobian_is_the_numerical_derivative(flight_clock_5ms):
     """``_reading_pose``'s ``J``: the reading pose's tangent against the error state
     ``[dtheta, dp, dv, dtd]``, by central differences on a mid-flight state."""
     sc = flight_clock_5ms
-    ekf = EkfEstimator(FusionConfig.from_scenario(sc, estimate_time_offset=True))
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc).with_sensor("ccd", estimate_time_offset=True))
     for r in sc.records:
         ekf.process(r)
         if r.t_s > 3.0 and ekf._waiting == deque() and not isinstance(r, ImuSample):
             break
     x, td = ekf.x, -4e-3
-    R1, p1, J = ekf._reading_pose(x.R, x.p, x.v, td)
+    R1, p1, J = ekf._reading_pose(x.R, x.p, x.v, td, 10)
 
     def tangent(d):
         Rd, pd, _ = ekf._reading_pose(x.R @ so3_exp(d[0:3]), x.p + x.R @ d[3:6], x.v + d[6:9],
-                                      td + d[9])  # fmt: skip
+                                      td + d[9], 10)  # fmt: skip
         return np.r_[so3_log(R1.T @ Rd), R1.T @ (pd - p1)]
 
     Jn = numerical_jacobian(tangent, np.zeros(10), 1e-7)

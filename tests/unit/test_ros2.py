@@ -10,13 +10,12 @@ import zipfile
 import gtsam
 import numpy as np
 import pytest
+from agents import ccd_agent
 from rosbags.highlevel import AnyReader
 from scipy.spatial.transform import Rotation
 
 from lumenpose.fusion.numerical import numerical_jacobian
 from lumenpose.sensors.frames import quat_wxyz
-from lumenpose.sensors.imu import INSTANTANEOUS, ImuSpec
-from lumenpose.sensors.layouts import ccd_paper_layout
 from lumenpose.transport import codec
 from lumenpose.transport.anchors import map_doc
 from lumenpose.transport.cli import main
@@ -57,7 +56,7 @@ def log(tmp_path):
             if i % 10 == 0:
                 truth = _pose(t, [t - 1e-3, 2.0, 1.0], q, np.zeros((6, 6)), codec.TRUTH)
                 w.write("p/a1/truth", codec.encode(truth), 10**18 + i * 10**6)
-        doc = map_doc(ccd_paper_layout(), "ccd", ImuSpec.bmi088(), INSTANTANEOUS)
+        doc = map_doc(ccd_agent())
         w.write("p/a1/anchors", codec.encode_json(codec.ANCHORS, doc), 10**18)
     return path
 

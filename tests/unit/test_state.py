@@ -33,7 +33,7 @@ def test_the_ekf_indexes_its_covariance_through_its_layout():
     from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("hover", "ccd", 2.0), 0)
-    ekf = EkfEstimator(FusionConfig.from_scenario(sc, estimate_time_offset=True))
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc).with_sensor("ccd", estimate_time_offset=True))
     ekf.run(sc.records)
     L = ekf.layout
     assert ekf.P.shape == (L.n, L.n) == (16, 16)

@@ -10,6 +10,7 @@ from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.models.uwb_range import UwbRangeModel, predict
 from lumenpose.fusion.numerical import numerical_jacobian
+from lumenpose.sensors.agent import Mounting, SensorSetup
 from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_exp
 from lumenpose.sensors.imu import ImuSpec
@@ -22,7 +23,12 @@ TAG = np.array([0.03, -0.02, 0.05])
 
 
 def _system(**kw) -> UwbSystem:
-    return UwbSystem.loco(body_t_tag_m=TAG, bias_m=0.08, **kw)
+    return UwbSystem.loco(bias_m=0.08, **kw)
+
+
+def _tag(system: UwbSystem) -> SensorSetup:
+    """The tag at TAG on the body."""
+    return SensorSetup("uwb", system, Mounting(t_m=TAG))
 
 
 def test_loco_layout_is_eight_corners_of_a_4_by_4_by_2p5_m_room():
@@ -36,21 +42,23 @@ def test_the_row_is_the_numerical_derivative_of_the_range_with_a_lever_arm():
     s = _system()
     R, p = so3_exp(np.array([0.3, -0.2, 1.1])), np.array([1.2, 2.9, 0.8])
     x_a = s.anchors.position(5)
-    h, H, Ha = predict(s, R, p, x_a)
+    h, H, Ha = predict(s.bias_m, TAG, R, p, x_a)
     assert h == pytest.approx(np.linalg.norm(p + R @ TAG - x_a) + 0.08, abs=1e-12)
 
     def at(dx):  # GTSAM's right perturbation (R Exp(w), p + R v)
-        return np.array([predict(s, R @ so3_exp(dx[:3]), p + R @ dx[3:], x_a)[0]])
+        return np.array([predict(s.bias_m, TAG, R @ so3_exp(dx[:3]), p + R @ dx[3:], x_a)[0]])
 
     assert np.allclose(H, numerical_jacobian(at, np.zeros(6))[0], atol=1e-7)
-    J_a = numerical_jacobian(lambda d: np.array([predict(s, R, p, x_a + d)[0]]), np.zeros(3))
+    J_a = numerical_jacobian(
+        lambda d: np.array([predict(s.bias_m, TAG, R, p, x_a + d)[0]]), np.zeros(3)
+    )
     assert np.allclose(Ha, J_a[0], atol=1e-7)
 
 
 def test_the_gtsam_factor_agrees_with_the_ekf_row():
     s = _system()
     cfg = FusionConfig(Layout(np.zeros(0), np.zeros((0, 3)), np.zeros(0)), ImuSpec.bmi088(),
-                       sensors={"uwb": s}, robust_k=None)  # fmt: skip
+                       sensors=(_tag(s),), robust_k=None)  # fmt: skip
     model = UwbRangeModel.of(cfg)
     R, p = so3_exp(np.array([-0.4, 0.1, 2.0])), np.array([3.1, 1.4, 1.7])
     rec = UwbRange(1.0, 6, 2.2, 0.1)
@@ -68,10 +76,11 @@ def test_the_gtsam_factor_agrees_with_the_ekf_row():
 def test_simulated_ranges_are_round_robin_at_100_hz_with_5_percent_nlos():
     s = _system()
     traj = hover((2.5, 2.5, 1.0), 60.0)
-    r = simulate_ranges(traj, s, np.random.default_rng(4), 60.0)
+    r = simulate_ranges(traj, _tag(s), np.random.default_rng(4), 60.0)
     assert len(r) == 6000 and [x.anchor_id for x in r[:9]] == [0, 1, 2, 3, 4, 5, 6, 7, 0]
     st = traj.state(0.0)
-    err = np.array([x.range_m - s.true_range(x.anchor_id, st.R, st.p_m) - s.bias_m for x in r])
+    tag = st.p_m + st.R @ TAG
+    err = np.array([x.range_m - s.true_range(x.anchor_id, tag) - s.bias_m for x in r])
     nlos = err > 0.3 + 4 * 0.1  # beyond any Gaussian draw: the NLOS excess of U(0.3, 1)
     assert np.mean(nlos) == pytest.approx(0.05 * 0.6, abs=0.01)  # the share above 0.7 m
     clean = err[np.abs(err) < 0.25]
@@ -82,8 +91,8 @@ def test_simulated_ranges_are_round_robin_at_100_hz_with_5_percent_nlos():
 def test_bad_systems_and_ranges_are_refused():
     with pytest.raises(InputError, match="sigma_m must be finite and > 0"):
         UwbSystem.loco(sigma_m=0.0)
-    with pytest.raises(InputError, match="body_t_tag_m"):
-        UwbSystem.loco(body_t_tag_m=(2.0, 0.0, 0.0))
+    with pytest.raises(InputError, match="t_m must be 3 finite numbers within 10 m"):
+        Mounting(t_m=(20.0, 0.0, 0.0))
     with pytest.raises(InputError, match="range_m must be in"):
         UwbRange(0.0, 1, -0.5)
 
@@ -109,9 +118,9 @@ def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     every range is fused or refused by the gate, the NLOS ones refused (their excess is
     3 to 10 sigma), and the estimate stays as good as the optical sensor's alone."""
     center = (2.5, 2.5, 0.0) if sensor == "ccd" else (0.0, 0.0, 0.0)
-    uwb = {"uwb": UwbSystem.loco(center_m=center, body_t_tag_m=TAG)}
+    uwb = (_tag(UwbSystem.loco(center_m=center)),)
     out = {}
-    for extra in ({}, uwb):
+    for extra in ((), uwb):
         sc = simulate(preset("walk", sensor, 4.5, sensors=extra), 3)
         cfg = FusionConfig.from_scenario(sc)
         ekf = EkfEstimator(cfg)
@@ -131,12 +140,13 @@ def test_the_filtering_bound_takes_the_tags_ranges_noise_free_and_is_no_worse_wi
     from lumenpose.fusion.evaluation import filtering_bound
     from lumenpose.sensors import registry
 
-    uwb = UwbSystem.loco(body_t_tag_m=TAG, bias_m=0.08)
-    sc = simulate(preset("walk", "ccd", 3.5, sensors={"uwb": uwb}), 1)
+    uwb = UwbSystem.loco(bias_m=0.08)
+    sc = simulate(preset("walk", "ccd", 3.5, sensors=(_tag(uwb),)), 1)
     r = next(x for x in sc.records if isinstance(x, UwbRange))
     st = sc.trajectory.state(r.t_s)
     exact = registry.get("uwb").exact(r, sc, st.R, st.p_m)
-    assert exact.range_m == pytest.approx(uwb.true_range(r.anchor_id, st.R, st.p_m) + 0.08)
+    tag = st.p_m + st.R @ TAG
+    assert exact.range_m == pytest.approx(uwb.true_range(r.anchor_id, tag) + 0.08)
     plain = preset("walk", "ccd", 3.5)
     plain_cfg = FusionConfig.from_scenario(simulate(plain, 1))
     tagged = filtering_bound(sc.config, 1, FusionConfig.from_scenario(sc))
