@@ -250,6 +250,8 @@ class EkfEstimator:
         self._on_epoch = on_epoch
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self._noise = noise_densities(config.imu, config.integration_sigma)
+        #: the IMU-gap model's sigmas (gyro rad/s, accel m/s^2): fusion.imu.gap_covariance
+        self._gap_sig = np.array([config.gap_gyro_sigma_rad_s, config.gap_accel_sigma_m_s2])
         self._g = np.asarray(self.params.n_gravity, dtype=float)
         self.x: FilterState  # the state, from the start (``_start``) on
         #: counters, each anchor's status, the restart evidence (:mod:`~.health`)
@@ -374,7 +376,7 @@ class EkfEstimator:
         gaps = cur.gaps
         rows = np.empty((k - i if out is not None else 0, 96))
         propagation.integrate_samples(self._pim, cur.s, t[i:k], a[i:k], g[i:k], self._noise,
-                                      x.R, x.p, x.v, self._g, x.P, rows)  # fmt: skip
+                                      x.R, x.p, x.v, self._g, x.P, self._gap_sig, rows)  # fmt: skip
         health = self.health
         health.count("imu", k - i)
         if cur.gaps != gaps:
@@ -495,9 +497,11 @@ class EkfEstimator:
 
     def state_now(self) -> StateNow:
         """The state and its covariance at :attr:`t_now_s`, one instant: the epoch's with
-        the IMU integrated since (``P_now = Phi P Phi^T + Q`` over it)."""
+        the IMU integrated since (``P_now = Phi P Phi^T + Q`` over it, an IMU gap's noise
+        included)."""
         x = self.x
-        s = propagation.state_at_end(self._pim, x.R, x.p, x.v, self._g, x.P)
+        s = propagation.state_at_end(self._pim, x.R, x.p, x.v, self._g, x.P, x.imu.gap_s,
+                                     self._gap_sig)  # fmt: skip
         return StateNow(x.imu.t_s, s[0:9].reshape(3, 3), s[9:12], s[12:15], s[15:].reshape(9, 9))
 
     # -- start-up ------------------------------------------------------------------------

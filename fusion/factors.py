@@ -46,6 +46,8 @@ class Factors:
         self.config = config
         self.params = preintegration_params(config.imu, config.integration_sigma)
         self.models = models_for(config)
+        #: each kind's stated noise scale (SensorSetup.noise_scale), looked up per record
+        self._stated = {m.kind: config.require(m.kind).noise_scale for m in self.models.values()}
         if custom_ccd and CcdDetection in self.models:  # Python CustomFactors (benchmarks)
             self.models[CcdDetection] = CcdReadingModel(config, custom_factors=True)
 
@@ -92,7 +94,7 @@ class Factors:
         sensor's ``noise_scale``, 1 as stated); ``at``: the body pose ``(R, t)`` of the
         state's initial value (a model may weigh by it)."""
         model = self.models[type(record)]
-        stated = self.config.require(model.kind).noise_scale
+        stated = self._stated[model.kind]
         scale = stated if scales is None else scales.get(model.kind, stated)
         keys = None if anchor_key is None else (lambda aid: anchor_key(model, aid))
         return model.factors(record, pose_key, keys, accepted, scale, at=at)

@@ -44,7 +44,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .imu import segment
+from .imu import C_GAP_S, segment
 
 #: the preintegration buffer (float64): time, zeta, bias Jacobians, covariance, bias
 DT, ZETA, H_BA, H_BG, COV, BIAS, SIZE = 0, 1, 10, 37, 64, 289, 295
@@ -351,17 +351,26 @@ def retract(R, p, v, b, dx):
 
 
 @njit(cache=True)
-def state_at_end(buf, R, p, v, g, P):
+def state_at_end(buf, R, p, v, g, P, gap_s, gap_sig):
     """The state ``(R, p, v)`` and the covariance of its ``[dtheta, dp, dv]`` (9 x 9) at
     the end of the preintegration, packed in one array ``[R (9, row-major), p, v, P9 (81,
     row-major)]`` (one array back to Python: each array a compiled function returns costs
-    about as much as its work here)."""
+    about as much as its work here). ``gap_s``: the IMU gap in it so far (the cursor's),
+    whose noise (:func:`lumenpose.fusion.imu.gap_covariance`, ``gap_sig`` = its gyro and
+    accelerometer sigmas) the covariance includes, as the next epoch's prediction will: a
+    state reported after a gap is as uncertain as the gap made it."""
     out = np.empty(96)
     if buf[DT] <= 0.0:
         R_j, p_j, v_j, P9 = R, p, v, P[:9, :9].copy()
     else:
         R_j, p_j, v_j, Phi, Q = transition(buf, R, p, v, g)
         P9 = propagate_covariance(P[:15, :15].copy(), Phi, Q)[:9, :9]
+    if gap_s > 0.0:  # gap_covariance's [theta, p, v] blocks (isotropic)
+        sg2, sa2 = gap_sig[0] * gap_sig[0], gap_sig[1] * gap_sig[1]
+        for k in range(3):
+            P9[k, k] += sg2 * gap_s
+            P9[3 + k, 3 + k] += sa2 * gap_s * gap_s * gap_s / 3.0
+            P9[6 + k, 6 + k] += sa2 * gap_s
     out[0:9] = R_j.ravel()
     out[9:12] = p_j
     out[12:15] = v_j
@@ -372,17 +381,18 @@ def state_at_end(buf, R, p, v, g, P):
 
 
 @njit(cache=True)
-def integrate_samples(buf, cur, t, accel, gyro, noise, R, p, v, g, P, out):
+def integrate_samples(buf, cur, t, accel, gyro, noise, R, p, v, g, P, gap_sig, out):
     """Integrate the IMU samples ``t (N,), accel, gyro (N, 3)`` (each after the cursor's
     time ``cur[C_T]`` and the one before it) into ``buf``, each closing its own interval:
     the cursor's rule (:func:`lumenpose.fusion.imu.segment`) and :func:`integrate` per
     sample, in one call. If ``out`` has rows, row ``i`` is :func:`state_at_end` after
-    sample ``i`` (from the epoch state ``R, p, v, P``)."""
+    sample ``i`` (from the epoch state ``R, p, v, P``; ``gap_sig``: the gap model's
+    sigmas)."""
     for i in range(t.shape[0]):
         a, w, dt = segment(cur, t[i], True, t[i], accel[i], gyro[i])
         integrate(buf, a, w, dt, noise)
         if out.shape[0] > 0:
-            out[i] = state_at_end(buf, R, p, v, g, P)
+            out[i] = state_at_end(buf, R, p, v, g, P, cur[C_GAP_S], gap_sig)
 
 
 @njit(cache=True)

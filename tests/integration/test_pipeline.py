@@ -363,19 +363,24 @@ def test_router_mode_with_two_clients(net):
 
 
 @pytest.mark.long  # processes for 20-40 s: make test-long
-@pytest.mark.xfail(
-    strict=False,
-    reason="known node bug, also on 3c6691a (2 in 7 runs): after a publisher restart the "
-    "agent's poses stop, or the first lacks NEW_TRACK - the new session's map and its first "
-    "records race across the node's per-key subscribers (#30 note, session 19: fix first)",
-)
 def test_publisher_killed_and_restarted_mid_run(net):
+    """The publisher crashes mid-flight and comes back 1.5 s of flight later with a new
+    session. Whichever comes first at the node, the new map or the new records (zenoh
+    keeps each key's order, not the order between keys), no pose off by the gap is
+    published: across the 1.5 s of silence the EKF's state is as uncertain as the gap
+    made it (metres), so those poses are withheld, and the new session restarts the
+    agent. Every IMU sample from the restarted filter's start on is a pose, withheld, or
+    shed by a node that fell behind (counted in its status: on a busy machine the
+    restart's start-up graph holds the loop up)."""
     fuse = net.spawn("fuse", *net.flags(listen=True), "--max-s", "300")
     net.listening()
-    got = []
+    got, status = [], []
     with net.session() as s:
         s.declare_subscriber(
             f"{net.prefix}/a5/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
+        )
+        s.declare_subscriber(
+            f"{net.prefix}/a5/status", lambda m: status.append(codec.decode(m.payload.to_bytes()))
         )
         args = (
             "simulate",
@@ -398,20 +403,30 @@ def test_publisher_killed_and_restarted_mid_run(net):
         time.sleep(1.0)  # the scenario: a second of silence before the device is back
         pub2 = net.spawn(*args, "--start-s", str(round(t_crash + 1.5, 3)))
         assert wait_done(pub2, DEADLINE_S) == 0
-        wait_until(lambda: got[-1].t_s > 8.9, "the node's poses to the flight's end")
+        wait_until(lambda: status and (status[-1]["t_s"] or 0) > 8.9, "its estimate to the end")
+        n_status = len(status)
+        wait_until(lambda: len(status) > n_status, "one status more (the last poses out)")
     fuse.send_signal(signal.SIGTERM)
     wait_done(fuse, 10)
+    st = status[-1]
     # its new session restarts the agent: poses again within 1 s, converged from the first
     t_back = t_crash + 1.5  # the restarted publisher's first record
     after = [m for m in got if m.t_s >= t_back]
-    assert after[0].t_s < t_back + 1.0 and len(after) > 2000
-    assert after[0].flags & codec.NEW_TRACK
+    assert st["time_bases"] == {"session": 1}  # one restart for the one new session
+    assert after[0].t_s < t_back + 1.0 and after[0].flags & codec.NEW_TRACK
+    n_imu = round((9.0 - after[0].t_s) * 1000)  # the 1 kHz IMU from the restarted filter on
+    # (a node that fell behind and lost the track again starts it again: a start-up
+    # window's samples, ~0.1 s each time, make no pose)
+    assert len(after) + st["withheld_poses"] + st["imu_shed"] > 0.95 * n_imu
     from lumenpose.sensors.scenario import preset, simulate
 
     sc = simulate(preset("flight", "ccd", 9.0), 1)
-    err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after]
-    # (the issue's 10 mm for every pose is not met in every run: see the late-join test)
-    assert max(err) < 0.02 and np.sqrt(np.mean(np.square(err))) < 2e-3
+    err = np.array([np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in after])
+    sigma = np.array([np.sqrt(np.trace(m.cov[3:6, 3:6])) for m in after])
+    assert np.mean(err > 3 * sigma + 1e-3) < 0.01  # no confident wrong pose (it was 5 m off)
+    if st["imu_shed"] == 0:  # a node that kept up: as accurate as before the crash
+        # (the issue's 10 mm for every pose is not met in every run: see the late-join test)
+        assert err.max() < 0.02 and np.sqrt(np.mean(np.square(err))) < 2e-3
 
 
 @pytest.mark.long  # processes for 20-40 s: make test-long

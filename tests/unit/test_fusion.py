@@ -447,3 +447,33 @@ def test_initial_state_can_be_given_explicitly(hover_ccd):
     tr = EkfEstimator(cfg, init).run([r for r in sc.records if r.t_s >= 0.5])
     assert tr.t_s[0] == 0.5
     assert ate(tr, sc.truth_at, 1.0).pos_rmse_m < 0.3e-3
+
+
+def test_a_state_reported_after_an_imu_gap_is_as_uncertain_as_the_gap_made_it():
+    """1.5 s with no record at all in a 2 m/s, 200 deg/s flight (a publisher that crashed
+    and came back): the held sample takes the state metres off. The states reported at the
+    first IMU samples after it, before any optical record (the node publishes one per
+    sample), carry the gap model's noise, so their NEES stays plausible and the node
+    withholds them as lost; they were 7 mm confident, 5 m off."""
+    sc = simulate(preset("flight", "ccd", 8.0), 1)
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    after = []
+    for r in (r for r in sc.records if r.t_s <= 5.0 or r.t_s >= 6.5):
+        ekf.process(r)
+        if r.t_s >= 6.5:
+            if not isinstance(r, ImuSample):
+                break
+            after.append(ekf.state_now())  # (process_batch's states: the compiled path)
+    batch = EkfEstimator(FusionConfig.from_scenario(sc))
+    batch.run([r for r in sc.records if r.t_s <= 5.0])
+    imu = [
+        r for r in sc.records if isinstance(r, ImuSample) and 6.5 <= r.t_s < after[-1].t_s + 1e-9
+    ]
+    t, g, a = (np.array([getattr(s, f) for s in imu]) for f in ("t_s", "gyro_rad_s", "accel_m_s2"))
+    fast = batch.process_batch(t, g, a, states=True).states
+    assert after and len(fast) == len(after)
+    for st in (*after, *fast):
+        e = st.p_m - sc.truth_at(st.t_s)[1]
+        P = st.pose_cov[3:6, 3:6]
+        assert np.sqrt(np.trace(P)) > 1.0 and np.linalg.norm(e) > 1.0  # metres, both
+        assert e @ np.linalg.solve(P, e) < 16.3  # chi2(3) at 99.9 %

@@ -9,7 +9,12 @@ import pytest
 from filterpy import kalman
 
 from lumenpose.fusion import propagation as pg
-from lumenpose.fusion.imu import epoch_transition, noise_densities, preintegration_params
+from lumenpose.fusion.imu import (
+    epoch_transition,
+    gap_covariance,
+    noise_densities,
+    preintegration_params,
+)
 from lumenpose.fusion.numerical import numerical_jacobian
 from lumenpose.sensors.imu import GRAVITY_M_S2, ImuSpec
 
@@ -114,16 +119,22 @@ def test_the_state_now_is_the_transition_at_the_newest_sample():
     A = rng.normal(size=(15, 15))
     P = A @ A.T * 1e-6
     nav_j, Phi, Q = epoch_transition(pim, nav, bias)
-    s = pg.state_at_end(buf, nav.attitude().matrix(), nav.position(), nav.velocity(), G, P)
+    R, p, v = nav.attitude().matrix(), nav.position(), nav.velocity()
+    no_gap = (0.0, np.array([0.3, 2.0]))
+    s = pg.state_at_end(buf, R, p, v, G, P, *no_gap)
     P9 = (Phi @ P @ Phi.T + Q)[:9, :9]
     assert np.abs(s[0:9].reshape(3, 3) - nav_j.attitude().matrix()).max() < 1e-14
     assert np.abs(s[9:12] - nav_j.position()).max() < 1e-13
     assert np.abs(s[15:].reshape(9, 9) - P9).max() < 1e-12 * np.abs(P9).max()
     empty = pg.new_buffer(bias.vector())
-    s0 = pg.state_at_end(empty, nav.attitude().matrix(), nav.position(), nav.velocity(), G, P)
+    s0 = pg.state_at_end(empty, R, p, v, G, P, *no_gap)
     assert np.array_equal(s0[9:12], nav.position()) and np.array_equal(
         s0[15:].reshape(9, 9), P[:9, :9]
     )
+    # with an IMU gap in it: the gap model's noise on top, as the next epoch will add it
+    sg = pg.state_at_end(buf, R, p, v, G, P, 0.8, no_gap[1])
+    want = P9 + gap_covariance(0.8, 0.3, 2.0)[:9, :9]
+    assert np.abs(sg[15:].reshape(9, 9) - want).max() < 1e-12 * np.abs(want).max()
 
 
 def test_a_segment_of_no_length_changes_nothing():
