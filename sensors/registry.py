@@ -48,7 +48,7 @@ class SensorKind:
     """One sensor kind's physical side.
 
     - ``name``: the key its records travel on (``<prefix>/<agent>/<name>``), its count in
-      a node's status, its section in the anchor map (``sensors.<name>``) and in a log;
+      a node's status, its ``kind`` in an agent document's ``sensors`` and in a log;
     - ``record_type``: the record it produces (``t_s``: the time of the measurement, s);
     - ``wire_id``: its message type on the wire (1 byte; unique; the codec owns 1-11 but
       the built-in kinds' ids 2, 3, 11); ``wire_name``: the encoding's schema name;

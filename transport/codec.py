@@ -11,7 +11,8 @@ then a fixed little-endian body (sizes in bytes; f8 = float64, f4 = float32)::
     5 STATUS   UTF-8 JSON object (once a second; human-readable on purpose)
     6 RAWCCD   t f8 | anchor u4 | unit u1 | n u2 | pixels n u2 (ADC counts)        15+2n
     7 RAWPSD   t0 f8 | fs f8 | n u4 | samples n x 4 f4 (V, anodes X1 X2 Y1 Y2)       20+16n
-    8 ANCHORS  UTF-8 JSON: {"sensor": "ccd"|"psd", "imu": name, "anchors": [{id,x,y,z,..}]}
+    8 ANCHORS  UTF-8 JSON: an agent document (transport/anchors.py: {"version": 2, "imu",
+               "anchors": [{id,x,y,z,..}], "sensors": [{kind, spec, body_T_sensor, ..}]})
     9 IMUBATCH n u2 | n x IMU body (time-ordered samples)                          2+56n
    10 POSEBATCH n u2 | n x POSE body                                             2+257n
    11 SWEEP    t f8 | station u1 | sigma_rad f8 | k u1 |
