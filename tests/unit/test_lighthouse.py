@@ -514,6 +514,7 @@ def test_both_log_versions_read_to_the_same_records(tmp_path):
     assert (tmp_path / "v1").stat().st_size < (tmp_path / "v2").stat().st_size  # 4-byte stamps
 
 
+@pytest.mark.long  # suite time: 6 s; the dataset evaluation's path (make test-long)
 def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
     """A simulated Lighthouse flight written as a dataset folder (a 100 Hz instantaneous
     IMU, the Crazyflie clock 1.1 % slow, the truth as the on-board estimate): the clock map
@@ -604,6 +605,7 @@ def test_the_on_board_crossing_beam_fixes_score_the_datasets_own_figures():
         )
 
 
+@pytest.mark.long  # suite time: 6 s; the station factor's rows stay in make test
 def test_the_ekf_refines_a_misplaced_station_as_the_batch_does():
     """Station 0 given 30 mm and 10 mrad off: the EKF taking it as given is distorted
     (> 4 mm after a rigid fit), the EKF with the stations' 12 states (prior 5 cm, 20 mrad)

@@ -50,6 +50,7 @@ def grid_flight_sigma_x30():
     return simulate(cfg, seed=1)
 
 
+@pytest.mark.long  # suite time: 8 s and its own flight; adaptive noise stays in make test
 def test_a_stated_sigma_30x_too_small_costs_accuracy_not_divergence(grid_flight_sigma_x30):
     """Readings 30x noisier than stated on a 0.5 m ceiling grid, 200 Hz IMU: with its
     noise scale the EKF keeps the track and stays consistent; with the scale fixed at the
