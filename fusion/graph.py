@@ -18,6 +18,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
+from lumenpose.sensors import registry
 from lumenpose.sensors.records import ImuSample, time_order
 
 from .config import FusionConfig
@@ -564,11 +565,10 @@ def time_offsets(config: FusionConfig, estimated_s: float | None) -> dict[type, 
     """``{record type: td}`` of the sensors whose offset is not 0: each its stated
     ``time_offset_s``, the estimated one's ``estimated_s`` (None: its stated one too)."""
     out = {}
-    for m in models_for(config).values():
-        s = config.require(m.kind)
+    for s in config.sensors:
         td = estimated_s if s.estimate_time_offset and estimated_s is not None else s.time_offset_s
         if td != 0.0:
-            out[m.record_type] = td
+            out[registry.get(s.kind).record_type] = td
     return out
 
 

@@ -43,15 +43,13 @@ import numpy as np
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.sensors import registry
 from lumenpose.sensors._check import doc_vector
-from lumenpose.sensors.agent import MAX_TIME_OFFSET_S, Mounting, SensorSetup
+from lumenpose.sensors.agent import Mounting, SensorSetup
 from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz, quat_wxyz_to_matrix
 from lumenpose.sensors.imu import IMU_SEMANTICS, INSTANTANEOUS, ImuSpec
 from lumenpose.sensors.layouts import Layout
 
 from .codec import DecodeError
-
-__all__ = ["MAX_TIME_OFFSET_S", "VERSION", "agent_doc", "config_from_doc", "map_doc"]
 
 #: the schema's version (module docstring); 1: before agents carried several sensors
 VERSION = 2
@@ -180,12 +178,12 @@ def setup_from_doc(e) -> SensorSetup:
     spec = _at("spec", lambda d: registry.spec_from_doc(kind, d), e.get("spec"))
     mounting = _at("body_T_sensor", mounting_from_doc, e.get("body_T_sensor"))
     kw = {k: e[k] for k in ("time_offset_s", "estimate_time_offset", "noise_scale") if k in e}
-    for k, v in kw.items():
-        try:
-            SensorSetup(kind, spec, **{k: v})
-        except LumenposeError as exc:
-            raise _Field(k, str(exc).removeprefix(f"{k} ")) from None
-    return SensorSetup(kind, spec, mounting, **kw)
+    try:
+        return SensorSetup(kind, spec, mounting, **kw)
+    except LumenposeError as exc:  # SensorSetup's messages begin with the field's name
+        msg = str(exc)
+        k = next((k for k in kw if msg.startswith(f"{k} ")), "")
+        raise _Field(k, msg.removeprefix(f"{k} ")) from None
 
 
 def mounting_from_doc(m) -> Mounting:

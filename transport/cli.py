@@ -14,7 +14,6 @@ flag or line, exit 2; an internal error exits 1 with a short message (the traceb
 from __future__ import annotations
 
 import argparse
-import difflib
 import logging
 import sys
 import time
@@ -27,7 +26,7 @@ from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.scenario import MAIN_SENSORS
 
 from .. import __version__
-from .configfile import AGENT, TUNING_TABLE
+from .configfile import AGENT, TUNING_TABLE, nearest
 from .session import RENDEZVOUS, add_session_args, session_from_args, stop_event, zenoh_message
 
 #: a configuration file's tables that are not commands
@@ -127,11 +126,6 @@ def _config_value(path: str, key: str, a: argparse.Action, v):
     return v
 
 
-def _nearest(word: str, names) -> str:
-    close = difflib.get_close_matches(word, list(names), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _load_toml(path: str, cmd: str, commands: dict) -> dict:
     """Flag defaults for ``cmd`` from a TOML file: top-level keys (for every command that has
     the flag), then a table named after the command (``[publish-device]``) over them. Keys
@@ -154,14 +148,14 @@ def _load_toml(path: str, cmd: str, commands: dict) -> dict:
         (k, v) for k, v in doc.items() if isinstance(v, dict) and k not in RESERVED_TABLES
     ]:
         if table and table not in commands:
-            raise UsageError(f"{path}: [{table}] is not a command{_nearest(table, commands)}")
+            raise UsageError(f"{path}: [{table}] is not a command{nearest(table, commands)}")
         own = _settable(commands[table or cmd])
         for k, v in keys.items():
             d = k.replace("-", "_")
             valid = own if table else every
             if d not in valid:
                 names = [n.replace("_", "-") for n in valid]
-                raise UsageError(f"{path}: unknown key {k!r}{_nearest(k.replace('_', '-'), names)}")
+                raise UsageError(f"{path}: unknown key {k!r}{nearest(k.replace('_', '-'), names)}")
             if table in ("", cmd) and d in own:
                 out[d] = _config_value(path, k, own[d], v)
     return out

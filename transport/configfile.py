@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import difflib
 import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import tomllib
@@ -71,12 +71,14 @@ def dumps(agent: dict | None = None, tuning: dict | None = None) -> str:
     return tomli_w.dumps(doc)
 
 
-def _nearest(word: str, names) -> str:
+def nearest(word: str, names) -> str:
+    """`` (did you mean 'x'?)`` for the name in ``names`` closest to ``word``, or ''."""
     close = difflib.get_close_matches(word, list(names), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-_TUNING_TYPES = {f.name: f.type for f in fields(FusionConfig) if f.name in TUNING}
+#: each tuning field's type (``typing.get_type_hints``: the annotations are strings)
+_TUNING_TYPES = {k: v for k, v in typing.get_type_hints(FusionConfig).items() if k in TUNING}
 
 
 def tuning_from(table, path: str) -> dict:
@@ -86,11 +88,10 @@ def tuning_from(table, path: str) -> dict:
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: [tuning] must be a table")
     out = {}
-    hints = typing.get_type_hints(FusionConfig)
     for k, v in table.items():
         if k not in _TUNING_TYPES:
-            raise ConfigError(f"{path}: tuning.{k}: not a tuning field{_nearest(k, TUNING)}")
-        want = hints[k]
+            raise ConfigError(f"{path}: tuning.{k}: not a tuning field{nearest(k, TUNING)}")
+        want = _TUNING_TYPES[k]
         ok = {
             bool: isinstance(v, bool),
             int: isinstance(v, int) and not isinstance(v, bool),
