@@ -153,6 +153,14 @@ class FusionConfig:
         setups = tuple(replace(s, **changes) if s.kind == kind else s for s in self.sensors)
         return replace(self, sensors=setups)
 
+    def with_mountings(self, mountings: dict) -> FusionConfig:
+        """This configuration with the sensors of ``mountings`` (kind to ``Mounting``, as
+        :attr:`~lumenpose.fusion.ekf.EkfEstimator.mountings` estimates them) mounted there."""
+        config = self
+        for kind, mounting in mountings.items():
+            config = config.with_sensor(kind, mounting=mounting)
+        return config
+
     @property
     def kinds(self) -> tuple[str, ...]:
         return tuple(s.kind for s in self.sensors)

@@ -69,6 +69,15 @@ model's ``H_anchor`` in its anchor's columns, and ``R`` no longer carries the su
 bias per anchor, into something the filter learns, as the smoothers' anchor variables do;
 the cost is ``O((15 + 3 N)^2)`` per update. A restart keeps them as it keeps the stations.
 
+Mountings (a sensor's ``mounting_sigma_rad`` / ``mounting_sigma_m`` > 0). Its
+``body_T_sensor`` is 6 more error states ``[dtheta, dt]`` (on the right, sensor frame),
+from a prior of those sigmas about the stated mounting ``M0``; constant. Its model keeps
+predicting through ``M0``, given the body pose ``B D`` (``D = M_hat M0^-1``) for ``B``:
+its rows ``H'`` become ``H' Ad(D^-1)`` in the pose's columns and ``H' Ad(M0)`` in the
+mounting's (:class:`~lumenpose.fusion.blocks.Mountings`). Observable as the extrinsics of
+a camera-IMU filter are: through rotation of the body, a lever arm through angular rate
+and acceleration; a hover leaves them at their prior. A restart keeps them as the stations.
+
 Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
 that follows the median of its innovations (seeded by the start-up's residuals): a stated
 sigma too small costs accuracy in proportion, not divergence. With
@@ -115,7 +124,7 @@ from lumenpose.sensors.records import ImuSample, batch_arrays
 
 from . import epochs, propagation, update
 from .adaptive import NoiseScale
-from .blocks import Anchors, Stations, TimeOffset, blocks_for
+from .blocks import Anchors, Mountings, Stations, TimeOffset, blocks_for
 from .config import FusionConfig
 from .errors import UnknownAnchorError
 from .health import AnchorStatus, EkfCounters, Health
@@ -210,6 +219,8 @@ class FilterState:
     stations: dict = field(default_factory=dict)
     #: the anchors' positions, by id (when refined: their 3 states each)
     anchors: dict = field(default_factory=dict)
+    #: the estimated sensors' mountings ``body_T_sensor``, by kind (6 states each)
+    mountings: dict = field(default_factory=dict)
 
     @property
     def nav(self) -> gtsam.NavState:
@@ -224,7 +235,7 @@ class FilterState:
             self.t_s, self.R, self.p, self.v, self.b, self.P, self.imu.copy(),
             {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
             self.consecutive_rejects, self.t_first_reject_s, self.td_s, dict(self.stations),
-            dict(self.anchors),
+            dict(self.anchors), dict(self.mountings),
         )  # fmt: skip
 
 
@@ -272,10 +283,14 @@ class EkfEstimator:
         anchors = sorted(positions) if config.estimate_anchors else []
         #: the error state's blocks (:mod:`lumenpose.fusion.state`)
         estimated = config.offset_estimated
-        self.layout = L = StateLayout.for_filter(estimated is not None, refined, anchors)
+        setups = [config.require(m.kind) for m in self._models.values()]
+        mounted = [s.kind for s in setups if s.estimates_mounting]
+        self.layout = L = StateLayout.for_filter(estimated is not None, refined, anchors,
+                                                 sorted(mounted))  # fmt: skip
         #: the optional blocks this configuration has, each a component (:mod:`~.blocks`)
         self.blocks = blocks_for(config, L, positions)
         self._offset = next((b for b in self.blocks if isinstance(b, TimeOffset)), None)
+        self._mount = next((b for b in self.blocks if isinstance(b, Mountings)), None)
         self._pos0 = L.slice("position").start
         #: what the blocks keep across a restart, by field (None: the first start)
         self._kept: dict | None = None
@@ -536,6 +551,8 @@ class EkfEstimator:
             values[blk.field], c = blk.start(kept)
             cov.append(c)
         P = _embed(np.array(init.P, dtype=float), block_diag(*cov) if cov else np.zeros((0, 0)))
+        if self._mount is not None:
+            self._mount.widen(P, values["mountings"], self.layout.cols(*POSE))
         pose = init.nav.pose()
         R, p = pose.rotation().matrix(), np.asarray(pose.translation(), dtype=float)
         v, b = np.asarray(init.nav.velocity(), dtype=float), np.asarray(init.bias.vector())
@@ -548,6 +565,12 @@ class EkfEstimator:
         self._checkpoint()
         if self._on_epoch is not None and self.health.counting:
             self._on_epoch((None, len(self.traj) - 1))
+
+    def _with_kept_mountings(self) -> FusionConfig:
+        """The configuration with each estimated mounting at the estimate a restart keeps
+        (the start-up graph places the body through them)."""
+        kept, _ = (self._kept or {}).get("mountings", ({}, None))
+        return self.config.with_mountings(kept)
 
     def _new_scale(self, model, value: float, window: int | None = None) -> NoiseScale:
         """The kind's noise scale, from ``value`` (the start-up's) but never below its
@@ -702,7 +725,7 @@ class EkfEstimator:
         self.health.restarted(cause)
         self._kept = {blk.field: blk.keep(self.x) for blk in self.blocks}
         self.initialized = False
-        self._init = GraphInitializer(self.config, restart=True)
+        self._init = GraphInitializer(self._with_kept_mountings(), restart=True)
         self.replay.history.clear()
 
     def _integrate_imu(self, s: ImuSample) -> None:
@@ -832,21 +855,27 @@ class EkfEstimator:
         pose_cols, td_stated = self._clocks[model.kind]
         td = x.td_s if td_stated is None else td_stated
         R1, p1, J = self._reading_pose(x.R, x.p, x.v, td, len(pose_cols))
+        shift = None if self._mount is None else self._mount.shift(model, x.mountings)
         kwargs, taking = {}, []  # the blocks that take part: their values into the rows
         for blk in self.blocks:
             args = blk.rows(model, record, getattr(x, blk.field))
             if args is not None:
                 kwargs.update(args)
                 taking.append(blk)
+        if shift is not None:  # the model sees B D for B (Mountings): B D M0 = B M_hat
+            R1, p1 = _shifted(R1, p1, shift)
+            taking.append(self._mount)
         rows = model.ekf_rows(record, R1, p1, **kwargs)
-        if J is not None:
-            rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
-            rows.H = rows.H @ J
         cols, H_extra = pose_cols, None
-        if taking:  # the rows in the blocks' columns, after the pose's
+        if taking:  # the rows in the blocks' columns, after the pose's, by the model's H
             parts = [b.extra_rows(model, record, R1, p1, getattr(x, b.field), rows) for b in taking]
             H_extra = np.hstack([h for h, _ in parts])
             cols = np.concatenate([pose_cols] + [c for _, c in parts])
+        if shift is not None:
+            rows.H = rows.H @ shift[2]  # by the (reading's) body pose: H' Ad(D^-1)
+        if J is not None:
+            rows.R = rows.R + rows.H @ self._extrapolation_covariance(td) @ rows.H.T
+            rows.H = rows.H @ J
         self._mask = np.zeros(rows.n_items, dtype=bool)
         if rows.items.size == 0:
             return
@@ -855,7 +884,7 @@ class EkfEstimator:
                 self.health.count("behind_sensor")
                 self.health.block(key, False, np.nan, np.inf, record.t_s)
         scales = self._block_scales(model, rows.keys)
-        clock = (len(pose_cols), td_stated)
+        clock = (len(pose_cols), td_stated, None if shift is None else model)
         self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra,
                                                        clock)  # fmt: skip
 
@@ -872,8 +901,8 @@ class EkfEstimator:
         (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
         columns ``cols``: optical readings measure the pose, and the time offset; with
         ``H_extra``, the rows in a refined station's or in the anchors' columns, after
-        them); ``clock``: the sensor's ``(pose columns, stated td or None)``, for the
-        iterated update's repredictions."""
+        them); ``clock``: the sensor's ``(pose columns, stated td or None, its model if its
+        mounting is estimated)``, for the iterated update's repredictions."""
         dof = rows.dof
         y = rows.z - rows.h
         one = scales[0] if all(s is scales[0] for s in scales) else None  # a sensor's
@@ -932,24 +961,34 @@ class EkfEstimator:
         pick = (lambda a: a) if idx is None else (lambda a: a[idx])
         z = pick(rows.z)
         E = None if H_extra is None else pick(H_extra)
-
-        def full(H):  # the pose rows with the station's, if refined
-            return H if E is None else np.hstack([H, E])
-
+        n_cols, td_stated, mounted = clock
+        mount = None if mounted is None else self._mount
+        if mount is not None:  # its rows are the last six of H_extra's (_update)
+            assert E is not None
+            E, m_cols = E[:, :-6], cols[-6:]
         Rm = R if idx is None else R[np.ix_(idx, idx)]
         P0 = self.x.P
         for _ in range(1, self.config.iterations_max):
-            Rr, p, v, _, td, _, _ = self._retract(dx)
-            n_cols, td_stated = clock
-            R1, p1, J = self._reading_pose(Rr, p, v, td if td_stated is None else td_stated,
-                                           n_cols)  # fmt: skip
+            Rr, p, v, _, fields = self._retract(dx)
+            td = fields["td_s"] if td_stated is None else td_stated
+            R1, p1, J = self._reading_pose(Rr, p, v, td, n_cols)
+            if mount is not None:  # the mounting at the iterate too: its prior is wide
+                shift = mount.shift(mounted, fields["mountings"])
+                R1, p1 = _shifted(R1, p1, shift)
             h, H = map(pick, rows.repredict(R1, p1))  # the station at the prior
             if not (np.isfinite(h).all() and np.isfinite(H).all()):
                 break  # a reading the iterate cannot predict (behind, a plane missed)
+            extra = [] if E is None else [E]
+            if mount is not None:
+                H_m = mount.mounting_rows(mounted, H)
+                h = h - H_m @ dx[m_cols]
+                H = H @ shift[2]
+                extra.append(H_m)
             if J is not None:
                 H = H @ J
             h = h - H @ dx[cols[:n_cols]]  # the prediction at the prior mean, linearised at dx
-            new, P = update.joseph_update(P0, full(H), cols, z - h, Rm)
+            H = np.hstack([H, *extra])
+            new, P = update.joseph_update(P0, H, cols, z - h, Rm)
             step, dx = new - dx, new
             if np.abs(step[0:6]).max() < 1e-7:
                 break
@@ -968,19 +1007,22 @@ class EkfEstimator:
         return math.sqrt(max(P[i, i], P[i + 1, i + 1], P[i + 2, i + 2]))
 
     def _retract(self, dx: np.ndarray):
-        """``(R, p, v, b, td, stations, anchors) = x [+] dx``."""
+        """``(R, p, v, b, fields) = x [+] dx``, ``fields`` the blocks' values by field (and
+        ``td_s``, estimated or not)."""
         x = self.x
         R, p, v, b = propagation.retract(x.R, x.p, x.v, x.b, dx)
-        new = {"td_s": x.td_s, "stations": x.stations, "anchors": x.anchors}
+        new = {"td_s": x.td_s}
         for blk in self.blocks:
-            new[blk.field] = blk.retract(new[blk.field], dx)
-        return R, p, v, b, new["td_s"], new["stations"], new["anchors"]
+            new[blk.field] = blk.retract(getattr(x, blk.field), dx)
+        return R, p, v, b, new
 
     def _inject(self, dx: np.ndarray) -> None:
         """``x <- x [+] dx``; the error state is zero again (the PIM takes the new bias when
         it is emptied after the epoch)."""
         x = self.x
-        x.R, x.p, x.v, x.b, x.td_s, x.stations, x.anchors = self._retract(dx)
+        x.R, x.p, x.v, x.b, fields = self._retract(dx)
+        for name, value in fields.items():
+            setattr(x, name, value)
 
     @property
     def stations(self) -> dict:
@@ -997,6 +1039,15 @@ class EkfEstimator:
         if not self.initialized:
             return {}
         return self._refined(Anchors)
+
+    @property
+    def mountings(self) -> dict:
+        """The estimated mountings: sensor kind to ``(Mounting, 6x6 covariance in
+        [dtheta, dt])`` (sensor frame, on the right of ``body_T_sensor``); empty when none
+        is estimated (:attr:`~lumenpose.sensors.agent.SensorSetup.estimates_mounting`)."""
+        if not self.initialized:
+            return {}
+        return self._refined(Mountings)
 
     def _refined(self, kind) -> dict:
         """Id to ``(estimate, covariance)`` of each block of the component ``kind``."""
@@ -1049,6 +1100,13 @@ class EkfEstimator:
 
 def _time(record) -> float:
     return record.t_s
+
+
+def _shifted(R: np.ndarray, p: np.ndarray, shift: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The body pose ``B D`` a model with its stated mounting is given for ``B``
+    (:class:`~lumenpose.fusion.blocks.Mountings`; ``shift = (R_D, t_D, Ad(D^-1))``)."""
+    R_D, t_D, _ = shift
+    return R @ R_D, p + R @ t_D
 
 
 def _embed(A: np.ndarray, extra: np.ndarray) -> np.ndarray:

@@ -40,7 +40,9 @@ class BatchEstimator:
     Each sensor's time offset (stated, or the one the EKF estimated) moves its records to
     ``t + td`` before the graph is built: the states are at the instants the readings were
     taken, initialised by the EKF's epochs moved by their records' ``td``
-    (:func:`_moved_by`)."""
+    (:func:`_moved_by`). An estimated mounting (``SensorSetup.estimates_mounting``) is the
+    EKF's estimate in the graph, held there (:attr:`mountings`); the fixed-lag smoother
+    takes the stated mountings."""
 
     def __init__(
         self,
@@ -68,6 +70,8 @@ class BatchEstimator:
         self.report = EpochReport()
         #: refined Lighthouse stations: key -> (6, 6) marginal, tangent [rotation, origin]
         self.station_covariances: dict[int, np.ndarray] = {}
+        #: the EKF pass's estimated mountings, kind to (Mounting, 6x6), after :meth:`run`
+        self.mountings: dict = {}
 
     def process(self, record) -> None:
         self.records.append(record)
@@ -85,6 +89,8 @@ class BatchEstimator:
         # hands over - a seeded test's sweep calibration ends 1.3 mm off instead of 0.3)
         ekf = self._ekf_pass(self.config, recs)
         offsets = time_offsets(self.config, ekf.time_offset_s[0])
+        self.mountings = ekf.mountings  # the graph takes them as given
+        config = self.config.with_mountings({k: M for k, (M, _) in self.mountings.items()})
         init_traj = ekf.trajectory()
         if any(offsets.values()):
             td_at = {r.t_s: offsets[type(r)] for r in recs if type(r) in offsets}
@@ -96,7 +102,7 @@ class BatchEstimator:
         times = epoch_times(recs, init_traj.t_s[0], models_for(self.config), self.config)
         self.report = EpochReport()
         graph, values, times = build_batch_graph(
-            self.config, recs, initial_at(init_traj, times), gated=self.gated,
+            config, recs, initial_at(init_traj, times), gated=self.gated,
             scales=ekf.noise_scales, report=self.report,
         )  # fmt: skip
         stage("lm")

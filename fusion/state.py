@@ -9,8 +9,10 @@ states are comparable with a ``CombinedImuFactor`` graph's marginals):
     accel_bias (3), gyro_bias (3)   ``ConstantBias`` order
 
 then the blocks a configuration asks for, each after the ones before it:
-``time_offset`` (1, s: the optical-IMU ``t_d``), ``("station", id)`` (6: a Lighthouse
-station's ``[dtheta, do]``), ``("anchor", id)`` (3: an anchor's world position, m).
+``time_offset`` (1, s: the optical-IMU ``t_d``), ``("mounting", kind)`` (6: a sensor's
+``body_T_sensor``, ``[dtheta, dt]`` on the right, sensor frame), ``("station", id)`` (6: a
+Lighthouse station's ``[dtheta, do]``), ``("anchor", id)`` (3: an anchor's world position,
+m).
 
 Everything that indexes the state vector asks the layout (:meth:`StateLayout.cols`,
 :meth:`StateLayout.slice`); no column number is written anywhere else.
@@ -45,13 +47,16 @@ class StateLayout:
 
     @classmethod
     def for_filter(
-        cls, time_offset: bool = False, stations: Iterable = (), anchors: Iterable = ()
-    ) -> StateLayout:
-        """The core blocks, then a time offset, each station's and each anchor's, in the
-        order given (sorted ids make one layout per configuration)."""
+        cls, time_offset: bool = False, stations: Iterable = (), anchors: Iterable = (),
+        mountings: Iterable = (),
+    ) -> StateLayout:  # fmt: skip
+        """The core blocks, then a time offset, each estimated mounting's (by sensor kind),
+        each station's and each anchor's, in the order given (sorted ids make one layout
+        per configuration)."""
         blocks: list[tuple[Hashable, int]] = list(CORE)
         if time_offset:
             blocks.append(("time_offset", 1))
+        blocks += [(("mounting", k), 6) for k in mountings]
         blocks += [(("station", s), 6) for s in stations]
         blocks += [(("anchor", a), 3) for a in anchors]
         return cls(blocks)

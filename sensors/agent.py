@@ -9,6 +9,9 @@ kind (a record names its kind, not an instance). Each setup holds
 - ``time_offset_s``: a reading stamped ``t`` was taken at ``t + time_offset_s`` on the
   IMU's clock; ``estimate_time_offset``: the EKF estimates it (one sensor at most: the
   filter has one time-offset state);
+- ``mounting_sigma_rad`` / ``mounting_sigma_m``: the mounting's uncertainty (1 sigma per
+  axis, in the sensor frame); either above zero: the EKF estimates the mounting, from that
+  prior about ``mounting`` (:class:`~lumenpose.fusion.blocks.Mountings`);
 - ``noise_scale``: the ratio of the readings' true variance to their stated one (1: as
   stated; a calibration writes what it measured): the floor, and the start, of the
   EKF's adaptive scale for the kind, and the graphs' weight.
@@ -66,6 +69,9 @@ class Mounting:
 
 #: the largest time offset a sensor may state, s
 MAX_TIME_OFFSET_S = 0.1
+#: the widest mounting prior a sensor may state (rad, m): beyond it the filter's
+#: linearisation about the stated mounting no longer holds; measure it better first
+MAX_MOUNTING_SIGMA = (0.2, 0.2)
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,8 @@ class SensorSetup:
     time_offset_s: float = 0.0
     estimate_time_offset: bool = False
     noise_scale: float = 1.0
+    mounting_sigma_rad: float = 0.0
+    mounting_sigma_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.kind, str) or not self.kind:
@@ -99,8 +107,20 @@ class SensorSetup:
             raise InputError(f"noise_scale must be a number >= 1 (a variance ratio), got {k!r}")
         if not isinstance(self.mounting, Mounting):
             raise InputError(f"mounting must be a Mounting, got {type(self.mounting).__name__}")
+        for name, bound in zip(("mounting_sigma_rad", "mounting_sigma_m"), MAX_MOUNTING_SIGMA,
+                               strict=True):  # fmt: skip
+            s = getattr(self, name)
+            number = isinstance(s, int | float) and not isinstance(s, bool)
+            if not (number and 0.0 <= s <= bound):
+                raise InputError(f"{name} must be a number in [0, {bound:g}], got {s!r}")
+            object.__setattr__(self, name, float(s))
         object.__setattr__(self, "time_offset_s", float(td))
         object.__setattr__(self, "noise_scale", float(k))
+
+    @property
+    def estimates_mounting(self) -> bool:
+        """The EKF estimates this sensor's mounting (a prior sigma above zero)."""
+        return self.mounting_sigma_rad > 0.0 or self.mounting_sigma_m > 0.0
 
 
 def check_setups(setups) -> tuple[SensorSetup, ...]:

@@ -14,7 +14,9 @@
          "body_T_sensor": {"q_wxyz": [4] | "rpy_deg": [3], "t_m": [3]},  optional: identity
          "time_offset_s": s,         a reading stamped t was taken at t + s (IMU clock)
          "estimate_time_offset": bool,       the EKF estimates it (one sensor at most)
-         "noise_scale": >= 1},       the readings' true variance / their stated one
+         "noise_scale": >= 1,        the readings' true variance / their stated one
+         "mounting_sigma_rad": rad, "mounting_sigma_m": m},  optional: 0 (stated); above
+                                     zero, the EKF estimates body_T_sensor from that prior
         ...],
      "session": "..."}               a map's: new on every start of its publisher
 
@@ -59,8 +61,10 @@ ROOM_HALF_SIZE_M = 1000.0
 
 IMU_NAMES = ("bmi088", "adis16470")  # the datasheet specs ImuSpec names
 
-_SENSOR_FIELDS = ("kind", "spec", "body_T_sensor", "time_offset_s", "estimate_time_offset",
-                  "noise_scale")  # fmt: skip
+#: a sensor entry's scalar fields, SensorSetup's own names
+_SETUP_SCALARS = ("time_offset_s", "estimate_time_offset", "noise_scale", "mounting_sigma_rad",
+                  "mounting_sigma_m")  # fmt: skip
+_SENSOR_FIELDS = ("kind", "spec", "body_T_sensor", *_SETUP_SCALARS)
 _TOP_FIELDS = ("version", "imu", "imu_semantics", "imu_lag_s", "anchors", "sensors", "session")
 
 
@@ -98,12 +102,10 @@ def sensor_doc(s: SensorSetup) -> dict:
         d["spec"] = spec
     if not s.mounting.is_identity:
         d["body_T_sensor"] = mounting_doc(s.mounting)
-    if s.time_offset_s != 0.0:
-        d["time_offset_s"] = s.time_offset_s
-    if s.estimate_time_offset:
-        d["estimate_time_offset"] = True
-    if s.noise_scale != 1.0:
-        d["noise_scale"] = s.noise_scale
+    default = SensorSetup(s.kind)
+    for k in _SETUP_SCALARS:
+        if getattr(s, k) != getattr(default, k):
+            d[k] = getattr(s, k)
     return d
 
 
@@ -177,7 +179,7 @@ def setup_from_doc(e) -> SensorSetup:
         raise _Field("kind", f"unknown sensor kind {kind!r} (known: {', '.join(registry.names())})")
     spec = _at("spec", lambda d: registry.spec_from_doc(kind, d), e.get("spec"))
     mounting = _at("body_T_sensor", mounting_from_doc, e.get("body_T_sensor"))
-    kw = {k: e[k] for k in ("time_offset_s", "estimate_time_offset", "noise_scale") if k in e}
+    kw = {k: e[k] for k in _SETUP_SCALARS if k in e}
     try:
         return SensorSetup(kind, spec, mounting, **kw)
     except LumenposeError as exc:  # SensorSetup's messages begin with the field's name

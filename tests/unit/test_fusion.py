@@ -186,7 +186,7 @@ def test_an_iterate_that_cannot_be_predicted_keeps_the_last_step(flight_ccd):
     P0 = ekf.x.P
     cols, td = ekf._clocks["ccd"]  # the pose's columns: no time offset
     dx1, P1 = update.joseph_update(P0, rows.H, cols, rows.z - rows.h, rows.R)
-    dx, P = ekf._iterated(rows, None, rows.R, cols, None, dx1, P1, (len(cols), td))
+    dx, P = ekf._iterated(rows, None, rows.R, cols, None, dx1, P1, (len(cols), td, None))
     assert np.isfinite(dx).all() and np.isfinite(P).all()
     np.testing.assert_array_equal(dx, dx1)  # the first step's update, kept
     assert P.trace() < P0.trace()
