@@ -8,7 +8,8 @@ interval-average IMU, matched noise): IMU rate 100 / 200 / 1000 Hz; instantaneou
 instability, scale factor, misalignment); layouts (the paper's 36 anchors; a 0.5 m ceiling
 grid over 7 x 7 m at 4 m with 1 ms slots; a sparse room of 8); motions (hover, walk,
 handheld shake, flight, aggressive flight ~2.5 rad/s and ~2 g); model mismatch (readings'
-true sigma 10x / 30x the stated, 2 mm anchor survey error, a 5 ms optical-IMU clock
+true sigma 10x / 30x the stated, the IMU's noise 5x its datasheet's (alone, and with
+readings 10x), 2 mm anchor survey error, a 5 ms optical-IMU clock
 offset, readings taken from a mocap-like jittered pose).
 
 Per cell and estimator (EKF, fixed-lag, batch): position RMSE after the 4 s ramp, its
@@ -66,6 +67,9 @@ DATASHEET = ImuErrors(
     scale_factor=3e-3,
     misalignment_rad=1e-3,
 )
+#: a mounted IMU noisier than its datasheet: white noise and bias random walk 5x (25x in
+#: variance), unstated
+NOISY_IMU = ImuErrors(noise_factor=5.0)
 GRID = {"layout": ceiling_grid(0.5, 7.0, 4.0, (-1.0, -1.0)), "ccd": CcdSchedule(slot_s=1e-3)}
 SPARSE = {"layout": sparse_room()}
 INST200 = {"imu_rate_hz": 200.0, "imu_semantics": INSTANTANEOUS}
@@ -93,6 +97,10 @@ CELLS: dict[str, tuple] = {
     "grid flight 200 inst": ("flight", {**INST200, **GRID}),
     "grid aggressive 200 inst": ("aggressive", {**INST200, **GRID}),
     "sparse walk 200 inst": ("walk", {**INST200, **SPARSE}),
+    "paper flight 200 imu noise x5": ("flight", {**INST200, "imu_errors": NOISY_IMU}),
+    "paper flight 200 imu noise x5, sigma x10": (
+        "flight", {**INST200, "imu_errors": NOISY_IMU, "ccd": CcdSchedule(true_sigma_factor=10.0)}
+    ),
     "grid flight 200 sigma x10": (
         "flight", {**INST200, **GRID, "ccd": CcdSchedule(slot_s=1e-3, true_sigma_factor=10.0)}
     ),

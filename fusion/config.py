@@ -66,8 +66,8 @@ class FusionConfig:
     #: a sensor's time offset, when it is estimated (SensorSetup.estimate_time_offset):
     time_offset_sigma_s: float = 0.01  # its prior sigma about the stated offset
     time_offset_walk_s_sqrt_s: float = 1e-5  # ... and its random walk
-    adapt_noise: bool = True  # each sensor's noise scale follows its innovations
-    noise_window: int = 400  # blocks (readings) the noise scale's median is taken over
+    adapt_noise: bool = True  # the IMU's and each sensor's noise scale follow the innovations
+    noise_window: int = 400  # blocks (readings) the noise split is estimated over
     noise_scale_per_anchor: bool = False  # a scale per (sensor, anchor), not per sensor
     noise_scale_max: float = 1e6  # of the variance: a sigma up to 1000x the stated one
     lost_sigma_m: float = 0.1  # prior position sigma at an update above which: re-start

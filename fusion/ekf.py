@@ -78,13 +78,16 @@ mounting's (:class:`~lumenpose.fusion.blocks.Mountings`). Observable as the extr
 a camera-IMU filter are: through rotation of the body, a lever arm through angular rate
 and acceleration; a hover leaves them at their prior. A restart keeps them as the stations.
 
-Noise scale (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
-that follows the median of its innovations (seeded by the start-up's residuals): a stated
-sigma too small costs accuracy in proportion, not divergence. With
-``FusionConfig.noise_scale_per_anchor`` each (sensor, anchor) has its own, from its own
-blocks (a quarter of ``noise_window``: it sees a share of them), seeded by the sensor's
-start-up scale: one dim or reflected anchor is then weighted down alone. The sensor's
-scale is then the median of its anchors' (the bound test below acts on it).
+Noise (:mod:`lumenpose.fusion.adaptive`). Each sensor's ``R`` is scaled by a factor
+``lambda`` (seeded by the start-up's residuals) and the IMU's ``Q`` by ``q``; a window of
+every update's blocks (innovation, prediction covariance ``H P H^T``, ``lambda R``) tells
+the two apart, as variance components with Student-t weights: a stated sigma too small
+costs accuracy in proportion, not divergence, and an IMU noisier than its datasheet is
+not blamed on the readings. ``q`` is kept across a restart (the IMU is the same). With
+``FusionConfig.noise_scale_per_anchor`` each (sensor, anchor) has its own ``lambda``,
+seeded by the sensor's start-up scale: one dim or reflected anchor is then weighted down
+alone. The sensor's scale is then the median of its anchors' (the bound test below acts on
+it).
 
 Restarts, only on evidence that persists and never in the ``restart_holdoff_s`` after a
 (re)start: a run of at least ``reset_after_rejects`` gate rejects lasting ``divergence_s``
@@ -123,7 +126,7 @@ from lumenpose.sensors.frames import skew
 from lumenpose.sensors.records import ImuSample, batch_arrays
 
 from . import epochs, propagation, update
-from .adaptive import NoiseScale
+from .adaptive import NoiseScale, NoiseSplit
 from .blocks import Anchors, Mountings, Stations, TimeOffset, blocks_for
 from .config import FusionConfig
 from .errors import UnknownAnchorError
@@ -211,6 +214,8 @@ class FilterState:
     imu: ImuCursor
     #: per sensor kind (:mod:`lumenpose.fusion.adaptive`), and per (kind, anchor) id
     scales: dict[str | tuple[str, int], NoiseScale]
+    #: the window that moves them, and the IMU's process-noise scale ``q``
+    noise: NoiseSplit
     t_started_s: float  # the (re)start's time: no divergence is declared in its hold-off
     consecutive_rejects: int = 0
     t_first_reject_s: float = math.inf  # the run of rejects began here
@@ -233,7 +238,7 @@ class FilterState:
     def copy(self) -> FilterState:
         return FilterState(
             self.t_s, self.R, self.p, self.v, self.b, self.P, self.imu.copy(),
-            {k: v.copy() for k, v in self.scales.items()}, self.t_started_s,
+            {k: v.copy() for k, v in self.scales.items()}, self.noise.copy(), self.t_started_s,
             self.consecutive_rejects, self.t_first_reject_s, self.td_s, dict(self.stations),
             dict(self.anchors), dict(self.mountings),
         )  # fmt: skip
@@ -294,6 +299,7 @@ class EkfEstimator:
         self._pos0 = L.slice("position").start
         #: what the blocks keep across a restart, by field (None: the first start)
         self._kept: dict | None = None
+        self._q_kept = 1.0  # the IMU's process-noise scale, kept too: the IMU is the same
         #: each sensor's clock, by kind: ``(cols, td)``, the columns its rows measure (the
         #: pose; with a stated time offset ``td`` the velocity too, the reading pose being
         #: extrapolated; with the estimated one, the offset: ``td`` None, the state's)
@@ -556,7 +562,10 @@ class EkfEstimator:
         pose = init.nav.pose()
         R, p = pose.rotation().matrix(), np.asarray(pose.translation(), dtype=float)
         v, b = np.asarray(init.nav.velocity(), dtype=float), np.asarray(init.bias.vector())
-        self.x = FilterState(t, R, p, v, b, P, cursor, scales, t, **values)
+        # a scale per anchor sees a share of the blocks: a longer window, looked at as often
+        w = self.config.noise_window * (4 if self.config.noise_scale_per_anchor else 1)
+        noise = NoiseSplit(w, every=w // 8, q=self._q_kept)
+        self.x = FilterState(t, R, p, v, b, P, cursor, scales, noise, t, **values)
         self._pim = propagation.new_buffer(b)
         self._t_last = t
         self.health.cause = None
@@ -572,13 +581,12 @@ class EkfEstimator:
         kept, _ = (self._kept or {}).get("mountings", ({}, None))
         return self.config.with_mountings(kept)
 
-    def _new_scale(self, model, value: float, window: int | None = None) -> NoiseScale:
+    def _new_scale(self, model, value: float) -> NoiseScale:
         """The kind's noise scale, from ``value`` (the start-up's) but never below its
         sensor's ``noise_scale`` (1: as stated)."""
         c = self.config
         floor = min(c.require(model.kind).noise_scale, c.noise_scale_max)
-        scale = NoiseScale(model.dof, window or c.noise_window, lambda_max=c.noise_scale_max,
-                           floor=floor)  # fmt: skip
+        scale = NoiseScale(model.dof, lambda_max=c.noise_scale_max, floor=floor)
         if c.adapt_noise:
             scale.value = min(max(floor, value), c.noise_scale_max)
         return scale
@@ -604,6 +612,12 @@ class EkfEstimator:
         return {m.kind: self._sensor_scale(m.kind) for m in self._models.values()}
 
     @property
+    def process_noise_scale(self) -> float:
+        """The IMU's process-noise scale ``q`` (``Q_eff = q Q``, ``>= 1``), which the
+        innovations move apart from the readings' scales (:mod:`~.adaptive`)."""
+        return self.x.noise.q if self.initialized else self._q_kept
+
+    @property
     def anchor_noise_scales(self) -> dict[tuple[str, int], float]:
         """``(sensor, anchor) -> scale``, with ``FusionConfig.noise_scale_per_anchor``."""
         if not self.initialized:
@@ -618,17 +632,17 @@ class EkfEstimator:
                 return float(np.median(own))
         return scales[kind].value
 
-    def _block_scales(self, model, keys: list) -> list[NoiseScale]:
-        """Each block's noise scale: its sensor's, or (``noise_scale_per_anchor``) its
-        anchor's, which starts at its sensor's start-up scale the first time it is seen."""
+    def _block_scales(self, model, keys: list) -> tuple[list, list[NoiseScale]]:
+        """Each block's noise scale and its key: its sensor's, or
+        (``noise_scale_per_anchor``) its anchor's, which starts at its sensor's start-up
+        scale the first time it is seen."""
         scales = self.x.scales
         if not self.config.noise_scale_per_anchor:
-            return [scales[model.kind]] * len(keys)
+            return [model.kind] * len(keys), [scales[model.kind]] * len(keys)
         for key in keys:
             if key not in scales:
-                w = self.config.noise_window // 4  # an anchor has a share of the blocks
-                scales[key] = self._new_scale(model, scales[model.kind].value, w)
-        return [scales[key] for key in keys]
+                scales[key] = self._new_scale(model, scales[model.kind].value)
+        return list(keys), [scales[key] for key in keys]
 
     # -- validation ----------------------------------------------------------------------
     def _check_range(self, s: ImuSample) -> None:
@@ -724,6 +738,7 @@ class EkfEstimator:
         graph (:class:`~lumenpose.fusion.startup.GraphInitializer`)."""
         self.health.restarted(cause)
         self._kept = {blk.field: blk.keep(self.x) for blk in self.blocks}
+        self._q_kept = self.x.noise.q
         self.initialized = False
         self._init = GraphInitializer(self._with_kept_mountings(), restart=True)
         self.replay.history.clear()
@@ -775,6 +790,8 @@ class EkfEstimator:
             dth = float(np.linalg.norm(pim[propagation.ZETA : propagation.ZETA + 3]))
             dv = float(np.linalg.norm(pim[propagation.ZETA + 6 : propagation.ZETA + 9]))
             Q = Q + scale_error_covariance_of(dth, dv, T, c.gyro_scale_sigma, c.accel_scale_sigma)
+        if x.noise.q != 1.0:  # the IMU's process-noise scale (:mod:`~.adaptive`)
+            Q = Q * x.noise.q
         lag = x.imu.take_lag()
         if lag != (0.0, 0.0):
             Q = Q + lag_covariance(lag, T)
@@ -883,19 +900,20 @@ class EkfEstimator:
             if not usable:  # behind the sensor, or not finite
                 self.health.count("behind_sensor")
                 self.health.block(key, False, np.nan, np.inf, record.t_s)
-        scales = self._block_scales(model, rows.keys)
+        scale_keys, scales = self._block_scales(model, rows.keys)
         clock = (len(pose_cols), td_stated, None if shift is None else model)
-        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, scales, cols, H_extra,
-                                                       clock)  # fmt: skip
+        self._mask[rows.items] = self._gate_and_update(rows, record.t_s, (scale_keys, scales),
+                                                       cols, H_extra, clock)  # fmt: skip
 
-    def _gate_and_update(self, rows: EkfRows, t_s: float, scales: list[NoiseScale],
+    def _gate_and_update(self, rows: EkfRows, t_s: float, block_scales: tuple,
                          cols: np.ndarray, H_extra: np.ndarray | None,
                          clock: tuple) -> np.ndarray:  # fmt: skip
         """Gate, then update; returns which blocks were accepted.
 
         Gate: each block of ``dof`` rows on its own, ``y^T S^-1 y <= chi2(dof, p)`` with
-        its marginal ``S = H P H^T + lambda R`` (``lambda``: the block's noise scale, its
-        sensor's or its anchor's, which its NIS then updates); rejects are counted, and a
+        its marginal ``S = H P H^T + lambda R`` (``block_scales``: each block's scale key and
+        ``lambda``, its sensor's or its anchor's; the blocks, passed or not, go to the
+        noise split, :mod:`~.adaptive`); rejects are counted, and a
         run of them lasting ``divergence_s`` after the start's hold-off declares
         divergence. Update: the blocks that pass, in one Joseph form
         (:func:`lumenpose.fusion.update.joseph_update`; the rows are zero but in the
@@ -905,6 +923,7 @@ class EkfEstimator:
         mounting is estimated)``, for the iterated update's repredictions."""
         dof = rows.dof
         y = rows.z - rows.h
+        scale_keys, scales = block_scales
         one = scales[0] if all(s is scales[0] for s in scales) else None  # a sensor's
         if one is not None:
             Rm = rows.R if one.value == 1.0 else one.value * rows.R
@@ -914,8 +933,8 @@ class EkfEstimator:
         H = rows.H if H_extra is None else np.hstack([rows.H, H_extra])
         iterate = self._pos_sigma_m() > self.config.iterate_above_m  # of the prior
         threshold = self._gate[dof]
-        nis, ok, dx, P = update.gated_update(self.x.P, H, cols, y, Rm, dof, threshold,
-                                             rows.usable)  # fmt: skip
+        nis, ok, dx, P, pred = update.gated_update(self.x.P, H, cols, y, Rm, dof, threshold,
+                                                   rows.usable)  # fmt: skip
         ratios = nis / threshold
         innov = np.abs(y) if dof == 1 else np.hypot(y[0::2], y[1::2])
         if self.innovations is not None and self.health.counting:
@@ -926,12 +945,7 @@ class EkfEstimator:
         self.health.gate_outcome(x, rows.keys, rows.usable.tolist(), ok.tolist(),
                                  innov.tolist(), ratios.tolist(), t_s)  # fmt: skip
         if self.config.adapt_noise:
-            if one is not None:
-                one.observe(nis[rows.usable].tolist())
-            else:
-                for scale in dict.fromkeys(scales):  # each scale once, its blocks' NIS
-                    mine = rows.usable & np.array([s is scale for s in scales])
-                    scale.observe(nis[mine].tolist())
+            x.noise.observe(y, pred, dof, scale_keys, rows.usable, x.scales)
             # a scale at its bound: no noise level explains these innovations, the state
             # is wrong (a confident start on a wrong hypothesis grows it there in ~1 s,
             # while the readings it still accepts keep the run of rejects short); with a

@@ -84,21 +84,33 @@ def block_nis(
     A = _pht(P, H, cols)
     n = y.shape[0] // dof
     out = np.empty(n)
+    pred = np.empty((n, 6))
     for j in range(n):
-        out[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof)
+        out[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof, pred[j])
     return out
 
 
 @njit(cache=True)
-def _nis_of_block(A, H, cols, y, R, dof, a):
-    """``y_j^T S_jj^-1 y_j`` of the block of ``dof`` rows from row ``a`` (``A = P H^T``)."""
+def _nis_of_block(A, H, cols, y, R, dof, a, pred):
+    """``y_j^T S_jj^-1 y_j`` of the block of ``dof`` rows from row ``a`` (``A = P H^T``);
+    ``pred`` gets its prediction covariance ``H_j P H_j^T`` and its ``R_jj``, packed
+    ``[a00, a01, a11, r00, r01, r11]`` (dof 1: ``[a00, 0, 0, r00, 0, 0]``)."""
     S = np.empty((dof, dof))
     for r in range(dof):
         for q in range(dof):
-            s = R[a + r, a + q]
+            s = 0.0
             for c in range(cols.shape[0]):
                 s += H[a + r, c] * A[cols[c], a + q]
             S[r, q] = s
+    pred[0] = S[0, 0]
+    pred[1] = S[0, 1] if dof == 2 else 0.0
+    pred[2] = S[1, 1] if dof == 2 else 0.0
+    pred[3] = R[a, a]
+    pred[4] = R[a, a + 1] if dof == 2 else 0.0
+    pred[5] = R[a + 1, a + 1] if dof == 2 else 0.0
+    for r in range(dof):
+        for q in range(dof):
+            S[r, q] += R[a + r, a + q]
     if dof == 1:
         return y[a] * y[a] / S[0, 0]
     det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]  # 2 x 2 inverse in closed form
@@ -144,28 +156,31 @@ def joseph_update(
 
 @njit(cache=True)
 def gated_update(P, H, cols, y, R, dof, threshold, usable):
-    """The gate and the update in one call: ``(nis, ok, dx, P+)``.
+    """The gate and the update in one call: ``(nis, ok, dx, P+, pred)``.
 
     Each block ``j`` of ``dof`` rows is tested on its own, ``nis_j = y_j^T S_jj^-1 y_j``
     (:func:`block_nis`), and accepted if ``usable[j]`` and ``nis_j <= threshold``; the
     accepted blocks' rows make one Joseph update (:func:`joseph_update`, the same numbers);
-    with none accepted ``dx = 0`` and ``P+`` is ``P`` itself."""
+    with none accepted ``dx = 0`` and ``P+`` is ``P`` itself. ``pred[j]``: block ``j``'s
+    prediction covariance ``H_j P H_j^T`` and its ``R_jj``, packed (:func:`_nis_of_block`),
+    for the noise split (:mod:`lumenpose.fusion.adaptive`)."""
     n = P.shape[0]
     A = _pht(P, H, cols)
     n_blocks = y.shape[0] // dof
     nis = np.empty(n_blocks)
+    pred = np.empty((n_blocks, 6))
     ok = np.zeros(n_blocks, dtype=np.bool_)
     n_ok = 0
     for j in range(n_blocks):
-        nis[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof)
+        nis[j] = _nis_of_block(A, H, cols, y, R, dof, j * dof, pred[j])
         if usable[j] and nis[j] <= threshold:
             ok[j] = True
             n_ok += 1
     if n_ok == 0:
-        return nis, ok, np.zeros(n), P
+        return nis, ok, np.zeros(n), P, pred
     if n_ok == n_blocks:
         dx, P2 = joseph_update(P, H, cols, y, R)
-        return nis, ok, dx, P2
+        return nis, ok, dx, P2, pred
     rows = np.empty(n_ok * dof, dtype=np.int64)
     m = 0
     for j in range(n_blocks):
@@ -182,4 +197,4 @@ def gated_update(P, H, cols, y, R, dof, threshold, usable):
         for q in range(rows.shape[0]):
             Rs[i, q] = R[rows[i], rows[q]]
     dx, P2 = joseph_update(P, Hs, cols, ys, Rs)
-    return nis, ok, dx, P2
+    return nis, ok, dx, P2, pred

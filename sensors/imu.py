@@ -98,6 +98,10 @@ class ImuSpec:
 class ImuErrors:
     """Sensor errors beyond white noise and bias random walk, as a datasheet lists them.
 
+    - ``noise_factor``: the white noise and the bias random walk this many times the
+      spec's (a datasheet's figures are typical, for a part at rest on a bench: a mounted
+      one's are often 3-10x);
+
     - vibration (rotors, motors): a sinusoid of ``vibration_hz`` on every axis (phases drawn
       per axis), ``vibration_accel_m_s2`` / ``vibration_gyro_rad_s`` amplitude - a real
       motion of micrometre amplitude, which an IMU samples (and aliases) as it is;
@@ -112,6 +116,7 @@ class ImuErrors:
     None of these but the filter's lag (``FusionConfig.imu_lag_*``) is in the estimators'
     model."""
 
+    noise_factor: float = 1.0
     vibration_hz: float = 0.0
     vibration_accel_m_s2: float = 0.0
     vibration_gyro_rad_s: float = 0.0
@@ -123,6 +128,10 @@ class ImuErrors:
     lowpass_gyro_hz: float = 0.0
     lowpass_accel_hz: float = 0.0
     lowpass_rate_hz: float = 1000.0
+
+    def __post_init__(self):
+        if not (math.isfinite(self.noise_factor) and self.noise_factor > 0):
+            raise InputError(f"noise_factor must be a positive number, got {self.noise_factor!r}")
 
     @property
     def filtered(self) -> bool:
@@ -273,14 +282,17 @@ def synthesize_imu(
     gm_step = np.sqrt(1.0 - decay**2)
     unstable = errors.bias_instability_gyro_rad_s > 0 or errors.bias_instability_accel_m_s2 > 0
     samples, times, BG, BA = [], np.empty(n), np.empty((n, 3)), np.empty((n, 3))
-    sg = spec.gyro_noise_rad_s_rthz / np.sqrt(dt)
-    sa = spec.accel_noise_m_s2_rthz / np.sqrt(dt)
+    k = errors.noise_factor
+    sg = k * spec.gyro_noise_rad_s_rthz / np.sqrt(dt)
+    sa = k * spec.accel_noise_m_s2_rthz / np.sqrt(dt)
+    rw_g = k * spec.gyro_bias_rw_rad_s2_rthz * np.sqrt(dt)
+    rw_a = k * spec.accel_bias_rw_m_s3_rthz * np.sqrt(dt)
     prev = trajectory.state(t0_s)
     for k in range(n):
         t = t0_s + (k + 1) * dt
         cur = trajectory.state(t)
-        bg = bg + spec.gyro_bias_rw_rad_s2_rthz * np.sqrt(dt) * rng.normal(size=3)
-        ba = ba + spec.accel_bias_rw_m_s3_rthz * np.sqrt(dt) * rng.normal(size=3)
+        bg = bg + rw_g * rng.normal(size=3)
+        ba = ba + rw_a * rng.normal(size=3)
         if unstable:
             e = gm_step * erng.normal(size=6)
             gm_g = decay * gm_g + errors.bias_instability_gyro_rad_s * e[:3]

@@ -89,7 +89,8 @@ def test_200hz_imu_with_detections_between_samples_tracks_a_fast_flight(flight_2
 def test_getting_the_sample_semantics_wrong_at_100hz_costs_the_track():
     """Instantaneous samples (a real IMU, ROS ``sensor_msgs/Imu``) at 100 Hz: read as what
     they are, the flight is tracked to a fraction of a millimetre; read as interval averages
-    (each integrated over the interval before it, half a sample late), it is lost."""
+    (each integrated over the interval before it, half a sample late), it is ~5x worse even
+    with the process-noise scale taking up the IMU's error (20x without it)."""
     sc = simulate(
         preset("flight", "ccd", 8.0, imu_rate_hz=100.0, imu_semantics="instantaneous"), seed=2
     )
@@ -98,7 +99,7 @@ def test_getting_the_sample_semantics_wrong_at_100hz_costs_the_track():
     a_right = ate(right.run(sc.records), sc.truth_at, 4.0, 7.9)
     a_wrong = ate(wrong.run(sc.records), sc.truth_at, 4.0, 7.9)
     assert a_right.pos_rmse_m < 0.5e-3 and right.counters.resets == 0
-    assert a_wrong.pos_rmse_m > 20 * a_right.pos_rmse_m
+    assert a_wrong.pos_rmse_m > 4 * a_right.pos_rmse_m
 
 
 def test_unknown_semantics_is_refused():
@@ -169,7 +170,9 @@ def test_the_lag_variance_is_tau_times_the_rate_of_change_over_the_interval():
 def test_a_filtered_imu_undelayed_and_its_lag_stated_keeps_the_track_consistent():
     """100 Hz samples of a 1 kHz IMU through the Crazyflie's filters (gyro 80 Hz,
     accelerometer 30 Hz) on the simulated flight: read at their stamps they are 2.8 and
-    7.5 ms late and the EKF is off by centimetres at a NEES in the hundreds; undelayed and
+    7.5 ms late and the EKF is off by over a millimetre at a NEES over 10 (the
+    process-noise scale takes up part of the lag; without it, centimetres and hundreds);
+    undelayed and
     the lag's error stated (``imu_lag_*``, as ``FusionConfig.from_scenario`` states the
     filter) it is sub-millimetre and consistent, and so is the batch."""
     sc = _flight_100hz(LPF)
@@ -186,8 +189,9 @@ def test_a_filtered_imu_undelayed_and_its_lag_stated_keeps_the_track_consistent(
     records = sorted(optical + [ImuSample(*x) for x in zip(t, g, a, strict=True)], key=time_order)
     ekf = EkfEstimator(cfg)
     good = ate(ekf.run(records), sc.truth_at, 4.0, 6.9)
-    assert late.pos_rmse_m > 10e-3 and late.nees_mean > 100
+    assert late.pos_rmse_m > 1e-3 and late.nees_mean > 10
     assert good.pos_rmse_m < 1e-3 and good.nees_mean < 9.0 and ekf.counters.resets == 0
+    assert late.pos_rmse_m > 1.5 * good.pos_rmse_m
     batch = ate(BatchEstimator(cfg, covariances=False).run(records), sc.truth_at, 4.0, 6.9)
     assert batch.pos_rmse_m < good.pos_rmse_m
 

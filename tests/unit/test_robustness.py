@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from lumenpose.fusion.adaptive import NoiseScale
+from lumenpose.fusion.adaptive import NoiseScale, NoiseSplit
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.evaluation import ate
@@ -23,21 +23,85 @@ from lumenpose.sensors.scenario import CcdSchedule, preset, simulate
 T0, T1 = 4.0, 6.9
 
 
-def test_noise_scale_follows_the_median_and_ignores_a_few_outliers():
-    rng = np.random.default_rng(0)
-    s = NoiseScale(dof=1)
-    for _ in range(40):  # matched: chi2(1) innovations
-        s.observe((rng.normal(size=25) ** 2).tolist())
-    assert s.value == 1.0
-    for _ in range(40):  # 5 % gross outliers: the median barely moves
-        u = rng.normal(size=25) ** 2
-        u[:1] = 1e6
-        s.observe(u.tolist())
-    assert s.value == 1.0
-    for _ in range(200):  # a true sigma 30x the stated one: the scale finds 900
-        u = (30.0 * rng.normal(size=25)) ** 2 / s.value
-        s.observe(u.tolist())
-    assert 900 / 1.6 < s.value < 900 * 1.6
+def _closed_loop(alpha, beta, dof=1, outliers=0.0, n_looks=200, seed=0):
+    """Blocks whose prediction covariance ``a`` and reading covariance ``b`` are
+    understated ``alpha`` and ``beta`` times, fed to a NoiseSplit as a filter would: its
+    ``A = q a`` (the process-noise scale inflating the prediction), ``B = lambda b``;
+    returns the split and the reading scale."""
+    rng = np.random.default_rng(seed)
+    split, scales = NoiseSplit(), {"ccd": NoiseScale(dof)}
+    for _ in range(n_looks):
+        n = 25
+        a = rng.uniform(0.2, 4.0, n)  # the prediction's share of S from ~0.2 to ~0.8
+        y = rng.normal(size=(n, dof)) * np.sqrt(alpha * a + beta)[:, None]
+        y[rng.random(n) < outliers] *= 1e3
+        AB = np.zeros((n, 6))  # [H P H^T, lambda R] packed, as gated_update gives them
+        AB[:, 0] = split.q * a
+        AB[:, 3] = scales["ccd"].value
+        if dof == 2:
+            AB[:, 2], AB[:, 5] = AB[:, 0], AB[:, 3]
+        split.observe(y.ravel(), AB, dof, ["ccd"] * n, np.ones(n, bool), scales)
+    return split, scales["ccd"].value
+
+
+@pytest.mark.parametrize("dof", [1, 2])
+def test_the_noise_split_tells_the_imus_noise_from_the_readings(dof):
+    """Matched: neither scale moves, nor with 5 % gross outliers (the Student-t weights);
+    the prediction understated 9x: the process-noise scale finds it and the readings keep
+    theirs; the readings 30x noisier than stated (900 in variance): their scale finds it
+    and the IMU keeps its own; both at once: each finds its own. (Here the prediction's
+    share does not grow with the readings' scale, as a filter's does: both at once only
+    while neither dwarfs the other.)"""
+    for outliers in (0.0, 0.05):
+        split, lam = _closed_loop(1.0, 1.0, dof, outliers)
+        assert split.q == 1.0 and lam == 1.0, (outliers, split.q, lam)
+    split, lam = _closed_loop(9.0, 1.0, dof)
+    assert 9 / 1.6 < split.q < 9 * 1.6 and lam < 1.4
+    split, lam = _closed_loop(1.0, 900.0, dof)
+    assert split.q < 1.4 and 900 / 1.6 < lam < 900 * 1.6
+    split, lam = _closed_loop(9.0, 16.0, dof)
+    assert 9 / 2 < split.q < 9 * 2 and 16 / 2 < lam < 16 * 2
+
+
+def test_a_window_that_cannot_tell_the_two_apart_moves_neither_alone():
+    """Every block with the same share of prediction and reading: the split is not
+    identified, and its standard errors keep either scale from taking the blame alone."""
+    rng = np.random.default_rng(1)
+    split, scales = NoiseSplit(), {"ccd": NoiseScale(1)}
+    for _ in range(100):
+        n = 25
+        y = rng.normal(size=n) * np.sqrt(2.0)  # matched: a = b = 1, S = 2
+        AB = np.zeros((n, 6))
+        AB[:, 0], AB[:, 3] = split.q, scales["ccd"].value
+        split.observe(y, AB, 1, ["ccd"] * n, np.ones(n, bool), scales)
+    assert split.q == 1.0 and scales["ccd"].value == 1.0
+
+
+@pytest.mark.long  # three 12 s flights through the EKF, ~10 s: make test-long
+def test_the_ekf_blames_the_imu_or_the_readings_whichever_is_noisier():
+    """The IMU 5x noisier than its datasheet (25x in variance): the process-noise scale
+    takes it (> 8) and the readings keep the start-up's scale (~1.6), the track stays near the
+    matched one and consistent (the reading scale alone: ~440, 2.5 mm, NEES 60); the
+    readings 10x noisier than stated: their scale takes it (> 50), the IMU keeps its
+    own; both at once: each its own."""
+
+    def run(**imu):
+        kw = {"imu_rate_hz": 200.0, "imu_semantics": INSTANTANEOUS}
+        if "noise" in imu:
+            kw["imu_errors"] = ImuErrors(noise_factor=imu["noise"])
+        kw["ccd"] = CcdSchedule(true_sigma_factor=imu.get("sigma", 1.0))
+        sc = simulate(preset("flight", "ccd", 12.0, **kw), seed=1)
+        ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+        acc = ate(ekf.run(sc.records), sc.truth_at, 4.0, 11.9)
+        assert ekf.counters.resets == 0 and acc.nees_mean < 9.0
+        return ekf.process_noise_scale, ekf.noise_scales["ccd"], acc.pos_rmse_m
+
+    q, lam, imu_rmse = run(noise=5.0)
+    assert q > 8.0 and lam < 2.0 and imu_rmse < 1e-3, (q, lam, imu_rmse)
+    q, lam, _ = run(sigma=10.0)
+    assert q < 1.4 and lam > 50.0, (q, lam)
+    q, lam, _ = run(noise=5.0, sigma=10.0)
+    assert q > 5.0 and lam > 50.0, (q, lam)
 
 
 @pytest.fixture(scope="module")
@@ -73,18 +137,19 @@ def test_a_stated_sigma_30x_too_small_costs_accuracy_not_divergence(grid_flight_
 
 
 def test_a_stated_imu_scale_error_keeps_the_filter_consistent():
-    """A datasheet's 0.3 % gyro/accelerometer scale error on a 200 deg/s flight: unstated,
-    no bias random walk follows it and the EKF is off by millimetres and over-confident;
-    stated (``gyro_scale_sigma``), it is sub-millimetre and consistent."""
+    """A datasheet's 0.3 % gyro/accelerometer scale error on a 200 deg/s flight: stated
+    (``gyro_scale_sigma``), the EKF is sub-millimetre and consistent; unstated, the
+    process-noise scale takes it up (q > 4; before it, the EKF was 4x off at a NEES of 30)
+    and the track stays within 1.5x of the stated one, consistent."""
     errors = ImuErrors(scale_factor=3e-3)
     sc = simulate(preset("flight", "ccd", 7.0, imu_rate_hz=200.0, imu_errors=errors), seed=1)
-    unstated = ate(
-        EkfEstimator(FusionConfig.from_scenario(sc)).run(sc.records), sc.truth_at, T0, T1
-    )
+    ekf = EkfEstimator(FusionConfig.from_scenario(sc))
+    unstated = ate(ekf.run(sc.records), sc.truth_at, T0, T1)
     cfg = FusionConfig.from_scenario(sc, gyro_scale_sigma=3e-3, accel_scale_sigma=3e-3)
     stated = ate(EkfEstimator(cfg).run(sc.records), sc.truth_at, T0, T1)
     assert stated.pos_rmse_m < 0.6e-3 and stated.nees_mean < 9.0
-    assert unstated.pos_rmse_m > 4 * stated.pos_rmse_m and unstated.nees_mean > 30
+    assert ekf.process_noise_scale > 4.0 and ekf.noise_scales["ccd"] < 1.4
+    assert unstated.pos_rmse_m < 1.5 * stated.pos_rmse_m and unstated.nees_mean < 9.0
 
 
 def test_the_batch_rejects_outliers_on_its_own():
@@ -181,8 +246,9 @@ def test_the_anchor_states_learn_a_2_mm_survey_error():
 def test_a_noise_scale_per_anchor_finds_the_noisy_ones():
     """Four of the 36 anchors read with 10x the stated sigma (100x the variance): one
     scale for the sensor follows the median anchor, so the four are over-weighted and the
-    gate throws out their readings (188 rejects); a scale per anchor finds each of them
-    (38-104) and the others near 1, and the track is better and consistent."""
+    gate throws out their readings (261 rejects); a scale per anchor finds them (a longer
+    window: each anchor has a share of it) and the others near 1, and the track is better
+    and consistent (84 rejects)."""
     noisy = ((1, 10.0), (10, 10.0), (19, 10.0), (28, 10.0))
     cfg = preset(
         "flight", "ccd", 12.0, imu_rate_hz=200.0, imu_semantics=INSTANTANEOUS,
@@ -195,11 +261,13 @@ def test_a_noise_scale_per_anchor_finds_the_noisy_ones():
     acc = ate(per.run(sc.records), sc.truth_at, 4.0, 11.9)
     assert per.counters.resets == 0
     assert acc.pos_rmse_m < 0.85 * acc_one.pos_rmse_m and acc.nees_mean < 6.0
-    assert per.counters.gate_rejects < 0.3 * one.counters.gate_rejects
+    assert per.counters.gate_rejects < 0.4 * one.counters.gate_rejects
     scales = per.anchor_noise_scales
     bad = [scales[("ccd", a)] for a, _ in noisy]
     others = np.median([v for (_, a), v in scales.items() if a not in dict(noisy)])
-    assert min(bad) > 20.0 and min(bad) > 5.0 * others
+    # three found (~80-95 of 100); the fourth, 23 blocks in the window, keeps the start-up's
+    # seed (9): too few to move it by three standard errors
+    assert sorted(bad)[1] > 20.0 and min(bad) > 5.0 * others
 
 
 def test_anchor_states_need_a_survey_sigma():

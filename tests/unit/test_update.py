@@ -65,8 +65,15 @@ def test_gated_update_is_the_gate_then_the_update_of_the_blocks_that_pass(dof):
     usable = np.array([True, True, True, False])  # the fourth behind the sensor
     nis_ref = update.block_nis(P, Hc, POSE, y, R, dof)
     threshold = float(np.sort(nis_ref)[2]) * 1.01  # the three smallest pass the gate
-    nis, ok, dx, P_new = update.gated_update(P, Hc, POSE, y, R, dof, threshold, usable)
+    nis, ok, dx, P_new, pred = update.gated_update(P, Hc, POSE, y, R, dof, threshold, usable)
     np.testing.assert_array_equal(nis, nis_ref)
+    A = Hc @ P[np.ix_(POSE, POSE)] @ Hc.T  # each block's prediction covariance and R, packed
+    for j in range(4):
+        a = A[j * dof : (j + 1) * dof, j * dof : (j + 1) * dof]
+        r = R[j * dof : (j + 1) * dof, j * dof : (j + 1) * dof]
+        want = [a[0, 0], 0.0, 0.0, r[0, 0], 0.0, 0.0] if dof == 1 else [
+            a[0, 0], a[0, 1], a[1, 1], r[0, 0], r[0, 1], r[1, 1]]  # fmt: skip
+        np.testing.assert_allclose(pred[j], want, rtol=1e-12)
     np.testing.assert_array_equal(ok, usable & (nis_ref <= threshold))
     assert not ok[1] and not ok[3] and ok.sum() >= 1
     rows = np.flatnonzero(np.repeat(ok, dof))
@@ -74,5 +81,5 @@ def test_gated_update_is_the_gate_then_the_update_of_the_blocks_that_pass(dof):
     np.testing.assert_array_equal(dx, dx_ref)
     np.testing.assert_array_equal(P_new, P_ref)
     # none passes: nothing moves
-    nis, ok, dx, P_same = update.gated_update(P, Hc, POSE, y, R, dof, 0.0, usable)
+    nis, ok, dx, P_same, _ = update.gated_update(P, Hc, POSE, y, R, dof, 0.0, usable)
     assert not ok.any() and not dx.any() and P_same is P
