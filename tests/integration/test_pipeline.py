@@ -641,16 +641,21 @@ def test_ekf_node_stamps_each_pose_with_its_state_time_when_imu_comes_late():
     assert np.sqrt(np.mean(np.square(err))) < 0.01
 
 
-def test_the_node_holds_a_detection_ahead_of_the_imu_instead_of_replaying():
+def test_the_node_holds_a_detection_ahead_of_the_imu_instead_of_replaying(monkeypatch):
     """IMU samples 150 ms behind the detections in arrival (the other key's backlog, as a
-    busy node sees it), with the default settings: each detection more than the filter's
-    IMU gap ahead of the IMU is held until the IMU reaches it, so the filter sees time
-    order - no replay after the start, every sample's pose published once and in order, the
-    offline EKF's accuracy."""
+    busy node sees it), with the default settings but the hold's wall-clock bound: each
+    detection more than the filter's IMU gap ahead of the IMU is held until the IMU
+    reaches it, so the filter sees time order - no replay after the start, every sample's
+    pose published once and in order, the offline EKF's accuracy. (The payloads go in as
+    fast as the machine takes them: on a busy one 150 ms of data take longer than
+    HOLD_MAX_S of wall time, and the bound, tested on its own below, would release them.)"""
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport import fusion_node as fn
     from lumenpose.transport.anchors import map_doc
     from lumenpose.transport.fusion_node import FusionNode
+
+    monkeypatch.setattr(fn, "HOLD_MAX_S", 1e9)  # held until the IMU reaches them
 
     sc = simulate(preset("flight", "ccd", 3.0), seed=2)
     doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
