@@ -232,7 +232,10 @@ def test_a_confident_start_on_a_wrong_pose_publishes_nothing_until_it_is_right()
         wrong = initial_state_from_truth(0.0, R, p + [0.3, 0.0, 0.0], np.zeros(3), [1e-3] * 15)
         a.ekf = EkfEstimator(a.ekf.config, initial=wrong)  # started, and sure of itself
         poses = run_node(node, prefix, record_feed(sc))
-    assert a.ekf.counters.restart_causes["unexplained"] == 1  # it found out
+    # it found out: no noise level explains its innovations (the readings' scale at its
+    # bound), or the process noise that tried to grew its prior past lost_sigma_m
+    causes = a.ekf.counters.restart_causes
+    assert a.ekf.counters.resets == 1 and causes["unexplained"] + causes["lost"] == 1
     err = [np.linalg.norm(m.p_m - sc.truth_at(m.t_s)[1]) for m in poses]
     assert len(poses) > 1000 and max(err) < 0.01  # none of the wrong start's
     assert poses[0].t_s > 2.0  # the hold-off: the wrong filter ran that long, unpublished
