@@ -178,6 +178,19 @@ class NoiseSplit:
         ring[:, _B : _B + 3] *= steps[1 + ring[:, _KEY].astype(np.int64)][:, None]
 
 
+def compile_kernels() -> None:
+    """Compile (or load) this module's kernels on a small window: a node does it before
+    its first record (``warm_up_estimators``), not at its first look (seconds)."""
+    split, scales = NoiseSplit(window=8, every=1), {"k": NoiseScale(1)}
+    AB = np.tile([1.0, 0.0, 1.0, 1.0, 0.0, 1.0], (4, 1))
+    use = np.ones(4, dtype=bool)
+    for _ in range(2):
+        split.observe(np.ones(4), AB, 1, ["k"] * 4, use, scales)
+        split.observe(np.ones(8), AB, 2, ["k"] * 4, use, scales)
+    AB[0] = 0.0  # a singular block is left out, not divided by
+    split.observe(np.ones(8), AB, 2, ["k"] * 4, use, scales)
+
+
 @njit(cache=True)
 def _write(ring, at, dof, ks, y, AB, use):
     """The blocks ``use`` into the ring from row ``at`` on (wrapping); returns how many."""
@@ -213,8 +226,8 @@ def _gross(ring, n_keys, trim):
             s11 = ring[i, 6] + ring[i, 9]
             det = s00 * s11 - s01 * s01
             y0, y1 = ring[i, 2], ring[i, 3]
-            nis = (s11 * y0 * y0 - 2 * s01 * y0 * y1 + s00 * y1 * y1) / det
-            u[i] = nis / 2.0 if det > 0.0 else np.inf
+            nis = s11 * y0 * y0 - 2 * s01 * y0 * y1 + s00 * y1 * y1
+            u[i] = nis / det / 2.0 if det > 0.0 else np.inf
     out = np.zeros(n, dtype=np.bool_)
     for k in range(n_keys):
         mine = ring[:, 1] == k

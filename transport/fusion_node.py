@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from lumenpose.fusion import adaptive
 from lumenpose.fusion.config import FusionConfig
 from lumenpose.fusion.ekf import EkfEstimator, StateNow
 from lumenpose.fusion.graph import FixedLagEstimator
@@ -847,6 +848,7 @@ def warm_up_estimators() -> float:
             except LumenposeError:
                 pass  # a record the start-up refuses: not what this is about
         pose_msg(ekf.state_now())
+    adaptive.compile_kernels()  # a 0.5 s hover may end before the noise split's first look
     return time.perf_counter() - t0
 
 
