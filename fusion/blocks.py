@@ -229,9 +229,6 @@ class Mountings(_Constant):
         """``H' Ad(M0)``: the rows by the mounting from the model's by the shifted pose."""
         return H @ self._ad0[model.kind]
 
-    def takes_part(self, model) -> bool:
-        return model.kind in self.cols_of
-
 
 def _pose(m: Mounting) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3(m.R), m.t_m)
