@@ -54,6 +54,7 @@ def test_each_model_takes_its_own_sensors_mounting():
     assert ekf_w.noise_scales["uwb"] > 1.5 * ekf.noise_scales["uwb"]
 
 
+@pytest.mark.long
 def test_each_sensor_has_its_own_clock():
     """The CCD's readings stamped 5 ms late, the tag's on time: the CCD's offset estimated
     (to 0.1 ms) or stated leaves the track as good as without the offset, the tag's rows

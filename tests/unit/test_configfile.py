@@ -186,6 +186,7 @@ def _toml_anchors() -> str:
                            for e in ccd_paper_layout().entries()) + "]"  # fmt: skip
 
 
+@pytest.mark.long
 def test_smooth_takes_a_calibration_over_the_logs_map(tmp_path):
     """The room moved 2 cm by a calibration for one agent (``[agents.ccd1]``): the log's
     map is overlaid (the batch's states move), the other agent's is not; a calibration

@@ -377,6 +377,7 @@ def test_fixed_lag_smoother_beats_the_ekf_and_covers_every_state(hover_ccd):
     assert ate(tl, sc.truth_at, 1.0).pos_rmse_m < ate(tr, sc.truth_at, 1.0).pos_rmse_m
 
 
+@pytest.mark.long
 def test_fixed_lag_window_in_steps_keeps_every_state_smoothed_over_the_full_lag(flight_ccd):
     """0.1 s steps against marginalising one state per update (lag_step_s = 0): each
     state is still taken just before it leaves, so the two agree to ~1 um - far closer

@@ -56,6 +56,7 @@ def _velocity_error(T: float, compensated: bool, n_epochs: int = 0) -> float:
     return float(np.linalg.norm(pim.deltaVij() - dv))
 
 
+@pytest.mark.long
 def test_instantaneous_segments_integrate_linear_rates_to_third_order():
     """The coning and sculling terms: the rotation exact (fixed axis), the velocity error
     O(dt^3) (halving dt divides it by ~8) where the plain trapezoid mean is O(dt^2), ~30x
@@ -167,6 +168,7 @@ def test_the_lag_variance_is_tau_times_the_rate_of_change_over_the_interval():
         assert cur.take_lag() == (0.0, 0.0)
 
 
+@pytest.mark.long
 def test_a_filtered_imu_undelayed_and_its_lag_stated_keeps_the_track_consistent():
     """100 Hz samples of a 1 kHz IMU through the Crazyflie's filters (gyro 80 Hz,
     accelerometer 30 Hz) on the simulated flight: read at their stamps they are 2.8 and

@@ -152,6 +152,7 @@ def test_a_stated_imu_scale_error_keeps_the_filter_consistent():
     assert unstated.pos_rmse_m < 1.5 * stated.pos_rmse_m and unstated.nees_mean < 9.0
 
 
+@pytest.mark.long
 def test_the_batch_rejects_outliers_on_its_own():
     """5 % gross outliers and no gate before the graph: the Cauchy kernel against the
     graph's own estimate leaves the batch at its clean accuracy (Huber: ~14 mm)."""
@@ -214,6 +215,7 @@ def test_the_time_offset_jacobian_is_the_numerical_derivative(flight_clock_5ms):
     assert np.allclose(J, Jn, atol=1e-8 * np.abs(Jn).max())
 
 
+@pytest.mark.long
 def test_the_anchor_states_learn_a_2_mm_survey_error():
     """Every anchor 2 mm (per coordinate, the stated sigma) off its surveyed position: the
     EKF that widens ``R`` by the survey error takes a constant bias per anchor as white
@@ -243,6 +245,7 @@ def test_the_anchor_states_learn_a_2_mm_survey_error():
     assert np.mean(nees) < 3.0 * 1.5
 
 
+@pytest.mark.long
 def test_a_noise_scale_per_anchor_finds_the_noisy_ones():
     """Four of the 36 anchors read with 10x the stated sigma (100x the variance): one
     scale for the sensor follows the median anchor, so the four are over-weighted and the

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from lumenpose.sensors.errors import InputError
 from lumenpose.sensors.frames import so3_log
-from lumenpose.sensors.imu import G_WORLD, ImuSpec, synthesize_imu
+from lumenpose.sensors.imu import G_WORLD, ImuErrors, ImuSpec, synthesize_imu
 from lumenpose.sensors.records import CcdDetection, ImuSample, PsdObservation
 from lumenpose.sensors.scenario import preset, simulate
 from lumenpose.sensors.trajectory import SplineTrajectory, aggressive_flight, figure_eight, hover
@@ -67,12 +68,14 @@ def test_noise_free_imu_integrates_back_to_the_truth():
     assert np.linalg.norm(so3_log(s1.R.T @ R)) < 1e-9
 
 
-def test_imu_white_noise_matches_its_density():
+@pytest.mark.parametrize("factor", [1.0, 5.0])
+def test_imu_white_noise_matches_its_density(factor):
+    """The white noise is the datasheet's density, or ``noise_factor`` times it."""
     spec = ImuSpec.bmi088()
     spec = type(spec)(spec.gyro_noise_rad_s_rthz, spec.accel_noise_m_s2_rthz, 0.0, 0.0)
     tr = TRAJS["hover"]
     rng = np.random.default_rng(1)
-    noisy = synthesize_imu(tr, spec, 500.0, 8.0, rng)
+    noisy = synthesize_imu(tr, spec, 500.0, 8.0, rng, errors=ImuErrors(noise_factor=factor))
     clean = synthesize_imu(tr, ImuSpec.ideal(), 500.0, 8.0, rng)
     g = np.array(
         [a.gyro_rad_s - b.gyro_rad_s for a, b in zip(noisy.samples, clean.samples, strict=True)]
@@ -80,8 +83,15 @@ def test_imu_white_noise_matches_its_density():
     f = np.array(
         [a.accel_m_s2 - b.accel_m_s2 for a, b in zip(noisy.samples, clean.samples, strict=True)]
     )
-    assert g.std() == pytest.approx(spec.gyro_noise_rad_s_rthz * np.sqrt(500.0), rel=0.03)
-    assert f.std() == pytest.approx(spec.accel_noise_m_s2_rthz * np.sqrt(500.0), rel=0.03)
+    sg, sa = factor * spec.gyro_noise_rad_s_rthz, factor * spec.accel_noise_m_s2_rthz
+    assert g.std() == pytest.approx(sg * np.sqrt(500.0), rel=0.03)
+    assert f.std() == pytest.approx(sa * np.sqrt(500.0), rel=0.03)
+
+
+@pytest.mark.parametrize("factor", [0.0, -1.0, float("nan"), float("inf")])
+def test_a_noise_factor_that_is_no_positive_number_is_refused(factor):
+    with pytest.raises(InputError, match="noise_factor"):
+        ImuErrors(noise_factor=factor)
 
 
 def test_ccd_schedule_flashes_one_anchor_per_slot_and_only_anchors_in_view():

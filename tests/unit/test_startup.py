@@ -115,10 +115,10 @@ def test_a_restart_waits_for_a_window_that_determines_the_state():
         ("flight 100 Hz instantaneous", 3.1),
         # a snapshot 0.4 m off its 5 cm prior: the noise scale is the readings' own, the
         # second solve's prior on the first's solution (it was: scale 18, NEES 138)
-        ("flight 1 kHz", 7.16),
+        pytest.param("flight 1 kHz", 7.16, marks=pytest.mark.long),
         # 3-4 anchors on two units each: the levelled seed stands where the ML snapshot
         # is singular (only the 160 deg mirror was left: 1 m off, NEES 1e9)
-        ("sparse walk 200 Hz", 5.7),
+        pytest.param("sparse walk 200 Hz", 5.7, marks=pytest.mark.long),
     ],
 )
 def test_a_late_start_hands_over_a_covariance_that_covers_its_error(case, t0_s):

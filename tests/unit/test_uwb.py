@@ -112,7 +112,8 @@ def test_outages_drop_one_kind_in_windows_and_nothing_else():
     assert np.all((t_gone - 5.0) % 6.0 < 2.0) and len(gone) == 400  # [5, 7) and [11, 13)
 
 
-@pytest.mark.parametrize("sensor", ["ccd", pytest.param("lighthouse", marks=pytest.mark.long)])
+@pytest.mark.long
+@pytest.mark.parametrize("sensor", ["ccd", "lighthouse"])
 def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     """The optical sensor starts the filter (a range cannot), the tag's ranges join it:
     every range is fused or refused by the gate, the NLOS ones refused (their excess is
@@ -136,6 +137,7 @@ def test_an_agent_with_an_optical_sensor_and_a_uwb_tag_fuses_both(sensor):
     assert a_batch.pos_rmse_m < 1.2 * out[False][2].pos_rmse_m
 
 
+@pytest.mark.long
 def test_the_filtering_bound_takes_the_tags_ranges_noise_free_and_is_no_worse_with_them():
     from lumenpose.fusion.evaluation import filtering_bound
     from lumenpose.sensors import registry
