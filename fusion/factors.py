@@ -23,6 +23,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from lumenpose.sensors.records import CcdDetection, ImuSample
 
+from .components import IMU
 from .config import FusionConfig
 from .epochs import GAP, WAIT, EpochReport, accepts, clipped, placement
 from .imu import (
@@ -66,18 +67,19 @@ class Factors:
             ),
         ]
 
-    def imu(self, k: int, pim, gap_s: float = 0.0, lag_var: tuple = (0.0, 0.0)):
+    def imu(self, k: int, pim, gap_s: float = 0.0, lag_var: tuple = (0.0, 0.0), q: float = 1.0):
         """``CombinedImuFactor`` with the PIM's full covariance plus the unmodelled scale
         errors' (:func:`~lumenpose.fusion.imu.scale_error_covariance`), plus the IMU gap's noise
         for ``gap_s`` seconds of held sample (:func:`~lumenpose.fusion.imu.gap_covariance`,
         as the EKF adds it), plus a filtered IMU's lag's (``lag_var``,
-        :func:`~lumenpose.fusion.imu.lag_covariance`). GTSAM's constructor takes a "smart"
+        :func:`~lumenpose.fusion.imu.lag_covariance`); the PIM's share times the
+        process-noise scale ``q`` (the EKF's ``Q_eff = q Q``). GTSAM's constructor takes a "smart"
         Gaussian, which turns Diagonal when every off-diagonal entry is below 1e-9
         (absolute), as over a few ms of IMU: the theta-p-v correlations were lost (docs/design.md
         pitfall); this keeps them."""
         c = self.config
         f = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
-        cov = pim.residualCovariance()
+        cov = q * pim.residualCovariance()
         cov = cov + scale_error_covariance(pim, c.gyro_scale_sigma, c.accel_scale_sigma)
         if gap_s > 0:
             cov = cov + gap_covariance(gap_s, c.gap_gyro_sigma_rad_s, c.gap_accel_sigma_m_s2)
@@ -188,6 +190,8 @@ def build_batch_graph(
     custom_ccd: bool = False,
     scales: dict | None = None,
     report: EpochReport | None = None,
+    q: float = 1.0,
+    labels: list | None = None,
 ):
     """Graph and values: a state at each epoch of ``tr``, by the epoch rule
     (:mod:`lumenpose.fusion.epochs`) over the records ``recs`` (sorted).
@@ -197,9 +201,12 @@ def build_batch_graph(
     (epoch 0) the prior: initial values from the EKF for the batch, a hypothesis for the
     start-up graph, the truth for the CRB. ``gated``: only the readings ``tr.accepted``
     marks get factors (else every reading, and the robust kernel alone judges them).
-    ``scales``: each sensor's noise scale. ``custom_ccd``: CCD readings as Python
-    CustomFactors instead of the built-in equivalent. ``report``, if given, counts the
-    states made and every record left out, by reason (:class:`EpochReport`).
+    ``scales``: each sensor's noise scale; ``q``: the IMU's process-noise scale.
+    ``custom_ccd``: CCD readings as Python CustomFactors instead of the built-in
+    equivalent. ``report``, if given, counts the states made and every record left out,
+    by reason (:class:`EpochReport`). ``labels``, if given, gets each factor's noise group
+    in graph order: its sensor kind, :data:`~lumenpose.fusion.components.IMU`, or None
+    (priors: fixed weight), as :func:`lumenpose.fusion.components.estimate` takes them.
     """
     F = Factors(config, custom_ccd)
     report = EpochReport() if report is None else report
@@ -208,8 +215,14 @@ def build_batch_graph(
     values = gtsam.Values()
     nav0 = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p_m[0]), tr.v_m_s[0])
     bias0 = gtsam.imuBias.ConstantBias(tr.bias[0][:3], tr.bias[0][3:])
-    for f in F.priors(nav0, bias0, tr.cov[0]):
+    tags = [] if labels is None else labels
+
+    def add(f, tag) -> None:
         graph.add(f)
+        tags.append(tag)
+
+    for f in F.priors(nav0, bias0, tr.cov[0]):
+        add(f, None)
     for k in range(len(times)):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(tr.R[k]), tr.p_m[k]))
         values.insert(V(k), tr.v_m_s[k])
@@ -219,10 +232,10 @@ def build_batch_graph(
         k = model.anchor_symbol(aid)
         if not values.exists(k):
             values.insert(k, model.anchor_value(aid))
-            graph.add(model.anchor_prior(k, aid))
+            add(model.anchor_prior(k, aid), None)
             for key_x, value, prior in model.anchor_extras(aid):
                 values.insert(key_x, value)
-                graph.add(prior)
+                add(prior, None)
         return k
 
     k, last = 0, None
@@ -239,10 +252,11 @@ def build_batch_graph(
         for r in waiting:
             bias = gtsam.imuBias.ConstantBias(tr.bias[k][:3], tr.bias[k][3:])
             k += 1
-            graph.add(F.imu(k, *imu.pim_to(r.t_s, bias, closing)))
+            add(F.imu(k, *imu.pim_to(r.t_s, bias, closing), q=q), IMU)
             acc = tr.accepted[k] if gated and k < len(tr.accepted) else None
+            kind = F.models[type(r)].kind
             for f in F.optical(r, X(k), key, acc, scales, at=(tr.R[k], tr.p_m[k])):
-                graph.add(f)
+                add(f, kind)
         waiting.clear()
 
     out_of_range = clipped(recs, config.imu)

@@ -21,6 +21,8 @@ from gtsam.symbol_shorthand import B, L, V, X
 from lumenpose.sensors import registry
 from lumenpose.sensors.records import ImuSample, time_order
 
+from . import components
+from .components import IMU
 from .config import FusionConfig
 from .continuous import poses_at
 from .ekf import EkfEstimator
@@ -33,9 +35,19 @@ from .ordering import ReorderWindow
 from .results import EstimatedTrajectory
 from .startup import InitialState
 
+#: the batch solves again while a noise scale its residuals give moves by more than this
+NOISE_TOL = 0.1
+
 
 class BatchEstimator:
     """Offline Levenberg-Marquardt over a whole record list, initialised by the EKF.
+
+    Its noise is its own: each sensor's reading-noise scale and the IMU's process-noise
+    scale are estimated from the solved graph's residuals
+    (:func:`lumenpose.fusion.components.estimate`) and the graph is solved again with
+    them, until none moves by more than ``NOISE_TOL`` (the EKF's scales are only the first
+    guess: its innovations see the IMU's error and the readings' through the filter's
+    covariance, the graph its residuals).
 
     Each sensor's time offset (stated, or the one the EKF estimated) moves its records to
     ``t + td`` before the graph is built: the states are at the instants the readings were
@@ -51,10 +63,15 @@ class BatchEstimator:
         max_iterations: int = 20,
         covariances: bool = True,
         gated: bool = False,
+        noise_rounds: int = 3,
     ):
         """``gated``: only the readings the EKF's gate accepted get factors; by default
         every reading does, and the graph's robust kernel (``robust_k``) judges them
-        against the graph's own estimate."""
+        against the graph's own estimate. ``noise_rounds``: at most this many solves,
+        each but the first with the noise scales the previous one's residuals give
+        (1: the EKF's scales, as they are)."""
+        if not (isinstance(noise_rounds, int) and noise_rounds >= 1):
+            raise ValueError(f"noise_rounds must be an int >= 1, got {noise_rounds!r}")
         self.config = config
         self.gated = gated
         self.initial = initial
@@ -72,6 +89,16 @@ class BatchEstimator:
         self.station_covariances: dict[int, np.ndarray] = {}
         #: the EKF pass's estimated mountings, kind to (Mounting, 6x6), after :meth:`run`
         self.mountings: dict = {}
+        #: how many times the graph was built and solved, the last time with the noise
+        #: scales its predecessor's residuals gave (:mod:`~.components`)
+        self.max_noise_rounds = noise_rounds
+        self.noise_rounds = 0
+        #: the last run's reading-noise scale per sensor kind and the IMU's process-noise
+        #: scale: the graph's own, from its residuals
+        self.noise_scales: dict[str, float] = {}
+        self.process_noise_scale = 1.0
+        #: each noise group's redundancy at the last estimate (how much data judged it)
+        self.noise_redundancy: dict[str, float] = {}
 
     def process(self, record) -> None:
         self.records.append(record)
@@ -96,30 +123,37 @@ class BatchEstimator:
             td_at = {r.t_s: offsets[type(r)] for r in recs if type(r) in offsets}
             recs = sorted(shifted(recs, offsets), key=time_order)
             init_traj = _moved_by(init_traj, td_at)
-        stage("graph")
         # the states are the records' own (the epoch rule), from the EKF's start on; the
-        # EKF gives their initial values, nothing else
+        # EKF gives their initial values and the first guess of the noise scales
         times = epoch_times(recs, init_traj.t_s[0], models_for(self.config), self.config)
-        self.report = EpochReport()
-        graph, values, times = build_batch_graph(
-            config, recs, initial_at(init_traj, times), gated=self.gated,
-            scales=ekf.noise_scales, report=self.report,
-        )  # fmt: skip
-        stage("lm")
-        self.error_initial = graph.error(values)
-        if self.config.refines_stations:  # the stations' Pose3 eliminated last
-            last = (ord(STATION_SYMBOL), ord(CALIBRATION_SYMBOL))  # and their calibration
-            stations = [k for k in values.keys() if gtsam.symbolChr(k) in last]
-            self.result, self.iterations = gauss_newton(
-                graph, values, self.max_iterations, last=stations
-            )
-            self.station_covariances = root_marginals(graph, self.result, stations)
-        else:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(self.max_iterations)
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-            self.result = opt.optimize()
-            self.iterations = opt.iterations()
+        init = initial_at(init_traj, times)
+        floors = {m.kind: config.require(m.kind).noise_scale for m in models_for(config).values()}
+        scales = {k: max(v, floors[k]) for k, v in ekf.noise_scales.items() if k in floors}
+        scales[IMU] = max(ekf.process_noise_scale, 1.0)
+        start = None
+        for n_round in range(1, self.max_noise_rounds + 1):
+            self.noise_rounds = n_round
+            stage("graph")
+            labels: list = []
+            self.report = EpochReport()
+            graph, values, times = build_batch_graph(
+                config, recs, init, gated=self.gated, scales=scales, q=scales[IMU],
+                report=self.report, labels=labels,
+            )  # fmt: skip
+            stage("lm")
+            self.error_initial = graph.error(values)
+            self._solve(graph, values if start is None else start)
+            self.noise_scales = {k: v for k, v in scales.items() if k != IMU}
+            self.process_noise_scale = scales[IMU]
+            if n_round == self.max_noise_rounds:
+                break
+            stage("noise")
+            own = components.estimate(graph, self.result, labels, scales, floors)
+            self.noise_redundancy = own.redundancy
+            moved = max(abs(math.log(own.scales[k] / scales[k])) for k in own.scales)
+            if moved < math.log(1.0 + NOISE_TOL):
+                break
+            scales, start = {**scales, **own.scales}, self.result
         self.error_final = graph.error(self.result)
         self.graph = graph
         traj = EstimatedTrajectory()
@@ -133,6 +167,23 @@ class BatchEstimator:
         self._ekf_initial = init_traj
         self.traj = traj
         return traj
+
+    def _solve(self, graph, values) -> None:
+        """Levenberg-Marquardt; with stations refined, Gauss-Newton with their poses (and
+        their calibration) eliminated last, and their marginals."""
+        if self.config.refines_stations:
+            last = (ord(STATION_SYMBOL), ord(CALIBRATION_SYMBOL))
+            stations = [k for k in values.keys() if gtsam.symbolChr(k) in last]
+            self.result, self.iterations = gauss_newton(
+                graph, values, self.max_iterations, last=stations
+            )
+            self.station_covariances = root_marginals(graph, self.result, stations)
+            return
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.max_iterations)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        self.result = opt.optimize()
+        self.iterations = opt.iterations()
 
     def _ekf_pass(self, config: FusionConfig, recs) -> EkfEstimator:
         ekf = EkfEstimator(config, self.initial)
