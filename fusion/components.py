@@ -133,7 +133,7 @@ class _System:
         self.k = np.zeros(graph.size())
         w0 = np.ones(graph.size())
         for i in range(graph.size()):
-            nm = graph.at(i).noiseModel()
+            nm = getattr(graph.at(i), "noiseModel", lambda: None)()  # None: a marginal
             if isinstance(nm, gtsam.noiseModel.Robust):
                 e = graph.at(i).unwhitenedError(values)
                 x2 = nm.noise().squaredMahalanobisDistance(e)
@@ -233,14 +233,16 @@ def _chain_order(keys, values: gtsam.Values) -> np.ndarray:
     factorisation in this order fills in only there."""
     keys = list(keys)
     dims = [_key_dim(values, k) for k in keys]
-    n_states = 1 + max(
-        (gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() in _STATE), default=-1
-    )
+    # the states by index (a fixed-lag window's start at its oldest)
+    rank = {k: j for j, k in enumerate(sorted({
+        gtsam.Symbol(key).index() for key in keys if gtsam.Symbol(key).chr() in _STATE
+    }))}  # fmt: skip
+    n_states = len(rank)
     new, base = [], 15 * n_states
     for key, d in zip(keys, dims, strict=True):
         sym = gtsam.Symbol(key)
         if sym.chr() in _STATE:
-            new.append(15 * sym.index() + _STATE[sym.chr()] + np.arange(d))
+            new.append(15 * rank[sym.index()] + _STATE[sym.chr()] + np.arange(d))
         else:
             new.append(base + np.arange(d))
             base += d

@@ -256,6 +256,14 @@ class FixedLagEstimator:
         self._ekf_index: dict[int, int] = {}  # id(record) -> the EKF's epoch of it
         #: the smoother's states and the optical records that are none, by reason
         self.report = EpochReport()
+        #: the window's own noise scales (sensor kinds and IMU), judged every
+        #: ``noise_every_s`` of data from its residuals; {} until the first window
+        self.noise_every_s = max(config.lag_s, 1.0)
+        self._noise: dict[str, float] = {}
+        self._next_noise_t = -np.inf
+        self.noise_skipped = 0  # windows whose noise could not be judged
+        self._tags: dict[int, str | None] = {}  # iSAM2 factor index -> noise group
+        self._floors = {m.kind: config.require(m.kind).noise_scale for m in self.F.models.values()}
 
     # -- public --------------------------------------------------------------------------
     def process(self, record) -> None:
@@ -399,7 +407,40 @@ class FixedLagEstimator:
         self._bias_i = bias
         self._record_online(k, t)
 
-    def _anchor_key(self, model, aid: int, t: float, graph, values, stamps) -> int:
+    def _own_noise(self, t: float) -> None:
+        """The window's noise scales from its own residuals (:mod:`~.components`, the
+        factors of the marginalised past held fixed), for the factors added from now on."""
+        self._next_noise_t = t + self.noise_every_s
+        factors, tags = gtsam.NonlinearFactorGraph(), []
+        window = self._smoother.getFactors()
+        for i in range(window.size()):
+            if (f := window.at(i)) is not None:
+                factors.add(f)
+                tags.append(self._tags.get(i))
+        scales = self._noise or {**self.ekf.noise_scales, IMU: self.ekf.process_noise_scale}
+        try:
+            own = components.estimate(
+                factors, self._smoother.calculateEstimate(), tags, scales, self._floors,
+                max_iterations=4,
+            )  # fmt: skip
+        except (RuntimeError, ValueError):  # an indeterminate window: judged next time
+            self.noise_skipped += 1
+            return
+        self._noise = {**scales, **own.scales}
+
+    @property
+    def noise_scales(self) -> dict[str, float]:
+        """Each sensor kind's reading-noise scale in the newest factors: the window's own
+        (:meth:`_own_noise`), or the EKF's until the first window is judged."""
+        scales = self._noise or self.ekf.noise_scales
+        return {k: v for k, v in scales.items() if k != IMU}
+
+    @property
+    def process_noise_scale(self) -> float:
+        """The IMU's process-noise scale in the newest IMU factors (as :attr:`noise_scales`)."""
+        return self._noise[IMU] if self._noise else self.ekf.process_noise_scale
+
+    def _anchor_key(self, model, aid: int, t: float, graph, values, stamps, tags) -> int:
         if self.config.anchor_sigma_m > 0:  # surveyed anchors: one shared key per anchor
             prev = self._anchor_keys.get((model.kind, aid))
             new = prev is None or t - prev[1] > 0.5 * self.config.lag_s
@@ -414,6 +455,7 @@ class FixedLagEstimator:
         if new:
             values.insert(key, model.anchor_value(aid))
             graph.add(model.anchor_prior(key, aid))
+            tags.append(None)
         self._anchor_keys[(model.kind, aid)] = (key, t)
         stamps[key] = self._stamp(t)
         return key
@@ -438,22 +480,30 @@ class FixedLagEstimator:
         k, t = self._k, r.t_s
         self._times[k] = t
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i, closing)))
+        scales = self._noise or {**self.ekf.noise_scales, IMU: self.ekf.process_noise_scale}
+        graph.add(self.F.imu(k, *self._imu.pim_to(t, self._bias_i, closing), q=scales[IMU]))
+        tags = [IMU]
         nav, bias, _ = self._ekf_epoch(i)
-        scales = self.ekf.noise_scales
         values.insert(X(k), nav.pose())
         values.insert(V(k), nav.velocity())
         values.insert(B(k), bias)
         stamps.update(dict.fromkeys((X(k), V(k), B(k)), self._stamp(t)))
         at = (nav.pose().rotation().matrix(), nav.pose().translation())
+        kind = self.F.models[type(r)].kind
         for f in self.F.optical(  # every reading: the robust kernel judges them
-            r, X(k), lambda m, a: self._anchor_key(m, a, t, graph, values, stamps), None, scales, at
-        ):
+            r, X(k), lambda m, a: self._anchor_key(m, a, t, graph, values, stamps, tags),
+            None, scales, at,
+        ):  # fmt: skip
             graph.add(f)
+            tags.append(kind)
         self._harvest(stamps[X(k)])
         try:
             self._smoother.update(graph, values, stamps)
+            new = self._smoother.getISAM2Result().getNewFactorsIndices()
+            self._tags.update(zip(new, tags, strict=True))
             self._record_online(k, t)  # solves the window: may raise as well
+            if t >= self._next_noise_t:
+                self._own_noise(t)
         except RuntimeError as exc:
             self.resets += 1
             self.last_error = str(exc)

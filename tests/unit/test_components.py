@@ -3,6 +3,7 @@
 import gtsam
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from lumenpose.fusion import components
 from lumenpose.fusion.components import IMU
@@ -11,7 +12,7 @@ from lumenpose.fusion.ekf import EkfEstimator
 from lumenpose.fusion.epochs import epoch_times
 from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.factors import build_batch_graph
-from lumenpose.fusion.graph import BatchEstimator, initial_at
+from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator, initial_at
 from lumenpose.fusion.models import models_for
 from lumenpose.sensors.imu import INSTANTANEOUS, ImuErrors
 from lumenpose.sensors.records import time_order
@@ -88,6 +89,18 @@ def test_the_batch_takes_its_own_noise_not_the_ekfs(both_wrong):
     assert own.noise_rounds >= 2 and 75.0 < own.noise_scales["ccd"] < 130.0
     assert 10.0 < own.process_noise_scale < 35.0
     assert acc.nees_mean < 9.0 and acc.pos_rmse_m <= 1.05 * ref.pos_rmse_m, (acc, ref)
+
+
+def test_the_fixed_lag_window_judges_its_own_noise(both_wrong):
+    """Every second the window's residuals set the scales of the factors that follow: both
+    found (as by the batch, from 1 s of data at a time), the covariance honest."""
+    sc, cfg = both_wrong
+    fl = FixedLagEstimator(cfg, covariance_every=25)
+    acc = ate(fl.run(sc.records), sc.truth_at, 4.0, 7.9)
+    assert 60.0 < fl.noise_scales["ccd"] < 150.0 and 8.0 < fl.process_noise_scale < 40.0
+    assert fl.noise_skipped == 0 and fl.resets == 0
+    n = acc.nees_n  # the pose NEES of every 25th state, inside its 99 % band
+    assert n > 20 and acc.nees_mean < chi2.ppf(0.99, 6 * n) / n, acc
 
 
 def test_bad_arguments_are_refused():
