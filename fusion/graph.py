@@ -105,7 +105,8 @@ class BatchEstimator:
 
     def run(self, records=None, stage=None) -> EstimatedTrajectory:
         """Smooth every record given so far. ``stage(name)``, if given, is called as each
-        stage starts: ``"ekf"`` (initial pass), ``"graph"``, ``"lm"``, ``"marginals"``."""
+        stage starts: ``"ekf"`` (initial pass), then per noise round ``"graph"``, ``"lm"``
+        and ``"noise"`` (the variance components), ``"marginals"``."""
         stage = stage or (lambda _name: None)
         if records is not None:
             self.records.extend(records)
@@ -384,6 +385,7 @@ class FixedLagEstimator:
         gn.setWildfireThreshold(self.config.isam2_wildfire_threshold)
         isam.setOptimizationParams(gn)
         self._smoother = gtsam.IncrementalFixedLagSmoother(lag, isam)
+        self._tags = {}  # the new smoother numbers its factors from 0
         self.report.not_in_epochs += len(self._waiting)  # before the new start: none
         self._waiting.clear()
         self._ekf_index.clear()
@@ -412,11 +414,12 @@ class FixedLagEstimator:
         factors of the marginalised past held fixed), for the factors added from now on."""
         self._next_noise_t = t + self.noise_every_s
         factors, tags = gtsam.NonlinearFactorGraph(), []
-        window = self._smoother.getFactors()
+        window, live = self._smoother.getFactors(), {}
         for i in range(window.size()):
             if (f := window.at(i)) is not None:
                 factors.add(f)
-                tags.append(self._tags.get(i))
+                tags.append(live.setdefault(i, self._tags.get(i)))
+        self._tags = live  # the marginalised factors' tags go (a long run's would pile up)
         scales = self._noise or {**self.ekf.noise_scales, IMU: self.ekf.process_noise_scale}
         try:
             own = components.estimate(

@@ -175,13 +175,16 @@ def smooth_log(
     agents = {
         k: a for k, a in records_from_log(log, prefix).items() if a["anchors"] and a["records"]
     }
-    bar = progress(total=4 * len(agents), desc="smooth", unit="stage")
+    bar = progress(total=5 * len(agents), desc="smooth", unit="stage")
     for agent, a in agents.items():
         cfg = settings.config(a["anchors"], name=agent)
+        seen: set[str] = set()
 
-        def stage(name: str, agent=agent) -> None:
+        def stage(name: str, agent=agent, seen=seen) -> None:
             bar.set_description(f"smooth {agent}: {name}")
-            bar.update(1)
+            if name not in seen:  # a stage of a second noise round: no new step
+                seen.add(name)
+                bar.update(1)
 
         batch = BatchEstimator(cfg, covariances=True)
         traj = batch.run(a["records"], stage=stage)
@@ -192,6 +195,10 @@ def smooth_log(
             "readings": dict(Counter(k.name for k in map(registry.of_record, a["records"]) if k)),
             "refused_payloads": a["refused"],
             "states": len(traj),
+            # the graph's own noise: reading scale per sensor, IMU process-noise scale
+            "noise_scales": batch.noise_scales,
+            "process_noise_scale": batch.process_noise_scale,
+            "noise_rounds": batch.noise_rounds,
             # the optical records that are no state, by reason (the epoch rule)
             "left_out": {
                 k: getattr(batch.report, k) for k in ("before_start", "refused", "not_in_epochs")
@@ -270,6 +277,7 @@ def smooth_usd_log(
         "log": str(path), "crc_ok": log.crc_ok, "truncated_at": log.truncated_at,
         "records": len(records), "sweeps": sum(isinstance(r, LighthouseSweep) for r in records),
         "states": len(traj), "rate_hz": rate_hz, "tum": str(tum),
+        "noise_scales": batch.noise_scales, "process_noise_scale": batch.process_noise_scale,
     }  # fmt: skip
     if plot:
         report.update(plot_agent(out_dir / f"{stem}.png", stem, out))
