@@ -617,6 +617,20 @@ class EkfEstimator:
         innovations move apart from the readings' scales (:mod:`~.adaptive`)."""
         return self.x.noise.q if self.initialized else self._q_kept
 
+    def set_noise(self, scales: dict[str, float], q: float) -> None:
+        """Hold each sensor kind's reading scale at ``scales[kind]`` and the process-noise
+        scale at ``q`` (``>= 1``), as another estimator judged them: for a filter with
+        ``adapt_noise`` off (the fixed-lag smoother's, which judges its own window), kept
+        across restarts as its own would be."""
+        self._q_kept = max(float(q), 1.0)
+        if not self.initialized:
+            return
+        self.x.noise.q = self._q_kept
+        for key, scale in self.x.scales.items():
+            kind = key[0] if isinstance(key, tuple) else key
+            if kind in scales:
+                scale.value = min(max(scale.floor, scales[kind]), scale.lambda_max)
+
     @property
     def anchor_noise_scales(self) -> dict[tuple[str, int], float]:
         """``(sensor, anchor) -> scale``, with ``FusionConfig.noise_scale_per_anchor``."""

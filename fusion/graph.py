@@ -45,7 +45,8 @@ class BatchEstimator:
     Its noise is its own: each sensor's reading-noise scale and the IMU's process-noise
     scale are estimated from the solved graph's residuals
     (:func:`lumenpose.fusion.components.estimate`) and the graph is solved again with
-    them, until none moves by more than ``NOISE_TOL`` (the EKF's scales are only the first
+    them, until none moves by more than ``NOISE_TOL`` or ``noise_rounds`` solves are made
+    (2 by default: on real logs a third changed no figure; the EKF's scales are only the first
     guess: its innovations see the IMU's error and the readings' through the filter's
     covariance, the graph its residuals).
 
@@ -63,7 +64,7 @@ class BatchEstimator:
         max_iterations: int = 20,
         covariances: bool = True,
         gated: bool = False,
-        noise_rounds: int = 3,
+        noise_rounds: int = 2,
     ):
         """``gated``: only the readings the EKF's gate accepted get factors; by default
         every reading does, and the graph's robust kernel (``robust_k``) judges them
@@ -239,7 +240,10 @@ class FixedLagEstimator:
         self._window_t = -np.inf  # the smoother's newest (stepped) timestamp
         self._epochs: list[tuple] = []  # (record, index) of the epochs the EKF just made
         self._offsets = time_offsets(config, None)
-        ekf_config = replace(config, sensors=tuple(
+        # the EKF alongside takes the window's noise (it adapts none of its own: its
+        # innovations would judge the noise the window judges, twice, and on a hand-held
+        # Lighthouse log its own split put the smoother 300 mm off where this is 19 mm)
+        ekf_config = replace(config, adapt_noise=False, sensors=tuple(
             replace(s, time_offset_s=0.0, estimate_time_offset=False) for s in config.sensors
         ))  # fmt: skip
         self.ekf = EkfEstimator(ekf_config, initial, on_epoch=self._epochs.append)
@@ -430,11 +434,12 @@ class FixedLagEstimator:
             self.noise_skipped += 1
             return
         self._noise = {**scales, **own.scales}
+        self.ekf.set_noise(self._noise, self._noise[IMU])
 
     @property
     def noise_scales(self) -> dict[str, float]:
         """Each sensor kind's reading-noise scale in the newest factors: the window's own
-        (:meth:`_own_noise`), or the EKF's until the first window is judged."""
+        (:meth:`_own_noise`), or the stated one until the first window is judged."""
         scales = self._noise or self.ekf.noise_scales
         return {k: v for k, v in scales.items() if k != IMU}
 
