@@ -92,13 +92,17 @@ def test_the_batch_takes_its_own_noise_not_the_ekfs(both_wrong):
 
 
 def test_the_fixed_lag_window_judges_its_own_noise(both_wrong):
-    """Every second the window's residuals set the scales of the factors that follow: both
-    found (as by the batch, from 1 s of data at a time), the covariance honest."""
+    """Every second the window's residuals set the scales of the factors that follow (and
+    of its EKF alongside): both found (as by the batch, from 1 s of data at a time), the
+    covariance honest."""
     sc, cfg = both_wrong
     fl = FixedLagEstimator(cfg, covariance_every=25)
     acc = ate(fl.run(sc.records), sc.truth_at, 4.0, 7.9)
     assert 60.0 < fl.noise_scales["ccd"] < 150.0 and 8.0 < fl.process_noise_scale < 40.0
     assert fl.noise_skipped == 0 and fl.resets == 0
+    # the EKF alongside adapts nothing itself: it is handed the window's scales
+    assert fl.ekf.process_noise_scale == pytest.approx(fl.process_noise_scale)
+    assert fl.ekf.noise_scales["ccd"] == pytest.approx(fl.noise_scales["ccd"])
     n = acc.nees_n  # the pose NEES of every 25th state, inside its 99 % band
     assert n > 20 and acc.nees_mean < chi2.ppf(0.99, 6 * n) / n, acc
 
