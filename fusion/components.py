@@ -138,7 +138,7 @@ class _System:
                 e = graph.at(i).unwhitenedError(values)
                 x2 = nm.noise().squaredMahalanobisDistance(e)
                 # Cauchy's weight is 1 / (1 + x^2 / k^2): k from one evaluation of it
-                wx = nm.robust().weight(1.0)
+                wx = nm.robust().weight(1.0)  # type: ignore[attr-defined]  # (stubs)
                 self.k[i] = np.sqrt(1.0 / (1.0 / wx - 1.0))
                 w0[i] = 1.0 / (1.0 + x2 / self.k[i] ** 2)
         sw = np.sqrt(w0[self.factor_of_row])
@@ -226,9 +226,10 @@ def _key_dim(values: gtsam.Values, key: int) -> int:
     return int(np.size(values.atVector(key)))
 
 
-def _chain_order(keys, values: gtsam.Values) -> np.ndarray:
+def _chain_order(keys, values: gtsam.Values) -> tuple[np.ndarray, int]:
     """The new column of each of GTSAM's columns (its sorted keys, each key's dims in turn):
-    state ``k``'s ``[X, V, B]`` at ``15 k``, every other variable after the last state.
+    state ``k``'s ``[X, V, B]`` at ``15 k``, every other variable after the last state;
+    and the number of state columns.
     The information matrix is then banded but for its last rows and columns, and its
     factorisation in this order fills in only there."""
     keys = list(keys)

@@ -136,7 +136,9 @@ class EpochImu:
         w = np.array([r.gyro_rad_s for r in added])
         self.segments.append(segments_of(self._cursor.s, t, a, w))
 
-    def pim_to(self, t_s: float, bias, closing: ImuSample | None = None):
+    def pim_to(
+        self, t_s: float, bias, closing: ImuSample | None = None
+    ) -> tuple[gtsam.PreintegratedCombinedMeasurements, float, tuple[float, float]]:
         """``(pim, gap_s, lag_var)``: the epoch's PIM up to ``t_s`` (``closing``: the sample
         whose interval holds it; None: hold the newest), its gap seconds and its lag's
         variances (:meth:`Factors.imu`'s arguments); the next epoch starts empty."""

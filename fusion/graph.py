@@ -144,48 +144,50 @@ class BatchEstimator:
             )  # fmt: skip
             stage("lm")
             self.error_initial = graph.error(values)
-            self._solve(graph, values if start is None else start)
+            result = self._solve(graph, values if start is None else start)
             self.noise_scales = {k: v for k, v in scales.items() if k != IMU}
             self.process_noise_scale = scales[IMU]
             if n_round == self.max_noise_rounds:
                 break
             stage("noise")
-            own = components.estimate(graph, self.result, labels, scales, floors)
+            own = components.estimate(graph, result, labels, scales, floors)
             self.noise_redundancy = own.redundancy
             moved = max(abs(math.log(own.scales[k] / scales[k])) for k in own.scales)
             if moved < math.log(1.0 + NOISE_TOL):
                 break
-            scales, start = {**scales, **own.scales}, self.result
-        self.error_final = graph.error(self.result)
+            scales, start = {**scales, **own.scales}, result
+        self.error_final = graph.error(result)
         self.graph = graph
         traj = EstimatedTrajectory()
         covs = None
         if self.covariances:
             stage("marginals")
-            covs = state_marginals(graph, self.result, len(times))
+            covs = state_marginals(graph, result, len(times))
         for k, t in enumerate(times):
             cov = covs[k] if covs is not None else np.full((15, 15), np.nan)
-            append_state(traj, t, self.result, k, cov)
+            append_state(traj, t, result, k, cov)
         self._ekf_initial = init_traj
         self.traj = traj
         return traj
 
-    def _solve(self, graph, values) -> None:
+    def _solve(self, graph, values) -> gtsam.Values:
         """Levenberg-Marquardt; with stations refined, Gauss-Newton with their poses (and
-        their calibration) eliminated last, and their marginals."""
+        their calibration) eliminated last, and their marginals. The solution is also
+        :attr:`result`."""
         if self.config.refines_stations:
             last = (ord(STATION_SYMBOL), ord(CALIBRATION_SYMBOL))
             stations = [k for k in values.keys() if gtsam.symbolChr(k) in last]
-            self.result, self.iterations = gauss_newton(
+            result, self.iterations = gauss_newton(
                 graph, values, self.max_iterations, last=stations
             )
-            self.station_covariances = root_marginals(graph, self.result, stations)
-            return
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.max_iterations)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        self.result = opt.optimize()
-        self.iterations = opt.iterations()
+            self.station_covariances = root_marginals(graph, result, stations)
+        else:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.max_iterations)
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            result, self.iterations = opt.optimize(), opt.iterations()
+        self.result = result
+        return result
 
     def _ekf_pass(self, config: FusionConfig, recs) -> EkfEstimator:
         ekf = EkfEstimator(config, self.initial)
@@ -418,7 +420,8 @@ class FixedLagEstimator:
         factors of the marginalised past held fixed), for the factors added from now on."""
         self._next_noise_t = t + self.noise_every_s
         factors, tags = gtsam.NonlinearFactorGraph(), []
-        window, live = self._smoother.getFactors(), {}
+        window = self._smoother.getFactors()
+        live: dict[int, str | None] = {}
         for i in range(window.size()):
             if (f := window.at(i)) is not None:
                 factors.add(f)
