@@ -152,7 +152,7 @@ class BatchEstimator:
             stage("noise")
             own = components.estimate(graph, result, labels, scales, floors)
             self.noise_redundancy = own.redundancy
-            moved = max(abs(math.log(own.scales[k] / scales[k])) for k in own.scales)
+            moved = max((abs(math.log(v / scales[k])) for k, v in own.scales.items()), default=0)
             if moved < math.log(1.0 + NOISE_TOL):
                 break
             scales, start = {**scales, **own.scales}, result
