@@ -24,10 +24,10 @@ test: test-unit test-integration
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not long" tests/unit
 
-# each integration test has its own zenoh prefix and loopback port (tests/procs.py): two
-# files run at once, as the unit tests do
+# one file at a time: two at once (each test has its own prefix and port) timed out two
+# node tests in CI on 25 December (their processes starve each other on 2 cores)
 test-integration: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not long" tests/integration
+	$(BIN)/python -m pytest -q -m "not long" tests/integration
 
 test-long: $(STAMP)
 	$(BIN)/python -m pytest -q -m long tests
