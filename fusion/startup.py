@@ -85,6 +85,10 @@ class GraphInitializer:
     AMBIGUITY_CHI2 = 25.0  # the best hypothesis must beat the next by this (x noise scale)
     MAX_HYPOTHESES = 3
     LM_ITERATIONS = 300
+    #: a solve has converged once an iteration lowers the cost by less than this fraction
+    #: (GTSAM's default 1e-5 let a restart's graph creep 140 iterations for a chi2 change
+    #: of 0.4, at ~2 ms each, in the node's loop; 1e-3 of a cost of ~50 is 0.1 in chi2)
+    LM_RELATIVE_TOL = 1e-4
 
     #: an IMU sample beyond these says the agent moves (a first start then takes the
     #: restart's parameters): rotation rate, and specific force off gravity
@@ -313,6 +317,7 @@ class GraphInitializer:
         does not start the filter."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.LM_ITERATIONS)
+        params.setRelativeErrorTol(self.LM_RELATIVE_TOL)
         params.setDiagonalDamping(True)
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         out = optimizer.optimize()

@@ -23,6 +23,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from lumenpose.fusion.baselines import sequential_snapshot
 from lumenpose.fusion.evaluation import ate
@@ -90,9 +91,9 @@ def run_demo(args) -> int:
                 # live EKF: on 2 cores at the same priority it took the EKF's CPU, whose
                 # records then came late (live EKF 0.59 mm against 0.18 mm without it)
                 procs.append(_spawn(["fuse", "--estimator", "fixed_lag", "--nice", "10", *flags]))
-            s.declare_subscriber(
-                f"{args.prefix}/*/pose", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
-            )
+            # the newest poses only, kept by zenoh (no Python call per pose: at 1 kHz per
+            # agent the callbacks took a fifth of a core from the node on 2 cores)
+            poses = s.declare_subscriber(f"{args.prefix}/*/pose", zenoh.handlers.RingChannel(64))
             s.declare_subscriber(
                 f"{args.prefix}/*/status", lambda m: q.put((str(m.key_expr), m.payload.to_bytes()))
             )
@@ -147,18 +148,14 @@ def run_demo(args) -> int:
             ):
                 try:
                     k, payload = q.get(timeout=0.1)
-                    msg = codec.decode(payload)
-                    agent = k.split("/")[-2]
-                    if k.endswith("/pose"):
-                        last[agent] = msg.poses[-1] if isinstance(msg, codec.PoseBatch) else msg
-                    else:
-                        status[agent] = msg
+                    status[k.split("/")[-2]] = codec.decode(payload)
                 except queue.Empty:
                     pass
                 except codec.DecodeError:
                     continue
                 if time.monotonic() >= t_next:
                     t_next += 1.0
+                    _newest_poses(poses, last)
                     parts = []
                     for a, _, _ in agents:
                         m, st = last.get(a), status.get(a, {})
@@ -183,6 +180,18 @@ def run_demo(args) -> int:
         print("lumenpose demo: interrupted; the report covers what was logged", file=sys.stderr)
     code = _report(log_path, out, args.prefix)
     return INTERRUPTED if stop.is_set() else code
+
+
+def _newest_poses(sub, last: dict) -> None:
+    """Each agent's newest pose among those the ring channel ``sub`` kept, into ``last``."""
+    while (m := sub.try_recv()) is not None:
+        try:
+            msg = codec.decode(m.payload.to_bytes())
+        except codec.DecodeError:
+            continue
+        last[str(m.key_expr).split("/")[-2]] = (
+            msg.poses[-1] if isinstance(msg, codec.PoseBatch) else msg
+        )
 
 
 def _report(log_path: Path, out: Path, prefix: str) -> int:

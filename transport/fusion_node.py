@@ -63,6 +63,9 @@ _ZERO6 = np.zeros((6, 6))
 _HEADERS = frozenset(codec.MAGIC + bytes([v]) for v in codec.READABLE)
 PENDING_MAX = 5000  # records held per agent while its anchor map is unknown (5 s of IMU)
 QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counted
+#: IMU payloads waiting in a row in an agent's inbox are fused as one batch, up to this many
+#: (a turn's length: ~10 ms of work at 1 kHz, then the next agent's turn)
+COALESCE_MAX = 100
 #: An agent whose oldest payload has waited this long in the node (wall time) cannot be
 #: kept up with: its oldest IMU payloads are dropped (counted, ``imu_shed``; the EKF bridges
 #: them as an IMU gap) until it is within this of now, instead of falling seconds behind.
@@ -311,10 +314,19 @@ class FusionNode:
             return False
         a = self._turns.popleft()
         self._shed(a)
-        k, kind, payload, t_rx = a.inbox.popleft()
-        if a.inbox:
+        box = a.inbox
+        item = box.popleft()
+        if item[1] == "imu" and box and box[0][1] == "imu":
+            run = [item]  # behind: the IMU payloads queued in a row, fused as one batch
+            while box and box[0][1] == "imu" and len(run) < COALESCE_MAX:
+                run.append(box.popleft())
+            if box:
+                self._turns.append(a)
+            self._handle_imu_run(a, run)
+            return True
+        if box:
             self._turns.append(a)
-        self._handle(a, k, kind, payload, t_rx)
+        self._handle(a, *item)
         return True
 
     def pending(self) -> int:
@@ -375,6 +387,36 @@ class FusionNode:
 
     def _handle(self, a: Agent, k: str, kind: str, payload: bytes, t_rx) -> None:
         """Decode one payload of agent ``a`` on key ``k`` and hand on what it carries."""
+        msg = self._decoded(a, k, kind, payload)
+        if msg is None:
+            return
+        if kind == "anchors":
+            self._on_map(a, k, msg)
+            return
+        self._take(a, msg, t_rx)
+
+    def _handle_imu_run(self, a: Agent, run: list) -> None:
+        """IMU payloads that waited in a row in the agent's inbox (the node is behind):
+        each decoded and refused on its own, their samples fused as one batch (one call
+        into the estimator, the poses in one POSEBATCH, as for a wire batch) if in time
+        order, else one by one. Stamped with the oldest payload's arrival, as a batch is."""
+        samples: list = []
+        for k, kind, payload, _ in run:
+            msg = self._decoded(a, k, kind, payload)
+            if msg is not None:
+                samples.extend(msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
+        if not samples:
+            return
+        t = [s.t_s for s in samples]
+        if len(samples) > 1 and all(t0 < t1 for t0, t1 in zip(t[:-1], t[1:], strict=True)):
+            self._take(a, codec.ImuBatch(tuple(samples)), run[0][3])
+            return
+        for s in samples:
+            self._take(a, s, run[0][3])
+
+    def _decoded(self, a: Agent, k: str, kind: str, payload: bytes):
+        """The payload's message, or None: refused (not decodable, or not what ``kind``'s
+        key carries) and counted."""
         try:
             msg = codec.decode(payload)
             if kind == "anchors" and codec.peek_type(payload) != codec.ANCHORS:
@@ -384,10 +426,11 @@ class FusionNode:
         except codec.DecodeError as exc:
             a.refused_payloads += 1
             self.warn(logging.WARNING, "payload", "refused payload on %s: %s", k, exc)
-            return
-        if kind == "anchors":
-            self._on_map(a, k, msg)
-            return
+            return None
+        return msg
+
+    def _take(self, a: Agent, msg, t_rx) -> None:
+        """Hand a record, or an IMU batch's samples, to the agent's estimator."""
         items = self._plausible(a, msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
         a.received += len(items)
         if a.ekf is None:

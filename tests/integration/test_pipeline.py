@@ -1008,6 +1008,61 @@ def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sam
     np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
 
 
+def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monkeypatch):
+    """IMU payloads (one sample each) that wait in a row in an agent's inbox - the node is
+    behind - are one estimator call per run (split at the detections between them), with
+    the poses and counters of the same payloads handed on one by one (the oracle:
+    COALESCE_MAX = 1)."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport import fusion_node
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.fusion_node import FusionNode
+
+    sc = simulate(preset("walk", "ccd", 1.5), seed=8)
+    doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
+    n_imu = sum(isinstance(r, ImuSample) for r in sc.records)
+
+    def run(coalesce_max: int):
+        monkeypatch.setattr(fusion_node, "COALESCE_MAX", coalesce_max)
+        prefix = "k" + os.urandom(4).hex()
+        with open_session(listen=[OWN_PORT]) as s:
+            node = FusionNode(s, prefix)
+            calls, batch_call = Counter(), node._fuse_part
+
+            def counted(*args):
+                calls["estimator calls"] += 1
+                batch_call(*args)
+
+            node._fuse_part = counted
+            poses, publish = [], node._publish_poses
+
+            def keep(batch: bool) -> None:
+                poses.extend((m.t_s, *m.p_m, *m.cov.ravel()) for _, m, _ in node._out)
+                publish(batch)
+
+            node._publish_poses = keep
+            node.q.put((f"{prefix}/a/anchors", doc, None))
+            for r in sc.records:  # all waiting at once, as behind a start-up
+                kind = "imu" if isinstance(r, ImuSample) else "ccd"
+                node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+            while node.step(0.0):
+                pass
+            node.flush()
+            return np.array(poses), node.agents["a"].ekf.counters, calls["estimator calls"]
+
+    fast, c_fast, n_calls = run(fusion_node.COALESCE_MAX)
+    oracle, c_oracle, _ = run(1)
+    n_optical = len(sc.records) - n_imu
+    assert 0.5 * n_optical < n_calls <= n_optical + 2 < 0.3 * n_imu  # a call per run
+    assert c_fast == c_oracle and c_fast.readings_fused > 500
+    t_oracle = {t: k for k, t in enumerate(oracle[:, 0])}
+    common = [(k, t_oracle[t]) for k, t in enumerate(fast[:, 0]) if t in t_oracle]
+    assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
+    k_fast, k_oracle = np.array(common).T
+    np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
+
+
 def test_a_clipped_sample_in_an_imu_batch_is_refused_alone_and_the_rest_fused():
     """A wire IMU batch (one estimator call) with one sample beyond the IMU's range: that
     sample refused and counted, the nine others fused, no pose published for it."""
