@@ -123,7 +123,7 @@ def run_agents(
             t_rx = time.perf_counter()
             msg = codec.decode(m.payload.to_bytes())
             agent = str(m.key_expr).split("/")[-2]
-            poses = msg.poses if isinstance(msg, codec.PoseBatch) else (msg,)
+            poses = codec.poses_of(msg)
             with lock:
                 t_tx = [sent.get((agent, round(p.t_s, 6))) for p in poses]
             lat.extend(t_rx - t for t in t_tx if t is not None)

@@ -131,6 +131,13 @@ class PoseBatch:
     poses: tuple  # PoseMsg
 
 
+def poses_of(msg) -> tuple:
+    """The poses a ``pose`` key's message carries: a POSE's one, a POSEBATCH's all (a node
+    answers an IMU batch, or the IMU payloads it fused as one after falling behind, with
+    one POSEBATCH)."""
+    return msg.poses if isinstance(msg, PoseBatch) else (msg,)
+
+
 class ImuBatcher:
     """Records -> wire messages with IMU samples in IMUBATCHes of up to ``n``. A partial
     batch goes out before any other record, so that no record overtakes an older one on

@@ -36,6 +36,10 @@ from .smooth import poses_to_traj, records_from_log, smooth_log, truth_at, truth
 AGENTS = (("ccd1", "ccd", "fdma"), ("psd1", "psd", "sequential"))
 LIGHTHOUSE_AGENT = ("lh1", "lighthouse", "fdma")
 NODES_READY_TIMEOUT_S = 300.0
+#: IMU samples per message from the demo's agents (5 ms at 1 kHz), as a radio link sends
+#: them: one sample per message costs each of the five processes sharing the 2-core
+#: machine a Python call per sample, and with all of them the node was at capacity
+DEMO_IMU_BATCH = 5
 INTERRUPTED = 130  # the exit status after SIGINT / SIGTERM (128 + SIGINT, as shells report)
 
 
@@ -126,6 +130,8 @@ def run_demo(args) -> int:
                         str(args.duration),
                         "--speed",
                         str(args.speed),
+                        "--imu-batch",
+                        str(DEMO_IMU_BATCH),
                         *flags,
                     ]
                 )
@@ -189,9 +195,7 @@ def _newest_poses(sub, last: dict) -> None:
             msg = codec.decode(m.payload.to_bytes())
         except codec.DecodeError:
             continue
-        last[str(m.key_expr).split("/")[-2]] = (
-            msg.poses[-1] if isinstance(msg, codec.PoseBatch) else msg
-        )
+        last[str(m.key_expr).split("/")[-2]] = codec.poses_of(msg)[-1]
 
 
 def _report(log_path: Path, out: Path, prefix: str) -> int:

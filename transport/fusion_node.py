@@ -74,6 +74,10 @@ COALESCE_MAX = 100
 #: would start on an IMU gap) and never its detections (each is a fix; on a held IMU
 #: sample the filter fuses it).
 SHED_AFTER_S = 1.0
+#: ... and once it sheds, it drops every IMU payload that has waited more than this: one
+#: gap, then current (shedding only what passed SHED_AFTER_S kept a node at capacity 1 s
+#: behind for good, dropping a quarter of the IMU in small gaps)
+SHED_TO_S = 0.2
 #: an optical record ahead of the IMU is held at most this long (wall time) for the IMU
 HOLD_MAX_S = 0.5
 MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
@@ -357,8 +361,9 @@ class FusionNode:
                 return
 
     def _shed(self, a: Agent) -> None:
-        """Drop the agent's IMU payloads that have waited more than SHED_AFTER_S, oldest
-        first, once its estimator has run for SHED_AFTER_S (module constant's docstring)."""
+        """Once its oldest payload has waited more than SHED_AFTER_S, drop the agent's IMU
+        payloads that have waited more than SHED_TO_S, oldest first, if its estimator has
+        run for SHED_AFTER_S (the module constants' docstrings)."""
         box, ekf = a.inbox, a.ekf
         if ekf is None or box[0][3] is None:
             return
@@ -368,9 +373,9 @@ class FusionNode:
             return
         if now - a.running_since[1] < SHED_AFTER_S:
             return  # the backlog its start-up graph held up is worked off first
-        too_old = now - SHED_AFTER_S
-        if box[0][3] >= too_old:
+        if box[0][3] >= now - SHED_AFTER_S:
             return
+        too_old = now - SHED_TO_S  # once shedding, back to near now: one gap, not a trickle
         kept, shed = deque(), 0
         while box and box[0][3] is not None and box[0][3] < too_old:
             item = box.popleft()

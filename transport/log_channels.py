@@ -173,7 +173,7 @@ class StandardChannels:
         agent, kind = _agent_kind(key)
         if kind not in _POSE_KINDS:
             return
-        for pose in msg.poses if isinstance(msg, codec.PoseBatch) else (msg,):
+        for pose in codec.poses_of(msg):
             at_ns = time_ns(pose.t_s)
             self._put(f"/foxglove/{key}", pose_in_frame(pose.p_m, pose.q_wxyz, at_ns), t_ns)
             if kind == "pose":

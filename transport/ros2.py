@@ -282,7 +282,7 @@ def run_ros2_bridge(args) -> int:
             agent, kind = agent_of(args.prefix, str(sample.key_expr))
             try:
                 msg = codec.decode(sample.payload.to_bytes())
-                poses = msg.poses if isinstance(msg, codec.PoseBatch) else (msg,)
+                poses = codec.poses_of(msg)
                 if not all(isinstance(m, codec.PoseMsg) for m in poses):
                     raise codec.DecodeError(f"{kind}: not a POSE")
             except codec.DecodeError as exc:
@@ -349,7 +349,7 @@ def export_ros2_bag(
                 msg = codec.decode(payload)
             except codec.DecodeError:
                 continue
-            for m in msg.poses if isinstance(msg, codec.PoseBatch) else (msg,):
+            for m in codec.poses_of(msg):
                 if kind == "pose":
                     pwcs, odom, tf = ros.of_pose(agent, m)
                     put(f"/lumenpose/{agent}/pose", pwcs, t_ns)

@@ -62,7 +62,7 @@ def records_from_log(log, prefix: str | None = None):
         elif kind == "truth":
             a["truth"].append(msg)
         elif kind == "pose":
-            a["pose"].extend(msg.poses if isinstance(msg, codec.PoseBatch) else [msg])
+            a["pose"].extend(codec.poses_of(msg))
         elif kind == "pose/smoothed":
             a["smoothed"].append(msg)
         elif kind == "status" and isinstance(msg, dict):

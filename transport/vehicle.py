@@ -61,7 +61,7 @@ class LatestPose:
             msg = codec.decode(payload)
         except codec.DecodeError:
             return
-        poses = msg.poses if isinstance(msg, codec.PoseBatch) else (msg,)
+        poses = codec.poses_of(msg)
         with self._lock:
             for p in poses:
                 if not isinstance(p, codec.PoseMsg) or p.flags & (codec.TRUTH | codec.SMOOTHED):

@@ -151,7 +151,7 @@ class LiveView:
         with self._lock:
             a = self._agent(name)
             if kind == "pose" and isinstance(msg, codec.PoseMsg | codec.PoseBatch):
-                for m in msg.poses if isinstance(msg, codec.PoseBatch) else (msg,):
+                for m in codec.poses_of(msg):
                     self._on_pose(name, a, m, t_ns)
             elif kind == "anchors" and isinstance(msg, dict):
                 a["map"] = msg

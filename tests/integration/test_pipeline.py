@@ -43,6 +43,18 @@ def _mounted():
 
 
 @pytest.mark.long  # processes for 20-40 s: make test-long
+def _into(got: list):
+    """A subscriber callback that appends each message to ``got``, a pose key's poses one
+    by one (POSE or POSEBATCH: a node behind answers a run of IMU payloads with one)."""
+
+    def on_sample(m) -> None:
+        msg = codec.decode(m.payload.to_bytes())
+        poses = isinstance(msg, codec.PoseMsg | codec.PoseBatch)
+        got.extend(codec.poses_of(msg) if poses else (msg,))
+
+    return on_sample
+
+
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
     log = tmp_path / "run.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
@@ -271,9 +283,7 @@ def test_late_joining_node_gets_the_anchor_map_by_query(net):
         # the publisher is well under way before the node starts
         wait_until(lambda: imu_t and imu_t[-1] > 1.5, "the publisher 1.5 s into its flight")
         fuse = net.spawn("fuse", *net.flags(), "--max-s", "300")
-        s.declare_subscriber(
-            f"{net.prefix}/a3/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
-        )
+        s.declare_subscriber(f"{net.prefix}/a3/pose", _into(got))
         wait_until(lambda: len(got) > 1000, "1000 poses from the late node")
     for p in (pub, fuse):
         p.send_signal(signal.SIGTERM)
@@ -381,9 +391,7 @@ def test_publisher_killed_and_restarted_mid_run(net):
     net.listening()
     got, status = [], []
     with net.session() as s:
-        s.declare_subscriber(
-            f"{net.prefix}/a5/pose", lambda m: got.append(codec.decode(m.payload.to_bytes()))
-        )
+        s.declare_subscriber(f"{net.prefix}/a5/pose", _into(got))
         s.declare_subscriber(
             f"{net.prefix}/a5/status", lambda m: status.append(codec.decode(m.payload.to_bytes()))
         )
@@ -449,7 +457,7 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
         for k in got:
             s.declare_subscriber(
                 f"{net.prefix}/a6/{k}",
-                lambda m, k=k: got[k].append(codec.decode(m.payload.to_bytes())),
+                _into(got[k]),
             )
         net.wait_ready(s, {"fuse": 2})
         pub = net.spawn(
@@ -545,11 +553,11 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
                         payload = codec.encode(codec.ImuBatch(tuple(batch)))
                         node.q.put((f"{prefix}/a/imu", payload, None))
                         batch = []
-                    continue
-                kind = "imu" if isinstance(r, ImuSample) else "ccd"
-                node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
-            while node.step(0.0):
-                pass
+                else:
+                    kind = "imu" if isinstance(r, ImuSample) else "ccd"
+                    node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+                while node.step(0.0):  # as they come (a backlog's IMU would be one batch)
+                    pass
             node.flush()
 
             def delivered(g=got) -> bool:  # the pose of the last sample came back
@@ -767,7 +775,7 @@ def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
     assert schemas["foxglove.PoseInFrame"] > 100 and schemas["foxglove.SceneUpdate"] >= 2
     # one time base: each Foxglove pose carries its raw pose's own time, to the nanosecond
     raw = [round(p.t_s * 1e9) for _, t, m in decoded if t.endswith("/psd1/pose") and t[0] != "/"
-           for p in (m.poses if isinstance(m, codec.PoseBatch) else [m])]  # fmt: skip
+           for p in codec.poses_of(m)]  # fmt: skip
     fox = [m.timestamp.seconds * 10**9 + m.timestamp.nanos for _, t, m in decoded
            if t.startswith("/foxglove/") and t.endswith("/psd1/pose")]  # fmt: skip
     assert len(raw) > 100 and fox == raw
@@ -818,11 +826,14 @@ def test_a_lighthouse_agent_is_fused_by_the_node_as_the_offline_ekf_fuses_it():
         while node.step(0.0):
             pass
         node.flush()
-        wait_until(lambda: got and codec.decode(got[-1]).t_s == t_last, "the last pose delivered")
+        wait_until(
+            lambda: got and codec.poses_of(codec.decode(got[-1]))[-1].t_s == t_last,
+            "the last pose delivered",
+        )
         assert node.agents["a"].ekf.counters == ekf.counters
         assert node.agents["a"].refused_payloads == 1
     # the same records fused the same way, and poses on the truth at IMU rate
-    poses = [codec.decode(p) for p in got]
+    poses = [p for m in got for p in codec.poses_of(codec.decode(m))]
     late = [p for p in poses if p.t_s > 1.0]
     assert len(late) > 1500
     err = [np.linalg.norm(p.p_m - sc.trajectory.pose(p.t_s)[1]) for p in late]
@@ -886,7 +897,8 @@ def _node_with_agents(s, prefix: str, names, seed: int = 4):
 
 def test_agents_take_turns_so_a_backlog_delays_only_its_own_agent():
     """Agent a's 1 000 queued payloads ahead of one of agent b's: b's is handled second,
-    not after a's backlog."""
+    after one turn of a's (a run of at most COALESCE_MAX IMU payloads), not after a's
+    backlog."""
     from lumenpose.sensors.records import ImuSample
 
     prefix = "f" + os.urandom(4).hex()
@@ -899,8 +911,11 @@ def test_agents_take_turns_so_a_backlog_delays_only_its_own_agent():
         node.q.put((f"{prefix}/b/imu", codec.encode(imu[0]), time.monotonic()))
         got_a, got_b = a.received, b.received
         assert node.step(0.0) and node.step(0.0)
-        assert (a.received - got_a, b.received - got_b) == (1, 1)
-        assert node.pending() == 999
+        from lumenpose.transport.fusion_node import COALESCE_MAX
+
+        # a's turn: its IMU payloads waiting in a row, at most COALESCE_MAX (one batch)
+        assert (a.received - got_a, b.received - got_b) == (COALESCE_MAX, 1)
+        assert node.pending() == 1000 - COALESCE_MAX
         while node.step(0.0):
             pass
         assert a.received - got_a == 1000 and a.imu_shed == 0
@@ -908,10 +923,11 @@ def test_agents_take_turns_so_a_backlog_delays_only_its_own_agent():
 
 def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
     """Payloads that waited more than SHED_AFTER_S: the IMU ones are dropped and counted
-    (in the status too), the detections among them still fused; the fresh ones fused.
+    (in the status too), and with them those that waited more than SHED_TO_S (back to
+    near now, one gap); the detections among them still fused; the fresh ones fused.
     Right after the filter's start the same backlog is fused, not shed."""
     from lumenpose.sensors.records import ImuSample
-    from lumenpose.transport.fusion_node import SHED_AFTER_S
+    from lumenpose.transport.fusion_node import SHED_AFTER_S, SHED_TO_S
 
     prefix = "g" + os.urandom(4).hex()
     with open_session(listen=[OWN_PORT]) as s:
@@ -920,10 +936,14 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         now = time.monotonic()
         # as if its filter had run for 2 SHED_AFTER_S (no shedding right after a start)
         a.running_since = (a.ekf, now - 2 * SHED_AFTER_S)
-        old, fresh = tail[:300], tail[300:400]
+        old, fresh = tail[:300], tail[350:400]
         for r in old:  # as if they had waited 2 SHED_AFTER_S in the node
             kind = "imu" if type(r) is ImuSample else "ccd"
             node.q.put((f"{prefix}/a/{kind}", codec.encode(r), now - 2 * SHED_AFTER_S))
+        for r in tail[300:350]:  # ... and these between SHED_TO_S and SHED_AFTER_S
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), now - SHED_TO_S - 0.1))
+        old = tail[:350]
         for r in fresh:
             kind = "imu" if type(r) is ImuSample else "ccd"
             node.q.put((f"{prefix}/a/{kind}", codec.encode(r), time.monotonic()))
@@ -931,7 +951,7 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         while node.step(0.0):
             pass
         n_old_imu = sum(type(r) is ImuSample for r in old)
-        assert a.imu_shed == n_old_imu > 200
+        assert a.imu_shed == n_old_imu > 240
         assert a.received - received == len(old) - n_old_imu + len(fresh)
         assert a.ekf.counters.imu_gaps >= 1 and a.ekf.initialized  # bridged as a gap
         assert node.status(a, time.monotonic(), {})["imu_shed"] == n_old_imu

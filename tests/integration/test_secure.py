@@ -83,7 +83,8 @@ def test_tls_mtls_and_acl_let_only_the_sensor_feed_and_only_the_node_pose(net, t
         open_session(zenoh_config=_zenoh_file(tmp_path, "intruder", hub)) as intruder,
     ):
         viewer.declare_subscriber(
-            f"{net.prefix}/a1/pose", lambda m: poses.append(codec.decode(m.payload.to_bytes()))
+            f"{net.prefix}/a1/pose",
+            lambda m: poses.extend(codec.poses_of(codec.decode(m.payload.to_bytes()))),
         )
         viewer.declare_subscriber(
             f"{net.prefix}/a1/status",
