@@ -105,12 +105,11 @@ class Cell:
 
         def on_pose(m):
             t_rx = time.perf_counter()
-            msg = codec.decode(m.payload.to_bytes())
+            poses = codec.poses_of(codec.decode(m.payload.to_bytes()))  # a batch if behind
             with self.lock:
-                self.poses.append((t_rx, msg))
-                t_tx = self.sent.get(round(msg.t_s, 6))
-            if t_tx is not None:
-                self.lat.append((t_rx, t_rx - t_tx))
+                self.poses.extend((t_rx, pose) for pose in poses)
+                sent = [self.sent.get(round(pose.t_s, 6)) for pose in poses]
+            self.lat.extend((t_rx, t_rx - t_tx) for t_tx in sent if t_tx is not None)
 
         s.declare_subscriber(f"{p}/a1/pose", on_pose)
         s.declare_subscriber(
