@@ -779,7 +779,7 @@ def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
     fox = [m.timestamp.seconds * 10**9 + m.timestamp.nanos for _, t, m in decoded
            if t.startswith("/foxglove/") and t.endswith("/psd1/pose")]  # fmt: skip
     assert len(raw) > 100 and fox == raw
-    assert schemas["lumenpose.Status"] >= 1 and schemas["lumenpose/imu/v1"] > 100
+    assert schemas["lumenpose.Status"] >= 1 and schemas["lumenpose/imubatch/v1"] > 100  # 5 each
     from rosbags.highlevel import AnyReader
 
     from lumenpose.transport.ros2 import export_ros2_bag
