@@ -967,6 +967,27 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         assert a.imu_shed == n_old_imu and a.received - received == len(backlog)
 
 
+def _kept_poses(node, calls: Counter | None) -> list:
+    """The rows ``(t, p, cov)`` of every pose ``node`` makes, kept as it publishes them;
+    with ``calls``, its estimator's batch calls counted in ``calls["process_batch"]``."""
+    if calls is not None:
+        batch_call = node._fuse_part
+
+        def counted(*args):
+            calls["process_batch"] += 1
+            batch_call(*args)
+
+        node._fuse_part = counted
+    poses, publish = [], node._publish_poses
+
+    def keep(batch: bool) -> None:
+        poses.extend((m.t_s, *m.p_m, *m.cov.ravel()) for _, m, _ in node._out)
+        publish(batch)
+
+    node._publish_poses = keep
+    return poses
+
+
 def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sample():
     """No reorder window (the default): each IMU batch is one estimator call
     (``process_batch``), split only at the detections held for it; the poses (every
@@ -990,21 +1011,7 @@ def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sam
                 node._fuse_imu_batch = lambda a, msg, t_rx: [
                     node._merge(a, r, t_rx) for r in msg.samples
                 ]
-            else:
-                batch_call = node._fuse_part
-
-                def counted(*args):
-                    calls["process_batch"] += 1
-                    batch_call(*args)
-
-                node._fuse_part = counted
-            poses, publish = [], node._publish_poses
-
-            def keep(batch: bool) -> None:
-                poses.extend((m.t_s, *m.p_m, *m.cov.ravel()) for _, m, _ in node._out)
-                publish(batch)
-
-            node._publish_poses = keep
+            poses = _kept_poses(node, calls if one_call else None)
             node.q.put((f"{prefix}/a/anchors", doc, None))
             for m in wire:
                 kind = "imu" if isinstance(m, ImuSample | codec.ImuBatch) else "ccd"
@@ -1048,20 +1055,8 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
         prefix = "k" + os.urandom(4).hex()
         with open_session(listen=[OWN_PORT]) as s:
             node = FusionNode(s, prefix)
-            calls, batch_call = Counter(), node._fuse_part
-
-            def counted(*args):
-                calls["estimator calls"] += 1
-                batch_call(*args)
-
-            node._fuse_part = counted
-            poses, publish = [], node._publish_poses
-
-            def keep(batch: bool) -> None:
-                poses.extend((m.t_s, *m.p_m, *m.cov.ravel()) for _, m, _ in node._out)
-                publish(batch)
-
-            node._publish_poses = keep
+            calls = Counter()
+            poses = _kept_poses(node, calls)
             node.q.put((f"{prefix}/a/anchors", doc, None))
             for r in sc.records:  # all waiting at once, as behind a start-up
                 kind = "imu" if isinstance(r, ImuSample) else "ccd"
@@ -1069,7 +1064,7 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
             while node.step(0.0):
                 pass
             node.flush()
-            return np.array(poses), node.agents["a"].ekf.counters, calls["estimator calls"]
+            return np.array(poses), node.agents["a"].ekf.counters, calls["process_batch"]
 
     fast, c_fast, n_calls = run(fusion_node.COALESCE_MAX)
     oracle, c_oracle, _ = run(1)
