@@ -87,7 +87,8 @@ class GraphInitializer:
     LM_ITERATIONS = 300
     #: a solve has converged once an iteration lowers the cost by less than this fraction
     #: (GTSAM's default 1e-5 let a restart's graph creep 140 iterations for a chi2 change
-    #: of 0.4, at ~2 ms each, in the node's loop; 1e-3 of a cost of ~50 is 0.1 in chi2)
+    #: of 0.4, at ~2 ms each, in the node's loop; 1e-4 halves that; 1e-3 left a restart
+    #: 1.4 mm off: test_a_restart_waits_for_a_window_that_determines_the_state)
     LM_RELATIVE_TOL = 1e-4
 
     #: an IMU sample beyond these says the agent moves (a first start then takes the

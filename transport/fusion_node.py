@@ -68,7 +68,7 @@ QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counte
 COALESCE_MAX = 100
 #: An agent whose oldest payload has waited this long in the node (wall time) cannot be
 #: kept up with: its oldest IMU payloads are dropped (counted, ``imu_shed``; the EKF bridges
-#: them as an IMU gap) until it is within this of now, instead of falling seconds behind.
+#: them as an IMU gap) until it is within SHED_TO_S of now, instead of falling seconds behind.
 #: Not before its estimator has run for SHED_AFTER_S (its start-up graph holds the loop, up
 #: to a second on a busy machine: that backlog is worked off, not shed, or the new filter
 #: would start on an IMU gap) and never its detections (each is a fix; on a held IMU
@@ -118,6 +118,11 @@ REBASE_S = 0.5  # a new clock without a new session: records on it alone for thi
 #: (Skipping late records whenever the queue is behind was tried: the late IMU samples it
 #: skipped in a flood cost 20 mm; each one's replay is small.)
 REPLAYED_RECORDS_PER_S = 20_000.0
+
+
+def _records_of(msg) -> tuple:
+    """The records a record key's message carries: an IMU batch's samples, else itself."""
+    return msg.samples if isinstance(msg, codec.ImuBatch) else (msg,)
 
 
 def _held_time(item) -> float:
@@ -306,9 +311,10 @@ class FusionNode:
         """Handle one payload (waiting up to ``timeout_s`` for one); False if there was none.
 
         Fair under load: the payloads taken from :attr:`q` wait in their agent's inbox, and
-        the agents take turns, one payload each, so that an agent that costs more (a burst,
-        a replay, a start-up) delays only itself; one that falls more than SHED_AFTER_S
-        behind sheds its oldest IMU payloads (:meth:`_shed`)."""
+        the agents take turns, one payload each (or a run of IMU payloads waiting in a row,
+        up to COALESCE_MAX, as one batch: :meth:`_handle_imu_run`), so that an agent that
+        costs more (a burst, a replay, a start-up) delays only itself; one that falls more
+        than SHED_AFTER_S behind sheds its oldest IMU payloads (:meth:`_shed`)."""
         self._sort_intake(timeout_s if not self._turns else 0.0)
         if not self._turns:  # nothing came: held records are released on time all the same
             before = time.monotonic() - HOLD_MAX_S
@@ -409,7 +415,7 @@ class FusionNode:
         for k, kind, payload, _ in run:
             msg = self._decoded(a, k, kind, payload)
             if msg is not None:
-                samples.extend(msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
+                samples.extend(_records_of(msg))
         if not samples:
             return
         t = [s.t_s for s in samples]
@@ -436,7 +442,7 @@ class FusionNode:
 
     def _take(self, a: Agent, msg, t_rx) -> None:
         """Hand a record, or an IMU batch's samples, to the agent's estimator."""
-        items = self._plausible(a, msg.samples if isinstance(msg, codec.ImuBatch) else (msg,))
+        items = self._plausible(a, _records_of(msg))
         a.received += len(items)
         if a.ekf is None:
             a.pending.extend(items)

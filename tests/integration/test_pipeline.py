@@ -967,6 +967,16 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         assert a.imu_shed == n_old_imu and a.received - received == len(backlog)
 
 
+def _assert_same_poses(fast: np.ndarray, oracle: np.ndarray) -> None:
+    """Every pose row ``(t, p, cov)`` of ``oracle`` is in ``fast``, bit for bit; ``fast``
+    may publish a few more (converged a few samples earlier when judged after a batch)."""
+    t_oracle = {t: k for k, t in enumerate(oracle[:, 0])}
+    common = [(k, t_oracle[t]) for k, t in enumerate(fast[:, 0]) if t in t_oracle]
+    assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
+    k_fast, k_oracle = np.array(common).T
+    np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
+
+
 def _kept_poses(node, calls: Counter | None) -> list:
     """The rows ``(t, p, cov)`` of every pose ``node`` makes, kept as it publishes them;
     with ``calls``, its estimator's batch calls counted in ``calls["process_batch"]``."""
@@ -1028,11 +1038,7 @@ def test_a_default_node_fuses_an_imu_batch_in_one_call_as_it_would_sample_by_sam
     assert c_fast == c_oracle and c_fast.readings_fused > 500
     # the same poses where both published one (publishing starts once converged, judged
     # after the batch in one call: a few poses earlier than sample by sample)
-    t_oracle = {t: k for k, t in enumerate(oracle[:, 0])}
-    common = [(k, t_oracle[t]) for k, t in enumerate(fast[:, 0]) if t in t_oracle]
-    assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
-    k_fast, k_oracle = np.array(common).T
-    np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
+    _assert_same_poses(fast, oracle)
 
 
 def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monkeypatch):
@@ -1071,11 +1077,7 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
     n_optical = len(sc.records) - n_imu
     assert 0.5 * n_optical < n_calls <= n_optical + 2 < 0.3 * n_imu  # a call per run
     assert c_fast == c_oracle and c_fast.readings_fused > 500
-    t_oracle = {t: k for k, t in enumerate(oracle[:, 0])}
-    common = [(k, t_oracle[t]) for k, t in enumerate(fast[:, 0]) if t in t_oracle]
-    assert len(common) == len(oracle) > 1000 and len(fast) - len(oracle) < 20
-    k_fast, k_oracle = np.array(common).T
-    np.testing.assert_array_equal(fast[k_fast], oracle[k_oracle])
+    _assert_same_poses(fast, oracle)
 
 
 def test_a_clipped_sample_in_an_imu_batch_is_refused_alone_and_the_rest_fused():
