@@ -67,12 +67,17 @@ QUEUE_MAX = 50_000  # payloads waiting for the loop; more are dropped and counte
 #: (a turn's length: ~10 ms of work at 1 kHz, then the next agent's turn)
 COALESCE_MAX = 100
 #: An agent whose oldest payload has waited this long in the node (wall time) cannot be
-#: kept up with: its oldest IMU payloads are dropped (counted, ``imu_shed``; the EKF bridges
-#: them as an IMU gap) until it is within SHED_TO_S of now, instead of falling seconds behind.
+#: kept up with: what its estimator spends on is dropped from the oldest on, counted, until
+#: it is within SHED_TO_S of now, instead of falling seconds behind. The EKF's cost is per
+#: IMU sample (a propagation and a pose each): its IMU payloads are shed (``imu_shed``; it
+#: bridges them as an IMU gap), never its detections (each is a fix; on a held IMU sample
+#: it fuses it). The fixed-lag smoother's cost is per detection (a state and a window
+#: update each, ~5 ms against ~0.15 ms per IMU sample): its detections are shed
+#: (``optical_shed``), never its IMU (a gap between states would leave them to bearings
+#: alone; the IMU's dead reckoning between the fixes either side stays within mm).
 #: Not before its estimator has run for SHED_AFTER_S (its start-up graph holds the loop, up
 #: to a second on a busy machine: that backlog is worked off, not shed, or the new filter
-#: would start on an IMU gap) and never its detections (each is a fix; on a held IMU
-#: sample the filter fuses it).
+#: would start on a gap).
 SHED_AFTER_S = 1.0
 #: ... and once it sheds, it drops every IMU payload that has waited more than this: one
 #: gap, then current (shedding only what passed SHED_AFTER_S kept a node at capacity 1 s
@@ -195,6 +200,8 @@ class Agent:
     #: its payloads waiting for the loop: (key, kind, payload, arrival)
     inbox: deque = field(default_factory=deque)
     imu_shed: int = 0  # IMU payloads dropped unread: the node could not keep up (SHED_AFTER_S)
+    optical_shed: int = 0  # detections dropped unread, likewise (the fixed-lag smoother's)
+    shed_mark: float = -math.inf  # arrivals before it were judged by the last shedding pass
     #: (its estimator, wall time) since when it runs: no shedding in the first SHED_AFTER_S
     running_since: tuple = (None, 0.0)
     #: records replays may re-fuse (REPLAYED_RECORDS_PER_S); late records beyond: skipped
@@ -314,7 +321,7 @@ class FusionNode:
         the agents take turns, one payload each (or a run of IMU payloads waiting in a row,
         up to COALESCE_MAX, as one batch: :meth:`_handle_imu_run`), so that an agent that
         costs more (a burst, a replay, a start-up) delays only itself; one that falls more
-        than SHED_AFTER_S behind sheds its oldest IMU payloads (:meth:`_shed`)."""
+        than SHED_AFTER_S behind sheds what its estimator spends on (:meth:`_shed`)."""
         self._sort_intake(timeout_s if not self._turns else 0.0)
         if not self._turns:  # nothing came: held records are released on time all the same
             before = time.monotonic() - HOLD_MAX_S
@@ -368,8 +375,9 @@ class FusionNode:
 
     def _shed(self, a: Agent) -> None:
         """Once its oldest payload has waited more than SHED_AFTER_S, drop the agent's IMU
-        payloads that have waited more than SHED_TO_S, oldest first, if its estimator has
-        run for SHED_AFTER_S (the module constants' docstrings)."""
+        payloads (the EKF's) or detections (the fixed-lag smoother's) that have waited more
+        than SHED_TO_S, oldest first, if its estimator has run for SHED_AFTER_S (the module
+        constants' docstrings)."""
         box, ekf = a.inbox, a.ekf
         if ekf is None or box[0][3] is None:
             return
@@ -379,22 +387,27 @@ class FusionNode:
             return
         if now - a.running_since[1] < SHED_AFTER_S:
             return  # the backlog its start-up graph held up is worked off first
-        if box[0][3] >= now - SHED_AFTER_S:
-            return
-        too_old = now - SHED_TO_S  # once shedding, back to near now: one gap, not a trickle
+        if box[0][3] >= now - SHED_AFTER_S or box[0][3] < a.shed_mark:
+            return  # (the head was kept by the last pass: the run it left is worked off)
+        too_old = a.shed_mark = now - SHED_TO_S  # back to near now: one gap, not a trickle
+        optical = a.smoother is not None  # what this agent's estimator spends on
         kept, shed = deque(), 0
         while box and box[0][3] is not None and box[0][3] < too_old:
             item = box.popleft()
-            if item[1] == "imu":
+            if (item[1] != "imu" if optical else item[1] == "imu") and item[1] != "anchors":
                 shed += 1
             else:
                 kept.append(item)
         box.extendleft(reversed(kept))
         if shed:
-            a.imu_shed += shed
+            what = "detection" if optical else "IMU"
+            if optical:
+                a.optical_shed += shed
+            else:
+                a.imu_shed += shed
             self.warn(logging.WARNING, f"shed/{a.name}",
-                      "agent %s: %d IMU payloads over %.1f s old dropped (the node is behind)",
-                      a.name, shed, SHED_AFTER_S)  # fmt: skip
+                      "agent %s: %d %s payloads over %.1f s old dropped (the node is behind)",
+                      a.name, shed, what, SHED_AFTER_S)  # fmt: skip
 
     def _handle(self, a: Agent, k: str, kind: str, payload: bytes, t_rx) -> None:
         """Decode one payload of agent ``a`` on key ``k`` and hand on what it carries."""
@@ -808,6 +821,7 @@ class FusionNode:
             "resets": c.resets,
             "late_refused": c.late_refused,
             "imu_shed": a.imu_shed,
+            "optical_shed": a.optical_shed,
             #: per anchor: [accepted, rejected] by the gate so far (lumenpose view)
             "anchor_gate": {
                 str(k[1]): [st.accepted, st.rejected] for k, st in a.ekf.status.items()
@@ -823,6 +837,8 @@ class FusionNode:
         if a.smoother is not None:
             doc["smoother_resets"] = a.smoother.resets
             doc["smoothed_states"] = len(a.smoother.online)
+            # detections that made no state: before its start, or none of its models'
+            doc["detections_without_state"] = a.smoother.report.left_out
         return doc
 
     def _latency_ms(self) -> dict:

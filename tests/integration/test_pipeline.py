@@ -492,12 +492,13 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     last = got["status/smoothed"][-1]
     n_windows = len(sc.optical_records())
     assert n_ekf > 4000  # a pose per IMU sample after 3 s
-    # none lost: a state, a refusal, or one of the start-up snapshot's (its first 0.2 s)
-    n_startup = sum(r.t_s < 0.2 + 0.05 for r in sc.optical_records())
-    assert last["smoothed_states"] + last["refused_records"] >= n_windows - n_startup
+    # none lost: a state, a refusal, shed, or before its start (each counted)
+    accounted = sum(last[k] for k in ("smoothed_states", "refused_records", "optical_shed",
+                                      "detections_without_state"))  # fmt: skip
+    assert accounted >= n_windows, last
     assert n_fl > 0.4 * (n_windows * 5 / 8)  # most of the windows after 3 s, even starved
     assert all(m.flags == 1 for m in got["pose/smoothed"])
-    assert r_fl < 5e-3 and r_ekf < 5e-3
+    assert r_fl < 5e-3 and r_ekf < 5e-3, (r_fl, r_ekf, last)
 
 
 def test_node_asks_for_a_missing_map_without_blocking_its_loop():
@@ -873,7 +874,7 @@ def test_a_held_detection_is_released_when_no_payload_comes(monkeypatch):
         assert not a.held and a.ekf.counters.ccd == n_ccd + 1
 
 
-def _node_with_agents(s, prefix: str, names, seed: int = 4):
+def _node_with_agents(s, prefix: str, names, seed: int = 4, estimator: str = "ekf"):
     """A node on ``s`` with one started CCD agent per name (1 s of a hover each)."""
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
@@ -882,7 +883,7 @@ def _node_with_agents(s, prefix: str, names, seed: int = 4):
 
     sc = simulate(preset("hover", "ccd", 2.0), seed=seed)
     doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
-    node = FusionNode(s, prefix)
+    node = FusionNode(s, prefix, estimator=estimator)
     head = [r for r in sc.records if r.t_s < 1.0]
     for name in names:
         node.q.put((f"{prefix}/{name}/anchors", doc, None))
@@ -965,6 +966,38 @@ def test_an_agent_the_node_cannot_keep_up_with_sheds_its_oldest_imu_payloads():
         while node.step(0.0):
             pass
         assert a.imu_shed == n_old_imu and a.received - received == len(backlog)
+
+
+def test_a_smoother_the_node_cannot_keep_up_with_sheds_its_oldest_detections():
+    """The fixed-lag smoother spends per detection (a state each): behind by more than
+    SHED_AFTER_S, its detections that waited more than SHED_TO_S are dropped and counted
+    (optical_shed), its IMU payloads all fused."""
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.transport.fusion_node import FIXED_LAG_REORDER_MS, SHED_AFTER_S
+
+    prefix = "h" + os.urandom(4).hex()
+    with open_session(listen=[OWN_PORT]) as s:
+        node, tail = _node_with_agents(s, prefix, ("a",), estimator="fixed_lag")
+        a = node.agents["a"]
+        now = time.monotonic()
+        a.running_since = (a.ekf, now - 2 * SHED_AFTER_S)
+        old, fresh = tail[:300], tail[300:800]
+        for r, t_rx in [(r, now - 2 * SHED_AFTER_S) for r in old] + [(r, now) for r in fresh]:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            node.q.put((f"{prefix}/a/{kind}", codec.encode(r), t_rx))
+        received = a.received
+        while node.step(0.0):
+            pass
+        n_old_optical = sum(type(r) is not ImuSample for r in old)
+        assert (a.optical_shed, a.imu_shed) == (n_old_optical, 0) and n_old_optical > 5
+        assert a.received - received == len(old) - n_old_optical + len(fresh)
+        # no state at a shed detection's time, one at each fresh one's (fused in order)
+        t_states = set(a.smoother._times.values())
+        assert not any(old[0].t_s <= t <= old[-1].t_s for t in t_states)
+        t_fresh = [r.t_s for r in fresh if type(r) is not ImuSample]
+        released = fresh[-1].t_s - FIXED_LAG_REORDER_MS / 1e3  # (its reorder window holds the rest)
+        assert len(t_fresh) > 30 and {t for t in t_fresh if t < released - 0.01} <= t_states
+        assert node.status(a, time.monotonic(), {})["optical_shed"] == n_old_optical
 
 
 def _assert_same_poses(fast: np.ndarray, oracle: np.ndarray) -> None:
