@@ -52,8 +52,8 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy import integrate
-from scipy.stats import chi2
+
+from . import chi2
 
 #: the Student-t's degrees of freedom: heavy enough tails that a 5 % outlier rate moves a
 #: scale by a few per cent, light enough that matched Gaussian data lose ~10 % efficiency
@@ -64,13 +64,16 @@ NU = 4.0
 TRIM = 20.0
 
 
-def _consistency(d: int, nu: float = NU) -> float:
+def consistency(d: int, nu: float = NU) -> float:
     """``c_d = E[w m] / d`` for ``m ~ chi2(d)``, ``w = (nu + d) / (nu + m)``."""
+    from scipy import integrate  # (~0.25 s of import: not in every process for _C_D)
+
     f = lambda m: (nu + d) * m / (nu + m) * chi2.pdf(m, d)  # noqa: E731
     return integrate.quad(f, 0.0, np.inf)[0] / d
 
 
-_C_D = np.array([1.0, _consistency(1), _consistency(2)])
+#: ``consistency(d)`` for d = 1, 2 at NU (index 0 unused), written out (tests check them)
+_C_D = np.array([1.0, 0.7863077071194533, 0.8320282986706644])
 
 # the ring's columns: dof, key, y (2), A (3: a00, a01, a11), B (3)
 _DOF, _KEY, _Y, _A, _B, _WIDTH = 0, 1, 2, 4, 7, 10

@@ -38,9 +38,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy import integrate, sparse
+from scipy import sparse
 from scipy.sparse.linalg import splu
-from scipy.stats import chi2
+
+from . import chi2
 
 #: the IMU's group label (the optical groups are the sensor kinds)
 IMU = "imu"
@@ -60,6 +61,8 @@ class Components:
 
 def cauchy_consistency(d: int, k: float) -> float:
     """``E[w m] / d`` for ``m ~ chi2(d)``, ``w = 1 / (1 + m / k^2)``."""
+    from scipy import integrate  # (~0.25 s of import: only where a graph judges its noise)
+
     f = lambda m: m / (1.0 + m / k**2) * chi2.pdf(m, d)  # noqa: E731
     return integrate.quad(f, 0.0, np.inf)[0] / d
 

@@ -119,13 +119,12 @@ from typing import Any
 import gtsam
 import numpy as np
 from scipy.linalg import block_diag
-from scipy.stats import chi2
 
 from lumenpose.sensors.errors import InputError, LumenposeError
 from lumenpose.sensors.frames import skew
 from lumenpose.sensors.records import ImuSample, batch_arrays
 
-from . import epochs, propagation, update
+from . import chi2, epochs, propagation, update
 from .adaptive import NoiseScale, NoiseSplit
 from .blocks import Anchors, Mountings, Stations, TimeOffset, blocks_for
 from .config import FusionConfig

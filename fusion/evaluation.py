@@ -15,8 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2
 
+from lumenpose.fusion import chi2
 from lumenpose.sensors.frames import so3_log
 from lumenpose.sensors.records import Record, time_order
 
@@ -114,7 +114,7 @@ def rpe(
 def nees_band(n_runs: int, dof: int = 6, probability: float = 0.95) -> tuple[float, float]:
     """Two-sided band of the NEES averaged over ``n_runs`` Monte-Carlo runs at one epoch."""
     a = (1 - probability) / 2
-    return (chi2.ppf(a, dof * n_runs) / n_runs, chi2.ppf(1 - a, dof * n_runs) / n_runs)
+    return float(chi2.ppf(a, dof * n_runs)) / n_runs, float(chi2.ppf(1 - a, dof * n_runs)) / n_runs
 
 
 def truth_trajectory(times, truth: TruthFn, P0: np.ndarray) -> EstimatedTrajectory:

@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from .errors import InputError
 from .frames import rot_x, rot_y, rot_z
@@ -140,6 +139,8 @@ class SplineTrajectory(Trajectory):
             raise InputError("waypoint times must be strictly increasing, >= 2 of them")
         if P.shape != (len(t), 3) or A.shape != (len(t), 3):
             raise InputError("positions and rpy must have shape (N, 3)")
+        from scipy.interpolate import CubicSpline  # (~0.35 s of import: only for waypoints)
+
         bc = ((1, np.zeros(3)), (1, np.zeros(3)))
         self._p = CubicSpline(t, P, bc_type=bc)
         self._a = CubicSpline(t, A, bc_type=bc)

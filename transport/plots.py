@@ -21,9 +21,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2
 
-from lumenpose.fusion.evaluation import pose_errors
+from lumenpose.fusion.evaluation import nees_band, pose_errors
 from lumenpose.fusion.results import EstimatedTrajectory
 
 MAX_POINTS = 4000  # a live track at 1 kHz is drawn at most this many points
@@ -35,11 +34,6 @@ def _thin(traj: EstimatedTrajectory) -> EstimatedTrajectory:
     for k in range(0, len(traj), step):
         out.append(traj.t_s[k], traj.R[k], traj.p_m[k], traj.v_m_s[k], traj.bias[k], traj.cov[k])
     return out
-
-
-def nees_band(dof: int = 6, p: float = 0.95) -> tuple[float, float]:
-    """The two-sided ``p`` band of one sample's NEES (chi-square, ``dof``)."""
-    return float(chi2.ppf((1 - p) / 2, dof)), float(chi2.ppf((1 + p) / 2, dof))
 
 
 def plot_agent(
@@ -144,7 +138,7 @@ def _against_truth(ax, batch: EstimatedTrajectory, truth, span, live: dict) -> d
         ax[3].fill_between(tv, -3e3 * sv[:, i], 3e3 * sv[:, i], color=f"C{i}", alpha=0.12)
     ax[3].set(xlabel="t (s)", ylabel="mm/s (world)", title="batch velocity error, +-3 sigma")
 
-    lo, hi = nees_band()
+    lo, hi = nees_band(1)  # one sample's, 6 dof
     nees = np.array([ei @ np.linalg.solve(ci, ei) if np.all(np.isfinite(ci)) else np.nan
                      for ei, ci in zip(e, c, strict=True)])  # fmt: skip
     ok = np.isfinite(nees)

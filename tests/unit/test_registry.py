@@ -45,6 +45,31 @@ def test_sensors_import_neither_fusion_nor_transport_and_fusion_not_transport():
     assert after_fusion and not any(m.startswith("lumenpose.transport") for m in after_fusion)
 
 
+def test_a_node_and_the_cli_do_not_import_scipy_stats():
+    """~0.9 s of import in every process for what fusion.chi2 gives from scipy.special."""
+    code = ("import sys, lumenpose.transport.fusion_node, lumenpose.transport.cli, "
+            "lumenpose.transport.plots; print('scipy.stats' in sys.modules)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout  # fmt: skip
+    assert out.strip() == "False"
+
+
+def test_chi2_is_scipy_stats_chi2():
+    from scipy import stats
+
+    from lumenpose.fusion import chi2
+
+    q, m = np.array([1e-6, 0.025, 0.5, 0.975, 0.999999]), np.array([1e-3, 0.5, 2.0, 9.0, 60.0])
+    for dof in (1, 2, 3, 6, 15, 600):
+        assert np.allclose(chi2.ppf(q, dof), stats.chi2.ppf(q, dof), rtol=1e-12, atol=0)
+        assert np.allclose(chi2.pdf(m, dof), stats.chi2.pdf(m, dof), rtol=1e-10, atol=1e-300)
+    # the noise adaptation's consistency constants, written out, are the integrals'
+    from lumenpose.fusion import adaptive
+
+    assert adaptive._C_D[1:] == pytest.approx([adaptive.consistency(1), adaptive.consistency(2)],
+                                              rel=1e-14)  # fmt: skip
+
+
 def test_every_kind_has_one_name_type_and_wire_id_and_an_estimator_model():
     kinds = registry.kinds()
     assert [k.name for k in kinds][:4] == ["ccd", "psd", "lighthouse", "uwb"]
