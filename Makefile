@@ -16,7 +16,8 @@ $(STAMP): pyproject.toml
 
 # unit tests: in-process (sensors, estimators, codec); integration: zenoh sessions, processes,
 # MCAP files, the examples and benchmarks run small. The tests marked long (processes for
-# tens of seconds each) run in test-long, which CI runs after these.
+# tens of seconds each, or over ~4 s of CPU: make test stays within 4 minutes on a busy
+# 2-core machine) run in test-long, which CI runs after these.
 test: test-unit test-integration
 
 # unit tests are independent in-process computations: one worker per core of the 2-core

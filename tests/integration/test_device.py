@@ -187,6 +187,7 @@ def _reference(fe, frames) -> dict:
     return out
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_publish_device_over_a_pseudo_terminal(net, psd_walk):
     sc, frames = psd_walk
     master, slave = pty.openpty()
@@ -261,6 +262,7 @@ def test_publish_device_over_loopback_udp_with_a_corrupted_datagram(net, ccd_wal
     assert json.loads(json.dumps(final))["spots"]["ok"] > 0
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_device_frames_file_is_published_to_its_end(net, tmp_path, capsys, monkeypatch):
     from lumenpose.transport.cli import main
 
@@ -312,6 +314,7 @@ def test_config_toml_sets_a_commands_flags_and_bad_sources_fail_clearly(tmp_path
     assert "--nice: 0 or more" in capsys.readouterr().err
 
 
+@pytest.mark.long  # ~7 s of CPU: make test-long (make test stays in 4 min)
 def test_publish_device_reads_a_crazyflie_log_as_if_live(net, tmp_path):
     """``--source usdlog:PATH``: a Crazyflie log (a simulated flight written as one) is
     published to its end, every IMU sample and sweep on its key, with a map whose stations

@@ -60,6 +60,7 @@ def test_fusion_demo_prints_the_table_and_writes_tum(script, tmp_path, capsys):
     assert len(list(tmp_path.glob("*.tum"))) == 4
 
 
+@pytest.mark.long  # ~7 s of CPU: make test-long (make test stays in 4 min)
 def test_fusion_accuracy_benchmark_small(script):
     mod = script("benchmarks/fusion_accuracy.py")
     res = mod.run_scenario("walk", "psd", 6.0, estimators=("snapshot", "ekf", "batch"))
@@ -95,6 +96,7 @@ def test_fusion_speed_benchmark_small_builtin_factor_is_exact(script):
     assert mod.update_costs(500)["rows"] == 2
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_raw_signal_benchmarks_small(script):
     cc = script("benchmarks/ccd_centroid.py")
     res = cc.run(n_lines=150, spots=(7_000, 100_000), widths=(2.0,))

@@ -5,6 +5,7 @@ import os
 import time
 
 import numpy as np
+import pytest
 from nodes import record_feed, run_node
 
 from lumenpose.fusion.config import FusionConfig
@@ -133,6 +134,7 @@ def test_anchor_maps_are_pinned_and_agents_bounded():
         assert node.agents == {} and node.counts["agents_expired"] == 3
 
 
+@pytest.mark.long  # ~10 s of CPU: make test-long (make test stays in 4 min)
 def test_a_rebooted_publisher_gives_converged_poses_within_a_second(monkeypatch):
     """A device reboots: its clock starts again at 0. With a new session in its map the node
     restarts the agent at once; without one, the clock takes the new time base after
@@ -214,6 +216,7 @@ def test_late_records_beyond_the_replay_budget_are_skipped_and_counted():
     assert node.status(a, 0.0, node._latency_ms())["replays_skipped"] == len(held) - done
 
 
+@pytest.mark.long  # ~5 s of CPU: make test-long (make test stays in 4 min)
 def test_a_confident_start_on_a_wrong_pose_publishes_nothing_until_it_is_right():
     """A start 0.3 m off under a 1 mm sigma (as a start-up on the wrong hypothesis can be):
     its readings are rejected, so none of its poses is published; the filter restarts on its

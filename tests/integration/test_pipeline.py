@@ -55,6 +55,7 @@ def _into(got: list):
     return on_sample
 
 
+@pytest.mark.long  # ~45 s of CPU: make test-long (make test stays in 4 min)
 def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_path):
     log = tmp_path / "run.mcap"
     rec = net.spawn("record", str(log), *net.flags(listen=True), "--max-s", "40")
@@ -580,6 +581,7 @@ def test_node_answers_an_imu_batch_with_one_pose_batch_equal_to_the_single_poses
     assert max(d) < 1e-12
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_fixed_lag_node_window_absorbs_a_burst_the_ekf_window_does_not():
     """Records of one key 150 ms of record time behind the other's (a starved process
     reads its keys in bursts): with the EKF's 50 ms window the smoother refuses the late

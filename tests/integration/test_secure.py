@@ -61,6 +61,7 @@ def _acl(prefix: str) -> dict:
     }
 
 
+@pytest.mark.long  # ~14 s of CPU: make test-long (make test stays in 4 min)
 def test_tls_mtls_and_acl_let_only_the_sensor_feed_and_only_the_node_pose(net, tmp_path):
     make_pki(tmp_path, ["node", "sensor", "intruder", "viewer"])
     hub = f"tls/127.0.0.1:{free_port()}"

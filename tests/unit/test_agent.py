@@ -35,6 +35,7 @@ def _tagged(clock_offset_s: float = 0.0, **kw):
     return simulate(cfg, seed=4)
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_each_model_takes_its_own_sensors_mounting():
     sc = _tagged()
     cfg = FusionConfig.from_scenario(sc)

@@ -60,6 +60,7 @@ def test_the_components_find_both_scales_from_a_start_far_from_either(both_wrong
         assert got.redundancy["ccd"] > 500 and got.redundancy[IMU] > 200
 
 
+@pytest.mark.long  # ~5 s of CPU: make test-long (make test stays in 4 min)
 def test_hutchinsons_redundancy_is_the_hat_matrix_trace():
     """The probes' redundancy of each group against the exact one, ``n_g -
     tr(A_g Lambda^-1 A_g^T)`` from the dense inverse, on a 1.5 s flight; and the groups'
@@ -78,6 +79,7 @@ def test_hutchinsons_redundancy_is_the_hat_matrix_trace():
     assert hat.sum() == pytest.approx(A.shape[1], rel=1e-6)
 
 
+@pytest.mark.long  # ~8 s of CPU: make test-long (make test stays in 4 min)
 def test_the_batch_takes_its_own_noise_not_the_ekfs(both_wrong):
     """The batch solves again with the scales its residuals give: its covariance is honest
     (pose NEES near its 6 dof) and its track at least as good as with the EKF's scales."""
@@ -91,6 +93,7 @@ def test_the_batch_takes_its_own_noise_not_the_ekfs(both_wrong):
     assert acc.nees_mean < 9.0 and acc.pos_rmse_m <= 1.05 * ref.pos_rmse_m, (acc, ref)
 
 
+@pytest.mark.long  # ~6 s of CPU: make test-long (make test stays in 4 min)
 def test_the_fixed_lag_window_judges_its_own_noise(both_wrong):
     """Every second the window's residuals set the scales of the factors that follow (and
     of its EKF alongside): both found (as by the batch, from 1 s of data at a time), the

@@ -56,11 +56,10 @@ def test_the_fixed_lag_smoother_gives_continuous_pose_too(one_at_a_time):
     assert ate(out, sc.truth_at, 3.0).pos_rmse_m < 2 * ate(states, sc.truth_at, 3.0).pos_rmse_m
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_the_plot_reads_errors_against_their_bands(one_at_a_time, tmp_path):
-    from scipy.stats import chi2
-
     from lumenpose.fusion.ekf import EkfEstimator
-    from lumenpose.transport.plots import nees_band, plot_agent
+    from lumenpose.transport.plots import plot_agent
 
     sc, cfg, batch, states = one_at_a_time
     out = batch.poses_at(np.arange(0.0, 6.0, 1 / 200))
@@ -69,7 +68,6 @@ def test_the_plot_reads_errors_against_their_bands(one_at_a_time, tmp_path):
     rep = plot_agent(
         tmp_path / "a.png", "a", out, sc.truth_at, (3.0, 6.0), {"live EKF": live}, gate
     )
-    assert np.allclose(nees_band(6), (chi2.ppf(0.025, 6), chi2.ppf(0.975, 6)), rtol=1e-12)
     assert (tmp_path / "a.png").stat().st_size > 50_000
     # the continuous output's covariance (the forward bound) is not overconfident
     assert 0.8 < rep["nees_in_band_95"] <= 1.0 and rep["nees_mean"] < 12

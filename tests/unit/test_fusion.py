@@ -290,6 +290,7 @@ def test_one_bad_unit_in_a_detection_is_rejected_alone(flight_ccd):
     assert st.last_test_ratio < 1.0 and st.rejected >= 1
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_half_second_imu_gap_is_bridged_and_the_error_recovers():
     # walking pace: the zero-order hold across the gap plus gap noise keeps the filter
     sc = simulate(preset("walk", "ccd", 6.0), seed=8)
@@ -391,6 +392,7 @@ def test_fixed_lag_window_in_steps_keeps_every_state_smoothed_over_the_full_lag(
     assert np.median(d) < 5e-6 and np.median(d) < 0.05 * np.median(d_ekf)
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_fixed_lag_starts_its_graph_at_the_first_imu_sample(hover_ccd):
     """Detections before any IMU sample: the EKF starts from them, the graph waits (a state
     then would hang on a zero-length IMU factor: GTSAM's indeterminate system)."""
@@ -414,6 +416,7 @@ def test_fixed_lag_refuses_records_behind_its_reorder_window(hover_ccd):
     assert fl.late_refused == 1
 
 
+@pytest.mark.long  # ~5 s of CPU: make test-long (make test stays in 4 min)
 def test_baselines_snapshot_is_far_worse_than_fusion_when_moving(flight_ccd):
     sc, cfg, tr = flight_ccd
     snap = sequential_snapshot(cfg, sc.records)
@@ -450,6 +453,7 @@ def test_initial_state_can_be_given_explicitly(hover_ccd):
     assert ate(tr, sc.truth_at, 1.0).pos_rmse_m < 0.3e-3
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_a_state_reported_after_an_imu_gap_is_as_uncertain_as_the_gap_made_it():
     """1.5 s with no record at all in a 2 m/s, 200 deg/s flight (a publisher that crashed
     and came back): the held sample takes the state metres off. The states reported at the

@@ -73,6 +73,7 @@ def flight_200hz():
     return simulate(preset("flight", "ccd", 6.5, imu_rate_hz=200.0), seed=1)
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_200hz_imu_with_detections_between_samples_tracks_a_fast_flight(flight_200hz):
     """Two detections per 5 ms IMU interval on a 200 deg/s flight. Holding the previous
     sample up to an epoch instead (the interval the next sample averages) cost 520 mm and
@@ -87,6 +88,7 @@ def test_200hz_imu_with_detections_between_samples_tracks_a_fast_flight(flight_2
     assert batch.pos_rmse_m < 0.5 * acc.pos_rmse_m
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_getting_the_sample_semantics_wrong_at_100hz_costs_the_track():
     """Instantaneous samples (a real IMU, ROS ``sensor_msgs/Imu``) at 100 Hz: read as what
     they are, the flight is tracked to a fraction of a millimetre; read as interval averages

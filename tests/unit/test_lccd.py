@@ -94,6 +94,7 @@ def test_reading_jacobian_matches_numerical_derivative():
         assert np.allclose(J, Jn, rtol=1e-6, atol=1e-10)
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_triangulation_covariance_matches_monte_carlo():
     rng = np.random.default_rng(5)
     p = np.array([0.1, -0.05, 2.0])

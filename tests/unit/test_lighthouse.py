@@ -353,6 +353,7 @@ def _synthetic_flight(scale=1.011, lag_s=0.02):
     return fl, t_est, circle(t_est) @ R.T + [0.5, -1.0, 0.1]
 
 
+@pytest.mark.long  # ~5 s of CPU: make test-long (make test stays in 4 min)
 def test_the_score_finds_the_clock_and_the_frame_and_applies_the_datasets_subset():
     from lumenpose.fusion.mocap import score
 
@@ -547,6 +548,7 @@ def test_the_evaluation_of_a_simulated_log_finds_its_known_answer(tmp_path):
         assert (tmp_path / "out" / png).stat().st_size > 10_000
 
 
+@pytest.mark.long  # ~8 s of CPU: make test-long (make test stays in 4 min)
 def test_smooth_takes_a_usd_log_and_says_where_a_damaged_one_ends(tmp_path, capsys):
     """``lumenpose smooth LOG`` on a Crazyflie log (a simulated flight written as one): the
     batch's TUM file on the log's clock is on the truth; cut short, the log still smooths,
@@ -677,6 +679,7 @@ def test_the_batch_refines_a_sweeps_tilt_and_phase():
     assert all(0.0 < s < 10.0 for s in corr["dtilt_sigma_mrad"] + corr["dphase_sigma_mrad"])
 
 
+@pytest.mark.long  # ~6 s of CPU: make test-long (make test stays in 4 min)
 def test_the_lever_arm_to_the_markers_is_fitted_with_its_sigma(tmp_path):
     """Mocap markers 10, -20, 30 mm off the deck (body frame): the EKF's lever-arm fit
     finds them within 2 mm (and within 3 of its sigmas), each sigma under 2 mm, and its
@@ -730,6 +733,7 @@ def test_log_records_group_a_burst_by_station_and_drop_stale_repeats():
     assert all(set(r.sensors) == {0, 1} for r in sweeps)
 
 
+@pytest.mark.long  # ~6 s of CPU: make test-long (make test stays in 4 min)
 def test_the_calibrated_batch_reports_each_sweeps_correction_with_its_sigma(tmp_path):
     """``batch_calibrated`` on a simulated log whose stations and sweeps are as configured:
     each station's and each sweep's phase and tilt correction is reported with its sigma,

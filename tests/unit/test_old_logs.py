@@ -24,6 +24,7 @@ def test_every_wire_version_up_to_this_one_has_its_fixture_log():
     assert have == set(range(1, codec.VERSION + 1))
 
 
+@pytest.mark.long  # ~10 s of CPU: make test-long (make test stays in 4 min)
 @pytest.mark.parametrize("log", LOGS, ids=lambda p: p.stem)
 def test_an_old_log_decodes_to_the_same_bytes_smooths_and_exports(log, tmp_path):
     contents = read_log(log)

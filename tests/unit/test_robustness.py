@@ -136,6 +136,7 @@ def test_a_stated_sigma_30x_too_small_costs_accuracy_not_divergence(grid_flight_
         assert bad.pos_rmse_m > 10 * acc.pos_rmse_m
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_a_stated_imu_scale_error_keeps_the_filter_consistent():
     """A datasheet's 0.3 % gyro/accelerometer scale error on a 200 deg/s flight: stated
     (``gyro_scale_sigma``), the EKF is sub-millimetre and consistent; unstated, the
@@ -174,6 +175,7 @@ def flight_clock_5ms():
     return simulate(cfg, seed=1)
 
 
+@pytest.mark.long  # ~5 s of CPU: make test-long (make test stays in 4 min)
 def test_the_time_offset_state_finds_a_5_ms_offset(flight_clock_5ms):
     """Readings stamped 5 ms after they were taken on a 2 m/s, 200 deg/s flight: the
     time-offset state finds td = -5 ms to 0.1 ms and the track is as good as without the

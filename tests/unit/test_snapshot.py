@@ -160,6 +160,7 @@ def test_ccd_residual_jacobian_matches_numerical():
     assert np.allclose(J, Jn, rtol=1e-5, atol=1e-3)
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_ml_pose_is_exact_and_efficient():
     R, t = ccd_pose_set(1)
     X, U = view(R, t)

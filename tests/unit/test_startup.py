@@ -85,6 +85,7 @@ def test_three_anchors_in_view_at_30_detections_per_s_start_the_filter():
     assert 2.0 < acc.nees_mean < 12.0
 
 
+@pytest.mark.long  # ~4 s of CPU: make test-long (make test stays in 4 min)
 def test_a_restart_waits_for_a_window_that_determines_the_state():
     """A restart in the 2 m/s, 200 deg/s flight where 30 ms hold three detections of one
     or two units each: the start-up graph refuses the first tries (doubling the window
@@ -165,6 +166,7 @@ def test_without_imu_the_start_is_the_snapshot_at_rest():
     assert np.linalg.norm(init.nav.pose().translation() - s.p_m) < cfg.init_motion_sigma_m
 
 
+@pytest.mark.long  # ~3 s of CPU: make test-long (make test stays in 4 min)
 def test_a_first_start_in_flight_is_seen_by_the_imu_and_takes_the_restart_parameters():
     """A node that joins an agent in flight (2 m/s, 200 deg/s): its IMU shows the motion,
     so the start-up takes the restart's short window and wide priors and starts within
