@@ -8,6 +8,7 @@ that set them are read in :mod:`lumenpose.transport.anchors` (``docs/configurati
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -231,3 +232,30 @@ TUNING = tuple(
     if f.name not in ("layout", "imu", "sensors", "imu_semantics", "imu_lag_gyro_s",
                       "imu_lag_accel_s")
 )  # fmt: skip
+
+#: each tuning field's type (``typing.get_type_hints``: the annotations are strings)
+_TUNING_TYPES = {k: v for k, v in typing.get_type_hints(FusionConfig).items() if k in TUNING}
+
+
+def check_tuning(table) -> dict:
+    """A table of tuning fields (a ``[tuning]`` table, a map's ``tuning``), each value of
+    its field's type (a number for a float field, an integer for an int one, true/false
+    for a bool one, a string for a name), floats as floats; ``InputError`` naming the
+    field (``tuning.<field>``) otherwise."""
+    if not isinstance(table, dict):
+        raise InputError("tuning must be a table of tuning fields")
+    out = {}
+    for k, v in table.items():
+        if k not in _TUNING_TYPES:
+            raise InputError(f"tuning.{k}: not a tuning field")
+        want = _TUNING_TYPES[k]
+        ok = {
+            bool: isinstance(v, bool),
+            int: isinstance(v, int) and not isinstance(v, bool),
+            str: isinstance(v, str),
+        }.get(want, isinstance(v, int | float) and not isinstance(v, bool))
+        if not ok:
+            name = {bool: "true or false", int: "an integer", str: "a string"}.get(want, "a number")
+            raise InputError(f"tuning.{k} = {v!r}: must be {name}")
+        out[k] = float(v) if want not in (bool, int, str) else v
+    return out

@@ -18,6 +18,10 @@
          "mounting_sigma_rad": rad, "mounting_sigma_m": m},  optional: 0 (stated); above
                                      zero, the EKF estimates body_T_sensor from that prior
         ...],
+     "tuning": {field: value, ...},  a map's, optional: the estimators' tuning its source
+                                     states (lumenpose.fusion.config.TUNING fields; a
+                                     Crazyflie log's IMU gaps, its lost and iterate
+                                     sigmas); a node's own [tuning] and flags override it
      "session": "..."}               a map's: new on every start of its publisher
 
 ``rpy_deg``: roll, pitch, yaw about the fixed x, y, z axes (URDF's ``rpy``), degrees.
@@ -42,7 +46,7 @@ from dataclasses import asdict, fields
 
 import numpy as np
 
-from lumenpose.fusion.config import FusionConfig
+from lumenpose.fusion.config import FusionConfig, check_tuning
 from lumenpose.sensors import registry
 from lumenpose.sensors._check import doc_vector
 from lumenpose.sensors.agent import Mounting, SensorSetup
@@ -65,7 +69,8 @@ IMU_NAMES = ("bmi088", "adis16470")  # the datasheet specs ImuSpec names
 _SETUP_SCALARS = ("time_offset_s", "estimate_time_offset", "noise_scale", "mounting_sigma_rad",
                   "mounting_sigma_m")  # fmt: skip
 _SENSOR_FIELDS = ("kind", "spec", "body_T_sensor", *_SETUP_SCALARS)
-_TOP_FIELDS = ("version", "imu", "imu_semantics", "imu_lag_s", "anchors", "sensors", "session")
+_TOP_FIELDS = ("version", "imu", "imu_semantics", "imu_lag_s", "anchors", "sensors", "tuning",
+               "session")  # fmt: skip
 
 
 # -- writing -----------------------------------------------------------------------------
@@ -85,10 +90,16 @@ def agent_doc(config: FusionConfig) -> dict:
 
 
 def map_doc(config: FusionConfig, session: str | None = None) -> dict:
-    """The anchor map a publisher serves: :func:`agent_doc` and its ``session``, an id new
-    on every start of the publisher (and every reboot of its device), so that a node knows
+    """The anchor map a publisher serves: :func:`agent_doc`, the tuning of ``config`` that
+    is not the default (what the source knows of its own stream and geometry: a node
+    runs on it unless its own tuning says otherwise) and its ``session``, an id new on
+    every start of the publisher (and every reboot of its device), so that a node knows
     when the agent's clock started again (:func:`new_session`)."""
     doc = agent_doc(config)
+    default = FusionConfig(layout=config.layout, imu=config.imu).tuning()
+    stated = {k: v for k, v in config.tuning().items() if v != default[k]}
+    if stated:
+        doc["tuning"] = stated
     if session is not None:
         doc["session"] = session
     return doc
@@ -137,8 +148,9 @@ def config_from_doc(
         if not isinstance(entries, list) or not entries:
             raise _Field("sensors", "must be a non-empty list of sensors")
         setups = tuple(_at(f"sensors[{i}]", setup_from_doc, e) for i, e in enumerate(entries))
+        stated = check_tuning(doc.get("tuning", {}))  # (InputError: "tuning.<field> ...")
         return FusionConfig(layout=layout, imu=imu, sensors=setups, imu_semantics=semantics,
-                            **lag, **(tuning or {}))  # fmt: skip
+                            **lag, **{**stated, **(tuning or {})})  # fmt: skip
     except _Field as exc:
         raise DecodeError(f"anchors: malformed map ({exc})") from None
     except KeyError as exc:

@@ -393,10 +393,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--estimators", nargs="+", default=["ekf", "fixed_lag", "batch", "onboard"],
         choices=("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations",
-                 "batch_calibrated", "onboard"),
+                 "batch_calibrated", "onboard", "live", "live_smoothed"),
         help="ekf, fixed_lag, batch, onboard (default); ekf_stations, batch_stations: the "
         "EKF, the batch refining the stations; batch_calibrated: the batch refining the "
-        "stations and each sweep's phase and tilt",
+        "stations and each sweep's phase and tilt; live: what `lumenpose fuse` publishes "
+        "on pose (the node itself, default settings), live_smoothed: on pose/smoothed "
+        "(--estimator fixed_lag)",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report")
     p.add_argument("--no-plot", action="store_true")

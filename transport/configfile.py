@@ -28,14 +28,13 @@ does not have is an error) and its ``sensors`` the fields of the base's sensor o
 from __future__ import annotations
 
 import difflib
-import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 import tomllib
 
-from lumenpose.fusion.config import TUNING, FusionConfig
-from lumenpose.sensors.errors import LumenposeError
+from lumenpose.fusion.config import TUNING, FusionConfig, check_tuning
+from lumenpose.sensors.errors import InputError, LumenposeError
 
 from .anchors import agent_doc, config_from_doc, upgrade
 
@@ -77,31 +76,18 @@ def nearest(word: str, names) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-#: each tuning field's type (``typing.get_type_hints``: the annotations are strings)
-_TUNING_TYPES = {k: v for k, v in typing.get_type_hints(FusionConfig).items() if k in TUNING}
-
-
 def tuning_from(table, path: str) -> dict:
-    """``[tuning]``: each key a tuning field, each value of its type (a number for a float
-    field, an integer for an int one, true/false for a bool one); :class:`ConfigError`
-    naming ``path`` and the key otherwise."""
+    """``[tuning]``: :func:`~lumenpose.fusion.config.check_tuning`'s, its
+    :class:`ConfigError` naming ``path`` and the key (and the nearest field's name)."""
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: [tuning] must be a table")
-    out = {}
-    for k, v in table.items():
-        if k not in _TUNING_TYPES:
+    for k in table:
+        if k not in TUNING:
             raise ConfigError(f"{path}: tuning.{k}: not a tuning field{nearest(k, TUNING)}")
-        want = _TUNING_TYPES[k]
-        ok = {
-            bool: isinstance(v, bool),
-            int: isinstance(v, int) and not isinstance(v, bool),
-            str: isinstance(v, str),
-        }.get(want, isinstance(v, int | float) and not isinstance(v, bool))
-        if not ok:
-            name = {bool: "true or false", int: "an integer", str: "a string"}.get(want, "a number")
-            raise ConfigError(f"{path}: tuning.{k} = {v!r}: must be {name}")
-        out[k] = float(v) if want not in (bool, int, str) else v
-    return out
+    try:
+        return check_tuning(table)
+    except InputError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def _merge_list(base: list, over: list, key: str, where: str) -> list:

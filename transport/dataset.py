@@ -15,7 +15,11 @@ from lumenpose.sensors.bitcraze import Flight, load_flight, measured_imu_spec
 from lumenpose.sensors.errors import InputError
 
 ESTIMATORS = ("ekf", "ekf_stations", "fixed_lag", "batch", "batch_stations", "batch_calibrated",
-              "onboard")  # fmt: skip
+              "onboard", "live", "live_smoothed")  # fmt: skip
+#: ``live``: what ``lumenpose fuse`` publishes on ``pose`` with default settings (the node
+#: itself, :func:`~.fusion_node.published_poses`: its EKF, withheld until converged);
+#: ``live_smoothed``: a ``fuse --estimator fixed_lag`` node's ``pose/smoothed``
+LIVE = {"live": "ekf", "live_smoothed": "fixed_lag"}
 #: ``batch_stations``: the batch with each station's pose refined about system-config.yaml
 #: with these prior sigmas (loose: the corrections found on log00 are up to 50 mm, 17 mrad,
 #: and priors four times looser give the same score)
@@ -49,6 +53,18 @@ def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
     if name == "onboard":
         t, p = onboard_estimate(fl)
         return EstimatorRun(t, p, None)
+    if name in LIVE:
+        from lumenpose.sensors.frames import quat_wxyz_to_matrix
+
+        from .anchors import map_doc
+        from .fusion_node import published_poses
+
+        poses = published_poses(fl.records, map_doc(flight_config(fl) if config is None
+                                                    else config), LIVE[name])  # fmt: skip
+        t = np.array([m.t_s for m in poses]) / fl.scale
+        R = np.array([quat_wxyz_to_matrix(m.q_wxyz) for m in poses]).reshape(-1, 3, 3)
+        p = np.array([m.p_m for m in poses]).reshape(-1, 3)
+        return EstimatorRun(t, p, R, {"poses": len(poses)})
     from lumenpose.fusion.ekf import EkfEstimator
     from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 

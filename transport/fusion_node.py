@@ -897,6 +897,42 @@ class FusionNode:
         self._node_pub.put(codec.encode_json(codec.STATUS, self.node_status()))
 
 
+def published_poses(records, doc: dict, estimator: str = "ekf", **node_kwargs) -> list:
+    """The poses a ``lumenpose fuse --estimator ESTIMATOR`` node publishes for one agent of
+    map ``doc`` (:func:`~.anchors.map_doc`) whose records (in time order) each arrive
+    after the node has handled the one before (a node keeping up, as a live one does): the
+    node itself (``node_kwargs``: :class:`FusionNode`'s, default settings without), on a
+    session of its own on loopback, its :class:`~.codec.PoseMsg` read back off the wire
+    (``pose``, or ``pose/smoothed`` for the fixed-lag smoother)."""
+    from .publisher import key_of
+    from .session import OWN_PORT, open_session
+
+    prefix = "published" + os.urandom(4).hex()
+    kind = "pose" if estimator == "ekf" else "pose/smoothed"
+    got: list[bytes] = []
+    done = threading.Event()
+
+    def on_pose(sample) -> None:  # every key under pose/: this kind's poses, then the end
+        if str(sample.key_expr).endswith("/end"):
+            done.set()
+        elif str(sample.key_expr) == key(prefix, "a", kind):
+            got.append(sample.payload.to_bytes())
+
+    with open_session(listen=[OWN_PORT]) as s:
+        s.declare_subscriber(f"{prefix}/a/pose/**", on_pose)
+        node = FusionNode(s, prefix, estimator=estimator, **node_kwargs)
+        node.q.put((key(prefix, "a", "anchors"), codec.encode_json(codec.ANCHORS, doc), None))
+        for r in records:
+            node.q.put((key(prefix, "a", key_of(r)), codec.encode(r), None))
+            while node.step(0.0):
+                pass
+        node.flush()
+        s.put(f"{prefix}/a/pose/end", b"")
+        if not done.wait(30.0):
+            raise RuntimeError("the node's poses did not come back within 30 s")
+    return [p for m in got for p in codec.poses_of(codec.decode(m))]
+
+
 def warm_up_estimators() -> float:
     """Run the EKF briefly on a simulated CCD, PSD and Lighthouse hover (the last with
     instantaneous IMU samples), fed as the node feeds it, so that its compiled kernels are

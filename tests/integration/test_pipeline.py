@@ -502,6 +502,47 @@ def test_fixed_lag_smoother_runs_as_its_own_process_beside_the_ekf_node(net):
     assert r_fl < 5e-3 and r_ekf < 5e-3, (r_fl, r_ekf, last)
 
 
+@pytest.mark.long  # ~20 s of CPU: make test-long (make test stays in 4 min)
+def test_the_datasets_live_track_is_what_the_node_publishes(tmp_path):
+    """``dataset bitcraze --estimators live``: the poses a default node publishes for the
+    flight (read back off the wire), in live.tum and scored like every track: from its
+    first converged pose on, a pose per IMU sample, each the prediction at that sample of
+    the offline EKF on the configuration the node makes of the flight's map (the map
+    carries the agent, not flight_config's tuning); live_smoothed is the fixed-lag node's,
+    a pose per state."""
+    from lumenpose.fusion.crazyflie import flight_config
+    from lumenpose.fusion.results import read_tum
+    from lumenpose.sensors.bitcraze import FIRMWARE_IMU, load_flight, write_simulated_flight
+    from lumenpose.sensors.imu import INSTANTANEOUS
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.configfile import Settings
+    from lumenpose.transport.dataset import evaluate
+
+    cfg = preset("walk", "lighthouse", 6.0, imu_rate_hz=100.0, imu_semantics=INSTANTANEOUS,
+                 imu_errors=FIRMWARE_IMU)  # fmt: skip
+    write_simulated_flight(simulate(cfg, 3), tmp_path / "d", scale=1.0)
+    rep = evaluate(tmp_path / "d", 0, tmp_path / "out", ("ekf", "live", "live_smoothed"),
+                   plot=False)  # fmt: skip
+    fl = load_flight(tmp_path / "d", 0)
+    ekf = EkfEstimator(Settings().config(map_doc(flight_config(fl))), record_imu_rate=True)
+    ekf.run(fl.records)
+    off = {round(t, 6): n.pose().translation() for t, n in ekf.imu_rate}
+    t, p, _ = read_tum(tmp_path / "out" / "live.tum")
+    live = dict(zip(np.round(t * fl.scale, 6), p, strict=True))
+    n_imu = sum(type(r) is ImuSample and r.t_s >= min(live) for r in fl.records)
+    assert len(live) == rep["estimators"]["live"]["poses"] > 0.95 * n_imu and min(live) < 2.0
+    common = sorted(set(off) & set(live))
+    assert len(common) > 0.95 * len(live)
+    d = np.array([np.linalg.norm(off[k] - live[k]) for k in common])
+    assert np.mean(d < 2e-9) > 0.95  # (live.tum: 9 decimals)
+    scores = {k: rep["estimators"][k]["all"]["mean_mm"] for k in ("ekf", "live", "live_smoothed")}
+    assert scores["live"] < 1.5 * scores["ekf"] and scores["live_smoothed"] < 2.0, scores
+    n_states = rep["estimators"]["live_smoothed"]["poses"]
+    assert n_states > 0.9 * sum(type(r) is not ImuSample for r in fl.records if r.t_s > 1.0)
+
+
 def test_node_asks_for_a_missing_map_without_blocking_its_loop():
     from lumenpose.sensors.records import ImuSample
     from lumenpose.transport.anchors import map_doc

@@ -95,6 +95,30 @@ def test_anchor_maps_are_checked_and_their_hash_ignores_the_session():
     config_from_doc(far, room_half_size_m=6000.0)  # a bigger room, when configured
 
 
+def test_the_map_carries_the_tuning_its_source_states_and_the_nodes_overrides_it():
+    """A Crazyflie log's configuration (its IMU gaps, its lost and iterate sigmas) reaches
+    a node through its map: the node's configuration is the publisher's, unless its own
+    tuning says otherwise; a map's tuning is checked like a [tuning] table."""
+    from dataclasses import replace
+
+    from lumenpose.transport.configfile import Settings
+
+    own = replace(ccd_agent(), imu_gap_s=0.1, lost_sigma_m=1.0, iterate_above_m=0.02)
+    doc = map_doc(own)
+    assert doc["tuning"] == {"imu_gap_s": 0.1, "lost_sigma_m": 1.0, "iterate_above_m": 0.02}
+    assert "tuning" not in map_doc(ccd_agent())  # only what is not the default
+    assert Settings().config(doc).tuning() == own.tuning()
+    assert config_from_doc(doc, tuning={"lost_sigma_m": 0.3}).lost_sigma_m == 0.3
+    for bad, says in [
+        ({"lost_sigma_m": "1"}, r"tuning.lost_sigma_m = '1': must be a number"),
+        ({"lost_sigmam": 1.0}, "tuning.lost_sigmam: not a tuning field"),
+        ({"adapt_noise": 1}, "tuning.adapt_noise = 1: must be true or false"),
+        ([1.0], "tuning must be a table"),
+    ]:
+        with pytest.raises(DecodeError, match=says):
+            config_from_doc({**doc, "tuning": bad})
+
+
 def _with_sensor(**over):
     """The map with its CCD sensor's entry changed."""
     doc = map_doc(ccd_agent())
