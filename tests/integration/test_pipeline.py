@@ -101,7 +101,10 @@ def test_full_pipeline_poses_match_the_offline_ekf_and_the_log_smooths(net, tmp_
     assert min(live) < 2.0  # its first converged pose, early in the walk
     assert np.mean([bool(m.flags & codec.DEGRADED) for m in a["pose"]]) < 0.05
     d = np.array([np.linalg.norm(off[t] - live[t]) for t in common])
-    assert np.mean(d < 1e-9) > 0.9  # identical but for records later than the reorder window
+    # identical but for the predictions published before a late record came (its replay
+    # re-fuses it; what was published stays): 93 % identical, p99 0.8 mm with two busy
+    # loops beside it, 86 % in a CI run
+    assert np.mean(d < 1e-9) > 0.75 and np.percentile(d, 99) < 3e-3, np.percentile(d, [90, 99])
     tf, _ = truth_fn(a["truth"])
     assert ate(poses_to_traj(a["pose"]), tf, 3.0).pos_rmse_m < 5e-3
     status = [m for k, p, _ in read_log(log) if k.endswith("a1/status") for m in [codec.decode(p)]]
