@@ -288,8 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lost-mm",
         type=_positive,
-        default=50.0,
-        help="position sigma over which its poses are withheld until back under --converged-mm",
+        default=None,
+        help="position sigma over which its poses are withheld until back under "
+        "--converged-mm (default: the agent's lost_sigma_m, where its filter restarts: "
+        "100 mm unless its map's tuning says otherwise)",
     )
     p.add_argument("--idle-s", type=_positive, default=60.0, help="forget an agent idle this long")
     p.add_argument(

@@ -89,7 +89,6 @@ MAX_AGENTS = 64  # agents a node takes; payloads of more are refused and counted
 IDLE_S = 60.0  # an agent with no payload for this long is forgotten
 CONVERGED_M = 0.005  # position sigma (3-D) under which poses are published after a start:
 #                       the error is then under 2 CONVERGED_M (10 mm) at 99 %
-LOST_M = 0.05  # ... and over which they are withheld again, until back under CONVERGED_M
 NEW_TRACK_S = 1.0  # poses this long after a (re)start carry NEW_TRACK
 #: ... and a sigma alone does not make a start converged: a start on a wrong hypothesis can
 #: be confident (seen once: 4.9 m off under a 5 mm sigma after a publisher restart in fast
@@ -227,7 +226,7 @@ class FusionNode:
         max_agents: int = MAX_AGENTS,
         idle_s: float = IDLE_S,
         converged_m: float = CONVERGED_M,
-        lost_m: float = LOST_M,
+        lost_m: float | None = None,
         ros2=None,
         settings: Settings | None = None,
     ):
@@ -236,7 +235,10 @@ class FusionNode:
         counted (``map_conflicts``). ``converged_m`` / ``lost_m``: the position sigma
         (root of the covariance's trace) under which an agent's poses start to be published
         after a (re)start, and over which they stop again until it is back under
-        ``converged_m``; between the two they carry ``DEGRADED``. ``ros2``: a
+        ``converged_m``; between the two they carry ``DEGRADED``. ``lost_m`` None: each
+        agent's own ``lost_sigma_m``, the sigma at which its filter restarts (100 mm by
+        default; a Crazyflie log's map states 1 m: a deck with one station in view is
+        uncertain along its ray, not lost). ``ros2``: a
         :class:`~.ros2.Ros2Output` that also publishes every pose for ROS 2 (``--ros2``).
         ``settings``: a calibration and tuning over every agent's map (``--config``'s
         ``[tuning]``, ``--calibration``: :class:`~.configfile.Settings`); a map it does
@@ -724,7 +726,9 @@ class FusionNode:
             a.converged = rejected <= CONVERGE_REJECTS
             if a.converged and a.track_t0_s == -np.inf:
                 a.track_t0_s = t_s
-        elif a.converged and sigma_m > self.lost_m:
+        elif a.converged and sigma_m > (
+            a.ekf.config.lost_sigma_m if self.lost_m is None else self.lost_m
+        ):
             a.converged = False
         if not a.converged:
             a.withheld += 1
@@ -993,7 +997,7 @@ def run_fusion_node(args) -> int:
             max_agents=args.max_agents,
             idle_s=args.idle_s,
             converged_m=args.converged_mm * 1e-3,
-            lost_m=args.lost_mm * 1e-3,
+            lost_m=None if args.lost_mm is None else args.lost_mm * 1e-3,
             ros2=ros2,
             settings=settings,
         )

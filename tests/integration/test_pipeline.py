@@ -1046,6 +1046,46 @@ def test_a_smoother_the_node_cannot_keep_up_with_sheds_its_oldest_detections():
         assert node.status(a, time.monotonic(), {})["optical_shed"] == n_old_optical
 
 
+@pytest.mark.long  # ~10 s of CPU: make test-long (make test stays in 4 min)
+def test_poses_are_withheld_over_the_agents_own_lost_sigma():
+    """An agent whose detections stop (a hover on its IMU alone: the position sigma grows
+    to ~37 mm in 3 s) is published, DEGRADED, until its sigma passes its filter's
+    lost_sigma_m (its map's tuning: 20 mm), then withheld; an agent on the default (0.1 m)
+    is published to the end (a Crazyflie log's map states 1 m)."""
+    from dataclasses import replace
+
+    from lumenpose.sensors.records import ImuSample
+    from lumenpose.sensors.scenario import preset, simulate
+    from lumenpose.transport.anchors import map_doc
+    from lumenpose.transport.fusion_node import FusionNode
+
+    sc = simulate(preset("hover", "ccd", 4.0), seed=4)
+    cfg = FusionConfig.from_scenario(sc)
+    records = [r for r in sc.records if type(r) is ImuSample or r.t_s < 1.0]
+    prefix = "w" + os.urandom(4).hex()
+    got: dict[str, list] = {"a": [], "b": []}
+    with open_session(listen=[OWN_PORT]) as s:
+        for name in got:
+            s.declare_subscriber(f"{prefix}/{name}/pose", _into(got[name]))
+        node = FusionNode(s, prefix)
+        for name, c in (("a", replace(cfg, lost_sigma_m=0.02)), ("b", cfg)):
+            node.q.put((f"{prefix}/{name}/anchors", codec.encode_json(codec.ANCHORS, map_doc(c)),
+                        None))  # fmt: skip
+        for r in records:
+            kind = "imu" if type(r) is ImuSample else "ccd"
+            for name in got:
+                node.q.put((f"{prefix}/{name}/{kind}", codec.encode(r), None))
+            while node.step(0.0):
+                pass
+        t_last = records[-1].t_s
+        wait_until(lambda: got["b"] and got["b"][-1].t_s == t_last, "agent b's last pose")
+    sigma = {k: np.array([np.sqrt(np.trace(m.cov[3:6, 3:6])) for m in v]) for k, v in got.items()}
+    a, b = node.agents["a"], node.agents["b"]
+    assert sigma["a"].max() <= 0.02 < sigma["b"].max() < 0.1 and a.withheld > 500
+    assert got["a"][-1].t_s < 3.5 and got["a"][-1].flags & codec.DEGRADED
+    assert b.withheld < a.withheld - 500  # (both withheld their start-up's first poses)
+
+
 def _assert_same_poses(fast: np.ndarray, oracle: np.ndarray) -> None:
     """Every pose row ``(t, p, cov)`` of ``oracle`` is in ``fast``, bit for bit; ``fast``
     may publish a few more (converged a few samples earlier when judged after a batch)."""
