@@ -1164,7 +1164,8 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
     """IMU payloads (one sample each) that wait in a row in an agent's inbox - the node is
     behind - are one estimator call per run (split at the detections between them), with
     the poses and counters of the same payloads handed on one by one (the oracle:
-    COALESCE_MAX = 1)."""
+    COALESCE_MAX = 1), a malformed payload and a sample out of order inside a run
+    included (refused and counted alone; a run out of order is fused one by one)."""
     from lumenpose.sensors.records import ImuSample
     from lumenpose.sensors.scenario import preset, simulate
     from lumenpose.transport import fusion_node
@@ -1174,6 +1175,11 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
     sc = simulate(preset("walk", "ccd", 1.5), seed=8)
     doc = codec.encode_json(codec.ANCHORS, map_doc(FusionConfig.from_scenario(sc)))
     n_imu = sum(isinstance(r, ImuSample) for r in sc.records)
+    payloads = [("imu" if isinstance(r, ImuSample) else "ccd", codec.encode(r)) for r in sc.records]
+    imu_at = [k for k, (kind, _) in enumerate(payloads) if kind == "imu"]
+    bad = payloads[imu_at[300]][1][:3] + b"\xff" * 20  # a lumenpose header, then garbage
+    payloads.insert(imu_at[300], ("imu", bad))
+    payloads.insert(imu_at[900], payloads[imu_at[890]])  # a sample 10 ms old, in a run
 
     def run(coalesce_max: int):
         monkeypatch.setattr(fusion_node, "COALESCE_MAX", coalesce_max)
@@ -1183,19 +1189,23 @@ def test_a_node_behind_fuses_the_imu_payloads_waiting_in_a_row_as_one_batch(monk
             calls = Counter()
             poses = _kept_poses(node, calls)
             node.q.put((f"{prefix}/a/anchors", doc, None))
-            for r in sc.records:  # all waiting at once, as behind a start-up
-                kind = "imu" if isinstance(r, ImuSample) else "ccd"
-                node.q.put((f"{prefix}/a/{kind}", codec.encode(r), None))
+            for kind, payload in payloads:  # all waiting at once, as behind a start-up
+                node.q.put((f"{prefix}/a/{kind}", payload, None))
             while node.step(0.0):
                 pass
             node.flush()
-            return np.array(poses), node.agents["a"].ekf.counters, calls["process_batch"]
+            a = node.agents["a"]
+            refused = (a.refused_payloads, a.refused_records, a.received)
+            return np.array(poses), a.ekf.counters, calls["process_batch"], refused
 
-    fast, c_fast, n_calls = run(fusion_node.COALESCE_MAX)
-    oracle, c_oracle, _ = run(1)
+    fast, c_fast, n_calls, refused = run(fusion_node.COALESCE_MAX)
+    oracle, c_oracle, _, refused_oracle = run(1)
     n_optical = len(sc.records) - n_imu
     assert 0.5 * n_optical < n_calls <= n_optical + 2 < 0.3 * n_imu  # a call per run
     assert c_fast == c_oracle and c_fast.readings_fused > 500
+    # (refused payloads, refused records, received): the malformed payload alone; the old
+    # sample received and refused by the filter (it repeats an epoch it has: a duplicate)
+    assert refused == refused_oracle == (1, 1, len(sc.records) + 1) and c_fast.duplicates == 1
     _assert_same_poses(fast, oracle)
 
 
