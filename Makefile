@@ -10,7 +10,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	# compile the EKF's numba kernels once into their cache (~10 s), not in the first node
+	# compile the EKF's numba kernels once into their cache (~40 kernels: 1.5-2 min on a fresh
+	# 2-core machine, ~3 s once cached), not in the first node
 	$(BIN)/lumenpose warm-up
 	touch $(STAMP)
 
