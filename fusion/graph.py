@@ -27,7 +27,7 @@ from .config import FusionConfig
 from .continuous import poses_at
 from .ekf import EkfEstimator
 from .epochs import GAP, WAIT, EpochReport, epoch_times, placement
-from .errors import LateRecordError
+from .errors import LateRecordError, NotConvergedError
 from .factors import EpochImu, Factors, append_state, build_batch_graph, state_marginals
 from .models import models_for
 from .models.lighthouse_sweep import CALIBRATION_SYMBOL, STATION_SYMBOL
@@ -121,6 +121,13 @@ class BatchEstimator:
         self.mountings = ekf.mountings  # the graph takes them as given
         config = self.config.with_mountings({k: M for k, (M, _) in self.mountings.items()})
         init_traj = ekf.trajectory()
+        if not len(init_traj):  # (a log cut short: its agent's first fractions of a second)
+            optical = [r.t_s for r in recs if type(r) is not ImuSample]
+            span = f"{optical[0]:.3f}-{optical[-1]:.3f} s" if optical else "none"
+            raise NotConvergedError(
+                f"the EKF never started on these records ({len(recs)} records, "
+                f"{len(optical)} optical: {span}): no initial guess to smooth"
+            )
         if any(offsets.values()):
             td_at = {r.t_s: offsets[type(r)] for r in recs if type(r) in offsets}
             recs = sorted(shifted(recs, offsets), key=time_order)

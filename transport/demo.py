@@ -238,6 +238,8 @@ def _report(log_path: Path, out: Path, prefix: str) -> int:
             fl = ate(sm, tf, *span)
         batch = _cell_dict(e.get("batch"))
         print(f"{agent:>6} {e['records']:8d} {cell(snap)} {cell(la)} {cell(fl)} {batch}")
+        if "error" in e:
+            print(f"{'':>6} not smoothed: {e['error']}")
         ok &= bool(np.isfinite(la.pos_rmse_m))
     (out / "demo_summary.json").write_text(json.dumps(rep, indent=1))
     print(f"\nfiles in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir())))

@@ -17,6 +17,7 @@ from lumenpose.fusion.evaluation import ate
 from lumenpose.fusion.graph import BatchEstimator
 from lumenpose.fusion.results import EstimatedTrajectory
 from lumenpose.sensors import registry
+from lumenpose.sensors.errors import LumenposeError
 from lumenpose.sensors.frames import quat_wxyz_to_matrix
 from lumenpose.sensors.records import ImuSample, LighthouseSweep
 
@@ -164,8 +165,10 @@ def smooth_log(
     between the smoothed states, :meth:`BatchEstimator.poses_at`; 0: the states only), the
     states (``_batch_states.tum``), the truth at those times (``_truth.tum``, for
     ``evo_ape``), a PNG plot, and an entry in the JSON report. The report also says how
-    much of the log was read (``"read"``). ``settings``: a calibration and tuning over each
-    agent's map (:class:`~.configfile.Settings`; ``--config``, ``--calibration``)."""
+    much of the log was read (``"read"``). An agent whose records do not smooth (its EKF
+    never started: a log cut off at its start) has ``"error"`` in its entry instead, and the
+    others are smoothed. ``settings``: a calibration and tuning over each agent's map
+    (:class:`~.configfile.Settings`; ``--config``, ``--calibration``)."""
     settings = settings or Settings()
     log = read_log(path)
     prefix = log_prefix(log, prefix)
@@ -187,7 +190,12 @@ def smooth_log(
                 bar.update(1)
 
         batch = BatchEstimator(cfg, covariances=True)
-        traj = batch.run(a["records"], stage=stage)
+        try:
+            traj = batch.run(a["records"], stage=stage)
+        except LumenposeError as exc:  # this agent's records smooth to nothing: said, and
+            # the other agents go on (a log cut off at one agent's start)
+            report["agents"][agent] = {"records": len(a["records"]), "error": str(exc)}
+            continue
         stem = Path(path).stem
         out, tum, states_tum = _write_batch(batch, traj, out_dir / f"{stem}_{agent}", rate_hz)
         entry = {

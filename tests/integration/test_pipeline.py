@@ -795,9 +795,9 @@ def test_demo_stops_its_children_on_sigterm_and_still_reports(tmp_path):
         )  # fmt: skip
     try:
 
-        def flown_s() -> float:  # the newest "t= 5.2 s" the demo printed
-            times = re.findall(r"t=\s*([0-9.]+) s", out.read_text())
-            return min(float(times[-1]), float(times[-2])) if len(times) > 1 else 0.0
+        def flown_s() -> float:  # the older of both agents' newest "t= 5.2 s" printed
+            lines = [ln for ln in out.read_text().splitlines() if ln.count("t=") == 2]
+            return min(map(float, re.findall(r"t=\s*([0-9.]+) s", lines[-1]))) if lines else 0.0
 
         # past the 3 s that scoring skips, so that the log has a truth pair to score
         wait_until(lambda: flown_s() > 4.0, "the demo 4 s into its flight")

@@ -111,6 +111,29 @@ def _log(path, prefix="p1", seconds=1.0):
     return sc
 
 
+def test_an_agent_whose_log_ends_at_its_start_is_reported_and_the_others_smoothed(tmp_path):
+    """A demo interrupted while one agent's publisher was still starting: its 0.1 s of
+    records never start an EKF (a start-up window is 0.2 s); smoothing says so for it
+    (NotConvergedError, in its report entry) and smooths the other."""
+    from lumenpose.fusion.errors import NotConvergedError
+    from lumenpose.fusion.graph import BatchEstimator
+    from lumenpose.transport.smooth import smooth_log
+
+    log = tmp_path / "run.mcap"
+    sc = _log(log, seconds=1.5)
+    short = [r for r in sc.records if r.t_s < 0.1]
+    with pytest.raises(NotConvergedError, match=r"the EKF never started on these records"):
+        BatchEstimator(FusionConfig.from_scenario(sc)).run(short)
+    with McapLogWriter(tmp_path / "two.mcap", chunk_size=4096) as w:
+        for topic, payload, t in read_log(log):
+            w.write(topic, payload, t)
+            if topic.endswith("anchors") or codec.decode(payload).t_s < 0.1:
+                w.write(topic.replace("/a1/", "/a2/"), payload, t)
+    rep = smooth_log(tmp_path / "two.mcap", tmp_path / "o", plot=False)
+    assert "never started" in rep["agents"]["a2"]["error"]
+    assert rep["agents"]["a1"]["states"] > 100 and "error" not in rep["agents"]["a1"]
+
+
 def test_logs_say_what_they_are_and_what_was_lost(tmp_path, capsys):
     log = tmp_path / "run.mcap"
     sc = _log(log)
