@@ -53,8 +53,6 @@ import math
 import numpy as np
 from numba import njit
 
-from . import chi2
-
 #: the Student-t's degrees of freedom: heavy enough tails that a 5 % outlier rate moves a
 #: scale by a few per cent, light enough that matched Gaussian data lose ~10 % efficiency
 NU = 4.0
@@ -64,15 +62,8 @@ NU = 4.0
 TRIM = 20.0
 
 
-def consistency(d: int, nu: float = NU) -> float:
-    """``c_d = E[w m] / d`` for ``m ~ chi2(d)``, ``w = (nu + d) / (nu + m)``."""
-    from scipy import integrate  # (~0.25 s of import: not in every process for _C_D)
-
-    f = lambda m: (nu + d) * m / (nu + m) * chi2.pdf(m, d)  # noqa: E731
-    return integrate.quad(f, 0.0, np.inf)[0] / d
-
-
-#: ``consistency(d)`` for d = 1, 2 at NU (index 0 unused), written out (tests check them)
+#: ``c_d = E[w m] / d`` for ``m ~ chi2(d)``, ``w = (nu + d) / (nu + m)``, at d = 1, 2 and
+#: nu = NU (index 0 unused): the integrals, written out (a test integrates them again)
 _C_D = np.array([1.0, 0.7863077071194533, 0.8320282986706644])
 
 # the ring's columns: dof, key, y (2), A (3: a00, a01, a11), B (3)

@@ -46,7 +46,7 @@ from dataclasses import asdict, fields
 
 import numpy as np
 
-from lumenpose.fusion.config import FusionConfig, check_tuning
+from lumenpose.fusion.config import TUNING, FusionConfig, check_tuning
 from lumenpose.sensors import registry
 from lumenpose.sensors._check import doc_vector
 from lumenpose.sensors.agent import Mounting, SensorSetup
@@ -69,6 +69,8 @@ IMU_NAMES = ("bmi088", "adis16470")  # the datasheet specs ImuSpec names
 _SETUP_SCALARS = ("time_offset_s", "estimate_time_offset", "noise_scale", "mounting_sigma_rad",
                   "mounting_sigma_m")  # fmt: skip
 _SENSOR_FIELDS = ("kind", "spec", "body_T_sensor", *_SETUP_SCALARS)
+#: the estimators' tuning as FusionConfig has it by default (a map states what differs)
+_TUNING_DEFAULTS = {f.name: f.default for f in fields(FusionConfig) if f.name in TUNING}
 _TOP_FIELDS = ("version", "imu", "imu_semantics", "imu_lag_s", "anchors", "sensors", "tuning",
                "session")  # fmt: skip
 
@@ -96,8 +98,7 @@ def map_doc(config: FusionConfig, session: str | None = None) -> dict:
     every start of the publisher (and every reboot of its device), so that a node knows
     when the agent's clock started again (:func:`new_session`)."""
     doc = agent_doc(config)
-    default = FusionConfig(layout=config.layout, imu=config.imu).tuning()
-    stated = {k: v for k, v in config.tuning().items() if v != default[k]}
+    stated = {k: v for k, v in config.tuning().items() if v != _TUNING_DEFAULTS[k]}
     if stated:
         doc["tuning"] = stated
     if session is not None:

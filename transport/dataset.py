@@ -53,14 +53,14 @@ def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
     if name == "onboard":
         t, p = onboard_estimate(fl)
         return EstimatorRun(t, p, None)
+    cfg = flight_config(fl) if config is None else config
     if name in LIVE:
         from lumenpose.sensors.frames import quat_wxyz_to_matrix
 
         from .anchors import map_doc
         from .fusion_node import published_poses
 
-        poses = published_poses(fl.records, map_doc(flight_config(fl) if config is None
-                                                    else config), LIVE[name])  # fmt: skip
+        poses = published_poses(fl.records, map_doc(cfg), LIVE[name])
         t = np.array([m.t_s for m in poses]) / fl.scale
         R = np.array([quat_wxyz_to_matrix(m.q_wxyz) for m in poses]).reshape(-1, 3, 3)
         p = np.array([m.p_m for m in poses]).reshape(-1, 3)
@@ -68,7 +68,6 @@ def run_estimator(fl: Flight, name: str, config=None) -> EstimatorRun:
     from lumenpose.fusion.ekf import EkfEstimator
     from lumenpose.fusion.graph import BatchEstimator, FixedLagEstimator
 
-    cfg = flight_config(fl) if config is None else config
     extra: dict = {}
     innovations = None
     refined = replace(cfg, station_sigma_m=STATION_SIGMA_M, station_sigma_rad=STATION_SIGMA_RAD)

@@ -63,11 +63,17 @@ def test_chi2_is_scipy_stats_chi2():
     for dof in (1, 2, 3, 6, 15, 600):
         assert np.allclose(chi2.ppf(q, dof), stats.chi2.ppf(q, dof), rtol=1e-12, atol=0)
         assert np.allclose(chi2.pdf(m, dof), stats.chi2.pdf(m, dof), rtol=1e-10, atol=1e-300)
-    # the noise adaptation's consistency constants, written out, are the integrals'
+    # the noise adaptation's consistency constants, written out, are the integrals
+    # c_d = E[w m] / d, m ~ chi2(d), w = (nu + d) / (nu + m)
+    from scipy import integrate
+
     from lumenpose.fusion import adaptive
 
-    assert adaptive._C_D[1:] == pytest.approx([adaptive.consistency(1), adaptive.consistency(2)],
-                                              rel=1e-14)  # fmt: skip
+    def c_d(d: int, nu: float = adaptive.NU) -> float:
+        f = lambda m: (nu + d) * m / (nu + m) * chi2.pdf(m, d)  # noqa: E731
+        return integrate.quad(f, 0.0, np.inf)[0] / d
+
+    assert adaptive._C_D[1:] == pytest.approx([c_d(1), c_d(2)], rel=1e-14)
 
 
 def test_every_kind_has_one_name_type_and_wire_id_and_an_estimator_model():
